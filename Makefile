@@ -1,0 +1,41 @@
+# errloop — set-up and everyday commands. `make demo` and `make test` work on a fresh machine.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+export LSLAPICFG := $(CURDIR)/configs/lsl_api.cfg
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test bench lint clean help
+
+help:
+	@echo "make demo   - install into .venv and run the full simulated session (configs/sim.toml)"
+	@echo "make test   - install into .venv with test dependencies and run the whole test suite"
+	@echo "make bench  - run the benchmarks (printed as tables)"
+	@echo "make lint   - ruff over the code"
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-test: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@ $(VENV)/.installed
+
+demo: $(VENV)/.installed
+	$(BIN)/errloop run configs/sim.toml
+
+test: $(VENV)/.installed-test
+	$(BIN)/python -m pytest
+
+bench: $(VENV)/.installed-test
+	$(BIN)/python -m benchmarks
+
+lint: $(VENV)/.installed-test
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf build dist *.egg-info runs .pytest_cache

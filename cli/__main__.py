@@ -1,0 +1,5 @@
+import sys
+
+from errloop.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,460 @@
+"""Session clocks: one time base for EEG samples, events and protocol waits.
+
+Protocol and simulator code never calls ``time.time``/``time.sleep``; it asks a
+:class:`Clock`. :class:`WallClock` runs in real time on LSL's ``local_clock`` (the
+clock LSL timestamps EEG samples with), so markers and EEG share one time base.
+:class:`VirtualClock` runs simulations as fast as the CPU allows: time only advances
+when every participant is waiting, and participants run one at a time in a fixed
+order, so the same seed gives the same session every run.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+__all__ = [
+    "Clock",
+    "ClockEvent",
+    "DeadlockError",
+    "Task",
+    "TaskFailed",
+    "VirtualClock",
+    "WallClock",
+    "lsl_local_clock",
+]
+
+
+class DeadlockError(RuntimeError):
+    """Every participant of a virtual clock waits for an event that nobody can set."""
+
+
+class TaskFailed(RuntimeError):
+    """A background task raised; the original exception is the ``__cause__``."""
+
+
+class ClockEvent(Protocol):
+    """A flag a participant can wait on with :meth:`Clock.wait`."""
+
+    def set(self) -> None: ...
+
+    def clear(self) -> None: ...
+
+    def is_set(self) -> bool: ...
+
+
+def lsl_local_clock() -> Callable[[], float]:
+    """Return LSL's ``local_clock`` (the EEG time base); monotonic time if pylsl is absent.
+
+    liblsl's local_clock is the steady clock in seconds, the same base as ``time.monotonic``
+    on Linux, so the fallback keeps timestamps comparable.
+    """
+    try:
+        import pylsl
+    except ImportError:  # pragma: no cover - pylsl is a hard dependency
+        return time.monotonic
+    return pylsl.local_clock
+
+
+class Task:
+    """Handle on a background participant; :meth:`join` re-raises what it raised."""
+
+    def __init__(self, name: str, done_event: ClockEvent) -> None:
+        self.name = name
+        self.done_event = done_event  # set on the task's clock when it finishes
+        self._done = threading.Event()
+        self._error: BaseException | None = None
+        self._result: Any = None
+
+    def _finish(self, result: Any = None, error: BaseException | None = None) -> None:
+        self._result, self._error = result, error
+        self.done_event.set()
+        self._done.set()
+
+    def _outcome(self) -> Any:
+        if self._error is not None:
+            raise TaskFailed(f"task {self.name!r} failed: {self._error!r}") from self._error
+        return self._result
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    @property
+    def error(self) -> BaseException | None:
+        return self._error
+
+    def join(self, timeout: float) -> Any:
+        """Wait in real time, from outside the clock; re-raise as :class:`TaskFailed`.
+
+        Participants of a virtual clock use :meth:`Clock.join` instead.
+        """
+        if not self._done.wait(timeout):
+            raise TimeoutError(f"task {self.name!r} did not finish within {timeout} s")
+        return self._outcome()
+
+
+class Clock(ABC):
+    """What protocol, devices and simulators use for time."""
+
+    #: True when time follows the wall clock (hardware sessions).
+    realtime: bool
+
+    @abstractmethod
+    def now(self) -> float:
+        """Current session time in seconds."""
+
+    @abstractmethod
+    def sleep_until(self, t: float) -> None:
+        """Block the calling participant until session time ``t``."""
+
+    def sleep(self, duration: float) -> None:
+        """Block the calling participant for ``duration`` seconds of session time."""
+        if duration < 0:
+            raise ValueError(f"sleep duration must be >= 0, got {duration}")
+        self.sleep_until(self.now() + duration)
+
+    @abstractmethod
+    def new_event(self) -> ClockEvent:
+        """An event usable with :meth:`wait` on this clock."""
+
+    @abstractmethod
+    def wait(self, event: ClockEvent, timeout: float) -> bool:
+        """Wait until ``event`` is set or ``timeout`` seconds pass; True if it was set."""
+
+    @abstractmethod
+    def call_at(self, t: float, callback: Callable[[], None]) -> None:
+        """Run ``callback`` (short, non-blocking) at session time ``t``."""
+
+    def call_later(self, delay: float, callback: Callable[[], None]) -> None:
+        self.call_at(self.now() + delay, callback)
+
+    @abstractmethod
+    def spawn(self, target: Callable[[], Any], name: str) -> Task:
+        """Run ``target`` as a background participant of this clock."""
+
+    def join(self, task: Task, timeout: float) -> Any:
+        """Wait (in session time) for ``task``; re-raise its failure as :class:`TaskFailed`."""
+        if not self.wait(task.done_event, timeout):
+            raise TimeoutError(f"task {task.name!r} did not finish within {timeout} s")
+        task._done.wait(1.0)  # the thread records its outcome right after setting the event
+        return task._outcome()
+
+    @abstractmethod
+    def participant(self) -> Any:
+        """Context manager that makes the calling thread a participant."""
+
+    def check(self) -> None:
+        """Raise the first failure of a timer callback, if any."""
+
+
+# --------------------------------------------------------------------------- wall clock
+
+
+class WallClock(Clock):
+    """Real time on LSL's ``local_clock``; waits are real waits."""
+
+    realtime = True
+
+    def __init__(self, time_source: Callable[[], float] | None = None) -> None:
+        self._time = time_source or lsl_local_clock()
+        self._timers: list[tuple[float, int, Callable[[], None]]] = []
+        self._timer_cond = threading.Condition()
+        self._timer_thread: threading.Thread | None = None
+        self._timer_error: BaseException | None = None
+        self._seq = itertools.count()
+
+    def now(self) -> float:
+        return self._time()
+
+    def sleep_until(self, t: float) -> None:
+        self.check()
+        stop = threading.Event()
+        while (remaining := t - self.now()) > 0:
+            stop.wait(remaining)
+
+    def new_event(self) -> ClockEvent:
+        return threading.Event()
+
+    def wait(self, event: ClockEvent, timeout: float) -> bool:
+        self.check()
+        if not isinstance(event, threading.Event):
+            raise TypeError("WallClock.wait needs an event made by WallClock.new_event()")
+        return event.wait(timeout)
+
+    def call_at(self, t: float, callback: Callable[[], None]) -> None:
+        self.check()
+        with self._timer_cond:
+            heapq.heappush(self._timers, (t, next(self._seq), callback))
+            if self._timer_thread is None:
+                self._timer_thread = threading.Thread(
+                    target=self._run_timers, name="errloop-wallclock-timers", daemon=True
+                )
+                self._timer_thread.start()
+            self._timer_cond.notify()
+
+    def _run_timers(self) -> None:
+        while True:
+            with self._timer_cond:
+                while True:
+                    if self._timers:
+                        delay = self._timers[0][0] - self.now()
+                        if delay <= 0:
+                            _, _, callback = heapq.heappop(self._timers)
+                            break
+                        self._timer_cond.wait(delay)
+                    else:
+                        self._timer_cond.wait(1.0)
+            try:
+                callback()
+            except BaseException as exc:  # surfaced by check()
+                self._timer_error = self._timer_error or exc
+
+    def check(self) -> None:
+        if self._timer_error is not None:
+            raise TaskFailed(f"a clock timer callback failed: {self._timer_error!r}") from (
+                self._timer_error
+            )
+
+    def spawn(self, target: Callable[[], Any], name: str) -> Task:
+        task = Task(name, threading.Event())
+
+        def run() -> None:
+            try:
+                task._finish(result=target())
+            except BaseException as exc:
+                task._finish(error=exc)
+
+        threading.Thread(target=run, name=name, daemon=True).start()
+        return task
+
+    @contextmanager
+    def participant(self) -> Iterator[None]:
+        yield
+
+
+# ------------------------------------------------------------------------ virtual clock
+
+
+class _VirtualEvent:
+    """Event whose ``set`` is seen by the virtual scheduler."""
+
+    def __init__(self, clock: VirtualClock) -> None:
+        self._clock = clock
+        self._flag = False
+
+    def set(self) -> None:
+        with self._clock._cond:
+            self._flag = True
+
+    def clear(self) -> None:
+        with self._clock._cond:
+            self._flag = False
+
+    def is_set(self) -> bool:
+        return self._flag
+
+
+@dataclass
+class _Participant:
+    name: str
+    order: int
+    deadline: float | None = None  # None: not waiting on time
+    event: _VirtualEvent | None = None
+    waiting: bool = False
+    ticket: int = 0  # order in which it started waiting (ties)
+    woken_by_event: bool = False
+    aborted: BaseException | None = field(default=None, repr=False)
+
+
+class VirtualClock(Clock):
+    """Discrete-event time: advances only when every participant waits.
+
+    Exactly one participant runs at a time (it holds the baton). When it waits, the
+    scheduler hands the baton to the participant whose event is set (first to wait
+    first), else runs due timers and advances time to the earliest deadline. If nobody
+    can ever wake up, every participant gets a :class:`DeadlockError`.
+    """
+
+    realtime = False
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._now = float(start)
+        self._cond = threading.Condition(threading.RLock())
+        self._participants: dict[int, _Participant] = {}  # by thread ident
+        self._pending: dict[str, _Participant] = {}  # spawned, thread not yet started
+        self._active: _Participant | None = None
+        self._timers: list[tuple[float, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+        self._order = itertools.count()
+        self._timer_error: BaseException | None = None
+
+    # -- public API -------------------------------------------------------------------
+
+    def now(self) -> float:
+        return self._now
+
+    def new_event(self) -> ClockEvent:
+        return _VirtualEvent(self)
+
+    def sleep_until(self, t: float) -> None:
+        self._block(deadline=max(t, self._now), event=None)
+
+    def wait(self, event: ClockEvent, timeout: float) -> bool:
+        if not isinstance(event, _VirtualEvent) or event._clock is not self:
+            raise TypeError("VirtualClock.wait needs an event made by this clock's new_event()")
+        if timeout < 0:
+            raise ValueError(f"timeout must be >= 0, got {timeout}")
+        if event.is_set():
+            return True
+        # An infinite timeout waits on the event alone; if nobody can set it, that is a deadlock.
+        deadline = self._now + timeout if math.isfinite(timeout) else None
+        return self._block(deadline=deadline, event=event)
+
+    def call_at(self, t: float, callback: Callable[[], None]) -> None:
+        with self._cond:
+            heapq.heappush(self._timers, (max(t, self._now), next(self._seq), callback))
+
+    def check(self) -> None:
+        if self._timer_error is not None:
+            raise TaskFailed(f"a clock timer callback failed: {self._timer_error!r}") from (
+                self._timer_error
+            )
+
+    def spawn(self, target: Callable[[], Any], name: str) -> Task:
+        task = Task(name, self.new_event())
+        with self._cond:
+            p = _Participant(name=name, order=next(self._order))
+            self._enqueue_runnable(p)
+            self._pending[name + f"#{p.order}"] = p
+        key = name + f"#{p.order}"
+
+        def run() -> None:
+            with self._cond:
+                p = self._pending.pop(key)
+                self._participants[threading.get_ident()] = p
+            try:
+                with self._cond:
+                    if self._active is None:
+                        self._schedule()
+                    self._await_baton(p)
+                task._finish(result=target())
+            except BaseException as exc:
+                task._finish(error=exc)
+            finally:
+                self._leave()
+
+        threading.Thread(target=run, name=name, daemon=True).start()
+        return task
+
+    @contextmanager
+    def participant(self, name: str = "main") -> Iterator[None]:
+        ident = threading.get_ident()
+        with self._cond:
+            if ident in self._participants:
+                raise RuntimeError("this thread is already a participant of the clock")
+            p = _Participant(name=name, order=next(self._order))
+            self._participants[ident] = p
+            self._enqueue_runnable(p)
+            if self._active is None:
+                self._schedule()
+        try:
+            with self._cond:
+                self._await_baton(p)
+            yield
+        finally:
+            self._leave()
+
+    # -- scheduling -------------------------------------------------------------------
+
+    def _me(self) -> _Participant:
+        p = self._participants.get(threading.get_ident())
+        if p is None:
+            raise RuntimeError(
+                "VirtualClock: this thread is not a participant; run it with clock.spawn() "
+                "or inside `with clock.participant():`"
+            )
+        return p
+
+    def _all(self) -> list[_Participant]:
+        return [*self._participants.values(), *self._pending.values()]
+
+    def _enqueue_runnable(self, p: _Participant) -> None:
+        p.waiting, p.deadline, p.event, p.ticket = True, self._now, None, next(self._seq)
+
+    def _block(self, deadline: float | None, event: _VirtualEvent | None) -> bool:
+        with self._cond:
+            me = self._me()
+            if self._active is not me:
+                raise RuntimeError(f"participant {me.name!r} runs without holding the baton")
+            me.waiting, me.deadline, me.event = True, deadline, event
+            me.ticket, me.woken_by_event = next(self._seq), False
+            self._active = None
+            self._schedule()
+            self._await_baton(me)
+            return me.woken_by_event
+
+    def _await_baton(self, me: _Participant) -> None:
+        while self._active is not me and me.aborted is None:
+            self._cond.wait()
+        if me.aborted is not None:
+            raise me.aborted
+
+    def _leave(self) -> None:
+        with self._cond:
+            me = self._participants.pop(threading.get_ident(), None)
+            if me is not None and self._active is me:
+                self._active = None
+                self._schedule()
+
+    def _schedule(self) -> None:
+        """Hand the baton on (caller holds the lock and nobody holds the baton)."""
+        while True:
+            waiting = [p for p in self._all() if p.waiting]
+            if not waiting:
+                return
+            ready = [p for p in waiting if p.event is not None and p.event.is_set()]
+            if ready:
+                nxt = min(ready, key=lambda p: p.ticket)
+                nxt.woken_by_event = True
+                self._hand_to(nxt)
+                return
+            timed = [p for p in waiting if p.deadline is not None]
+            first = min(timed, key=lambda p: (p.deadline, p.ticket)) if timed else None
+            if self._timers and (first is None or self._timers[0][0] <= first.deadline):
+                t, _, callback = heapq.heappop(self._timers)
+                self._now = max(self._now, t)
+                try:
+                    callback()
+                except BaseException as exc:
+                    self._timer_error = self._timer_error or exc
+                    self._abort_all(TaskFailed(f"a clock timer callback failed: {exc!r}"))
+                    return
+                continue
+            if first is None:
+                names = ", ".join(p.name for p in waiting)
+                self._abort_all(DeadlockError(f"virtual clock deadlock: {names} wait forever"))
+                return
+            self._now = max(self._now, first.deadline)
+            self._hand_to(first)
+            return
+
+    def _hand_to(self, p: _Participant) -> None:
+        p.waiting, p.deadline, p.event = False, None, None
+        self._active = p
+        self._cond.notify_all()
+
+    def _abort_all(self, error: BaseException) -> None:
+        for p in self._all():
+            if p.waiting:
+                p.aborted = error
+                p.waiting = False
+        self._cond.notify_all()

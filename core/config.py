@@ -1,0 +1,332 @@
+"""Session configuration: a TOML file validated into typed sections.
+
+Every section is a dataclass whose defaults are the paper's values (see
+``docs`` and the paper spec); field metadata carries ranges, choices and help. Errors
+name the file, the line, the key and what was expected, and all of them are reported at
+once, so a user fixes a config in one pass.
+
+To add a parameter: add a field to the section dataclass (with ``param(...)``).
+To add a section: add a dataclass and a field of that type to :class:`SessionConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import re
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar, get_args, get_origin
+
+__all__ = [
+    "CalibrationConfig",
+    "ConfigError",
+    "DevicesConfig",
+    "FeedbackConfig",
+    "LearningConfig",
+    "SessionConfig",
+    "SessionSection",
+    "TestingConfig",
+    "TrainingConfig",
+    "load_config",
+    "param",
+    "parse_config",
+]
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """One or more problems in a session config; ``problems`` lists them one per line."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = problems
+        super().__init__("\n".join(problems))
+
+
+def param(
+    default: Any = dataclasses.MISSING,
+    *,
+    help: str = "",
+    min: float | None = None,
+    max: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+    default_factory: Any = dataclasses.MISSING,
+) -> Any:
+    """A config field with validation metadata."""
+    meta = {"help": help, "min": min, "max": max, "choices": choices}
+    if default_factory is not dataclasses.MISSING:
+        return field(default_factory=default_factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# ------------------------------------------------------------------------------ sections
+
+
+@dataclass
+class SessionSection:
+    name: str = param("errloop-session", help="Name of the session (used in the run folder)")
+    subject: str = param("S01", help="Subject id; for simulated EEG also the synthetic preset")
+    condition: str = param("VT", choices=("V", "VT"), help="Feedback: visual, or visual+tactile")
+    seed: int = param(0, min=0, help="Seed for every random choice of the session")
+    output_dir: str = param("runs", help="Folder in which each run gets its own subfolder")
+
+
+@dataclass
+class DevicesConfig:
+    amplifier: str = param("sim://", help="EEG source URL, e.g. sim://, lsl://?name=gUSBamp")
+    manipulator: str = param("sim://", help="Robot URL, e.g. sim://, ur5+udp://127.0.0.1:30010")
+    vibrotactile: str = param("sim://", help="Cuffs URL, e.g. sim://, serial:///dev/ttyUSB0")
+    camera: str = param("", help="Camera URL; empty for none")
+
+
+@dataclass
+class TrainingConfig:
+    trials: int = param(600, min=1, help="Moves in the training phase")
+    grid_length: int = param(7, min=3, help="Cells of the 1-D grid (odd)")
+    orientations: list[str] = param(
+        default_factory=lambda: ["horizontal", "vertical", "horizontal", "vertical"],
+        help="Orientation of each sub-session; trials are split evenly between them",
+    )
+    error_rate: float = param(0.25, min=0.0, max=1.0, help="Share of pre-programmed error moves")
+    inter_move_s: float = param(2.5, min=0.1, help="Seconds between consecutive moves")
+
+
+@dataclass
+class CalibrationConfig:
+    delays_s: list[float] = param(
+        default_factory=lambda: [round(0.1 * i, 1) for i in range(11)],
+        help="Candidate epoch delays after the onset marker",
+    )
+    window_s: float = param(0.8, min=0.1, max=3.0, help="Epoch length")
+    folds: int = param(10, min=2, help="Stratified cross-validation folds")
+
+
+@dataclass
+class TestingConfig:
+    trials: int = param(600, min=1, help="Robot steps in the testing phase")
+    route_trials: int = param(500, min=0, help="Of those, route learning with the target known")
+    grid_radius: int = param(3, min=1, help="Diamond |x| + |y| <= radius")
+    targets: str = param(
+        "vertical", choices=("vertical", "horizontal"), help="Which pair of tips are the targets"
+    )
+    inter_move_s: float = param(2.5, min=0.1, help="Seconds between consecutive moves")
+
+
+@dataclass
+class LearningConfig:
+    alpha: float = param(0.7, min=0.0, max=1.0, help="Learning rate of Eq. 2")
+    gamma: float = param(0.5, min=0.0, max=1.0, help="Discount before the best route is found")
+    gamma_after_best: float = param(0.9, min=0.0, max=1.0, help="Discount once it is found")
+    epsilon: float = param(0.4, min=0.0, max=1.0, help="Exploration after the first iteration")
+    epsilon_after_best: float = param(0.2, min=0.0, max=1.0, help="Exploration once best found")
+    target_reward: float = param(100.0, help="Reward set on arrival at the target")
+    errp_decay: float = param(0.9, min=0.0, max=1.0, help="r <- decay * r - 1 on an ErrP")
+
+
+@dataclass
+class FeedbackConfig:
+    vibration_s: float = param(1.0, min=0.0, max=5.0, help="Vibration length at command time")
+    intensity: float = param(1.0, min=0.0, max=1.0, help="Vibration intensity")
+    move_duration_s: float = param(1.0, min=0.1, max=2.4, help="Robot move time between cells")
+
+
+@dataclass
+class SessionConfig:
+    session: SessionSection = field(default_factory=SessionSection)
+    devices: DevicesConfig = field(default_factory=DevicesConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    testing: TestingConfig = field(default_factory=TestingConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    #: Where the config came from (not a TOML key).
+    source: str = field(default="<defaults>", metadata={"internal": True})
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain TOML-ready data (for recordings and resumes)."""
+        return {
+            f.name: dataclasses.asdict(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if not f.metadata.get("internal")
+        }
+
+
+# ---------------------------------------------------------------------------- validation
+
+_HEADER = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"^\s*(?:\"([^\"]+)\"|'([^']+)'|([A-Za-z0-9_-]+))\s*=")
+
+
+def _key_lines(text: str) -> dict[tuple[str, ...], int]:
+    """(table..., key) -> 1-based line number, for error messages."""
+    lines: dict[tuple[str, ...], int] = {}
+    table: tuple[str, ...] = ()
+    for number, line in enumerate(text.splitlines(), start=1):
+        if m := _HEADER.match(line):
+            table = tuple(part.strip().strip("\"'") for part in m.group(1).split("."))
+            lines.setdefault(table, number)
+        elif m := _KEY.match(line):
+            key = m.group(1) or m.group(2) or m.group(3)
+            lines.setdefault((*table, key), number)
+    return lines
+
+
+def _type_name(tp: Any) -> str:
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
+        tp, getattr(tp, "__name__", str(tp))
+    )
+
+
+def _describe(value: Any) -> str:
+    kind = {bool: "boolean", int: "integer", float: "number", str: "string", list: "list",
+            dict: "table"}.get(type(value), type(value).__name__)
+    return f"{kind} {value!r}"
+
+
+def _check_scalar(value: Any, tp: Any) -> tuple[Any, str | None]:
+    if tp is bool:
+        return value, None if isinstance(value, bool) else f"expected true or false, got {_describe(value)}"
+    if tp is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        return value, None if ok else f"expected an integer, got {_describe(value)}"
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value), None
+        return value, f"expected a number, got {_describe(value)}"
+    if tp is str:
+        return value, None if isinstance(value, str) else f"expected a string, got {_describe(value)}"
+    return value, f"unsupported field type {tp!r}"
+
+
+def _convert(value: Any, tp: Any) -> tuple[Any, str | None]:
+    origin = get_origin(tp)
+    if origin is list:
+        (item_tp,) = get_args(tp)
+        if not isinstance(value, list):
+            return value, f"expected a list of {_type_name(item_tp)}s, got {_describe(value)}"
+        out = []
+        for i, item in enumerate(value):
+            converted, problem = _check_scalar(item, item_tp)
+            if problem:
+                return value, f"item {i}: {problem}"
+            out.append(converted)
+        return out, None
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        return _convert(value, args[0])
+    return _check_scalar(value, tp)
+
+
+def _check_range(value: Any, meta: dict[str, Any]) -> str | None:
+    items = value if isinstance(value, list) else [value]
+    for item in items:
+        if meta.get("choices") is not None and item not in meta["choices"]:
+            options = ", ".join(repr(c) for c in meta["choices"])
+            return f"{item!r} is not one of {options}"
+        if meta.get("min") is not None and isinstance(item, (int, float)) and item < meta["min"]:
+            return f"{item!r} is below the minimum {meta['min']}"
+        if meta.get("max") is not None and isinstance(item, (int, float)) and item > meta["max"]:
+            return f"{item!r} is above the maximum {meta['max']}"
+    return None
+
+
+def _build_section(
+    cls: type[T], data: dict[str, Any], path: tuple[str, ...], where: Any, problems: list[str]
+) -> T:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(fields)}"
+            problems.append(f"{where(path + (key,))}unknown key {key!r} in [{'.'.join(path)}]{hint}")
+            continue
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                problems.append(f"{where(path + (key,))}[{key}] must be a table")
+                continue
+            kwargs[key] = _build_section(tp, value, path + (key,), where, problems)
+            continue
+        converted, problem = _convert(value, tp)
+        problem = problem or _check_range(converted, fields[key].metadata)
+        if problem:
+            label = ".".join(path + (key,))
+            problems.append(f"{where(path + (key,))}{label}: {problem}")
+            continue
+        kwargs[key] = converted
+    return cls(**kwargs)
+
+
+def parse_config(text: str, source: str = "<string>") -> SessionConfig:
+    """Parse and validate TOML text; raises :class:`ConfigError` listing every problem."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{source}: not valid TOML: {exc}"]) from None
+    lines = _key_lines(text)
+
+    def where(path: tuple[str, ...]) -> str:
+        line = lines.get(path) or lines.get(path[:-1])
+        return f"{source}:{line}: " if line else f"{source}: "
+
+    problems: list[str] = []
+    top_fields = {f.name for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")}
+    for key, value in data.items():
+        if key in top_fields and not isinstance(value, dict):
+            problems.append(f"{where((key,))}{key!r} must be a table: [{key}]")
+    sections = {k: v for k, v in data.items() if not (k in top_fields and not isinstance(v, dict))}
+    config = _build_section(SessionConfig, sections, (), where, problems)
+    problems.extend(_cross_checks(config, where))
+    if problems:
+        raise ConfigError(problems)
+    config.source = source
+    return config
+
+
+def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
+    problems = []
+    if config.training.grid_length % 2 == 0:
+        problems.append(
+            f"{where(('training', 'grid_length'))}training.grid_length: must be odd "
+            f"(a centre cell to start from), got {config.training.grid_length}"
+        )
+    for o in config.training.orientations:
+        if o not in ("horizontal", "vertical"):
+            problems.append(
+                f"{where(('training', 'orientations'))}training.orientations: {o!r} is not "
+                "'horizontal' or 'vertical'"
+            )
+    if not config.training.orientations:
+        problems.append(f"{where(('training', 'orientations'))}training.orientations: is empty")
+    if config.testing.route_trials > config.testing.trials:
+        problems.append(
+            f"{where(('testing', 'route_trials'))}testing.route_trials: "
+            f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"
+        )
+    if not config.calibration.delays_s:
+        problems.append(f"{where(('calibration', 'delays_s'))}calibration.delays_s: is empty")
+    if config.feedback.move_duration_s >= config.training.inter_move_s:
+        problems.append(
+            f"{where(('feedback', 'move_duration_s'))}feedback.move_duration_s: "
+            f"{config.feedback.move_duration_s} s does not fit between moves "
+            f"(training.inter_move_s = {config.training.inter_move_s} s)"
+        )
+    return problems
+
+
+def load_config(path: str | Path) -> SessionConfig:
+    """Read and validate a session TOML file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{p}: no such config file"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{p}: cannot read: {exc}"]) from None
+    return parse_config(text, source=str(p))
