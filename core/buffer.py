@@ -41,17 +41,19 @@ class SampleRingBuffer:
             raise ValueError(f"expected (n, {self.n_channels}) samples, got {data.shape}")
         if len(data) != len(timestamps):
             raise ValueError(f"{len(data)} samples but {len(timestamps)} timestamps")
-        if len(data) > self.capacity:
+        n_in = len(data)
+        if n_in > self.capacity:
             data, timestamps = data[-self.capacity :], timestamps[-self.capacity :]
         with self._lock:
             n = len(data)
-            start = self._written % self.capacity
+            start = (self._written + n_in - n) % self.capacity
             first = min(n, self.capacity - start)
             self._data[start : start + first] = data[:first]
             self._t[start : start + first] = timestamps[:first]
             self._data[: n - first] = data[first:]
             self._t[: n - first] = timestamps[first:]
-            self._written += len(np.asarray(timestamps))
+            # the ring position follows every sample handed in, kept or not
+            self._written += n_in
 
     def latest(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The newest ``min(n, len)`` samples, oldest first."""
