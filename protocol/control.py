@@ -1,0 +1,75 @@
+"""Operator control of a running session: pause, resume, abort — from any thread.
+
+The GUI, the terminal and device-fault handling all talk to the protocol through one
+:class:`SessionControl`; protocol code calls :meth:`SessionControl.checkpoint` between
+steps, which returns at once while running, waits while paused, and raises
+:class:`SessionAborted` after an abort.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+
+from errloop.core.clock import Clock
+from errloop.core.events import EventBus, PhaseChanged
+
+__all__ = ["ControlState", "SessionAborted", "SessionControl"]
+
+
+class SessionAborted(RuntimeError):
+    """The operator (or a fault policy) aborted the session."""
+
+
+class ControlState(enum.Enum):
+    RUNNING = "running"
+    PAUSED = "paused"
+    ABORTED = "aborted"
+
+
+class SessionControl:
+    """Thread-safe pause/resume/abort; state changes are published as PhaseChanged events."""
+
+    #: How often a paused protocol re-checks (session time); bounds every wait.
+    POLL_S = 0.05
+
+    def __init__(self, clock: Clock, bus: EventBus) -> None:
+        self._clock, self._bus = clock, bus
+        self._lock = threading.Lock()
+        self._state = ControlState.RUNNING
+        self.reason = ""
+
+    @property
+    def state(self) -> ControlState:
+        return self._state
+
+    def _set(self, state: ControlState, reason: str) -> None:
+        with self._lock:
+            if self._state is ControlState.ABORTED or self._state is state:
+                return
+            previous, self._state, self.reason = self._state, state, reason
+        self._bus.publish(
+            PhaseChanged(t=self._clock.now(), phase=f"control.{state.value}",
+                         previous=f"control.{previous.value}")
+        )
+
+    def pause(self, reason: str = "operator") -> None:
+        self._set(ControlState.PAUSED, reason)
+
+    def resume(self, reason: str = "operator") -> None:
+        if self._state is ControlState.PAUSED:
+            self._set(ControlState.RUNNING, reason)
+
+    def abort(self, reason: str = "operator") -> None:
+        self._set(ControlState.ABORTED, reason)
+
+    def checkpoint(self, max_wait: float | None = None) -> None:
+        """Return while running; wait while paused (up to ``max_wait``); raise if aborted."""
+        waited = 0.0
+        while self._state is ControlState.PAUSED:
+            if max_wait is not None and waited >= max_wait:
+                raise TimeoutError(f"session still paused after {max_wait} s ({self.reason})")
+            self._clock.sleep(self.POLL_S)
+            waited += self.POLL_S
+        if self._state is ControlState.ABORTED:
+            raise SessionAborted(f"session aborted: {self.reason}")
