@@ -37,6 +37,8 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
+    ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",
+    ("vibrotactile", "can"): "errloop.devices.can_cuffs:CanCuffs",
 }
 
 
