@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from errloop.core.events import DeviceCondition, VibrationStarted
 
-from .base import DEFAULT_SITES, DeviceContext, DeviceError, Vibrotactile
+from .base import DEFAULT_DIRECTION_SITES, DEFAULT_SITES, DeviceContext, DeviceError, Vibrotactile
 from .clock_sync import DeviceClockMap
 from .cuff_protocol import (
     ACK_DATA_LEN,
@@ -53,7 +53,9 @@ __all__ = [
     "link_options_from_url",
 ]
 
-LINK_OPTIONS = frozenset({"timeout_s", "retries", "keepalive_s", "reconnect_s", "sites"})
+LINK_OPTIONS = frozenset(
+    {"timeout_s", "retries", "keepalive_s", "reconnect_s", "sites", "directions"}
+)
 _READ_SLICE_S = 0.02  # how long one reader iteration waits for bytes
 
 
@@ -144,6 +146,22 @@ def link_options_from_url(url: DeviceURL) -> dict[str, object]:
         if not 1 <= len(sites) <= 8 or len(set(sites)) != len(sites):
             raise url.error("parameter 'sites': expected 1-8 distinct comma-separated names")
         options["sites"] = sites
+    sites = options.get("sites", DEFAULT_SITES)  # type: ignore[assignment]
+    if "directions" in url.params:
+        directions: dict[str, tuple[str, ...]] = {}
+        for item in url.params["directions"].split(","):
+            direction, _, names = item.partition(":")
+            directions[direction.strip()] = tuple(n.strip() for n in names.split("|") if n)
+        options["direction_sites"] = directions
+    else:
+        directions = dict(DEFAULT_DIRECTION_SITES)
+    for direction, names in directions.items():
+        unknown = [n for n in names if n not in sites]  # type: ignore[operator]
+        if not names or unknown:
+            raise url.error(
+                f"direction {direction!r} maps to {list(names)}, not a subset of the sites "
+                f"{list(sites)}; give e.g. directions=right:a,left:b,up:a|b,down:c"  # type: ignore[arg-type]
+            )
     return options
 
 

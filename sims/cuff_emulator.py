@@ -260,12 +260,13 @@ class CanCuffEmulator(CuffEmulator):
         self.malformed = 0
         self._bus: can.BusABC | None = None
 
-    def send_raw(self, data: bytes) -> None:
-        """Put an arbitrary frame with the reply id on the bus (malformed-input tests)."""
+    def send_raw(self, *frames: bytes) -> None:
+        """Put arbitrary frames with the reply id on the bus (malformed-input tests)."""
         def run() -> None:
             assert self._bus is not None
-            self._bus.send(can.Message(arbitration_id=CAN_REPLY_BASE + self.node, data=data,
-                                       is_extended_id=False), timeout=1.0)
+            for data in frames:
+                self._bus.send(can.Message(arbitration_id=CAN_REPLY_BASE + self.node,
+                                           data=data, is_extended_id=False), timeout=1.0)
         self._call(run)
 
     def _attach(self) -> None:
