@@ -132,6 +132,11 @@ class FeedbackConfig:
     vibration_s: float = param(1.0, min=0.0, max=5.0, help="Vibration length at command time")
     intensity: float = param(1.0, min=0.0, max=1.0, help="Vibration intensity")
     move_duration_s: float = param(1.0, min=0.1, max=2.4, help="Robot move time between cells")
+    on_cuffs_lost: str = param(
+        "pause", choices=("pause", "visual_only"),
+        help="VT session whose cuffs' link is lost: pause until it returns, or go on with "
+        "visual feedback only (marked in the recording)",
+    )
 
 
 @dataclass

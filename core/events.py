@@ -21,6 +21,7 @@ __all__ = [
     "Event",
     "EventBus",
     "EventLog",
+    "FeedbackModeChanged",
     "IterationEnded",
     "MoveCommanded",
     "MovementOnset",
@@ -125,6 +126,14 @@ class DeviceCondition(Event):
     device: str
     condition: str  # "ok", "stream_lost", "link_lost", "disconnected", "protective_stop", ...
     detail: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeedbackModeChanged(Event):
+    """The feedback given from now on changed (e.g. cuffs lost: visual only)."""
+
+    mode: str  # "visual" | "visuotactile"
+    reason: str = ""
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}
