@@ -1,0 +1,79 @@
+"""Cuff command latency: command sent -> start acknowledged, over a pty and a virtual CAN bus.
+
+The real drivers talk to the controller emulator. "acknowledged start" is the start time
+the controller reports, mapped onto the session clock, minus the time the command was
+sent; "round trip" is until the driver has the acknowledgement in hand (``vibrate``
+returns). The emulator starts motors at once, so the first is the transport's one-way
+latency plus the emulator's processing.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import uuid
+
+import numpy as np
+from tqdm import tqdm
+
+from errloop.core.clock import WallClock
+from errloop.core.events import EventBus, EventLog, VibrationStarted
+from errloop.devices.base import DeviceContext
+from errloop.devices.registry import create_device
+from errloop.sims.cuff_controller import CuffController
+from errloop.sims.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
+
+N = 2000
+
+
+def _measure(transport: str, tmp: str) -> dict[str, float]:
+    clock, bus = WallClock(), EventBus()
+    log = EventLog(bus, VibrationStarted)
+    controller = CuffController(clock, drift_ppm=50.0)
+    if transport == "pty":
+        emulator: CuffEmulator = PtyCuffEmulator(controller, tmp)
+        url = f"serial://{emulator.port}?baud=115200"
+    else:
+        channel = f"bench-{uuid.uuid4().hex[:6]}"
+        emulator = CanCuffEmulator(controller, channel)
+        url = f"can://virtual/{channel}"
+    round_trips = []
+    with emulator:
+        cuffs = create_device("vibrotactile", url, DeviceContext(clock, bus))
+        with cuffs:
+            for trial in tqdm(range(N), desc=transport, leave=False):
+                t0 = clock.now()
+                cuffs.vibrate(["left_wrist"], 0.005, trial=trial)
+                round_trips.append(clock.now() - t0)
+            uncertainty = cuffs.clock_map.uncertainty
+            retries = cuffs.stats.retries
+    events = log.of_type(VibrationStarted)
+    felt = controller.felt.entries
+    ack = np.array([e.t - e.sent_t for e in events])
+    error = np.array([e.t - f.t for e, f in zip(events, felt, strict=True)])
+    rtt = np.array(round_trips)
+    return {
+        "ack_p50": np.percentile(ack, 50), "ack_p99": np.percentile(ack, 99),
+        "rtt_p50": np.percentile(rtt, 50), "rtt_p99": np.percentile(rtt, 99),
+        "err_p99": np.percentile(np.abs(error), 99), "uncertainty": uncertainty,
+        "retries": retries,
+    }
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {name: _measure(name, tmp) for name in ("pty", "can")}
+    print(f"{N} vibration commands per transport, real driver against the emulator.\n")
+    print("| measure (ms) | serial over pty | CAN (python-can virtual) |")
+    print("|---|---|---|")
+    rows = [
+        ("command -> acknowledged start, p50", "ack_p50"),
+        ("command -> acknowledged start, p99", "ack_p99"),
+        ("command -> ack in hand (round trip), p50", "rtt_p50"),
+        ("command -> ack in hand (round trip), p99", "rtt_p99"),
+        ("|mapped start - true start|, p99", "err_p99"),
+        ("clock-map bound (half the best round trip)", "uncertainty"),
+    ]
+    for label, key in rows:
+        pty, can = results["pty"][key] * 1e3, results["can"][key] * 1e3
+        print(f"| {label} | {pty:.3f} | {can:.3f} |")
+    print(f"| retries (count) | {results['pty']['retries']} | {results['can']['retries']} |")
