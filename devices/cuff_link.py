@@ -230,6 +230,13 @@ class CuffLink(Vibrotactile):
         try:
             for _ in range(self.sync_pings):
                 self._request(Command.PING)
+            for _ in range(2 * self.sync_pings):
+                if self.clock_map.synced:
+                    break
+                self._request(Command.PING)  # only first-attempt round trips count
+            if not self.clock_map.synced:
+                raise DeviceError(f"{self.name}: every ping needed a retry; line too lossy "
+                                  "to map the controller clock")
             self.firmware_version = self._version()
         except BaseException:
             self._shutdown()
@@ -246,14 +253,14 @@ class CuffLink(Vibrotactile):
         stop_error: DeviceError | None = None
         if self._link == "ok" and self._reader_error is None:
             try:
-                self._request(Command.STOP_ALL, retries=max(self.retries, 1))
+                self._stop_and_verify()
             except DeviceError as exc:
                 stop_error = exc
         self._shutdown()
         if self._reader_error is not None:
             raise DeviceError(f"{self.name}: the reader thread failed") from self._reader_error
         if stop_error is not None:
-            raise DeviceError(f"{self.name}: stop-all on close was not acknowledged: {stop_error}")
+            raise DeviceError(f"{self.name}: stop-all on close failed: {stop_error}")
 
     def _shutdown(self) -> None:
         self._stop.set()
@@ -292,8 +299,17 @@ class CuffLink(Vibrotactile):
         return start
 
     def stop_all(self) -> None:
+        """Stop every motor and check that they did (a motor stuck on is a ``motor_fault``)."""
         self._require_open()
+        self._stop_and_verify()
+
+    def _stop_and_verify(self) -> None:
         self._request(Command.STOP_ALL)
+        running = self._status().active_sites
+        if running:
+            detail = f"{', '.join(running)} still running after stop-all"
+            self._publish_condition("motor_fault", detail)
+            raise DeviceError(f"{self.name}: {detail}")
 
     def ping(self) -> float:
         """One round trip; returns its duration in seconds (also refines the clock map)."""
@@ -302,7 +318,11 @@ class CuffLink(Vibrotactile):
         return received - sent
 
     def status(self) -> CuffStatus:
+        """Which motors run now and which are faulty, as the controller sees them."""
         self._require_open()
+        return self._status()
+
+    def _status(self) -> CuffStatus:
         reply, _, received = self._request(Command.STATUS)
         ack = decode_ack(reply.payload, ACK_DATA_LEN[Command.STATUS])
         return CuffStatus(

@@ -5,7 +5,8 @@ into its reply exactly as ``docs/cuff-protocol.md`` specifies: it runs the motor
 :class:`~errloop.sims.cuffs.FeltLog`), stamps replies with its own microsecond clock
 (which has its own offset and drift against the session clock, like a real board), and
 answers a repeated sequence number with the cached reply instead of acting twice.
-:class:`Faults` says what to break: dropped acks, corrupted replies, stalled motors.
+:class:`Faults` says what to break: dropped acks, corrupted replies, stuck motors (stalled,
+or stuck on: they ignore STOP_ALL).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ class Faults:
     drop_acks: int = 0  # execute the next n commands but send no reply
     corrupt_replies: int = 0  # flip a byte in the next n replies
     stuck: set[str] = field(default_factory=set)  # motors that stall (never start)
+    stuck_on: set[str] = field(default_factory=set)  # motor drivers that ignore STOP_ALL
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def take(self, name: str) -> bool:
@@ -148,7 +150,7 @@ class CuffController:
             self.stats.vibrations += 1
             data = bytes((sites_to_mask(started, self.sites),))
         elif command is Command.STOP_ALL:
-            self.felt.stop_all(now)
+            self.felt.stop_all(now, keep=set(self.faults.stuck_on))
         elif command is Command.STATUS:
             active = sites_to_mask(self.felt.active(now), self.sites)
             stuck = sites_to_mask(sorted(self.faults.stuck & set(self.sites)), self.sites)

@@ -47,10 +47,11 @@ class FeltLog:
             self._truncate(t, {site})
             self._entries.append(FeltVibration(site, t, duration, intensity))
 
-    def stop_all(self, t: float) -> None:
-        """Every motor stops at ``t``: running vibrations end there, later ones never happen."""
+    def stop_all(self, t: float, keep: frozenset[str] | set[str] = frozenset()) -> None:
+        """Motors stop at ``t`` (but ``keep``): running ones end there, later ones never start."""
         with self._lock:
-            self._truncate(t, None)
+            sites = None if not keep else {f.site for f in self._entries} - set(keep)
+            self._truncate(t, sites)
 
     def _truncate(self, t: float, sites: set[str] | None) -> None:
         kept = []

@@ -209,3 +209,17 @@ def test_needs_the_wall_clock(transport, tmp_path):
     context = DeviceContext(VirtualClock(), EventBus())
     with pytest.raises(DeviceError, match="needs the wall clock"):
         create_device("vibrotactile", url, context)
+
+
+def test_motor_stuck_on_is_found_by_stop_all(transport, tmp_path):
+    with rig(transport, tmp_path) as r:
+        r.controller.faults.stuck_on.add("right_wrist")
+        r.cuffs.vibrate_direction("up", 10.0)
+        with pytest.raises(DeviceError, match="right_wrist still running after stop-all"):
+            r.cuffs.stop_all()
+        assert r.conditions.wait_for("motor_fault").detail.startswith("right_wrist")
+        assert r.controller.felt.active(r.clock.now()) == ("right_wrist",)
+        with pytest.raises(DeviceError, match="stop-all on close failed: .*right_wrist"):
+            r.cuffs.close()
+        assert not r.cuffs.is_open
+        r.controller.faults.stuck_on.clear()
