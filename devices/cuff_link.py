@@ -289,7 +289,9 @@ class CuffLink(Vibrotactile):
         reply, sent, received = self._request(Command.VIBRATE, payload)
         ack = decode_ack(reply.payload, ACK_DATA_LEN[Command.VIBRATE])
         started = mask_to_sites(ack.data[0], self.sites)
-        start = self.clock_map.to_session(ack.controller_us, received)
+        # The map is good to ± half a round trip; a start before the command left is not
+        # possible, so that bound is applied too.
+        start = max(self.clock_map.to_session(ack.controller_us, received), sent)
         missing = [s for s in sites if s not in started]
         if missing:
             self._publish_condition("motor_fault", f"{', '.join(missing)} did not start")
