@@ -162,9 +162,12 @@ class CuffEmulator(ABC):
 class PtyCuffEmulator(CuffEmulator):
     """The controller on the far end of a pty; the driver opens :attr:`port`."""
 
-    def __init__(self, controller: CuffController, link_dir: str | Path, seed: int = 0) -> None:
+    def __init__(
+        self, controller: CuffController, link_dir: str | Path, seed: int = 0,
+        link_name: str = "ttyCUFF0",
+    ) -> None:
         super().__init__(controller, seed)
-        self.port = str(Path(link_dir) / "ttyCUFF0")
+        self.port = str(Path(link_dir) / link_name)
         self.decoder = FrameDecoder()
         self._master: int | None = None
         self._slave: int | None = None

@@ -223,3 +223,13 @@ def test_motor_stuck_on_is_found_by_stop_all(transport, tmp_path):
             r.cuffs.close()
         assert not r.cuffs.is_open
         r.controller.faults.stuck_on.clear()
+
+
+def test_close_while_the_link_is_lost(transport, tmp_path):
+    with rig(transport, tmp_path) as r:
+        r.emulator.disconnect()
+        r.conditions.wait_for("link_lost")
+        r.cuffs.close()  # nothing to stop through; returns without hanging or raising
+        assert r.cuffs.link_state == "closed"
+        assert not any(t.name == f"{r.cuffs.name}-reader" for t in threading.enumerate())
+        r.emulator.reconnect()
