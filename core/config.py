@@ -182,14 +182,21 @@ def _type_name(tp: Any) -> str:
 
 
 def _describe(value: Any) -> str:
-    kind = {bool: "boolean", int: "integer", float: "number", str: "string", list: "list",
-            dict: "table"}.get(type(value), type(value).__name__)
+    kind = {
+        bool: "boolean",
+        int: "integer",
+        float: "number",
+        str: "string",
+        list: "list",
+        dict: "table",
+    }.get(type(value), type(value).__name__)
     return f"{kind} {value!r}"
 
 
 def _check_scalar(value: Any, tp: Any) -> tuple[Any, str | None]:
     if tp is bool:
-        return value, None if isinstance(value, bool) else f"expected true or false, got {_describe(value)}"
+        ok = isinstance(value, bool)
+        return value, None if ok else f"expected true or false, got {_describe(value)}"
     if tp is int:
         ok = isinstance(value, int) and not isinstance(value, bool)
         return value, None if ok else f"expected an integer, got {_describe(value)}"
@@ -198,7 +205,8 @@ def _check_scalar(value: Any, tp: Any) -> tuple[Any, str | None]:
             return float(value), None
         return value, f"expected a number, got {_describe(value)}"
     if tp is str:
-        return value, None if isinstance(value, str) else f"expected a string, got {_describe(value)}"
+        ok = isinstance(value, str)
+        return value, None if ok else f"expected a string, got {_describe(value)}"
     return value, f"unsupported field type {tp!r}"
 
 
@@ -243,8 +251,12 @@ def _build_section(
     for key, value in data.items():
         if key not in fields:
             close = difflib.get_close_matches(key, fields, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(fields)}"
-            problems.append(f"{where(path + (key,))}unknown key {key!r} in [{'.'.join(path)}]{hint}")
+            hint = (
+                f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(fields)}"
+            )
+            problems.append(
+                f"{where(path + (key,))}unknown key {key!r} in [{'.'.join(path)}]{hint}"
+            )
             continue
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
@@ -276,7 +288,9 @@ def parse_config(text: str, source: str = "<string>") -> SessionConfig:
         return f"{source}:{line}: " if line else f"{source}: "
 
     problems: list[str] = []
-    top_fields = {f.name for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")}
+    top_fields = {
+        f.name for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")
+    }
     for key, value in data.items():
         if key in top_fields and not isinstance(value, dict):
             problems.append(f"{where((key,))}{key!r} must be a table: [{key}]")

@@ -39,9 +39,9 @@ class RunRecorder:
              "data": "eeg.f32 (n, channels) little-endian float32",
              "timestamps": "eeg_t.f64 little-endian float64, session clock"},
         )
-        self._events = open(run_dir / "events.jsonl", "a", encoding="utf-8")
-        self._eeg = open(run_dir / "eeg.f32", "ab")
-        self._eeg_t = open(run_dir / "eeg_t.f64", "ab")
+        self._events = open(run_dir / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self._eeg = open(run_dir / "eeg.f32", "ab")  # noqa: SIM115
+        self._eeg_t = open(run_dir / "eeg_t.f64", "ab")  # noqa: SIM115
         self.n_samples = 0
 
     def event(self, event: Event) -> None:

@@ -41,7 +41,9 @@ class StateMachine:
         self._table = {(t.source, t.trigger): t for t in self.transitions}
         if len(self._table) != len(self.transitions):
             raise ValueError(f"{name}: a (state, trigger) pair is listed twice")
-        self.states = sorted({t.source for t in self.transitions} | {t.target for t in self.transitions})
+        self.states = sorted(
+            {t.source for t in self.transitions} | {t.target for t in self.transitions}
+        )
         if initial not in self.states:
             raise ValueError(f"{name}: initial state {initial!r} is not in the table")
         self.state = initial
@@ -65,7 +67,9 @@ class StateMachine:
         self.history.append((now, self.state))
         if previous != self.state:
             self._bus.publish(
-                PhaseChanged(t=now, phase=f"{self.name}.{self.state}", previous=f"{self.name}.{previous}")
+                PhaseChanged(
+                    t=now, phase=f"{self.name}.{self.state}", previous=f"{self.name}.{previous}"
+                )
             )
         return self.state
 

@@ -97,7 +97,9 @@ class SimManipulator(Manipulator):
             self._arrived.set()
             bus.publish(ArrivalEvent(t=t_end, trial=trial, cell=cell))
 
-        clock.call_at(t_start, lambda: bus.publish(MovementOnset(t=t_start, trial=trial, cell=cell)))
+        clock.call_at(
+            t_start, lambda: bus.publish(MovementOnset(t=t_start, trial=trial, cell=cell))
+        )
         clock.call_at(t_end, arrive)
 
     def stop(self) -> None:

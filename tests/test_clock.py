@@ -1,3 +1,4 @@
+import itertools
 import math
 import threading
 import time
@@ -112,7 +113,7 @@ def test_wall_clock_is_monotonic_and_on_lsl_time():
 
     clock = WallClock()
     samples = [clock.now() for _ in range(1000)]
-    assert all(b >= a for a, b in zip(samples, samples[1:]))
+    assert all(b >= a for a, b in itertools.pairwise(samples))
     assert abs(clock.now() - pylsl.local_clock()) < 0.01
 
 

@@ -11,9 +11,21 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_wheel_contains_every_module(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-         "--quiet", "-w", str(tmp_path), str(ROOT)],
-        check=True, capture_output=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--quiet",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
     )
     (wheel,) = tmp_path.glob("errloop-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
@@ -26,5 +38,7 @@ def test_wheel_contains_every_module(tmp_path):
             relative = source.relative_to(ROOT / folder)
             expected.add("/".join([*package.split("."), *relative.parts]))
     missing = sorted(expected - names)
-    assert not missing, f"modules missing from the wheel (add their packages to pyproject): {missing}"
+    assert not missing, (
+        f"modules missing from the wheel (add their packages to pyproject): {missing}"
+    )
     assert any(n.endswith("entry_points.txt") for n in names)
