@@ -13,13 +13,14 @@ import tempfile
 import uuid
 
 import numpy as np
+from tqdm import tqdm
+
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus, EventLog, VibrationStarted
 from errloop.devices.base import DeviceContext
 from errloop.devices.registry import create_device
 from errloop.sims.cuff_controller import CuffController
 from errloop.sims.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
-from tqdm import tqdm
 
 N = 2000
 

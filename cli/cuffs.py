@@ -16,6 +16,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+
 from errloop.core.clock import WallClock
 from errloop.core.events import DeviceCondition, EventBus
 from errloop.devices.base import DeviceContext, DeviceError, Vibrotactile

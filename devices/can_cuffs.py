@@ -8,6 +8,7 @@ there is no framing layer; a reply with malformed data is counted and dropped.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Self
 
 import can
@@ -55,10 +56,8 @@ class CanTransport(CuffTransport):
     def close(self) -> None:
         bus, self._bus = self._bus, None
         if bus is not None:
-            try:
+            with contextlib.suppress(*_BUS_ERRORS):  # already gone: nothing left to release
                 bus.shutdown()
-            except _BUS_ERRORS:
-                pass  # the interface is already gone; nothing left to release
 
     def _get_bus(self) -> can.BusABC:
         if self._bus is None:

@@ -219,7 +219,9 @@ class CuffLink(Vibrotactile):
         try:
             self.transport.open(timeout)
         except TransportError as exc:
-            raise DeviceError(f"{self.name}: cannot open {self.transport.description}: {exc}")
+            raise DeviceError(
+                f"{self.name}: cannot open {self.transport.description}: {exc}"
+            ) from exc
         self._port_open, self._port_broken = True, False
         self._stop.clear()
         self._reader_error = None
@@ -440,7 +442,7 @@ class CuffLink(Vibrotactile):
                 for message in messages:
                     self._dispatch(message, now)
                 self._keep_alive(now)
-        except BaseException as exc:  # noqa: BLE001 - stored, re-raised by every call and close()
+        except BaseException as exc:  # stored; every call and close() re-raise it
             self._reader_error = exc
             self._fail_pending(DeviceError(f"{self.name}: the reader thread failed: {exc!r}"))
             with contextlib.suppress(Exception):  # the original failure is what gets raised

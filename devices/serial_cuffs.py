@@ -8,6 +8,7 @@ Framing, retries and reconnection are described in ``docs/cuff-protocol.md``; us
 
 from __future__ import annotations
 
+import contextlib
 import termios
 from typing import Self
 
@@ -54,10 +55,8 @@ class SerialTransport(CuffTransport):
     def close(self) -> None:
         port, self._serial = self._serial, None
         if port is not None:
-            try:
+            with contextlib.suppress(*_PORT_ERRORS):  # unplugged: nothing left to release
                 port.close()
-            except _PORT_ERRORS:
-                pass  # the port is already gone (unplugged); nothing left to release
 
     def _port(self) -> serial.SerialBase:
         if self._serial is None:

@@ -11,6 +11,7 @@ does every I/O on its transport; its failure is re-raised by :meth:`check` and `
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import select
@@ -23,6 +24,7 @@ from typing import Self
 
 import can
 import numpy as np
+
 from errloop.devices.cuff_protocol import (
     CAN_COMMAND_BASE,
     CAN_REPLY_BASE,
@@ -135,7 +137,7 @@ class CuffEmulator(ABC):
                     if reply is None or self.controller.faults.take("drop_acks"):
                         continue
                     self._send(reply, corrupt=self.controller.faults.take("corrupt_replies"))
-        except BaseException as exc:  # noqa: BLE001 - stored, re-raised by check() and close()
+        except BaseException as exc:  # stored; check() and close() re-raise it
             self._error = exc
 
     @abstractmethod
@@ -201,16 +203,12 @@ class PtyCuffEmulator(CuffEmulator):
             super().close()
         finally:
             for fd in (self._wake_r, self._wake_w):
-                try:
+                with contextlib.suppress(OSError):  # already closed by an earlier close()
                     os.close(fd)
-                except OSError:
-                    pass  # already closed by an earlier close()
 
     def _wake(self) -> None:
-        try:
+        with contextlib.suppress(OSError):  # closed: the thread is gone already
             os.write(self._wake_w, b"!")
-        except OSError:
-            pass  # closed: the thread is gone already
 
     def _drain_wake(self) -> None:
         os.read(self._wake_r, 4096)

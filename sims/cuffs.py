@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 from typing import Self
 
 import numpy as np
+
 from errloop.core.events import DeviceCondition, VibrationStarted
 from errloop.devices.base import DEFAULT_SITES, DeviceContext, DeviceError, Vibrotactile
 from errloop.devices.url import DeviceURL

@@ -6,6 +6,7 @@ import can
 import numpy as np
 import pytest
 from cuffs_harness import rig
+
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus, VibrationStarted
 from errloop.devices.base import DeviceContext

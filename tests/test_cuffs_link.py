@@ -6,6 +6,7 @@ import threading
 
 import pytest
 from cuffs_harness import WAIT_S, rig
+
 from errloop.core.clock import VirtualClock
 from errloop.core.events import DeviceCondition, EventBus, VibrationStarted
 from errloop.devices.base import DEFAULT_DIRECTION_SITES, DeviceContext, DeviceError

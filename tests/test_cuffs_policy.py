@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 from cuffs_harness import rig
+
 from errloop.core.clock import VirtualClock
 from errloop.core.config import ConfigError, FeedbackConfig, parse_config
 from errloop.core.events import EventBus, EventLog, FeedbackModeChanged, PhaseChanged

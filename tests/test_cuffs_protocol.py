@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
 from errloop.core.clock import VirtualClock
 from errloop.devices.base import DEFAULT_SITES
 from errloop.devices.clock_sync import DeviceClockMap
@@ -29,8 +34,6 @@ from errloop.devices.cuff_protocol import (
     unwrap_u32,
 )
 from errloop.sims.cuff_controller import CuffController
-from hypothesis import given
-from hypothesis import strategies as st
 
 messages = st.builds(
     Message,
@@ -66,7 +69,8 @@ def test_frames_round_trip_in_any_chunking(batch, chunk):
 def test_resync_after_garbage(batch, garbage):
     """Garbage between frames costs only garbage; every frame after it is decoded."""
     decoder = FrameDecoder()
-    stream = b"".join(g + encode_frame(m) for g, m in zip(garbage * len(batch), batch))
+    pairs = zip(garbage * len(batch), batch, strict=False)
+    stream = b"".join(g + encode_frame(m) for g, m in pairs)
     decoded = decoder.feed(stream)
     # Garbage may by chance contain a valid frame; the real ones must all be there, in order.
     it = iter(decoded)
@@ -140,10 +144,8 @@ def test_fuzz_controller_and_payload_decoders_100k():
         else:
             assert reply.command == message.command | ACK_FLAG
         for decode in (decode_vibrate, lambda p: decode_ack(p, 2), message_from_can):
-            try:
+            with contextlib.suppress(ProtocolError):
                 decode(payload if i % 2 else payload + payload)
-            except ProtocolError:
-                pass
     assert controller.stats.errors > 0 and controller.stats.vibrations > 0
 
 

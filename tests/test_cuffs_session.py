@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from errloop.core.clock import WallClock
 from errloop.core.config import parse_config
 from errloop.core.recording import read_events

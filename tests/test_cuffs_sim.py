@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from errloop.core.clock import VirtualClock
 from errloop.core.events import DeviceCondition, EventBus, EventLog, VibrationStarted
 from errloop.devices.base import DEFAULT_DIRECTION_SITES, DeviceContext, DeviceError
