@@ -9,7 +9,7 @@ there is no framing layer; a reply with malformed data is counted and dropped.
 from __future__ import annotations
 
 import contextlib
-from typing import Self
+from typing import Any, Self
 
 import can
 
@@ -97,10 +97,10 @@ class CanCuffs(CuffLink):
 
     def __init__(
         self, context: DeviceContext, interface: str, channel: str, node: int = 1,
-        bitrate: int | None = None, **options: object,
+        bitrate: int | None = None, **options: Any,
     ) -> None:
         transport = CanTransport(interface, channel, node, bitrate)
-        super().__init__(context, transport, name=f"cuffs:can:{channel}:{node}", **options)  # type: ignore[arg-type]
+        super().__init__(context, transport, name=f"cuffs:can:{channel}:{node}", **options)
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:

@@ -23,6 +23,7 @@ import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from errloop.core.events import DeviceCondition, VibrationStarted
 
@@ -126,41 +127,40 @@ class _Pending:
     on_reply: Callable[[_Pending], None] | None = None  # for pings the reader sends itself
 
 
-def link_options_from_url(url: DeviceURL) -> dict[str, object]:
+def link_options_from_url(url: DeviceURL) -> dict[str, Any]:
     """The options every cuff driver URL accepts (see ``docs/cuff-protocol.md``)."""
-    options: dict[str, object] = {
-        "ack_timeout": url.param("timeout_s", float, 0.1),
-        "retries": url.param("retries", int, 3),
-        "keepalive_s": url.param("keepalive_s", float, 0.5),
-        "reconnect_s": url.param("reconnect_s", float, 0.2),
+    ranges = {"timeout_s": (0.001, 10.0), "keepalive_s": (0.01, 60.0), "reconnect_s": (0.01, 60.0)}
+    defaults = {"timeout_s": 0.1, "keepalive_s": 0.5, "reconnect_s": 0.2}
+    seconds: dict[str, float] = {}
+    for key, (low, high) in ranges.items():
+        seconds[key] = url.param(key, float, defaults[key])
+        if not low <= seconds[key] <= high:
+            raise url.error(f"parameter {key!r}={seconds[key]}: expected {low}-{high} s")
+    retries = url.param("retries", int, 3)
+    if not 0 <= retries <= 20:
+        raise url.error(f"parameter 'retries'={retries}: expected 0-20")
+    options: dict[str, Any] = {
+        "ack_timeout": seconds["timeout_s"], "keepalive_s": seconds["keepalive_s"],
+        "reconnect_s": seconds["reconnect_s"], "retries": retries,
     }
-    if not 0.001 <= options["ack_timeout"] <= 10:  # type: ignore[operator]
-        raise url.error("parameter 'timeout_s': expected 0.001-10 s")
-    if not 0 <= options["retries"] <= 20:  # type: ignore[operator]
-        raise url.error("parameter 'retries': expected 0-20")
-    for key in ("keepalive_s", "reconnect_s"):
-        if not 0.01 <= options[key] <= 60:  # type: ignore[operator]
-            raise url.error(f"parameter {key!r}: expected 0.01-60 s")
+    sites: tuple[str, ...] = DEFAULT_SITES
     if "sites" in url.params:
         sites = tuple(s.strip() for s in url.params["sites"].split(",") if s.strip())
         if not 1 <= len(sites) <= 8 or len(set(sites)) != len(sites):
             raise url.error("parameter 'sites': expected 1-8 distinct comma-separated names")
         options["sites"] = sites
-    sites = options.get("sites", DEFAULT_SITES)  # type: ignore[assignment]
+    directions: dict[str, tuple[str, ...]] = dict(DEFAULT_DIRECTION_SITES)
     if "directions" in url.params:
-        directions: dict[str, tuple[str, ...]] = {}
+        directions = {}
         for item in url.params["directions"].split(","):
             direction, _, names = item.partition(":")
             directions[direction.strip()] = tuple(n.strip() for n in names.split("|") if n)
         options["direction_sites"] = directions
-    else:
-        directions = dict(DEFAULT_DIRECTION_SITES)
     for direction, names in directions.items():
-        unknown = [n for n in names if n not in sites]  # type: ignore[operator]
-        if not names or unknown:
+        if not names or any(n not in sites for n in names):
             raise url.error(
                 f"direction {direction!r} maps to {list(names)}, not a subset of the sites "
-                f"{list(sites)}; give e.g. directions=right:a,left:b,up:a|b,down:c"  # type: ignore[arg-type]
+                f"{list(sites)}; give e.g. directions=right:a,left:b,up:a|b,down:c"
             )
     return options
 
@@ -225,6 +225,8 @@ class CuffLink(Vibrotactile):
         self._port_open, self._port_broken = True, False
         self._stop.clear()
         self._reader_error = None
+        self._missed_pings = 0
+        self.clock_map.reset()  # the controller may have rebooted since the last open
         self._link = "ok"
         self._last_traffic = self.context.clock.now()
         self._reader = threading.Thread(target=self._run, name=f"{self.name}-reader", daemon=True)

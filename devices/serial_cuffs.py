@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import termios
-from typing import Self
+from typing import Any, Self
 
 import serial
 
@@ -86,11 +86,11 @@ class SerialCuffs(CuffLink):
     summary = "cuff controller on a serial port (serial:///dev/ttyUSB0?baud=115200)"
 
     def __init__(
-        self, context: DeviceContext, port: str, baudrate: int = 115200, **options: object
+        self, context: DeviceContext, port: str, baudrate: int = 115200, **options: Any
     ) -> None:
-        write_timeout = float(options.get("ack_timeout", 0.1))  # type: ignore[arg-type]
+        write_timeout = float(options.get("ack_timeout", 0.1))
         self.serial_transport = SerialTransport(port, baudrate, write_timeout=write_timeout)
-        super().__init__(context, self.serial_transport, name=f"cuffs:{port}", **options)  # type: ignore[arg-type]
+        super().__init__(context, self.serial_transport, name=f"cuffs:{port}", **options)
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
