@@ -11,6 +11,7 @@ hardware.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import threading
 from pathlib import Path
@@ -22,6 +23,7 @@ from errloop.core.events import DeviceCondition, EventBus
 from errloop.devices.base import DeviceContext, DeviceError, Vibrotactile
 from errloop.devices.cuff_link import CuffLink
 from errloop.devices.registry import create_device
+from errloop.sims.cuffs import FeltVibration
 
 from .main import EXIT_USAGE, CliError
 
@@ -51,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="path of the port to publish, e.g. /tmp/ttyCUFF0")
     emulate.add_argument("--seconds", type=float, help="stop after this long")
     emulate.add_argument("--drift-ppm", type=float, default=0.0, help="controller clock drift")
+    emulate.add_argument("--plot", type=Path, help="also draw what was felt (PNG, SVG or PDF)")
     emulate.set_defaults(func=_emulate)
 
 
@@ -93,6 +96,8 @@ def _emulate(args: argparse.Namespace) -> int:
     from errloop.sims.cuff_emulator import PtyCuffEmulator
 
     link: Path = args.link
+    if args.plot is not None and args.plot.suffix.lower() not in (".png", ".svg", ".pdf"):
+        raise CliError(f"--plot {args.plot}: expected a .png, .svg or .pdf file", EXIT_USAGE)
     if not link.parent.is_dir():
         raise CliError(f"--link {link}: folder {link.parent} does not exist", EXIT_USAGE)
     if link.exists() and not link.is_symlink():
@@ -123,4 +128,30 @@ def _emulate(args: argparse.Namespace) -> int:
         print("|---|---|---|---|")
         for f in felt:
             print(f"| {f.t - t0:.3f} | {f.site} | {f.duration:.3f} | {f.intensity:.2f} |")
+    if args.plot is not None:
+        _plot_felt(felt, controller.sites, args.plot)
+        print(f"plot: {args.plot}")
     return 0
+
+
+def _plot_felt(felt: list[FeltVibration], sites: tuple[str, ...], path: Path) -> None:
+    """One row per site, one bar per vibration (shade = intensity); written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t0 = felt[0].t if felt else 0.0
+    fig, ax = plt.subplots(figsize=(10, 0.6 * len(sites) + 1.5))
+    for row, site in enumerate(sites):
+        bars = [(f.t - t0, f.duration) for f in felt if f.site == site]
+        shades = [(0.8, 0.1, 0.1, 0.2 + 0.8 * f.intensity) for f in felt if f.site == site]
+        ax.broken_barh(bars, (row - 0.4, 0.8), facecolors=shades)
+    ax.set_yticks(range(len(sites)), sites)
+    ax.set_xlabel("time since the first vibration (s)")
+    ax.set_title(f"what was felt: {len(felt)} vibrations")
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format=path.suffix.lstrip(".").lower())
+    plt.close(fig)
+    os.replace(tmp, path)

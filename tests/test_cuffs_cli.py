@@ -20,7 +20,8 @@ def test_check_against_the_emulator_in_another_process(tmp_path):
     link = tmp_path / "ttyCUFF0"
     emulator = subprocess.Popen(
         [sys.executable, "-m", "errloop.cli", "cuffs", "emulate", "--link", str(link),
-         "--seconds", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+         "--seconds", "60", "--plot", str(tmp_path / "felt.png")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
         with selectors.DefaultSelector() as sel:
@@ -40,6 +41,7 @@ def test_check_against_the_emulator_in_another_process(tmp_path):
     assert "felt 6 vibrations" in out
     assert out.count("| left_wrist |") == 2 and out.count("| right_ankle |") == 1
     assert not link.exists()
+    assert (tmp_path / "felt.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_check_errors():
@@ -51,4 +53,6 @@ def test_check_errors():
     assert r.returncode == 2 and "--duration" in r.stderr
     r = errloop("cuffs", "emulate", "--link", "/nonexistent/dir/tty")
     assert r.returncode == 2 and "does not exist" in r.stderr
+    r = errloop("cuffs", "emulate", "--link", "/tmp/tty", "--plot", "felt.txt")
+    assert r.returncode == 2 and "expected a .png" in r.stderr
     assert errloop("cuffs", "--help").returncode == 0
