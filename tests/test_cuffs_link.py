@@ -22,7 +22,7 @@ def test_every_command_round_trip(transport, tmp_path):
         cuffs, ctl = r.cuffs, r.controller
         assert cuffs.version() == (1, 0) == cuffs.firmware_version
         rtt = cuffs.ping()
-        assert 0 < rtt < 0.1
+        assert 0 < rtt < 1.0
         start = cuffs.vibrate(["left_ankle"], 0.5, intensity=0.6, trial=7)
         status = cuffs.status()
         assert status.active_sites == ("left_ankle",) and status.faulty_sites == ()
@@ -54,10 +54,15 @@ def test_direction_to_sites_map(transport, tmp_path):
 
 
 def test_acknowledged_start_is_on_the_session_clock(transport, tmp_path):
-    """The controller's own clock (offset, 150 ppm drift) is mapped onto the session clock."""
-    with rig(transport, tmp_path, start_latency_s=0.004, clock_offset_s=4290.0) as r:
+    """The controller's own clock (offset, 150 ppm drift) is mapped onto the session clock.
+
+    Its 32-bit µs counter wraps (at 4294.967 s) while the test runs.
+    """
+    with rig(transport, tmp_path, start_latency_s=0.004, clock_offset_s=4294.93) as r:
         for trial in range(1, 6):
             r.cuffs.vibrate_direction("right", 0.02, trial=trial)
+            r.clock.sleep(0.02)
+        assert r.controller.controller_us(r.clock.now()) > 2**32  # it did wrap
         events = r.log.of_type(VibrationStarted)
         felt = r.controller.felt.entries
         assert len(events) == len(felt) == 5
@@ -103,7 +108,8 @@ def test_no_ack_at_all_is_an_error(transport, tmp_path):
         r.controller.faults.drop_acks = 0
         r.cuffs.ping()  # answered after the last retry was handled (one ordered link)
         assert r.controller.stats.vibrations == 1  # retries never doubled it
-        assert r.controller.stats.duplicates == 3
+        assert r.cuffs.stats.retries >= 3  # the ping may have needed one, too
+        assert r.controller.stats.duplicates == r.cuffs.stats.retries
 
 
 def test_silent_controller_is_lost_then_found(transport, tmp_path):

@@ -229,3 +229,22 @@ def test_clock_map_follows_offset_and_wrap():
     clock_map.reset()
     with pytest.raises(RuntimeError, match="not synchronised"):
         clock_map.to_session(raw, t)
+
+
+def test_clock_map_prefers_fresh_samples_when_the_device_drifts():
+    """A fast but old round trip loses to a slower fresh one once drift outweighs it."""
+    drift = 200e-6  # the device clock runs 200 ppm fast
+    clock_map = DeviceClockMap(max_drift_ppm=250.0)
+
+    def device_us(t):
+        return round((100.0 + t * (1 + drift)) * 1e6)
+
+    clock_map.add(0.0, 0.0001, device_us(0.00005))  # excellent round trip at t = 0
+    for k in range(1, 15):  # ordinary round trips (1 ms) later on
+        t = 5.0 * k
+        clock_map.add(t, t + 0.001, device_us(t + 0.0005))
+    t = 70.0
+    mapped = clock_map.to_session(device_us(t) % U32, t)
+    assert abs(mapped - t) < 0.001  # the old sample alone would be off by 14 ms
+    assert clock_map.uncertainty_at(t) <= 0.0005 + 0.0025
+    assert abs(mapped - t) <= clock_map.uncertainty_at(t)
