@@ -71,7 +71,7 @@ def main() -> None:
         ("command -> ack in hand (round trip), p50", "rtt_p50"),
         ("command -> ack in hand (round trip), p99", "rtt_p99"),
         ("|mapped start - true start|, p99", "err_p99"),
-        ("clock-map bound (half the best round trip)", "uncertainty"),
+        ("clock-map error bound at the end of the run", "uncertainty"),
     ]
     for label, key in rows:
         pty, can = results["pty"][key] * 1e3, results["can"][key] * 1e3
