@@ -125,6 +125,20 @@ class LearningConfig:
     epsilon_after_best: float = param(0.2, min=0.0, max=1.0, help="Exploration once best found")
     target_reward: float = param(100.0, help="Reward set on arrival at the target")
     errp_decay: float = param(0.9, min=0.0, max=1.0, help="r <- decay * r - 1 on an ErrP")
+    epsilon_first: float = param(0.0, min=0.0, max=1.0,
+                                 help="Exploration in a target's first iteration")
+    epsilon_target_learning: float = param(0.0, min=0.0, max=1.0,
+                                           help="Exploration of the route maps in target learning")
+    gamma_target_learning: float = param(0.9, min=0.0, max=1.0,
+                                         help="Discount of route updates in target learning")
+    target_alpha: float = param(0.7, min=0.0, max=1.0, help="Learning rate of the target guess Qt")
+    target_gamma: float = param(0.0, min=0.0, max=1.0, help="Discount of the target guess Qt")
+    reward_before_update: bool = param(
+        False, help="Set the +target_reward before that step's Q update (default: after it)")
+    switch_reward_sign: str = param(
+        "text", choices=("text", "listing"),
+        help="Sign of the switch reward in target learning: the paper's text or its listing")
+    use_errp: bool = param(True, help="false = the simple Q-learning baseline (ErrPs ignored)")
 
 
 @dataclass

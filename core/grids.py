@@ -79,6 +79,36 @@ class Grid:
     def n_edges(self) -> int:
         return int(self.adjacency.sum()) // 2
 
+    @cached_property
+    def neighbour_table(self) -> np.ndarray:
+        """(N, 4) int array: the neighbour indices of each cell in :meth:`neighbours` order,
+        padded with -1 (the form vectorised learners index with)."""
+        table = np.full((len(self), len(DIRECTIONS)), -1, dtype=np.int64)
+        for c in self.cells:
+            for k, n in enumerate(self.neighbours(c)):
+                table[self.index[c], k] = self.index[n]
+        return table
+
+    def distances(self, target: Cell) -> np.ndarray:
+        """(N,) Manhattan distance of every cell to ``target``; a move is an error when it
+        increases this number."""
+        return np.array([manhattan(c, target) for c in self.cells], dtype=np.int64)
+
+    def targets(self, which: str | int = 0) -> tuple[Cell, Cell]:
+        """A target pair by position in :attr:`target_pairs` or by name: ``"vertical"`` /
+        ``"horizontal"`` pick the pair on that axis (for the diamond: its tips)."""
+        if isinstance(which, int):
+            if not 0 <= which < len(self.target_pairs):
+                raise ValueError(f"grid {self.name!r} has {len(self.target_pairs)} target pairs")
+            return self.target_pairs[which]
+        axis = {"vertical": 1, "horizontal": 0}.get(which)
+        if axis is None:
+            raise ValueError(f"target pair must be 'vertical' or 'horizontal', got {which!r}")
+        for pair in self.target_pairs:
+            if all(t[1 - axis] == 0 and t[axis] != 0 for t in pair):
+                return pair
+        raise ValueError(f"grid {self.name!r} has no {which} target pair")
+
     @staticmethod
     def direction(from_cell: Cell, to_cell: Cell) -> str:
         step = (to_cell[0] - from_cell[0], to_cell[1] - from_cell[1])
