@@ -139,6 +139,10 @@ class LearningConfig:
         "text", choices=("text", "listing"),
         help="Sign of the switch reward in target learning: the paper's text or its listing")
     use_errp: bool = param(True, help="false = the simple Q-learning baseline (ErrPs ignored)")
+    tie_break: str = param(
+        "random", choices=("random", "first"),
+        help="Ties of the greedy choice: uniformly at random, or the first in the order "
+        "right, left, up, down (MATLAB's max)")
 
 
 @dataclass

@@ -3,7 +3,8 @@
 Per target the learner keeps Q and r, (N, N) matrices indexed (state, next state). A step:
 
 1. :meth:`RouteLearner.choose`: ε-greedy on Q(s, ·) over the neighbours of s; the argmax's
-   ties are broken uniformly at random.
+   ties are broken uniformly at random (``tie_break = "first"``: the first maximum in the
+   order right, left, up, down, as MATLAB's ``max`` does).
 2. :meth:`RouteLearner.update` with the ErrP bit: on an ErrP r(s, s') ← 0.9 r(s, s') − 1;
    then, at every step, Q(s, s') ← (1 − α) Q(s, s') + α [r(s, s') + γ max_s'' Q(s', s'')];
    on arrival r(s, s') ← 100 (after that update by default; ``reward_before_update`` flag)
@@ -40,15 +41,31 @@ def tie_break(values: np.ndarray, rng: np.random.Generator) -> int:
     return int(best[0]) if len(best) == 1 else int(best[rng.integers(len(best))])
 
 
-def greedy_moves(q: np.ndarray, adjacency: np.ndarray, targets: np.ndarray) -> np.ndarray:
+def greedy_moves(q: np.ndarray, adjacency: np.ndarray, targets: np.ndarray,
+                 first: bool = False) -> np.ndarray:
     """(B, N, N) bool: the moves with the maximal Q from each cell (none from the target).
 
-    These are what the learner does at ε = 0, breaking ties uniformly at random.
+    These are what the learner does at ε = 0: any of them, ties broken uniformly at random,
+    or with ``first`` only the first in neighbour order (``tie_break = "first"``).
     """
     masked = np.where(adjacency, q, -np.inf)
     greedy = adjacency & (masked == masked.max(axis=-1, keepdims=True))
+    if first:
+        order = _neighbour_order(adjacency)
+        ranked = np.where(greedy, order, np.iinfo(np.int64).max)
+        greedy = ranked == ranked.min(axis=-1, keepdims=True)
+        greedy &= adjacency
     greedy[np.arange(len(q)), targets, :] = False  # a walk ends at its target
     return greedy
+
+
+def _neighbour_order(adjacency: np.ndarray) -> np.ndarray:
+    """(N, N): the rank of cell j among the neighbours of cell i (right, left, up, down)."""
+    order = np.zeros(adjacency.shape, dtype=np.int64)
+    for i in range(len(adjacency)):
+        for rank, j in enumerate(np.flatnonzero(adjacency[i])):
+            order[i, j] = rank
+    return order
 
 
 def greedy_optimal(greedy: np.ndarray, start: int, distances: np.ndarray) -> np.ndarray:
@@ -77,7 +94,7 @@ _STUCK = 1e6
 
 def greedy_routes(
     q: np.ndarray, adjacency: np.ndarray, start: int, targets: np.ndarray,
-    distances: np.ndarray,
+    distances: np.ndarray, first: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The current best route of a batch of Q matrices: its length and whether it is optimal.
 
@@ -88,7 +105,7 @@ def greedy_routes(
     Optimal: see :func:`greedy_optimal`.
     """
     batch, n, _ = q.shape
-    greedy = greedy_moves(q, adjacency, targets)
+    greedy = greedy_moves(q, adjacency, targets, first)
     count = greedy.sum(axis=2, keepdims=True)
     transition = greedy / np.maximum(count, 1)
     # E = 1 + mean of E over the greedy moves, E(target) = 0.
@@ -171,8 +188,13 @@ class RouteLearner:
         if eps > 0.0 and self.rng.random() < eps:
             j = int(self.rng.integers(len(nbrs)))
         else:
-            j = tie_break(self.q[t, s, nbrs], self.rng)
+            j = self._greedy(self.q[t, s, nbrs])
         return self.grid.cells[nbrs[j]]
+
+    def _greedy(self, values: np.ndarray) -> int:
+        if self.params.tie_break == "first":
+            return int(np.argmax(values))
+        return tie_break(values, self.rng)
 
     def update(self, state: Cell, next_state: Cell, target: Cell, errp: bool) -> bool:
         """Steps 2–4 after the move ``state -> next_state``; True when the target was reached."""
@@ -213,7 +235,8 @@ class RouteLearner:
         t = self.target_index(target)
         lengths, optimal = greedy_routes(
             self.q[t][None], self.grid.adjacency, self.grid.index[self.grid.start],
-            np.array([self.grid.index[self.targets[t]]]), self.grid.distances(self.targets[t])[None])
+            np.array([self.grid.index[self.targets[t]]]),
+            self.grid.distances(self.targets[t])[None], self.params.tie_break == "first")
         return (None if np.isnan(lengths[0]) else float(lengths[0])), bool(optimal[0])
 
     def best_route_length(self, target: Cell) -> float | None:

@@ -157,6 +157,7 @@ class _Batch:
         self.nbr0 = np.where(self.valid, self.nbr, 0)
         #: Added to gathered Q rows: -inf where a neighbour slot is padding.
         self.pad = np.where(self.valid, 0.0, -np.inf)
+        self.first = self.p.tie_break == "first"
         n, c = len(grid), len(condition)
         self.n = n
         self.q = np.zeros((c, self.n_targets, n, n))
@@ -177,7 +178,10 @@ class _Batch:
         """Step 1 of Algorithm 1 for rows ``i`` (targets ``t``, at cells ``s``)."""
         qv = self.qf[self.row(i, t, s)[:, None] + self.nbr0[s]] + self.pad[s]
         u = self.rng.random(qv.shape)
-        j = np.argmax(np.where(qv == qv.max(axis=1, keepdims=True), u, -1.0), axis=1)
+        if self.first:
+            j = np.argmax(qv, axis=1)
+        else:
+            j = np.argmax(np.where(qv == qv.max(axis=1, keepdims=True), u, -1.0), axis=1)
         if np.any(eps > 0.0):
             anyone = np.argmax(np.where(self.valid[s], u, -1.0), axis=1)
             j = np.where(self.rng.random(len(i)) < eps, anyone, j)
@@ -234,7 +238,8 @@ def _route_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
             look = ~best[e, te]
             if look.any():
                 el, tl = e[look], te[look]
-                greedy = greedy_moves(b.q[el, tl], b.grid.adjacency, b.target_cells[tl])
+                greedy = greedy_moves(b.q[el, tl], b.grid.adjacency, b.target_cells[tl],
+                                      b.first)
                 best[el, tl] = greedy_optimal(greedy, b.start, b.dist[tl])
             done_t[e, te] += 1
             overall[e] += 1
@@ -274,7 +279,7 @@ class _PendingRoutes:
         b = self.b
         e, t, k = (np.concatenate(parts) for parts in zip(*self.where, strict=True))
         lengths, _ = greedy_routes(np.concatenate(self.q), b.grid.adjacency, b.start,
-                                   b.target_cells[t], b.dist[t])
+                                   b.target_cells[t], b.dist[t], b.first)
         b.out.route_best[e, t, k] = lengths
         self.q, self.where, self.size = [], [], 0
 
