@@ -89,6 +89,16 @@ class Grid:
                 table[self.index[c], k] = self.index[n]
         return table
 
+    @cached_property
+    def neighbour_rank(self) -> np.ndarray:
+        """(N, N) int: the position of cell j in ``neighbours(cell i)`` (-1: not a neighbour);
+        "first maximum" tie-breaking ranks by it."""
+        rank = np.full((len(self), len(self)), -1, dtype=np.int64)
+        for i, row in enumerate(self.neighbour_table):
+            for k, j in enumerate(row[row >= 0]):
+                rank[i, j] = k
+        return rank
+
     def distances(self, target: Cell) -> np.ndarray:
         """(N,) Manhattan distance of every cell to ``target``; a move is an error when it
         increases this number."""

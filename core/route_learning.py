@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 from errloop.core.config import LearningConfig
-from errloop.core.grids import Cell, Grid, manhattan
+from errloop.core.grids import DIRECTIONS, Cell, Grid, manhattan
 
 __all__ = ["RouteLearner", "greedy_moves", "greedy_optimal", "greedy_routes", "tie_break"]
 
@@ -41,31 +41,21 @@ def tie_break(values: np.ndarray, rng: np.random.Generator) -> int:
     return int(best[0]) if len(best) == 1 else int(best[rng.integers(len(best))])
 
 
-def greedy_moves(q: np.ndarray, adjacency: np.ndarray, targets: np.ndarray,
-                 first: bool = False) -> np.ndarray:
+def greedy_moves(q: np.ndarray, grid: Grid, targets: np.ndarray, first: bool = False
+                 ) -> np.ndarray:
     """(B, N, N) bool: the moves with the maximal Q from each cell (none from the target).
 
     These are what the learner does at ε = 0: any of them, ties broken uniformly at random,
     or with ``first`` only the first in neighbour order (``tie_break = "first"``).
     """
+    adjacency = grid.adjacency
     masked = np.where(adjacency, q, -np.inf)
     greedy = adjacency & (masked == masked.max(axis=-1, keepdims=True))
     if first:
-        order = _neighbour_order(adjacency)
-        ranked = np.where(greedy, order, np.iinfo(np.int64).max)
-        greedy = ranked == ranked.min(axis=-1, keepdims=True)
-        greedy &= adjacency
+        ranked = np.where(greedy, grid.neighbour_rank, len(DIRECTIONS))
+        greedy &= ranked == ranked.min(axis=-1, keepdims=True)
     greedy[np.arange(len(q)), targets, :] = False  # a walk ends at its target
     return greedy
-
-
-def _neighbour_order(adjacency: np.ndarray) -> np.ndarray:
-    """(N, N): the rank of cell j among the neighbours of cell i (right, left, up, down)."""
-    order = np.zeros(adjacency.shape, dtype=np.int64)
-    for i in range(len(adjacency)):
-        for rank, j in enumerate(np.flatnonzero(adjacency[i])):
-            order[i, j] = rank
-    return order
 
 
 def greedy_optimal(greedy: np.ndarray, start: int, distances: np.ndarray) -> np.ndarray:
@@ -93,19 +83,20 @@ _STUCK = 1e6
 
 
 def greedy_routes(
-    q: np.ndarray, adjacency: np.ndarray, start: int, targets: np.ndarray,
-    distances: np.ndarray, first: bool = False,
+    q: np.ndarray, grid: Grid, targets: np.ndarray, distances: np.ndarray,
+    first: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The current best route of a batch of Q matrices: its length and whether it is optimal.
 
     ``q`` is (B, N, N), ``targets`` (B,) cell indices, ``distances`` (B, N) every cell's
     distance to its target. The length is the expected number of steps of the greedy walk
-    (:func:`greedy_moves`) from ``start``, from one linear solve (no random draws; relative
-    error below 1e-5); NaN when the walk can get stuck away from the target (no route yet).
+    (:func:`greedy_moves`) from the start, from one linear solve (no random draws; rounded
+    to 6 decimals); NaN when the walk can get stuck away from the target (no route yet).
     Optimal: see :func:`greedy_optimal`.
     """
     batch, n, _ = q.shape
-    greedy = greedy_moves(q, adjacency, targets, first)
+    start = grid.index[grid.start]
+    greedy = greedy_moves(q, grid, targets, first)
     count = greedy.sum(axis=2, keepdims=True)
     transition = greedy / np.maximum(count, 1)
     # E = 1 + mean of E over the greedy moves, E(target) = 0.
@@ -113,7 +104,7 @@ def greedy_routes(
     ones[np.arange(batch), targets] = 0.0
     system = np.eye(n) - (1.0 - _LEAK) * transition
     expected = np.linalg.solve(system, ones[:, :, None])[:, start, 0]
-    lengths = np.where(expected < _STUCK, expected, np.nan)
+    lengths = np.where(expected < _STUCK, np.round(expected, 6), np.nan)
     return lengths, greedy_optimal(greedy, start, distances)
 
 
@@ -234,8 +225,7 @@ class RouteLearner:
         whether it is the best route); see :func:`greedy_routes`."""
         t = self.target_index(target)
         lengths, optimal = greedy_routes(
-            self.q[t][None], self.grid.adjacency, self.grid.index[self.grid.start],
-            np.array([self.grid.index[self.targets[t]]]),
+            self.q[t][None], self.grid, np.array([self.grid.index[self.targets[t]]]),
             self.grid.distances(self.targets[t])[None], self.params.tie_break == "first")
         return (None if np.isnan(lengths[0]) else float(lengths[0])), bool(optimal[0])
 

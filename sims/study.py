@@ -238,8 +238,7 @@ def _route_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
             look = ~best[e, te]
             if look.any():
                 el, tl = e[look], te[look]
-                greedy = greedy_moves(b.q[el, tl], b.grid.adjacency, b.target_cells[tl],
-                                      b.first)
+                greedy = greedy_moves(b.q[el, tl], b.grid, b.target_cells[tl], b.first)
                 best[el, tl] = greedy_optimal(greedy, b.start, b.dist[tl])
             done_t[e, te] += 1
             overall[e] += 1
@@ -278,8 +277,8 @@ class _PendingRoutes:
             return
         b = self.b
         e, t, k = (np.concatenate(parts) for parts in zip(*self.where, strict=True))
-        lengths, _ = greedy_routes(np.concatenate(self.q), b.grid.adjacency, b.start,
-                                   b.target_cells[t], b.dist[t], b.first)
+        lengths, _ = greedy_routes(np.concatenate(self.q), b.grid, b.target_cells[t], b.dist[t],
+                                   b.first)
         b.out.route_best[e, t, k] = lengths
         self.q, self.where, self.size = [], [], 0
 
