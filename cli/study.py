@@ -58,6 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "batch: results depend on it, not on --jobs)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run the batches on this Dask scheduler (joblib's Dask backend)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -148,7 +150,8 @@ def _run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         result = run_study(settings, conditions, args.seed, chunk=args.chunk, n_jobs=args.jobs,
-                           scheduler=args.scheduler, engine=args.engine, progress=progress)
+                           scheduler=args.scheduler, engine=args.engine, progress=progress,
+                           connect_timeout=args.connect_timeout)
     except OSError as exc:
         raise CliError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
     finally:

@@ -30,7 +30,14 @@ import numpy as np
 from errloop.core.config import LearningConfig
 from errloop.core.grids import DIRECTIONS, Cell, Grid, manhattan
 
-__all__ = ["RouteLearner", "greedy_moves", "greedy_optimal", "greedy_routes", "tie_break"]
+__all__ = [
+    "RouteLearner",
+    "greedy_moves",
+    "greedy_optimal",
+    "greedy_route_lengths",
+    "greedy_routes",
+    "tie_break",
+]
 
 STATE_VERSION = 1
 
@@ -82,21 +89,11 @@ _LEAK = 1e-10
 _STUCK = 1e6
 
 
-def greedy_routes(
-    q: np.ndarray, grid: Grid, targets: np.ndarray, distances: np.ndarray,
-    first: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The current best route of a batch of Q matrices: its length and whether it is optimal.
-
-    ``q`` is (B, N, N), ``targets`` (B,) cell indices, ``distances`` (B, N) every cell's
-    distance to its target. The length is the expected number of steps of the greedy walk
-    (:func:`greedy_moves`) from the start, from one linear solve (no random draws; rounded
-    to 6 decimals); NaN when the walk can get stuck away from the target (no route yet).
-    Optimal: see :func:`greedy_optimal`.
-    """
-    batch, n, _ = q.shape
-    start = grid.index[grid.start]
-    greedy = greedy_moves(q, grid, targets, first)
+def greedy_route_lengths(greedy: np.ndarray, start: int, targets: np.ndarray) -> np.ndarray:
+    """(B,) expected steps of the greedy walk (``greedy`` from :func:`greedy_moves`) from
+    ``start`` to ``targets``, from one linear solve (no random draws; rounded to 6
+    decimals); NaN when the walk can get stuck away from the target (no route yet)."""
+    batch, n, _ = greedy.shape
     count = greedy.sum(axis=2, keepdims=True)
     transition = greedy / np.maximum(count, 1)
     # E = 1 + mean of E over the greedy moves, E(target) = 0.
@@ -104,8 +101,22 @@ def greedy_routes(
     ones[np.arange(batch), targets] = 0.0
     system = np.eye(n) - (1.0 - _LEAK) * transition
     expected = np.linalg.solve(system, ones[:, :, None])[:, start, 0]
-    lengths = np.where(expected < _STUCK, np.round(expected, 6), np.nan)
-    return lengths, greedy_optimal(greedy, start, distances)
+    return np.where(expected < _STUCK, np.round(expected, 6), np.nan)
+
+
+def greedy_routes(
+    q: np.ndarray, grid: Grid, targets: np.ndarray, distances: np.ndarray,
+    first: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The current best route of a batch of Q matrices: its length and whether it is optimal.
+
+    ``q`` is (B, N, N), ``targets`` (B,) cell indices, ``distances`` (B, N) every cell's
+    distance to its target. Length: :func:`greedy_route_lengths`; optimal:
+    :func:`greedy_optimal`.
+    """
+    start = grid.index[grid.start]
+    greedy = greedy_moves(q, grid, targets, first)
+    return greedy_route_lengths(greedy, start, targets), greedy_optimal(greedy, start, distances)
 
 
 class RouteLearner:

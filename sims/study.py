@@ -29,7 +29,7 @@ from errloop.core.route_learning import (
     RouteLearner,
     greedy_moves,
     greedy_optimal,
-    greedy_routes,
+    greedy_route_lengths,
 )
 from errloop.core.target_learning import TargetLearner
 
@@ -257,7 +257,7 @@ class _PendingRoutes:
     cheaper than one per ended iteration. (The schedule switch needs only the cheap
     :func:`greedy_optimal`, at once.)"""
 
-    LIMIT = 4096
+    LIMIT = 512
 
     def __init__(self, batch: _Batch) -> None:
         self.b = batch
@@ -277,8 +277,8 @@ class _PendingRoutes:
             return
         b = self.b
         e, t, k = (np.concatenate(parts) for parts in zip(*self.where, strict=True))
-        lengths, _ = greedy_routes(np.concatenate(self.q), b.grid, b.target_cells[t], b.dist[t],
-                                   b.first)
+        greedy = greedy_moves(np.concatenate(self.q), b.grid, b.target_cells[t], b.first)
+        lengths = greedy_route_lengths(greedy, b.start, b.target_cells[t])
         b.out.route_best[e, t, k] = lengths
         self.q, self.where, self.size = [], [], 0
 
@@ -469,6 +469,7 @@ def run_study(
     scheduler: str | None = None,
     engine: str = "vectorised",
     progress: Callable[[int, int], None] | None = None,
+    connect_timeout: float = 30.0,
 ) -> StudyResult:
     """Run a whole study: every condition × ``settings.sims`` simulations.
 
@@ -476,8 +477,8 @@ def run_study(
     vectorised batch covers them all), each with its own seed ``[seed, chunk number]``:
     the result is the same for any ``n_jobs``, backend or scheduler. ``n_jobs > 1`` runs the
     chunks through joblib's process pool; ``scheduler`` (``tcp://HOST:PORT``) runs them on
-    that Dask cluster through joblib's Dask backend. ``progress(done, total)`` is called as
-    chunks finish.
+    that Dask cluster through joblib's Dask backend (an OSError when it cannot be reached
+    within ``connect_timeout`` seconds). ``progress(done, total)`` is called as chunks finish.
     """
     settings = settings or StudySettings()
     conditions = list(conditions) if conditions is not None else default_conditions()
@@ -496,7 +497,7 @@ def run_study(
                 progress(number + 1, len(chunks))
     else:
         parts = _run_parallel(conditions, chunks, settings, seed, engine, n_jobs, scheduler,
-                              progress)
+                              progress, connect_timeout)
     results = SimResults.concatenate(parts)
     sim = np.concatenate([numbers for _, numbers in chunks])
     order = np.lexsort((sim, results.condition))
@@ -507,8 +508,8 @@ def run_study(
 
 def _run_parallel(conditions: list[Condition], chunks: list[tuple[np.ndarray, np.ndarray]],
                   settings: StudySettings, seed: int, engine: str, n_jobs: int,
-                  scheduler: str | None, progress: Callable[[int, int], None] | None
-                  ) -> list[SimResults]:
+                  scheduler: str | None, progress: Callable[[int, int], None] | None,
+                  connect_timeout: float) -> list[SimResults]:
     import contextlib
 
     import joblib
@@ -517,7 +518,7 @@ def _run_parallel(conditions: list[Condition], chunks: list[tuple[np.ndarray, np
         if scheduler is not None:
             from dask.distributed import Client
 
-            stack.enter_context(Client(scheduler, timeout=30))
+            stack.enter_context(Client(scheduler, timeout=connect_timeout))
             stack.enter_context(joblib.parallel_config(backend="dask"))
             n_jobs = -1
         jobs = joblib.Parallel(n_jobs=n_jobs, return_as="generator")(

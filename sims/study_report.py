@@ -244,6 +244,9 @@ def _colours(n: int) -> list[Any]:
 
 def _band(ax: Any, x: np.ndarray, mean: np.ndarray, sd: np.ndarray, colour: Any,
           label: str) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.plot(x, mean, "o-", color=colour, label=label, markersize=3)
     ax.fill_between(x, np.maximum(mean - sd, 0), mean + sd, color=colour, alpha=0.15, lw=0)
 

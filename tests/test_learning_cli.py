@@ -6,13 +6,12 @@ import subprocess
 import sys
 
 import pytest
-
 from errloop.cli.study import parse_accuracies
 
 
 def study(*args, timeout=240):
     return subprocess.run([sys.executable, "-m", "errloop.cli", "study", "--quiet", *args],
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, check=False)
 
 
 def test_study_writes_figures_csv_and_table(tmp_path):
@@ -71,6 +70,14 @@ def test_study_options_flags_and_config(tmp_path):
 def test_bad_input_exits_2_with_a_message(args, message, tmp_path):
     r = study(*args, "--output", str(tmp_path / "x"))
     assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
+
+
+@pytest.mark.timeout(60)
+def test_unreachable_scheduler_is_a_clear_failure(tmp_path):
+    r = study("--sims", "2", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout", "1",
+              "--output", str(tmp_path / "x"))
+    assert r.returncode == 1 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
 
 

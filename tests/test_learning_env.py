@@ -5,10 +5,9 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
 from errloop.core.grids import line_grid
 from errloop.sims.grid_env import ENV_ID, GridReachEnv
+from gymnasium.utils.env_checker import check_env
 
 RIGHT, LEFT, UP, DOWN = range(4)
 
@@ -49,7 +48,7 @@ def test_off_grid_move_stays_and_counts_as_error():
     env.reset(seed=1, options={"target": (0, -3)})
     for _ in range(3):
         env.step(UP)
-    obs, reward, *_ , info = env.step(UP)
+    _obs, reward, *_ , info = env.step(UP)
     assert info["cell"] == (0, 3) and info["error"] and reward == -1.0
 
 

@@ -1,11 +1,11 @@
 """Algorithm 1 (route learning) on hand-computed cases, schedules, ties, state round trips."""
 
 import dataclasses
+import itertools
 import json
 
 import numpy as np
 import pytest
-
 from errloop.core.config import LearningConfig, parse_config
 from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid, line_grid
@@ -86,7 +86,7 @@ def test_simple_q_learning_ignores_errps():
 
 
 def walk(lr, target, cells):
-    for a, b in zip(cells, cells[1:], strict=False):
+    for a, b in itertools.pairwise(cells):
         lr.update(a, b, target, errp=lr.grid.is_error(a, b, target))
 
 

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from errloop.core.config import LearningConfig
 from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid
@@ -32,7 +31,7 @@ def setup(sign="text", seed=0):
 
 
 def test_errp_switches_the_guess_with_the_text_sign():
-    g, routes, tl = setup("text")
+    _g, routes, tl = setup("text")
     before_q, before_r = routes.q.copy(), routes.r.copy()
     assert tl.choose(C) == U
     assert tl.update(C, U, errp=True, at_target=False) is True
