@@ -211,7 +211,8 @@ def comparison_table(summaries: list[ConditionSummary]) -> str:
     """Markdown: our numbers next to the paper's and the reference implementation's."""
     rows = comparison_rows(summaries)
     head = ["condition", "quantity", "paper", "reference", "errloop", "agrees", "check"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    titles = ["condition", "quantity", "paper", "expected (spec)", "errloop", "agrees", "check"]
+    lines = ["| " + " | ".join(titles) + " |", "|" + "---|" * len(head)]
     for row in rows:
         lines.append("| " + " | ".join(row[h] for h in head) + " |")
     if any(row["agrees"] == "no" for row in rows):
@@ -243,12 +244,13 @@ def _colours(n: int) -> list[Any]:
 
 
 def _band(ax: Any, x: np.ndarray, mean: np.ndarray, sd: np.ndarray, colour: Any,
-          label: str) -> None:
+          label: str, upper: float = np.inf) -> None:
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.plot(x, mean, "o-", color=colour, label=label, markersize=3)
-    ax.fill_between(x, np.maximum(mean - sd, 0), mean + sd, color=colour, alpha=0.15, lw=0)
+    ax.fill_between(x, np.maximum(mean - sd, 0), np.minimum(mean + sd, upper), color=colour,
+                    alpha=0.15, lw=0)
 
 
 def _figure(ncols: int) -> tuple[Any, Any]:
@@ -289,13 +291,16 @@ def plot_route(summaries: list[ConditionSummary], path: Path) -> None:
 def plot_target(summaries: list[ConditionSummary], path: Path) -> None:
     """Fig. 4: steps to target and % of steps with the correct guess per iteration."""
     fig, (a, b) = _figure(2)
-    shown = [s for s in summaries if s.condition.use_errp and len(s.target_steps_mean)]
-    for s, colour in zip(shown, _colours(len(shown)), strict=True):
+    colours = _colours(len(summaries))  # the same colour per condition as in Fig. 3
+    shown = [(s, c) for s, c in zip(summaries, colours, strict=True)
+             if s.condition.use_errp and len(s.target_steps_mean)]
+    for s, colour in shown:
         x = np.arange(1, len(s.target_steps_mean) + 1)
         _band(a, x, s.target_steps_mean, s.target_steps_sd, colour, s.condition.name)
-        _band(b, x, s.target_correct_mean, s.target_correct_sd, colour, s.condition.name)
+        _band(b, x, s.target_correct_mean, s.target_correct_sd, colour, s.condition.name,
+              upper=100.0)
     if shown:
-        a.axhline(shown[0].optimum, color="grey", lw=0.8, ls="--")
+        a.axhline(shown[0][0].optimum, color="grey", lw=0.8, ls="--")
     a.set_title("Steps from start to target")
     a.set_ylabel("steps")
     b.set_title("Steps with the correct guessed target")
