@@ -10,6 +10,8 @@ from errloop.core.config import LearningConfig, parse_config
 from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid, line_grid
 from errloop.core.route_learning import RouteLearner, greedy_routes
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 UP, DOWN = (0, 3), (0, -3)
 
@@ -227,3 +229,31 @@ def test_learning_config_flags_parse_and_validate():
     with pytest.raises(ValueError, match="switch_reward_sign"):
         parse_config('[learning]\nswitch_reward_sign = "up"\n')
     assert dataclasses.asdict(defaults)  # plain data, recordable
+
+
+@given(st.lists(st.tuples(st.integers(0, 24), st.integers(0, 3), st.booleans()), max_size=60),
+       st.booleans(), st.booleans())
+@settings(max_examples=60, deadline=None)
+def test_vectorised_update_rule_equals_the_learner(moves, before, errp_on):
+    """The study's batched Algorithm-1 update and RouteLearner.learn agree exactly, and r, Q
+    stay within their bounds, for any sequence of moves, ErrPs and arrivals."""
+    from errloop.sims.study import Condition, StudySettings, _Batch
+
+    params = LearningConfig(reward_before_update=before, use_errp=errp_on)
+    g = diamond_grid(3)
+    lr = RouteLearner(g, [UP, DOWN], params, np.random.default_rng(0))
+    batch = _Batch([Condition.accuracy(1.0)], np.array([0]),
+                   StudySettings(learning=params), np.random.default_rng(0))
+    one = np.array([0])
+    for cell, k, errp in moves:
+        nbrs = lr.neighbour_indices[cell]
+        nxt = int(nbrs[k % len(nbrs)])
+        t = int(k % 2)
+        arrived = nxt == g.index[lr.targets[t]]
+        gamma = 0.5 if k < 2 else 0.9
+        lr.learn(t, cell, nxt, errp, gamma, arrived)
+        batch.learn(one, np.array([t]), np.array([cell]), np.array([nxt]),
+                    np.array([errp and errp_on]), gamma, np.array([arrived]))
+    assert np.array_equal(batch.q[0], lr.q) and np.array_equal(batch.r[0], lr.r)
+    assert lr.r.min() >= -10.0 and lr.r.max() <= 100.0
+    assert np.abs(lr.q).max() <= 100.0 / (1 - 0.9) + 1e-9
