@@ -141,7 +141,8 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     out_dir = args.output or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-    bar = tqdm(desc="study", unit="batch", disable=args.quiet, file=sys.stderr)
+    bar = tqdm(desc="study", unit="iteration", unit_scale=True, disable=args.quiet,
+               file=sys.stderr)
 
     def progress(done: int, total: int) -> None:
         bar.total = total
@@ -153,11 +154,16 @@ def _run(args: argparse.Namespace) -> int:
                            scheduler=args.scheduler, engine=args.engine, progress=progress,
                            connect_timeout=args.connect_timeout)
     except OSError as exc:
+        if args.scheduler is None:
+            raise
         raise CliError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
     finally:
         bar.close()
     elapsed = time.perf_counter() - start
-    summaries, written = write_outputs(result, out_dir)
+    try:
+        summaries, written = write_outputs(result, out_dir)
+    except OSError as exc:
+        raise CliError(f"cannot write the results to {out_dir}: {exc}") from None
     print(comparison_table(summaries))
     capped = sum(s.capped for s in summaries)
     if capped:

@@ -17,6 +17,7 @@ so the numbers do not depend on how many workers ran them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -404,9 +405,9 @@ def simulate_scalar(
             out.route_steps[k, t, i] = steps
             length = routes.best_route_length(target)
             out.route_best[k, t, i] = np.nan if length is None else length
-        if out.capped[k] or not cond.use_errp:
             if progress is not None:
                 progress(1)
+        if out.capped[k] or not cond.use_errp:
             continue
         learner = TargetLearner(routes)
         for i in range(settings.target_iterations):
@@ -425,8 +426,8 @@ def simulate_scalar(
             out.target_steps[k, i] = steps
             out.target_correct[k, i] = correct
             out.target_person[k, i] = targets.index(person)
-        if progress is not None:
-            progress(1)
+            if progress is not None:
+                progress(1)
     return out
 
 
@@ -453,10 +454,20 @@ def _chunks(n_conditions: int, sims: int, chunk: int) -> list[tuple[np.ndarray, 
     return out
 
 
+def _iterations(conditions: list[Condition], condition: np.ndarray,
+                settings: StudySettings) -> int:
+    """Iterations a chunk runs (the unit of progress)."""
+    n_targets = len(settings.grid().targets(settings.targets))
+    with_errp = sum(conditions[c].use_errp for c in condition)
+    return (len(condition) * n_targets * settings.route_iterations
+            + with_errp * settings.target_iterations)
+
+
 def _run_chunk(conditions: list[Condition], condition: np.ndarray, settings: StudySettings,
-               seed: int, chunk: int, engine: str) -> SimResults:
+               seed: int, chunk: int, engine: str,
+               progress: Callable[[int], None] | None = None) -> SimResults:
     run = simulate if engine == "vectorised" else simulate_scalar
-    return run(conditions, condition, settings, np.random.default_rng([seed, chunk]))
+    return run(conditions, condition, settings, np.random.default_rng([seed, chunk]), progress)
 
 
 def run_study(
@@ -478,7 +489,8 @@ def run_study(
     the result is the same for any ``n_jobs``, backend or scheduler. ``n_jobs > 1`` runs the
     chunks through joblib's process pool; ``scheduler`` (``tcp://HOST:PORT``) runs them on
     that Dask cluster through joblib's Dask backend (an OSError when it cannot be reached
-    within ``connect_timeout`` seconds). ``progress(done, total)`` is called as chunks finish.
+    within ``connect_timeout`` seconds). ``progress(done, total)`` counts iterations: as they
+    end when running in this process, per finished chunk otherwise.
     """
     settings = settings or StudySettings()
     conditions = list(conditions) if conditions is not None else default_conditions()
@@ -491,10 +503,17 @@ def run_study(
     chunks = _chunks(len(conditions), settings.sims, chunk)
     parts: list[SimResults] = []
     if n_jobs == 1 and scheduler is None:
-        for number, (cond, _) in enumerate(chunks):
-            parts.append(_run_chunk(conditions, cond, settings, seed, number, engine))
+        total = sum(_iterations(conditions, cond, settings) for cond, _ in chunks)
+        done = 0
+
+        def tick(n: int) -> None:
+            nonlocal done
+            done += n
             if progress is not None:
-                progress(number + 1, len(chunks))
+                progress(done, total)
+
+        for number, (cond, _) in enumerate(chunks):
+            parts.append(_run_chunk(conditions, cond, settings, seed, number, engine, tick))
     else:
         parts = _run_parallel(conditions, chunks, settings, seed, engine, n_jobs, scheduler,
                               progress, connect_timeout)
@@ -510,10 +529,9 @@ def _run_parallel(conditions: list[Condition], chunks: list[tuple[np.ndarray, np
                   settings: StudySettings, seed: int, engine: str, n_jobs: int,
                   scheduler: str | None, progress: Callable[[int, int], None] | None,
                   connect_timeout: float) -> list[SimResults]:
-    import contextlib
-
     import joblib
 
+    total = sum(_iterations(conditions, cond, settings) for cond, _ in chunks)
     with contextlib.ExitStack() as stack:
         if scheduler is not None:
             from dask.distributed import Client
@@ -525,9 +543,10 @@ def _run_parallel(conditions: list[Condition], chunks: list[tuple[np.ndarray, np
             joblib.delayed(_run_chunk)(conditions, cond, settings, seed, number, engine)
             for number, (cond, _) in enumerate(chunks)
         )
-        parts = []
-        for part in jobs:
+        parts, done = [], 0
+        for part, (cond, _) in zip(jobs, chunks, strict=True):
             parts.append(part)
+            done += _iterations(conditions, cond, settings)
             if progress is not None:
-                progress(len(parts), len(chunks))
+                progress(done, total)
     return parts

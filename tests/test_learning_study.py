@@ -1,6 +1,7 @@
 """The simulation study: the paper's ranges on a fixed seed, vectorised vs scalar, parallel runs."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -113,7 +114,11 @@ def test_vectorised_equals_scalar_exactly_when_nothing_is_random():
 
 def test_same_seed_same_numbers_whatever_the_workers():
     settings = StudySettings(sims=12, route_iterations=4, target_iterations=3)
-    one = run_study(settings, seed=4, chunk=5)
+    ticks = []
+    one = run_study(settings, seed=4, chunk=5, progress=lambda k, n: ticks.append((k, n)))
+    total = 4 * 12 * 2 * 4 + 3 * 12 * 3
+    assert ticks[-1] == (total, total) and len(ticks) > 10
+    assert all(a[0] < b[0] for a, b in itertools.pairwise(ticks))
     two = run_study(settings, seed=4, chunk=5, n_jobs=2)
     for f in dataclasses.fields(one.results):
         assert np.array_equal(getattr(one.results, f.name), getattr(two.results, f.name),
@@ -135,7 +140,7 @@ def test_runs_on_a_dask_cluster_on_loopback():
         done = []
         remote = run_study(settings, seed=3, chunk=3, scheduler=cluster.scheduler_address,
                            progress=lambda k, n: done.append((k, n)))
-    assert done[-1] == (3, 3)
+    assert done[-1] == (4 * 8 * 2 * 3 + 3 * 8 * 2,) * 2  # route + target iterations
     assert np.array_equal(local.results.route_steps, remote.results.route_steps)
     assert np.array_equal(local.results.target_steps, remote.results.target_steps)
 
