@@ -83,25 +83,33 @@ def greedy_optimal(greedy: np.ndarray, start: int, distances: np.ndarray) -> np.
     return ~detour
 
 
-#: Greedy walks are solved with this tiny chance per step of ending, so that a walk that can
-#: get stuck away from the target gives a huge finite value instead of a singular system.
+#: The greedy walk is solved with this chance per step of ending, so that the system stays
+#: regular when the walk can get stuck: cells of a closed loop away from the target then get
+#: an expectation of exactly 1 / _LEAK, far above any real route's.
 _LEAK = 1e-10
 _STUCK = 1e6
 
 
 def greedy_route_lengths(greedy: np.ndarray, start: int, targets: np.ndarray) -> np.ndarray:
     """(B,) expected steps of the greedy walk (``greedy`` from :func:`greedy_moves`) from
-    ``start`` to ``targets``, from one linear solve (no random draws; rounded to 6
-    decimals); NaN when the walk can get stuck away from the target (no route yet)."""
+    ``start`` to ``targets`` from a linear solve (no random draws; relative error below
+    1e-10 x the length, rounded to 4 decimals); NaN when the walk can get stuck away from the
+    target (no route yet)."""
     batch, n, _ = greedy.shape
-    count = greedy.sum(axis=2, keepdims=True)
-    transition = greedy / np.maximum(count, 1)
+    reach = np.zeros((batch, n), dtype=bool)
+    reach[:, start] = True
+    for _ in range(n):
+        grown = reach | (reach[:, :, None] & greedy).any(axis=1)
+        if np.array_equal(grown, reach):
+            break
+        reach = grown
     # E = 1 + mean of E over the greedy moves, E(target) = 0.
-    ones = np.ones((batch, n))
+    transition = greedy / np.maximum(greedy.sum(axis=2, keepdims=True), 1)
+    ones = np.ones((batch, n, 1))
     ones[np.arange(batch), targets] = 0.0
-    system = np.eye(n) - (1.0 - _LEAK) * transition
-    expected = np.linalg.solve(system, ones[:, :, None])[:, start, 0]
-    return np.where(expected < _STUCK, np.round(expected, 6), np.nan)
+    expected = np.linalg.solve(np.eye(n) - (1.0 - _LEAK) * transition, ones)[:, :, 0]
+    stuck = (reach & (expected > _STUCK)).any(axis=1)
+    return np.where(stuck, np.nan, np.round(expected[:, start], 4))
 
 
 def greedy_routes(
