@@ -94,6 +94,9 @@ class StudySettings:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.target_iterations < 0:
             raise ValueError(f"target_iterations must be >= 0, got {self.target_iterations}")
+        if not self.learning.use_errp:
+            raise ValueError("use_errp is set per condition in a study: simple Q-learning is "
+                             "its own condition")
 
     def grid(self) -> Grid:
         return diamond_grid(self.radius)
@@ -151,7 +154,6 @@ class _Batch:
         self.target_cells = np.array([grid.index[t] for t in targets])
         self.n_targets = len(targets)
         self.dist = np.stack([grid.distances(t) for t in targets])
-        self.optimum = self.dist[:, grid.index[grid.start]]
         self.start = grid.index[grid.start]
         self.nbr = grid.neighbour_table
         self.valid = self.nbr >= 0

@@ -66,6 +66,7 @@ def test_study_options_flags_and_config(tmp_path):
     (["--scheduler", "localhost"], "tcp://HOST:PORT"),
     (["--sims", "0"], "sims must be >= 1"),
     (["--jobs", "0"], "--jobs"),
+    (["--learning", "use_errp=false"], "simple Q-learning is its own condition"),
 ])
 def test_bad_input_exits_2_with_a_message(args, message, tmp_path):
     r = study(*args, "--output", str(tmp_path / "x"))

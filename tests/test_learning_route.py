@@ -242,8 +242,9 @@ def test_vectorised_update_rule_equals_the_learner(moves, before, errp_on):
     params = LearningConfig(reward_before_update=before, use_errp=errp_on)
     g = diamond_grid(3)
     lr = RouteLearner(g, [UP, DOWN], params, np.random.default_rng(0))
-    batch = _Batch([Condition.accuracy(1.0)], np.array([0]),
-                   StudySettings(learning=params), np.random.default_rng(0))
+    batch = _Batch([Condition("c", use_errp=errp_on)], np.array([0]),
+                   StudySettings(learning=dataclasses.replace(params, use_errp=True)),
+                   np.random.default_rng(0))
     one = np.array([0])
     for cell, k, errp in moves:
         nbrs = lr.neighbour_indices[cell]
