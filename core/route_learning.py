@@ -27,8 +27,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from errloop.core.config import LearningConfig
-from errloop.core.grids import DIRECTIONS, Cell, Grid, manhattan
+from errloop.core.config import LearningConfig, SessionConfig
+from errloop.core.grids import DIRECTIONS, Cell, Grid, diamond_grid, manhattan
 
 __all__ = [
     "RouteLearner",
@@ -165,6 +165,13 @@ class RouteLearner:
         #: Neighbour cell indices of each cell (in the grid's neighbour order).
         self.neighbour_indices = [np.array([grid.index[c] for c in grid.neighbours(cell)])
                             for cell in grid.cells]
+
+    @classmethod
+    def for_session(cls, config: SessionConfig, rng: np.random.Generator) -> RouteLearner:
+        """The testing phase's learner: the diamond of ``[testing]``, its target pair and the
+        ``[learning]`` parameters."""
+        grid = diamond_grid(config.testing.grid_radius)
+        return cls(grid, grid.targets(config.testing.targets), config.learning, rng)
 
     # ------------------------------------------------------------------ schedules
     def target_index(self, target: Cell) -> int:

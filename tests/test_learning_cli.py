@@ -82,6 +82,12 @@ def test_unreachable_scheduler_is_a_clear_failure(tmp_path):
     assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_help():
+    r = subprocess.run([sys.executable, "-m", "errloop.cli", "study", "--help"],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0 and "--scheduler" in r.stdout and "examples:" in r.stdout
+
+
 def test_parse_accuracies():
     assert parse_accuracies("0.5:1:0.05") == [round(1 - 0.05 * k, 10) for k in range(11)]
     assert parse_accuracies("0.6, 1.0,0.8,0.6") == [1.0, 0.8, 0.6]

@@ -258,3 +258,11 @@ def test_vectorised_update_rule_equals_the_learner(moves, before, errp_on):
     assert np.array_equal(batch.q[0], lr.q) and np.array_equal(batch.r[0], lr.r)
     assert lr.r.min() >= -10.0 and lr.r.max() <= 100.0
     assert np.abs(lr.q).max() <= 100.0 / (1 - 0.9) + 1e-9
+
+
+def test_for_session_uses_the_testing_grid_and_learning_parameters():
+    cfg = parse_config('[testing]\ngrid_radius = 4\ntargets = "horizontal"\n'
+                       '[learning]\nalpha = 0.5\n')
+    lr = RouteLearner.for_session(cfg, np.random.default_rng(0))
+    assert len(lr.grid) == 41 and lr.targets == ((-4, 0), (4, 0)) and lr.params.alpha == 0.5
+    assert lr.optimum((4, 0)) == 4
