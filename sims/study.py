@@ -210,6 +210,40 @@ class _Batch:
             r = np.where(arrived, p.target_reward, r)
         self.rf[k] = r
 
+    def target_learn(self, qt: np.ndarray, rt: np.ndarray, i: np.ndarray, g: np.ndarray,
+                     pt: np.ndarray, s: np.ndarray, s2: np.ndarray, errp: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """One step of Algorithm 2 (the same rule as ``TargetLearner.update``) for rows ``i``
+        guessing ``g`` with the person's target ``pt``; updates ``qt``/``rt`` (per row) and the
+        route maps; returns the new guesses and which rows arrived at the person's target."""
+        p, all_t = self.p, np.arange(self.n_targets)
+        sign = 1.0 if p.switch_reward_sign == "text" else -1.0
+        # Switch rewards from the neighbour means m_t of every target's map.
+        others = self.valid[s] & (self.nbr[s] != s2[:, None])
+        count = others.sum(axis=1)
+        q_rows = self.q[i[:, None, None], all_t[None, :, None], s[:, None, None],
+                        self.nbr0[s][:, None, :]]
+        means = np.where(count[:, None] > 0,
+                         (q_rows * others[:, None, :]).sum(axis=2) / np.maximum(count, 1)[:, None],
+                         0.0)
+        moved = self.q[i[:, None], all_t[None, :], s[:, None], s2[:, None]]
+        is_g = all_t[None, :] == g[:, None]
+        delta = np.where(is_g, -(moved - means), sign * (means - moved)) * errp[:, None]
+        rt[i] += delta[:, None, :]
+        future = qt[i].max(axis=2)
+        row = (1.0 - p.target_alpha) * qt[i, g] + p.target_alpha * (
+            rt[i, g] + p.target_gamma * future)
+        qt[i, g] = row
+        keep = row[np.arange(len(i)), g] == row.max(axis=1)
+        new_g = np.where(keep, g, np.argmax(row, axis=1))
+        arrived = s2 == self.target_cells[pt]
+        kept = new_g == g
+        self.learn(i[kept], g[kept], s[kept], s2[kept], errp[kept], p.gamma_target_learning,
+                   arrived[kept] & (pt[kept] == g[kept]))
+        rest = arrived & ~(kept & (pt == g))
+        self.r[i[rest], pt[rest], s[rest], s2[rest]] = p.target_reward
+        return new_g, arrived
+
 
 def _route_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
     p, st, out = b.p, b.settings, b.out
@@ -301,8 +335,6 @@ def _target_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
     steps = np.zeros(n, dtype=np.int64)
     correct = np.zeros(n, dtype=np.int64)
     done = np.zeros(n, dtype=np.int64)
-    sign = 1.0 if p.switch_reward_sign == "text" else -1.0
-    all_t = np.arange(nt)
 
     def restart(e: np.ndarray) -> None:
         qt[e] = 0.0
@@ -320,30 +352,7 @@ def _target_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
         s2 = b.choose(i, g, s, p.epsilon_target_learning)
         errp = b.errp(i, pt, s, s2)
         correct[i] += g == pt
-        # Switch rewards from the neighbour means m_t of every target's map.
-        others = b.valid[s] & (b.nbr[s] != s2[:, None])
-        count = others.sum(axis=1)
-        q_rows = b.q[i[:, None, None], all_t[None, :, None], s[:, None, None],
-                     b.nbr0[s][:, None, :]]
-        means = np.where(count[:, None] > 0,
-                         (q_rows * others[:, None, :]).sum(axis=2) / np.maximum(count, 1)[:, None],
-                         0.0)
-        moved = b.q[i[:, None], all_t[None, :], s[:, None], s2[:, None]]
-        is_g = all_t[None, :] == g[:, None]
-        delta = np.where(is_g, -(moved - means), sign * (means - moved)) * errp[:, None]
-        rt[i] += delta[:, None, :]
-        future = qt[i].max(axis=2)
-        row = (1.0 - p.target_alpha) * qt[i, g] + p.target_alpha * (
-            rt[i, g] + p.target_gamma * future)
-        qt[i, g] = row
-        keep = row[np.arange(len(i)), g] == row.max(axis=1)
-        new_g = np.where(keep, g, np.argmax(row, axis=1))
-        arrived = s2 == b.target_cells[pt]
-        kept = new_g == g
-        b.learn(i[kept], g[kept], s[kept], s2[kept], errp[kept], p.gamma_target_learning,
-                arrived[kept] & (pt[kept] == g[kept]))
-        rest = arrived & ~(kept & (pt == g))
-        b.r[i[rest], pt[rest], s[rest], s2[rest]] = p.target_reward
+        new_g, arrived = b.target_learn(qt, rt, i, g, pt, s, s2, errp)
         guess[i] = new_g
         pos[i] = s2
         steps[i] += 1

@@ -9,6 +9,8 @@ from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid
 from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner, neighbour_means
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 UP, DOWN = (0, 3), (0, -3)
 C, R, L, U, D = (0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)
@@ -130,3 +132,44 @@ def test_identifies_the_target_with_a_perfect_critic_and_resumes():
     copy = TargetLearner(RouteLearner(g, [UP, DOWN], rng=np.random.default_rng(0)))
     copy.load_state_dict(state)
     assert np.array_equal(copy.routes.q, routes.q) and copy.iterations == 20
+
+
+@given(st.lists(st.tuples(st.integers(0, 24), st.integers(0, 3), st.booleans(),
+                          st.integers(0, 1)), min_size=1, max_size=40),
+       st.sampled_from(["text", "listing"]), st.booleans(), st.integers(0, 2**32 - 1))
+@settings(max_examples=50, deadline=None)
+def test_vectorised_step_equals_the_learner(moves, sign, before, seed):
+    """The study's batched Algorithm-2 step and TargetLearner.update agree exactly."""
+    from errloop.sims.study import Condition, StudySettings, _Batch
+
+    params = LearningConfig(switch_reward_sign=sign, reward_before_update=before)
+    g = diamond_grid(3)
+    rng = np.random.default_rng(seed)
+    routes = RouteLearner(g, [UP, DOWN], params, np.random.default_rng(0))
+    routes.q[:] = np.round(rng.normal(size=routes.q.shape) * 3, 1) * g.adjacency
+    routes.r[:] = np.round(rng.normal(size=routes.r.shape), 1) * g.adjacency
+    batch = _Batch([Condition.accuracy(1.0)], np.array([0]), StudySettings(learning=params),
+                   np.random.default_rng(0))
+    batch.q[0], batch.r[0] = routes.q, routes.r
+    qt, rt = np.zeros((1, 2, 2)), np.zeros((1, 2, 2))
+    tl = TargetLearner(routes)
+    tl.start_iteration()
+    guess = np.array([tl.g])
+    one = np.array([0])
+    for cell, k, errp, person in moves:
+        nbrs = routes.neighbour_indices[cell]
+        nxt = int(nbrs[k % len(nbrs)])
+        at = nxt == g.index[routes.targets[person]]
+        tl.update(g.cells[cell], g.cells[nxt], errp, at)
+        new_g, arrived = batch.target_learn(qt, rt, one, guess, np.array([person]),
+                                            np.array([cell]), np.array([nxt]), np.array([errp]))
+        assert bool(arrived[0]) == at
+        assert np.array_equal(batch.q[0], routes.q) and np.array_equal(batch.r[0], routes.r)
+        if at:
+            tl.start_iteration()
+            qt[:], rt[:] = 0.0, 0.0
+            guess = np.array([tl.g])
+        else:
+            assert np.array_equal(qt[0], tl.qt) and np.array_equal(rt[0], tl.rt)
+            assert new_g[0] == tl.g
+            guess = new_g
