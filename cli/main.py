@@ -23,6 +23,7 @@ SUBCOMMANDS = (
     "errloop.cli.run",
     "errloop.cli.devices",
     "errloop.cli.cuffs",
+    "errloop.cli.study",
 )
 
 
