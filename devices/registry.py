@@ -36,6 +36,7 @@ DEVICE_KINDS = ("amplifier", "manipulator", "vibrotactile", "camera")
 BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
+    ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
 }
 

@@ -1,0 +1,232 @@
+"""The ur5+rtde manipulator against the simulated controller over real loopback TCP."""
+
+from __future__ import annotations
+
+import itertools
+import random
+import socket
+
+import numpy as np
+import pytest
+from errloop.core.clock import WallClock
+from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
+from errloop.core.grids import diamond_grid
+from errloop.devices import ur5_program as prog
+from errloop.devices.base import DeviceContext, DeviceError, SafetyState
+from errloop.devices.registry import create_device
+from errloop.devices.ur5_rtde import UR5RTDE, RTDERobotBackend
+from errloop.sims.ur_controller import SimURController
+from rtde_support import KinematicUR5, loopback_host
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def sim():
+    controller = SimURController(
+        KinematicUR5(), host=loopback_host(), port=0, dashboard_port=0, unlock_delay=0.2
+    ).start()
+    yield controller
+    controller.close()
+
+
+def _arm(sim: SimURController, move_s: float = 0.02) -> tuple[UR5RTDE, EventLog]:
+    context = DeviceContext(WallClock(), EventBus())
+    url = f"ur5+rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}&move_s=0.05"
+    arm = create_device("manipulator", url, context)
+    assert isinstance(arm, UR5RTDE)
+    arm.move_duration = move_s
+    log = EventLog(context.bus)
+    arm.open(timeout=5)
+    return arm, log
+
+
+def test_600_move_grid_sequence_at_500_hz(sim):
+    arm, log = _arm(sim)
+    grid = diamond_grid(3)
+    rng = random.Random(7)
+    cell = grid.start
+    arm.move_to_cell(cell)
+    assert arm.wait_until_arrived(5)
+    log.events.clear()
+    visited = []
+    try:
+        for trial in range(600):
+            cell = rng.choice(grid.neighbours(cell))
+            arm.move_to_cell(cell, trial=trial)
+            assert arm.wait_until_arrived(5), f"move {trial} to {cell} did not arrive"
+            visited.append(cell)
+            if trial % 50 == 0:
+                state = arm.state()
+                assert state.cell == cell
+                assert np.allclose(state.tool_position, arm.cell_position(cell), atol=1e-4)
+    finally:
+        arm.close()
+    onsets, arrivals = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
+    assert [a.cell for a in arrivals] == visited
+    assert [o.trial for o in onsets] == list(range(600))
+    assert all(o.t < a.t for o, a in zip(onsets, arrivals, strict=True))
+    assert all(b.t > a.t for a, b in itertools.pairwise(arrivals))
+    assert sim.rate == 500.0 and arm.link.client.frequency == 500.0
+
+
+def test_watchdog_stops_the_arm_when_heartbeats_stop(sim):
+    arm, _ = _arm(sim, move_s=3.0)
+    try:
+        arm.move_to_cell((2, 0))
+        sim_state = arm.link.client.wait_for(lambda v: v[prog.OUT_STATUS] == prog.Status.MOVING, 2)
+        assert sim_state
+        arm.link.heartbeat = False
+        state = arm.link.client.wait_for(
+            lambda v: v[prog.OUT_STATUS] == prog.Status.WATCHDOG_STOPPED, 2
+        )
+        t_tripped = state["timestamp"]
+        assert not sim.backend.is_moving()
+        assert arm.wait_until_arrived(1)  # the move ended, without arrival
+        assert arm.state().cell is None
+        # heartbeats resume: the program clears the watchdog and accepts moves again
+        arm.link.heartbeat = True
+        arm.link.client.wait_for(lambda v: v[prog.OUT_STATUS] == prog.Status.IDLE, 2)
+        assert t_tripped > prog.WATCHDOG_S
+        arm.move_duration = 0.05
+        arm.move_to_cell((0, 0))
+        assert arm.wait_until_arrived(3)
+    finally:
+        arm.close()
+
+
+def test_protective_stop_is_surfaced_and_must_be_unlocked(sim):
+    arm, log = _arm(sim, move_s=2.0)
+    try:
+        arm.move_to_cell((1, 0))
+        sim.protective_stop()
+        arm.link.client.wait_for(lambda v: v["safety_mode"] == 3, 2)
+        assert arm.state().safety is SafetyState.PROTECTIVE_STOP
+        assert arm.wait_until_arrived(1)
+        with pytest.raises(DeviceError, match="rejected"):
+            arm.move_to_cell((0, 1))
+        # the controller refuses an unlock within its delay after the stop...
+        sim.unlock_delay = 60.0
+        with pytest.raises(DeviceError, match="Cannot unlock"):
+            arm.rearm()
+        sim.unlock_delay = 0.0
+        arm.rearm()
+        assert arm.state().safety is SafetyState.NORMAL
+        arm.move_duration = 0.05
+        arm.move_to_cell((0, 1))
+        assert arm.wait_until_arrived(3)
+    finally:
+        arm.close()
+    conditions = [e.condition for e in log.of_type(DeviceCondition)]
+    assert conditions[:2] == ["protective_stop", "ok"]
+
+
+def test_emergency_stop_bits_are_the_emergency_state(sim):
+    arm, _ = _arm(sim)
+    try:
+        sim.emergency_stop()
+        arm.link.client.wait_for(lambda v: v["safety_status_bits"] & (1 << 6), 2)
+        assert arm.state().safety is SafetyState.EMERGENCY_STOP
+        sim.emergency_stop(pressed=False)
+        arm.link.client.wait_for(lambda v: v["safety_mode"] == 1, 2)
+        assert arm.state().safety is SafetyState.NORMAL
+    finally:
+        arm.close()
+
+
+def test_reconnect_resends_recipes_and_moves_again(sim):
+    arm, log = _arm(sim)
+    client = arm.link.client
+    try:
+        for conn in list(sim._conns):  # the controller side drops the link
+            conn.sock.shutdown(socket.SHUT_RDWR)
+        client.wait_for(lambda v: client.reconnects >= 1, 5)
+        assert client.reconnects == 1
+        arm.move_to_cell((0, 1))
+        assert arm.wait_until_arrived(3)
+        assert np.allclose(arm.state().tool_position, arm.cell_position((0, 1)), atol=1e-4)
+    finally:
+        arm.close()
+    conditions = [e.condition for e in log.of_type(DeviceCondition)]
+    assert conditions == ["link_lost", "ok"]
+
+
+def test_state_goes_link_lost_while_the_controller_is_gone():
+    host = loopback_host()
+    first = SimURController(KinematicUR5(), host=host, port=0, dashboard_port=0).start()
+    arm, _log = _arm(first)
+    port = first.port
+    try:
+        first.close()
+        arm.link.client.wait_for(lambda v: not arm.link.client.connected, 3)
+        assert arm.link.safety() is SafetyState.LINK_LOST
+        with pytest.raises(DeviceError, match="down"):
+            arm.move_to_cell((1, 0))
+        arm._arrived.set()
+        second = SimURController(KinematicUR5(), host=host, port=port, dashboard_port=0).start()
+        try:
+            arm.link.client.wait_for(lambda v: arm.link.client.connected, 5)
+            arm.link.client.wait_for(lambda v: v["timestamp"] > 0.05, 2)
+            arm.move_to_cell((1, 0))
+            assert arm.wait_until_arrived(3)
+        finally:
+            arm.close()
+            second.close()
+    finally:
+        arm.close()
+
+
+def test_url_errors_name_the_problem():
+    context = DeviceContext(WallClock(), EventBus())
+    with pytest.raises(ValueError, match="move_s"):
+        create_device("manipulator", "ur5+rtde://127.0.0.1?move_s=0", context)
+    with pytest.raises(ValueError, match="origin"):
+        create_device("manipulator", "ur5+rtde://127.0.0.1?origin=1,2", context)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        create_device("manipulator", "ur5+rtde://127.0.0.1?speed=3", context)
+    with pytest.raises(ValueError, match="host"):
+        create_device("manipulator", "ur5+rtde://", context)
+
+
+def test_open_fails_clearly_without_a_controller():
+    context = DeviceContext(WallClock(), EventBus())
+    arm = create_device("manipulator", f"ur5+rtde://{loopback_host()}:1", context)
+    with pytest.raises(DeviceError, match="cannot connect"):
+        arm.open(timeout=1)
+
+
+def test_open_refuses_when_no_program_is_playing():
+    sim = SimURController(
+        KinematicUR5(), host=loopback_host(), port=0, dashboard_port=0, program_running=False
+    ).start()
+    try:
+        context = DeviceContext(WallClock(), EventBus())
+        arm = create_device("manipulator", f"ur5+rtde://{sim.host}:{sim.port}", context)
+        with pytest.raises(DeviceError, match="errloop_rtde.urscript"):
+            arm.open(timeout=2)
+    finally:
+        sim.close()
+
+
+def test_rtde_robot_backend_drives_the_controller(sim):
+    backend = RTDERobotBackend.from_url(
+        f"rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}"
+    )
+    backend.open()
+    try:
+        target = sim.backend.joint_positions() + 0.1
+        backend.move_joints(target, 0.1)
+        assert backend.is_moving()
+        backend.link.client.wait_for(lambda v: v[prog.OUT_STATUS] == prog.Status.IDLE, 2)
+        assert not backend.is_moving()
+        assert np.allclose(backend.joint_positions(), target, atol=1e-9)
+        assert np.allclose(backend.tool_pose(), sim.backend.tool_pose(), atol=1e-9)
+        assert backend.now() > 0 and backend.safety_state() is SafetyState.NORMAL
+        sim.protective_stop()
+        backend.link.client.wait_for(lambda v: v["safety_mode"] == 3, 2)
+        assert backend.safety_state() is SafetyState.PROTECTIVE_STOP
+        sim.unlock_delay = 0.0
+        backend.rearm()
+        assert backend.safety_state() is SafetyState.NORMAL
+    finally:
+        backend.close()
