@@ -27,6 +27,7 @@ __all__ = [
     "DevicesConfig",
     "FeedbackConfig",
     "LearningConfig",
+    "RobotConfig",
     "SessionConfig",
     "SessionSection",
     "TestingConfig",
@@ -135,6 +136,46 @@ class FeedbackConfig:
 
 
 @dataclass
+class RobotConfig:
+    """Task space, motion limits and safety of the manipulator (UR5 base frame, metres)."""
+
+    origin: list[float] = param(
+        default_factory=lambda: [0.45, 0.0, 0.10],
+        help="Tool position of grid cell (0, 0), robot base frame (x, y, z)",
+    )
+    x_axis: list[float] = param(
+        default_factory=lambda: [0.0, 1.0, 0.0],
+        help="Base-frame direction of grid +x ('right' as the person sees it)",
+    )
+    y_axis: list[float] = param(
+        default_factory=lambda: [-1.0, 0.0, 0.0],
+        help="Base-frame direction of grid +y ('up' as the person sees it)",
+    )
+    spacing: float = param(0.06, min=0.005, max=0.3, help="Distance between adjacent cells")
+    tool_rotation: list[float] = param(
+        default_factory=lambda: [3.141592653589793, 0.0, 0.0],
+        help="Tool orientation at every cell (axis-angle, rad); default points down",
+    )
+    home_joints_deg: list[float] = param(
+        default_factory=lambda: [180.0, -70.0, 115.0, -135.0, -90.0, 0.0],
+        help="Preferred arm posture; each cell's IK solution is the one nearest to it",
+    )
+    max_joint_speed_deg_s: float = param(60.0, min=1.0, max=180.0, help="Joint speed limit")
+    max_joint_acc_deg_s2: float = param(
+        120.0, min=1.0, max=1500.0, help="Joint acceleration limit"
+    )
+    watchdog_s: float = param(
+        0.25, min=0.02, max=5.0, help="Robot side stops when the control side is silent this long"
+    )
+    box_min: list[float] = param(
+        default_factory=lambda: [0.15, -0.45, 0.02], help="Safety box lower corner (x, y, z)"
+    )
+    box_max: list[float] = param(
+        default_factory=lambda: [0.75, 0.45, 0.60], help="Safety box upper corner (x, y, z)"
+    )
+
+
+@dataclass
 class SessionConfig:
     session: SessionSection = field(default_factory=SessionSection)
     devices: DevicesConfig = field(default_factory=DevicesConfig)
@@ -143,6 +184,7 @@ class SessionConfig:
     testing: TestingConfig = field(default_factory=TestingConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     #: Where the config came from (not a TOML key).
     source: str = field(default="<defaults>", metadata={"internal": True})
 
@@ -317,7 +359,20 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             f"{config.feedback.move_duration_s} s does not fit between moves "
             f"(training.inter_move_s = {config.training.inter_move_s} s)"
         )
+    problems.extend(_robot_checks(config, where))
     return problems
+
+
+def _robot_checks(config: SessionConfig, where: Any) -> list[str]:
+    """Every cell the session can visit must be reachable, away from singularities, in the box."""
+    from .task_space import TaskSpace, TaskSpaceError, session_cells
+
+    try:
+        space = TaskSpace.from_config(config.robot)
+        space.check(session_cells(config))
+    except TaskSpaceError as exc:
+        return [f"{where(('robot',))}robot: {exc}"]
+    return []
 
 
 def load_config(path: str | Path) -> SessionConfig:

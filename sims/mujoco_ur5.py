@@ -1,0 +1,271 @@
+"""The MuJoCo UR5 as a :class:`~errloop.devices.robot_backend.RobotBackend`.
+
+Public API (what servers and simulated controllers use):
+
+* ``MujocoUR5Backend(space=None, cells=(), control_dt=0.008, initial=None, ...)`` builds
+  the scene of :mod:`errloop.sims.ur5_model` (``cells`` drawn on the table) with the arm
+  at ``initial`` (default: the task space's cell (0, 0)). ``backend.model`` / ``backend.data``
+  are the MuJoCo model and data (for rendering: camera ``scene``; call :meth:`sync_render`
+  before rendering to make sure the kinematics are current).
+* ``now()`` simulation time; ``advance(dt)`` / ``advance_to(t)`` step it. Time advances in
+  control ticks of ``control_dt`` (125 Hz, the CB-series controller rate); the readings are
+  those of the last tick. Physics is only stepped while the arm moves or settles, so idle
+  time costs nothing; the caller decides whether that is virtual or real time.
+* ``joint_positions()``, ``joint_velocities()`` (rad, rad/s), ``tool_pose()``
+  (x, y, z, rx, ry, rz of the flange, base frame), ``is_moving()``, ``safety_state()``.
+* ``move_joints(q, duration)`` starts a quintic move from the current commanded state
+  (a move while moving blends smoothly); raises :class:`BackendError` for a target outside
+  the joint limits or a duration that breaks the speed/acceleration limits, and
+  :class:`BackendSafetyError` while in a protective stop.
+* ``stop()`` decelerates smoothly to a standstill; ``rearm()`` clears a protective stop.
+* Ground truth for tests: ``motion_starts`` (time every move actually started),
+  ``arrivals`` (time the arm settled at each target), ``target``.
+* Simulated faults: ``protective_stop(reason)``, ``lag_joint(index, factor)`` (weak servo
+  on one joint), ``feedback_lost`` (readings freeze at their last value), ``tool_noise_m``
+  (Gaussian noise on the reported tool position).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterable
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from errloop.core.grids import Cell
+from errloop.core.task_space import TaskSpace
+from errloop.core.trajectory import PEAK_ACCELERATION, PEAK_VELOCITY, Quintic
+from errloop.devices.base import SafetyState
+from errloop.devices.robot_backend import RobotBackend
+
+from .ur5_model import JOINT_NAMES, load_model
+
+__all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend"]
+
+#: Settled: every joint within this of its target (rad) and slower than SETTLE_SPEED (rad/s).
+SETTLE_POSITION = 2e-4
+SETTLE_SPEED = 5e-3
+_PHYSICS_DT = 0.002
+
+
+class BackendError(ValueError):
+    """A motion command the backend refuses (limits, shape)."""
+
+
+class BackendSafetyError(BackendError):
+    """The arm is in a protective stop; it needs :meth:`MujocoUR5Backend.rearm`."""
+
+
+class MujocoUR5Backend(RobotBackend):
+    def __init__(
+        self,
+        space: TaskSpace | None = None,
+        cells: Iterable[Cell] = (),
+        control_dt: float = 0.008,
+        initial: np.ndarray | None = None,
+        max_speed: float | None = None,
+        max_acceleration: float = np.radians(800.0),
+        tool_noise_m: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        self.space = space or TaskSpace()
+        self.kinematics = self.space.kinematics
+        self.model = load_model(self.kinematics, self.space, cells, _PHYSICS_DT)
+        self.data = mujoco.MjData(self.model)
+        self.control_dt = float(control_dt)
+        self._substeps = max(1, round(self.control_dt / _PHYSICS_DT))
+        self.max_speed = float(max_speed if max_speed is not None else self.kinematics.max_speed)
+        self.max_acceleration = float(max_acceleration)
+        self.tool_noise_m = float(tool_noise_m)
+        self._rng = np.random.default_rng(seed)
+        self._site = self.model.site("tool").id
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._kp0 = self.model.actuator_gainprm[:6, 0].copy()
+        self._kv0 = -self.model.actuator_biasprm[:6, 2].copy()
+        self._lock = threading.RLock()
+        q0 = self.space.joints_for_cell((0, 0)) if initial is None else np.asarray(initial, float)
+        self.data.qpos[self._qadr] = q0
+        self.data.ctrl[:6] = q0
+        mujoco.mj_forward(self.model, self.data)
+        self._ticks = 0
+        self._pending = 0.0
+        self._trajectory: Quintic | None = None
+        self.target = q0.copy()
+        self._settled = True
+        self._safety = SafetyState.NORMAL
+        self.safety_reason = ""
+        self.feedback_lost = False
+        self._frozen: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.motion_starts: list[float] = []
+        self.arrivals: list[float] = []
+
+    # -- readings ---------------------------------------------------------------------
+
+    def now(self) -> float:
+        return self._ticks * self.control_dt
+
+    @property
+    def _t(self) -> float:
+        return self._ticks * self.control_dt
+
+    def _readings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.feedback_lost and self._frozen is not None:
+            return self._frozen
+        q = self.data.qpos[self._qadr].copy()
+        v = self.data.qvel[self._vadr].copy()
+        rot = Rotation.from_matrix(self.data.site_xmat[self._site].reshape(3, 3)).as_rotvec()
+        pose = np.concatenate([self.data.site_xpos[self._site], rot])
+        self._frozen = (q, v, pose)
+        return q, v, pose
+
+    def joint_positions(self) -> np.ndarray:
+        with self._lock:
+            return self._readings()[0].copy()
+
+    def joint_velocities(self) -> np.ndarray:
+        with self._lock:
+            return self._readings()[1].copy()
+
+    def tool_pose(self) -> np.ndarray:
+        with self._lock:
+            pose = self._readings()[2].copy()
+        if self.tool_noise_m > 0:
+            pose[:3] += self._rng.normal(0.0, self.tool_noise_m, 3)
+        return pose
+
+    def is_moving(self) -> bool:
+        with self._lock:
+            return not self._settled
+
+    def safety_state(self) -> SafetyState:
+        return self._safety
+
+    def sync_render(self) -> None:
+        """Make ``data``'s derived quantities current for a renderer."""
+        with self._lock:
+            mujoco.mj_forward(self.model, self.data)
+
+    # -- commands ---------------------------------------------------------------------
+
+    def _commanded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._trajectory is None:
+            zero = np.zeros(6)
+            return self.target.copy(), zero, zero.copy()
+        return self._trajectory.evaluate(self._t)
+
+    def move_joints(self, q: np.ndarray, duration: float) -> None:
+        q = np.asarray(q, dtype=float)
+        with self._lock:
+            if self._safety is not SafetyState.NORMAL:
+                raise BackendSafetyError(
+                    f"arm is in {self._safety.value} ({self.safety_reason}); rearm first"
+                )
+            if q.shape != (6,) or not np.all(np.isfinite(q)):
+                raise BackendError(f"move_joints needs 6 finite joint angles, got {q!r}")
+            if not self.kinematics.within_limits(q):
+                raise BackendError(f"joint target {np.round(q, 4).tolist()} is outside the limits")
+            if not np.isfinite(duration) or duration <= 0:
+                raise BackendError(f"move duration must be > 0 s, got {duration}")
+            q0, v0, a0 = self._commanded()
+            span = float(np.max(np.abs(q - q0)))
+            moving = bool(np.any(v0 != 0))
+            if not moving:
+                if PEAK_VELOCITY * span / duration > self.max_speed * (1 + 1e-9):
+                    raise BackendError(
+                        f"{duration:.3f} s for {np.degrees(span):.1f} deg exceeds the joint "
+                        f"speed limit {np.degrees(self.max_speed):.0f} deg/s"
+                    )
+                if PEAK_ACCELERATION * span / duration**2 > self.max_acceleration * (1 + 1e-9):
+                    raise BackendError(
+                        f"{duration:.3f} s for {np.degrees(span):.1f} deg exceeds the joint "
+                        f"acceleration limit {np.degrees(self.max_acceleration):.0f} deg/s^2"
+                    )
+            self._trajectory = Quintic.between(self._t, duration, q0, q, v0, a0)
+            self.target = q.copy()
+            if self._settled and span > 0:
+                self.motion_starts.append(self._t)
+            self._settled = span == 0 and not moving
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stop_now()
+
+    def _stop_now(self) -> None:
+        q0, v0, a0 = self._commanded()
+        speed = float(np.max(np.abs(v0)))
+        if speed == 0.0:
+            self._trajectory = None
+            self.target = q0
+            return
+        duration = max(0.05, 2.0 * speed / self.max_acceleration)
+        q1 = q0 + v0 * duration / 2
+        self._trajectory = Quintic.between(self._t, duration, q0, q1, v0, a0)
+        self.target = q1
+
+    def rearm(self) -> None:
+        with self._lock:
+            if self._safety is SafetyState.PROTECTIVE_STOP:
+                self._safety = SafetyState.NORMAL
+                self.safety_reason = ""
+
+    # -- faults -----------------------------------------------------------------------
+
+    def protective_stop(self, reason: str = "simulated protective stop") -> None:
+        """Stop the arm the way the UR's safety system does; commands fail until rearmed."""
+        with self._lock:
+            self._safety = SafetyState.PROTECTIVE_STOP
+            self.safety_reason = reason
+            self._stop_now()
+
+    def lag_joint(self, index: int, factor: float) -> None:
+        """Weaken joint ``index``'s servo: stiffness x ``factor`` (< 1: it lags behind).
+
+        Damping scales with the square root, so the joint stays as well damped, only slower.
+        """
+        with self._lock:
+            kp = self._kp0[index] * factor
+            self.model.actuator_gainprm[index, 0] = kp
+            self.model.actuator_biasprm[index, 1] = -kp
+            self.model.actuator_biasprm[index, 2] = -self._kv0[index] * np.sqrt(factor)
+
+    # -- time -------------------------------------------------------------------------
+
+    def advance(self, dt: float) -> None:
+        if dt < 0:
+            raise ValueError(f"cannot advance by {dt} s")
+        with self._lock:
+            self._pending += dt
+            while self._pending >= self.control_dt - 1e-12:
+                self._pending -= self.control_dt
+                self._tick()
+
+    def advance_to(self, t: float) -> None:
+        """Advance until :meth:`now` is the last control tick at or before ``t``."""
+        with self._lock:
+            self.advance(max(0.0, t - self._t - self._pending + 1e-12))
+
+    def _tick(self) -> None:
+        self._ticks += 1
+        t_next = self._t
+        if self._settled:
+            return
+        if self._trajectory is not None:
+            q_des, v_des, _ = self._trajectory.evaluate(t_next)
+            # velocity feed-forward: kp (ctrl - q) - kv qd = kp (q_des - q) + kv (v_des - qd)
+            kp = self.model.actuator_gainprm[:6, 0]
+            kv = -self.model.actuator_biasprm[:6, 2]
+            self.data.ctrl[:6] = q_des + v_des * kv / kp
+        else:
+            self.data.ctrl[:6] = self.target
+        mujoco.mj_step(self.model, self.data, nstep=self._substeps)
+        if self._trajectory is not None and t_next >= self._trajectory.t_end:
+            self._trajectory = None
+        if self._trajectory is None:
+            err = np.max(np.abs(self.data.qpos[self._qadr] - self.target))
+            speed = np.max(np.abs(self.data.qvel[self._vadr]))
+            if err < SETTLE_POSITION and speed < SETTLE_SPEED:
+                self._settled = True
+                self.arrivals.append(self._t)
