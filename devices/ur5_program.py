@@ -31,7 +31,7 @@ __all__ = [
 CMD_SEQ = "input_int_register_24"  # bumped once per command; the script acts on a change
 CMD_KIND = "input_int_register_25"
 HEARTBEAT = "input_int_register_26"  # must change at least every WATCHDOG_S seconds
-TARGET = tuple(f"input_double_register_{i}" for i in range(24, 30))  # q (rad) or pose
+TARGET = tuple(f"input_double_register_{i}" for i in range(24, 30))  # joint angles, rad
 DURATION = "input_double_register_30"  # seconds for the move
 
 # controller -> client
@@ -44,9 +44,8 @@ WATCHDOG_S = 0.25
 
 
 class Command:
-    MOVE_JOINTS = 1  # TARGET = six joint angles
-    MOVE_POSE = 2  # TARGET = tool pose (x, y, z, rx, ry, rz); the controller solves the IK
-    STOP = 3
+    MOVE_JOINTS = 1  # movej to TARGET in DURATION seconds
+    STOP = 2
 
 
 class Status:
@@ -54,7 +53,7 @@ class Status:
     MOVING = 1
     WATCHDOG_STOPPED = 2  # heartbeat lost; cleared when it resumes
     STOPPED = 3  # commanded stop
-    REJECTED = 4  # unknown command, unreachable pose, or the arm is safety-stopped
+    REJECTED = 4  # unknown command, bad target, moving, watchdog- or safety-stopped
 
 
 def script_text() -> str:

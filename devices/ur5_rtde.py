@@ -16,6 +16,7 @@ from typing import Any, Self
 import numpy as np
 from errloop.core.clock import Clock, WallClock
 from errloop.core.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.task_space import TaskSpace, TaskSpaceError
 
 from . import ur5_program as prog
 from .base import DeviceContext, DeviceError, Manipulator, ManipulatorState, SafetyState
@@ -205,18 +206,19 @@ class URProgramLink:
 
 
 class UR5RTDE(Manipulator):
-    """A UR5 (or any UR) moving its tool between grid cells through RTDE registers.
+    """A UR5 moving its tool between grid cells through the program's registers.
 
-    Cell ``(x, y)`` is ``origin + spacing * (0, x, y)`` in the base frame (a vertical grid
-    facing the camera), tool orientation kept as it was at :meth:`open`. ``origin`` defaults
-    to the tool position at :meth:`open`. Onset and arrival are timestamped from the
-    controller's own ``timestamp``, mapped onto the session clock.
+    Cells map to tool poses and joint angles through a :class:`TaskSpace` (the same one
+    ``errloop robot-server`` uses; the ``[robot]`` defaults unless one is passed), so the
+    controller receives joint targets and every cell keeps the same arm posture. Onset and
+    arrival are timestamped from the controller's own ``timestamp``, mapped onto the session
+    clock by the smallest observed receive delay.
     """
 
     scheme = "ur5+rtde"
     summary = (
-        "Universal Robots arm over RTDE (ur5+rtde://HOST?move_s=1.0&spacing=0.05"
-        "&origin=x,y,z&frequency=500&dashboard_port=29999); needs errloop_rtde.urscript"
+        "Universal Robots arm over RTDE (ur5+rtde://HOST?move_s=1.0&frequency=500"
+        "&dashboard_port=29999); needs errloop_rtde.urscript playing on the controller"
     )
 
     #: Joint speed (rad/s, largest joint) above which the arm counts as moving.
@@ -228,19 +230,16 @@ class UR5RTDE(Manipulator):
         host: str,
         port: int = 30004,
         *,
+        space: TaskSpace | None = None,
         dashboard_port: int = 29999,
         move_duration: float = 1.0,
-        spacing: float = 0.05,
-        origin: tuple[float, float, float] | None = None,
-        box: float = 0.3,
         frequency: float | None = None,
         timeout: float = 2.0,
         name: str = "ur5-rtde",
     ) -> None:
         super().__init__(context, name)
-        self.move_duration, self.spacing, self.box = move_duration, spacing, box
-        self._origin = None if origin is None else np.asarray(origin, dtype=float)
-        self._rotation = np.zeros(3)
+        self.space = space or TaskSpace()
+        self.move_duration = move_duration
         self._offset: float | None = None  # session time - controller time (smallest seen)
         self._cell: Cell | None = None
         self._pending: tuple[int, Cell, int] | None = None  # (seq, cell, trial)
@@ -262,9 +261,7 @@ class UR5RTDE(Manipulator):
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        url.check_params(
-            {"move_s", "spacing", "origin", "box", "frequency", "dashboard_port", "timeout"}
-        )
+        url.check_params({"move_s", "frequency", "dashboard_port", "timeout"})
         host, port = url.require_host(30004)
         move = url.param("move_s", float, 1.0)
         if not 0.05 <= move <= 10:
@@ -272,23 +269,12 @@ class UR5RTDE(Manipulator):
         frequency = url.param("frequency", float, 0.0) or None
         if frequency is not None and not 0 < frequency <= 500:
             raise url.error(f"parameter 'frequency'={frequency}: expected 1-500 Hz")
-        origin = None
-        if "origin" in url.params:
-            try:
-                origin = tuple(float(v) for v in url.params["origin"].split(","))
-            except ValueError:
-                origin = ()
-            if len(origin) != 3:
-                raise url.error("parameter 'origin': expected three metres 'x,y,z'")
         return cls(
             context,
             host,
             port,
             dashboard_port=url.param("dashboard_port", int, 29999),
             move_duration=move,
-            spacing=url.param("spacing", float, 0.05),
-            origin=origin,  # type: ignore[arg-type]
-            box=url.param("box", float, 0.3),
             frequency=frequency,
             timeout=url.param("timeout", float, 2.0),
         )
@@ -298,10 +284,6 @@ class UR5RTDE(Manipulator):
             raise DeviceError(f"{self.name} talks to a real controller: it needs a wall clock")
         self.link.timeout = self.link.client.timeout = min(self.link.timeout, timeout)
         self.link.open()
-        pose = np.asarray(self.link.state()["actual_TCP_pose"])
-        if self._origin is None:
-            self._origin = pose[:3].copy()
-        self._rotation = pose[3:].copy()
         self._safety = self.link.safety()
 
     def _close(self) -> None:
@@ -314,28 +296,31 @@ class UR5RTDE(Manipulator):
     # ----------------------------------------------------------------- motion
 
     def cell_position(self, cell: Cell) -> np.ndarray:
-        assert self._origin is not None
-        return self._origin + self.spacing * np.array([0.0, cell[0], cell[1]])
+        return self.space.cell_position(cell)
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         self._require_open()
-        self._move(self.cell_position(cell), cell, trial)
+        try:
+            q = self.space.joints_for_cell(cell)
+        except TaskSpaceError as exc:
+            raise DeviceError(f"{self.name}: {exc}") from exc
+        self._move(q, cell, trial)
 
     def move_to_pose(self, position: tuple[float, float, float], trial: int = 0) -> None:
         self._require_open()
-        assert self._origin is not None
-        target = np.asarray(position, dtype=float)
-        if np.any(np.abs(target - self._origin) > self.box):
-            raise DeviceError(
-                f"{self.name}: position {target.round(3).tolist()} outside the safety box of "
-                f"±{self.box} m around {self._origin.round(3).tolist()}"
-            )
-        self._move(target, None, trial)
+        try:
+            q = self.space.joints_for_position(position)
+        except TaskSpaceError as exc:
+            raise DeviceError(f"{self.name}: {exc}") from exc
+        self._move(q, None, trial)
 
-    def _move(self, position: np.ndarray, cell: Cell | None, trial: int) -> None:
+    def _move(self, q: np.ndarray, cell: Cell | None, trial: int) -> None:
         if not self._arrived.is_set():
             raise DeviceError(f"{self.name}: move commanded while still moving")
-        pose = np.concatenate([position, self._rotation])
+        q0 = np.asarray(self.link.state()["actual_q"])
+        duration = self.space.move_duration(q0, q, self.move_duration)
+        if duration > self.move_duration:  # limit-bound: margin for actual vs commanded q
+            duration *= 1.05
 
         def watch(seq: int) -> None:
             with self._lock:
@@ -345,7 +330,7 @@ class UR5RTDE(Manipulator):
                 self._pending = (seq, cell if cell is not None else (-1, -1), trial)
 
         try:
-            self.link.command(prog.Command.MOVE_POSE, pose, self.move_duration, on_seq=watch)
+            self.link.command(prog.Command.MOVE_JOINTS, q, duration, on_seq=watch)
         except DeviceError:
             with self._lock:
                 self._pending = None

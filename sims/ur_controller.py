@@ -21,6 +21,7 @@ from typing import Any, Self
 
 import numpy as np
 from errloop.core.clock import Clock, WallClock
+from errloop.core.task_space import TaskSpace
 from errloop.devices import ur5_program as prog
 from errloop.devices.base import SafetyState
 from errloop.devices.robot_backend import RobotBackend
@@ -47,9 +48,7 @@ from errloop.devices.rtde_protocol import (
     types_for,
 )
 
-from . import ur5_kinematics
-
-__all__ = ["SERIES_VERSIONS", "SimURController"]
+__all__ = ["SERIES_VERSIONS", "SimURController", "mujoco_controller"]
 
 log = logging.getLogger(__name__)
 
@@ -158,18 +157,11 @@ class _Program:
         if kind == prog.Command.STOP:
             self._halt(backend)
             out[prog.OUT_STATUS] = prog.Status.STOPPED
-        elif kind in (prog.Command.MOVE_JOINTS, prog.Command.MOVE_POSE) and not (
-            self.moving or self.tripped or not safe
-        ):
+        elif kind == prog.Command.MOVE_JOINTS and not (self.moving or self.tripped or not safe):
             target = np.array([inp[name] for name in prog.TARGET])
-            duration = float(inp[prog.DURATION])
             try:
-                if kind == prog.Command.MOVE_POSE:
-                    target = ur5_kinematics.inverse(target, backend.joint_positions())
-                if not (np.all(np.isfinite(target)) and 0 < duration <= 60):
-                    raise ValueError(f"bad move target {target} / duration {duration}")
-                backend.move_joints(target, duration)
-            except ValueError as exc:
+                backend.move_joints(target, float(inp[prog.DURATION]))
+            except ValueError as exc:  # limits, speed, safety: movej fails on the arm too
                 log.info("move %d rejected: %s", seq, exc)
                 out[prog.OUT_STATUS] = prog.Status.REJECTED
             else:
@@ -664,3 +656,25 @@ def _unregister(sel: Any, sock: socket.socket) -> None:
         sel.unregister(sock)
     except (KeyError, ValueError):
         pass
+
+
+def mujoco_controller(
+    host: str = "127.0.0.1",
+    port: int = 30004,
+    *,
+    series: str = "e",
+    space: TaskSpace | None = None,
+    **options: Any,
+) -> SimURController:
+    """A (not yet started) controller on the MuJoCo UR5, stepped at the series' rate."""
+    from .mujoco_ur5 import MujocoUR5Backend
+
+    if series not in SERIES_VERSIONS:
+        raise ValueError(f"series {series!r}: expected one of {sorted(SERIES_VERSIONS)}")
+    space = space or TaskSpace()
+    backend = MujocoUR5Backend(
+        space=space,
+        control_dt=1.0 / SERIES_VERSIONS[series][1],
+        max_acceleration=max(space.max_acceleration, np.radians(800.0)),
+    )
+    return SimURController(backend, host, port, series=series, **options)

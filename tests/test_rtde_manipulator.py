@@ -16,18 +16,16 @@ from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
 from errloop.devices.ur5_rtde import UR5RTDE, RTDERobotBackend
 from errloop.sims.ur_controller import SimURController
-from rtde_support import KinematicUR5, loopback_host
+from rtde_support import controller, loopback_host
 
 pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture
 def sim():
-    controller = SimURController(
-        KinematicUR5(), host=loopback_host(), port=0, dashboard_port=0, unlock_delay=0.2
-    ).start()
-    yield controller
-    controller.close()
+    ctrl = controller()
+    yield ctrl
+    ctrl.close()
 
 
 def _arm(sim: SimURController, move_s: float = 0.02) -> tuple[UR5RTDE, EventLog]:
@@ -35,6 +33,7 @@ def _arm(sim: SimURController, move_s: float = 0.02) -> tuple[UR5RTDE, EventLog]
     url = f"ur5+rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}&move_s=0.05"
     arm = create_device("manipulator", url, context)
     assert isinstance(arm, UR5RTDE)
+    arm.space = sim.backend.space
     arm.move_duration = move_s
     log = EventLog(context.bus)
     arm.open(timeout=5)
@@ -59,7 +58,7 @@ def test_600_move_grid_sequence_at_500_hz(sim):
             if trial % 50 == 0:
                 state = arm.state()
                 assert state.cell == cell
-                assert np.allclose(state.tool_position, arm.cell_position(cell), atol=1e-4)
+                assert np.allclose(state.tool_position, arm.cell_position(cell), atol=5e-4)
     finally:
         arm.close()
     onsets, arrivals = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
@@ -81,7 +80,9 @@ def test_watchdog_stops_the_arm_when_heartbeats_stop(sim):
             lambda v: v[prog.OUT_STATUS] == prog.Status.WATCHDOG_STOPPED, 2
         )
         t_tripped = state["timestamp"]
-        assert not sim.backend.is_moving()
+        stopped = arm.link.client.wait_for(lambda v: max(map(abs, v["actual_qd"])) < 1e-3, 2)
+        short = np.linalg.norm(np.array(stopped["actual_TCP_pose"][:3]) - arm.cell_position((2, 0)))
+        assert short > 0.01  # it stopped on the way
         assert arm.wait_until_arrived(1)  # the move ended, without arrival
         assert arm.state().cell is None
         # heartbeats resume: the program clears the watchdog and accepts moves again
@@ -144,7 +145,7 @@ def test_reconnect_resends_recipes_and_moves_again(sim):
         assert client.reconnects == 1
         arm.move_to_cell((0, 1))
         assert arm.wait_until_arrived(3)
-        assert np.allclose(arm.state().tool_position, arm.cell_position((0, 1)), atol=1e-4)
+        assert np.allclose(arm.state().tool_position, arm.cell_position((0, 1)), atol=5e-4)
     finally:
         arm.close()
     conditions = [e.condition for e in log.of_type(DeviceCondition)]
@@ -153,7 +154,7 @@ def test_reconnect_resends_recipes_and_moves_again(sim):
 
 def test_state_goes_link_lost_while_the_controller_is_gone():
     host = loopback_host()
-    first = SimURController(KinematicUR5(), host=host, port=0, dashboard_port=0).start()
+    first = controller(host)
     arm, _log = _arm(first)
     port = first.port
     try:
@@ -163,7 +164,7 @@ def test_state_goes_link_lost_while_the_controller_is_gone():
         with pytest.raises(DeviceError, match="down"):
             arm.move_to_cell((1, 0))
         arm._arrived.set()
-        second = SimURController(KinematicUR5(), host=host, port=port, dashboard_port=0).start()
+        second = controller(host, port)
         try:
             arm.link.client.wait_for(lambda v: arm.link.client.connected, 5)
             arm.link.client.wait_for(lambda v: v["timestamp"] > 0.05, 2)
@@ -196,9 +197,7 @@ def test_open_fails_clearly_without_a_controller():
 
 
 def test_open_refuses_when_no_program_is_playing():
-    sim = SimURController(
-        KinematicUR5(), host=loopback_host(), port=0, dashboard_port=0, program_running=False
-    ).start()
+    sim = controller(program_running=False)
     try:
         context = DeviceContext(WallClock(), EventBus())
         arm = create_device("manipulator", f"ur5+rtde://{sim.host}:{sim.port}", context)
@@ -219,7 +218,7 @@ def test_rtde_robot_backend_drives_the_controller(sim):
         assert backend.is_moving()
         backend.link.client.wait_for(lambda v: v[prog.OUT_STATUS] == prog.Status.IDLE, 2)
         assert not backend.is_moving()
-        assert np.allclose(backend.joint_positions(), target, atol=1e-9)
+        assert np.allclose(backend.joint_positions(), target, atol=1e-3)
         assert np.allclose(backend.tool_pose(), sim.backend.tool_pose(), atol=1e-9)
         assert backend.now() > 0 and backend.safety_state() is SafetyState.NORMAL
         sim.protective_stop()
