@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Self
 
 import numpy as np
+from errloop.core.buffer import SampleRingBuffer
 from errloop.core.clock import Clock, WallClock
 from errloop.core.task_space import TaskSpace
 from errloop.devices import ur5_program as prog
@@ -223,6 +224,9 @@ class SimURController:
         self._error: BaseException | None = None
         self._listeners: list[socket.socket] = []
         self._last_pose = np.zeros(6)
+        #: Ground truth of the last 20 s: ``actual_q`` + ``actual_TCP_pose`` per cycle,
+        #: stamped with the ``timestamp`` the clients receive.
+        self.history = SampleRingBuffer(int(self.rate * 20), 12)
         #: Counters for tests and benchmarks.
         self.cycles = 0
         self.late_cycles = 0
@@ -363,6 +367,7 @@ class SimURController:
             else (0.0,) * 6
         )
         self._last_pose = pose
+        self.history.append(np.concatenate([q, pose])[None, :], np.array([float(b.now())]))
         mode, bits = _SAFETY.get(self.safety_state(), _SAFETY[SafetyState.PROTECTIVE_STOP])
         pose_t = tuple(float(v) for v in pose)
         values: dict[str, Any] = {
