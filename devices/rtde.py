@@ -312,6 +312,10 @@ class RTDEClient:
         sock, self._sock = self._sock, None
         if sock is not None:
             try:
+                sock.shutdown(socket.SHUT_RDWR)  # wakes a recv blocked in the receive thread
+            except OSError:
+                pass
+            try:
                 sock.close()
             except OSError:
                 pass

@@ -231,6 +231,7 @@ class SimURController:
         self.cycles = 0
         self.late_cycles = 0
         self.dropped_clients: list[str] = []
+        self._dropped = threading.Event()
         self.text_messages: list[tuple[str, str, int]] = []
 
     # ---------------------------------------------------------------- lifecycle
@@ -298,6 +299,10 @@ class SimURController:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def wait_dropped(self, timeout: float) -> bool:
+        """Wait until a client was dropped for not reading (True) or ``timeout`` passed."""
+        return self._dropped.wait(timeout)
 
     @property
     def clients(self) -> int:
@@ -434,6 +439,7 @@ class SimURController:
             with self._lock:
                 self.dropped_clients.append(conn.peer)
                 self._drop(conn, None)
+                self._dropped.set()
                 log.warning("dropped RTDE client %s: it stopped reading", conn.peer)
 
     def _drop(self, conn: _Conn, reason: str | None) -> None:
