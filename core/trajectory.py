@@ -72,10 +72,9 @@ class Quintic:
             return self.target.copy(), zero, zero.copy()
         tau = max(t - self.t0, 0.0)
         c = self.coefficients
-        powers = tau ** np.arange(6)
-        q = powers @ c
-        v = (np.arange(1, 6) * powers[:5]) @ c[1:]
-        a = (np.array([2.0, 6.0, 12.0, 20.0]) * powers[:4]) @ c[2:]
+        q = ((((c[5] * tau + c[4]) * tau + c[3]) * tau + c[2]) * tau + c[1]) * tau + c[0]
+        v = (((5 * c[5] * tau + 4 * c[4]) * tau + 3 * c[3]) * tau + 2 * c[2]) * tau + c[1]
+        a = ((20 * c[5] * tau + 12 * c[4]) * tau + 6 * c[3]) * tau + 2 * c[2]
         return q, v, a
 
     def peak_speed(self) -> float:

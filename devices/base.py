@@ -57,6 +57,8 @@ class DeviceContext:
 
     clock: Clock
     bus: EventBus
+    #: The session's :class:`~errloop.core.config.SessionConfig` (task space, grids), if any.
+    config: Any = None
 
 
 class Device(ABC):

@@ -70,7 +70,8 @@ def run_session(
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
     run_dir = run_dir or make_run_dir(config)
-    devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
+    context = DeviceContext(clock=clock, bus=bus, config=config)
+    devices = DeviceSet.from_config(config.devices, context)
     rng = np.random.default_rng(config.session.seed)
     with clock.participant():
         devices.open()

@@ -1,8 +1,15 @@
-"""Simulated manipulator: a kinematic end effector moving between grid cells in session time.
+"""Simulated manipulator: the MuJoCo UR5 in-process, in session time (``sim://``).
 
-The tool follows a minimum-jerk path from cell to cell; onset and arrival events are
-published through clock timers at the times they happen, so the same code runs in
-virtual and in real time.
+A move is planned in joint space (inverse kinematics of the target cell, a quintic within
+the joint limits) and executed by the MuJoCo servo model. Physics is advanced lazily, only
+up to the session time someone looks at (an event timer, :meth:`state`), and only while the
+arm moves, so a 1200-move session costs a few milliseconds per move and runs the same in
+virtual and in real time. Onset and arrival events carry the simulator's ground-truth times:
+the tick the arm started moving and the tick it settled at the cell.
+
+URL: ``sim://?move_s=1.0&latency_s=0.05&lag_joint=-1&lag_factor=0.05``
+(``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
+with a weak servo, a simulated fault).
 """
 
 from __future__ import annotations
@@ -11,7 +18,10 @@ from typing import Self
 
 import numpy as np
 
-from errloop.core.events import ArrivalEvent, MovementOnset
+from errloop.core.config import SessionConfig
+from errloop.core.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.grids import Cell
+from errloop.core.task_space import TaskSpace, TaskSpaceError, session_cells
 from errloop.devices.base import (
     DeviceContext,
     DeviceError,
@@ -21,99 +31,192 @@ from errloop.devices.base import (
 )
 from errloop.devices.url import DeviceURL
 
+from .mujoco_ur5 import BackendError, MujocoUR5Backend
+
 __all__ = ["SimManipulator"]
 
-Cell = tuple[int, int]
+#: How often an unfinished move is checked again after its planned end (session seconds).
+ARRIVAL_POLL_S = 0.02
 
 
 class SimManipulator(Manipulator):
     scheme = "sim"
-    summary = "kinematic end effector in session time (sim://?move_s=1.0&latency_s=0.05)"
+    summary = "MuJoCo UR5 in-process, session time (sim://?move_s=1.0&latency_s=0.05)"
 
     def __init__(
         self,
         context: DeviceContext,
         move_duration: float = 1.0,
         onset_latency: float = 0.05,
-        spacing: float = 0.05,
+        config: SessionConfig | None = None,
+        lag_joint: int = -1,
+        lag_factor: float = 0.05,
         name: str = "sim-manipulator",
     ) -> None:
         super().__init__(context, name)
         self.move_duration = move_duration
         self.onset_latency = onset_latency
-        self.spacing = spacing
-        self._origin = np.array([0.45, 0.0, 0.3])
-        self._from = self._to = self._origin.copy()
-        self._t_start = self._t_end = 0.0
+        config = config or context.config or SessionConfig()
+        self.space = TaskSpace.from_config(config.robot)
+        #: The only cells a move may go to: those of the session's grids.
+        self.cells: frozenset[Cell] = frozenset(session_cells(config))
+        # 4 ms physics steps under a 125 Hz servo: as accurate as 2 ms here, at half the cost
+        self.backend = MujocoUR5Backend(self.space, cells=self.cells, physics_dt=0.004)
+        if lag_joint >= 0:
+            self.backend.lag_joint(lag_joint, lag_factor)
+        self._t_base = 0.0
         self._cell: Cell | None = (0, 0)
+        self._generation = 0
+        self._busy = False
         self._arrived = context.clock.new_event()
         self._arrived.set()
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        url.check_params({"move_s", "latency_s", "spacing"})
+        url.check_params({"move_s", "latency_s", "lag_joint", "lag_factor"})
         move = url.param("move_s", float, 1.0)
         latency = url.param("latency_s", float, 0.05)
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         if not 0 <= latency <= 1:
             raise url.error(f"parameter 'latency_s'={latency}: expected 0-1 s")
-        return cls(context, move, latency, url.param("spacing", float, 0.05))
+        lag_joint = url.param("lag_joint", int, -1)
+        if not -1 <= lag_joint <= 5:
+            raise url.error(f"parameter 'lag_joint'={lag_joint}: expected a joint 0-5 (-1: none)")
+        lag_factor = url.param("lag_factor", float, 0.05)
+        if not 0 < lag_factor <= 1:
+            raise url.error(f"parameter 'lag_factor'={lag_factor}: expected 0 < factor <= 1")
+        return cls(context, move, latency, lag_joint=lag_joint, lag_factor=lag_factor)
 
     def _open(self, timeout: float) -> None:
-        pass
+        self._t_base = self.context.clock.now()
 
     def _close(self) -> None:
         self.stop()
 
-    def cell_position(self, cell: Cell) -> np.ndarray:
-        return self._origin + self.spacing * np.array([0.0, cell[0], cell[1]])
+    # -- time ---------------------------------------------------------------------------
 
-    def _position(self, t: float) -> np.ndarray:
-        if t <= self._t_start:
-            return self._from
-        if t >= self._t_end:
-            return self._to
-        s = (t - self._t_start) / (self._t_end - self._t_start)
-        s = 10 * s**3 - 15 * s**4 + 6 * s**5
-        return self._from + s * (self._to - self._from)
+    def _sync(self) -> None:
+        """Bring the physics up to the session clock."""
+        self.backend.advance_to(self.context.clock.now() - self._t_base)
+
+    def _session_time(self, backend_t: float) -> float:
+        return backend_t + self._t_base
+
+    # -- commands -----------------------------------------------------------------------
+
+    def cell_position(self, cell: Cell) -> np.ndarray:
+        return self.space.cell_position(cell)
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         self._require_open()
+        cell = (int(cell[0]), int(cell[1]))
+        if cell not in self.cells:
+            raise DeviceError(f"{self.name}: cell {cell} is not a configured grid cell")
+        try:
+            q = self.space.joints_for_cell(cell)
+        except TaskSpaceError as exc:
+            raise DeviceError(f"{self.name}: {exc}") from None
+        self._start(q, trial, cell)
+
+    def move_to_pose(self, position: tuple[float, float, float], trial: int = 0) -> None:
+        """Move the tool to ``position`` (in the safety box); no onset/arrival events."""
+        self._require_open()
+        try:
+            q = self.space.joints_for_position(position)
+        except TaskSpaceError as exc:
+            raise DeviceError(f"{self.name}: {exc}") from None
+        self._start(q, trial, None)
+
+    def _start(self, q: np.ndarray, trial: int, cell: Cell | None) -> None:
         clock, bus = self.context.clock, self.context.bus
-        now = clock.now()
-        if now < self._t_end:
+        self._sync()
+        if self.backend.safety_state() is not SafetyState.NORMAL:
+            raise DeviceError(
+                f"{self.name}: {self.backend.safety_state().value} "
+                f"({self.backend.safety_reason}); rearm() first"
+            )
+        if self._busy:
             raise DeviceError(f"{self.name}: move to {cell} commanded while still moving")
-        self._from = self._position(now)
-        self._to = self.cell_position(cell)
-        self._t_start = now + self.onset_latency
-        self._t_end = self._t_start + self.move_duration
+        duration = self.space.move_duration(self.backend.target, q, self.move_duration)
+        self._generation += 1
+        generation = self._generation
+        self._busy = True
         self._cell = None
         self._arrived.clear()
-        t_start, t_end = self._t_start, self._t_end
+        n_arrivals = len(self.backend.arrivals)
 
-        def arrive() -> None:
-            self._cell = cell
+        def start() -> None:
+            if generation != self._generation:
+                return
+            self._sync()
+            n_starts = len(self.backend.motion_starts)
+            try:
+                self.backend.move_joints(q, duration)
+            except BackendError as exc:
+                self._finish(generation)
+                bus.publish(DeviceCondition(t=clock.now(), device=self.name,
+                                            condition="command_rejected", detail=str(exc)))
+                return
+            if cell is not None and len(self.backend.motion_starts) > n_starts:
+                t_onset = self._session_time(self.backend.motion_starts[-1])
+                bus.publish(MovementOnset(t=t_onset, trial=trial, cell=cell))
+            clock.call_at(clock.now() + duration, check)
+
+        def check() -> None:
+            if generation != self._generation:
+                return
+            self._sync()
+            if len(self.backend.arrivals) > n_arrivals:
+                t_arrival = self._session_time(self.backend.arrivals[-1])
+                self._cell = cell
+                self._finish(generation)
+                if cell is not None:
+                    bus.publish(ArrivalEvent(t=t_arrival, trial=trial, cell=cell))
+            else:
+                clock.call_at(clock.now() + ARRIVAL_POLL_S, check)
+
+        clock.call_at(clock.now() + self.onset_latency, start)
+
+    def _finish(self, generation: int) -> None:
+        if generation == self._generation:
+            self._busy = False
             self._arrived.set()
-            bus.publish(ArrivalEvent(t=t_end, trial=trial, cell=cell))
-
-        clock.call_at(t_start, lambda: bus.publish(MovementOnset(t=t_start, trial=trial, cell=cell)))
-        clock.call_at(t_end, arrive)
 
     def stop(self) -> None:
-        now = self.context.clock.now()
-        if now < self._t_end:
-            self._from = self._to = self._position(now)
-            self._t_start = self._t_end = now
+        self._sync()
+        self.backend.stop()
+        self._generation += 1
+        self._busy = False
+
+    def protective_stop(self, reason: str = "simulated protective stop") -> None:
+        """Simulated fault: the arm stops; moves fail until :meth:`rearm`."""
+        self._sync()
+        self.backend.protective_stop(reason)
+        self._generation += 1
+        self._busy = False
+        self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
+                                                 condition="protective_stop", detail=reason))
+
+    def rearm(self) -> None:
+        self._sync()
+        was = self.backend.safety_state()
+        self.backend.rearm()
+        if was is not SafetyState.NORMAL:
+            self.context.bus.publish(
+                DeviceCondition(t=self.context.clock.now(), device=self.name, condition="ok",
+                                detail="re-armed")
+            )
 
     def state(self) -> ManipulatorState:
-        t = self.context.clock.now()
+        self._sync()
+        pose = self.backend.tool_pose()
         return ManipulatorState(
-            t=t,
-            joint_positions=(),
-            tool_position=tuple(float(v) for v in self._position(t)),
-            moving=self._t_start <= t < self._t_end,
-            safety=SafetyState.NORMAL,
+            t=self.context.clock.now(),
+            joint_positions=tuple(float(v) for v in self.backend.joint_positions()),
+            tool_position=(float(pose[0]), float(pose[1]), float(pose[2])),
+            moving=self._busy or self.backend.is_moving(),
+            safety=self.backend.safety_state(),
             cell=self._cell,
         )
 

@@ -2,7 +2,7 @@
 
 Public API (what servers and simulated controllers use):
 
-* ``MujocoUR5Backend(space=None, cells=(), control_dt=0.008, initial=None, ...)`` builds
+* ``MujocoUR5Backend(space=None, cells=(), control_dt=0.008, physics_dt=0.002, ...)`` builds
   the scene of :mod:`errloop.sims.ur5_model` (``cells`` drawn on the table) with the arm
   at ``initial`` (default: the task space's cell (0, 0)). ``backend.model`` / ``backend.data``
   are the MuJoCo model and data (for rendering: camera ``scene``; call :meth:`sync_render`
@@ -47,7 +47,6 @@ __all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend"]
 #: Settled: every joint within this of its target (rad) and slower than SETTLE_SPEED (rad/s).
 SETTLE_POSITION = 2e-4
 SETTLE_SPEED = 5e-3
-_PHYSICS_DT = 0.002
 
 
 class BackendError(ValueError):
@@ -64,6 +63,7 @@ class MujocoUR5Backend(RobotBackend):
         space: TaskSpace | None = None,
         cells: Iterable[Cell] = (),
         control_dt: float = 0.008,
+        physics_dt: float = 0.002,
         initial: np.ndarray | None = None,
         max_speed: float | None = None,
         max_acceleration: float = np.radians(800.0),
@@ -72,10 +72,10 @@ class MujocoUR5Backend(RobotBackend):
     ) -> None:
         self.space = space or TaskSpace()
         self.kinematics = self.space.kinematics
-        self.model = load_model(self.kinematics, self.space, cells, _PHYSICS_DT)
+        self.model = load_model(self.kinematics, self.space, cells, physics_dt)
         self.data = mujoco.MjData(self.model)
         self.control_dt = float(control_dt)
-        self._substeps = max(1, round(self.control_dt / _PHYSICS_DT))
+        self._substeps = max(1, round(self.control_dt / physics_dt))
         self.max_speed = float(max_speed if max_speed is not None else self.kinematics.max_speed)
         self.max_acceleration = float(max_acceleration)
         self.tool_noise_m = float(tool_noise_m)
@@ -188,6 +188,9 @@ class MujocoUR5Backend(RobotBackend):
             if self._settled and span > 0:
                 self.motion_starts.append(self._t)
             self._settled = span == 0 and not moving
+            if self._settled:  # already there: arrived without moving
+                self._trajectory = None
+                self.arrivals.append(self._t)
 
     def stop(self) -> None:
         with self._lock:
@@ -239,6 +242,11 @@ class MujocoUR5Backend(RobotBackend):
         with self._lock:
             self._pending += dt
             while self._pending >= self.control_dt - 1e-12:
+                if self._settled:  # idle: skip the whole stretch at once
+                    n = int((self._pending + 1e-12) // self.control_dt)
+                    self._ticks += n
+                    self._pending -= n * self.control_dt
+                    break
                 self._pending -= self.control_dt
                 self._tick()
 

@@ -115,7 +115,9 @@ def build_mjcf(
     lines = [
         f'<mujoco model="errloop-{kinematics.name}">',
         '<compiler angle="radian" autolimits="true"/>',
-        f'<option timestep="{timestep:g}" integrator="implicitfast"/>',
+        # nothing in the scene collides (the safety box keeps the tool off the table)
+        (f'<option timestep="{timestep:g}" integrator="implicitfast">'
+        '<flag contact="disable"/></option>'),
         '<visual><global offwidth="1920" offheight="1080"/></visual>',
         "<asset>",
         ('<texture name="floor" type="2d" builtin="checker" rgb1="0.5 0.5 0.5" '
