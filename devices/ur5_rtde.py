@@ -208,8 +208,8 @@ class URProgramLink:
 class UR5RTDE(Manipulator):
     """A UR5 moving its tool between grid cells through the program's registers.
 
-    Cells map to tool poses and joint angles through a :class:`TaskSpace` (the same one
-    ``errloop robot-server`` uses; the ``[robot]`` defaults unless one is passed), so the
+    Cells map to tool poses and joint angles through a :class:`TaskSpace` (the session
+    config's ``[robot]`` section, as for ``sim://`` and ``errloop robot-server``), so the
     controller receives joint targets and every cell keeps the same arm posture. Onset and
     arrival are timestamped from the controller's own ``timestamp``, mapped onto the session
     clock by the smallest observed receive delay.
@@ -238,7 +238,8 @@ class UR5RTDE(Manipulator):
         name: str = "ur5-rtde",
     ) -> None:
         super().__init__(context, name)
-        self.space = space or TaskSpace()
+        robot = getattr(context.config, "robot", None)
+        self.space = space or (TaskSpace.from_config(robot) if robot else TaskSpace())
         self.move_duration = move_duration
         self._offset: float | None = None  # session time - controller time (smallest seen)
         self._cell: Cell | None = None

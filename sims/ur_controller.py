@@ -345,17 +345,19 @@ class SimURController:
         deadline = self.clock.now()
         while not self._stop.is_set():
             deadline += dt
+            step = dt
             now = self.clock.now()
-            if now > deadline + dt:  # missed whole cycles: count them, never burst
-                missed = int((now - deadline) / dt)
+            if now > deadline + dt:  # missed whole cycles: count them, never burst, but
+                missed = int((now - deadline) / dt)  # keep the timestamp on real time
                 self.late_cycles += missed
                 deadline += missed * dt
+                step += missed * dt
             self.clock.sleep_until(deadline)
             with self._lock:
-                self.backend.advance(dt)
+                self.backend.advance(step)
                 safe = self.safety_state() is SafetyState.NORMAL
                 if self.program_running:
-                    self.program.step(self.backend, dt, safe)
+                    self.program.step(self.backend, step, safe)
                 self.cycles += 1
                 values = self._state(dt)
                 for conn in list(self._conns):

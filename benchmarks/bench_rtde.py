@@ -1,0 +1,208 @@
+"""RTDE at 500 Hz: our client and ur-rtde side by side against one simulated controller.
+
+Both receive the same recipe from the same MuJoCo-backed controller at the same time while
+the arm keeps moving between cells. Per client: packages received, late cycles (a package
+arriving more than half a cycle after its schedule, which is the controller timestamp
+shifted by the smallest delay seen, plus packages never received) and p99 jitter of the
+inter-packet interval (|interval - 2 ms|). Our client is timed on its receive thread;
+ur-rtde (whose Python API has no callback) is timed in its own process by polling
+``getTimestamp()`` every 0.1 ms, which adds up to 0.1 ms to its figures.
+
+``python -m benchmarks.bench_rtde --seconds 60`` (default 60 s); ``python -m benchmarks rtde``
+runs 10 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import subprocess
+import sys
+import threading
+
+import numpy as np
+from errloop.core.clock import WallClock
+from errloop.core.events import EventBus
+from errloop.devices.base import DeviceContext
+from errloop.devices.rtde import RTDEClient
+from errloop.devices.ur5_rtde import UR5RTDE
+
+HOST = "127.0.0.77"  # ur-rtde always dials port 30004, so the controller gets its own address
+DASHBOARD = 29977
+PERIOD = 0.002
+VARIABLES = [
+    "timestamp",
+    "actual_q",
+    "actual_qd",
+    "actual_TCP_pose",
+    "robot_mode",
+    "safety_mode",
+    "safety_status_bits",
+    "runtime_state",
+]
+
+UR_RTDE_READER = r"""
+import json, sys, time
+import rtde_receive
+host, seconds, variables = sys.argv[1], float(sys.argv[2]), sys.argv[3].split(",")
+r = rtde_receive.RTDEReceiveInterface(host, 500.0, variables)
+recv, stamps, last = [], [], None
+end = time.monotonic() + seconds
+while (now := time.monotonic()) < end:
+    t = r.getTimestamp()
+    if t != last:
+        recv.append(now)
+        stamps.append(t)
+        last = t
+    else:
+        time.sleep(0.0001)
+r.disconnect()
+print(json.dumps({"recv": recv, "stamps": stamps}))
+"""
+
+
+def _figures(recv: np.ndarray, stamps: np.ndarray, seconds: float) -> dict[str, float]:
+    recv, stamps = np.asarray(recv), np.asarray(stamps)
+    cycles = np.round((stamps - stamps[0]) / PERIOD).astype(int)
+    missed = int(cycles[-1] + 1 - len(np.unique(cycles)))
+    delay = recv - stamps
+    late = int(np.sum(delay - delay.min() > PERIOD / 2))
+    jitter = np.abs(np.diff(recv) - PERIOD)
+    return {
+        "packages": float(len(recv)),
+        "rate": len(recv) / seconds,
+        "late": (late + missed) / (cycles[-1] + 1),
+        "missed": float(missed),
+        "p50": float(np.percentile(jitter, 50)),
+        "p99": float(np.percentile(jitter, 99)),
+        "max": float(jitter.max()),
+    }
+
+
+def _keep_moving(stop: threading.Event) -> None:
+    """Move the arm between cells over a 50 Hz link of its own (light on this process)."""
+    from errloop.core.task_space import TaskSpace
+
+    arm = UR5RTDE(
+        DeviceContext(WallClock(), EventBus()),
+        HOST,
+        30004,
+        space=TaskSpace(),
+        dashboard_port=DASHBOARD,
+        frequency=50.0,
+    )
+    arm.move_duration = 0.5
+    with arm:
+        cells, i = [(1, 0), (1, 1), (0, 1), (0, 0)], 0
+        while not stop.is_set():
+            arm.move_to_cell(cells[i % 4])
+            arm.wait_until_arrived(5)
+            i += 1
+
+
+def _start_controller(seconds: float) -> subprocess.Popen:
+    """The simulated controller in its own process, as a real one would be."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "errloop.cli",
+            "ur-sim",
+            "--host",
+            HOST,
+            "--dashboard-port",
+            str(DASHBOARD),
+            "--seconds",
+            str(seconds),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready, _, _ = select.select([proc.stdout], [], [], 30)
+    line = proc.stdout.readline() if ready else ""
+    if not line.startswith("RTDE on"):
+        proc.kill()
+        raise RuntimeError(f"simulated controller did not start: {line}{proc.stderr.read()}")
+    return proc
+
+
+def run(seconds: float) -> dict[str, dict[str, float]]:
+    clock = WallClock()
+    sim = _start_controller(seconds + 30)
+    recv: list[float] = []
+    stamps: list[float] = []
+
+    def on_state(values: dict, t: float) -> None:
+        recv.append(t)
+        stamps.append(values["timestamp"])
+
+    stop = threading.Event()
+    mover = threading.Thread(target=_keep_moving, args=(stop,), name="bench-mover")
+    try:
+        mover.start()
+        reader = subprocess.Popen(
+            [sys.executable, "-c", UR_RTDE_READER, HOST, str(seconds), ",".join(VARIABLES)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        client = RTDEClient(
+            HOST, 30004, outputs=VARIABLES, frequency=500.0, clock=clock, on_state=on_state
+        )
+        with client:
+            out, err = reader.communicate(timeout=seconds + 30)
+        if reader.returncode != 0:
+            raise RuntimeError(f"ur-rtde reader failed: {err[-1000:]}")
+        theirs = json.loads(out.splitlines()[-1])
+        # judge both over the same span: the time ur-rtde was reading
+        start, end = theirs["stamps"][0], theirs["stamps"][-1]
+        ours = (np.array(stamps) >= start) & (np.array(stamps) <= end)
+        span = end - start
+        return {
+            "errloop RTDEClient": _figures(np.array(recv)[ours], np.array(stamps)[ours], span),
+            "ur-rtde RTDEReceiveInterface": _figures(
+                np.array(theirs["recv"]), np.array(theirs["stamps"]), span
+            ),
+        }
+    finally:
+        stop.set()
+        mover.join(10)
+        sim.terminate()
+        sim.wait(10)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=60.0 if argv is not None else 10.0,
+        help="how long both clients stream (default 60 s; 10 s via 'python -m benchmarks')",
+    )
+    args = parser.parse_args(argv if argv is not None else [])
+    result = run(args.seconds)
+    print(
+        f"500 Hz for {args.seconds:g} s: one simulated controller in its own process, the "
+        f"same {len(VARIABLES)}-variable recipe to both clients at once, arm moving; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs\n"
+    )
+    print(
+        "| client | packages | rate (Hz) | late cycles | missed | jitter p50 | jitter p99 "
+        "| jitter max |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for name, f in result.items():
+        print(
+            f"| {name} | {f['packages']:.0f} | {f['rate']:.1f} | {100 * f['late']:.3f}% | "
+            f"{f['missed']:.0f} | {1e3 * f['p50']:.3f} ms | {1e3 * f['p99']:.3f} ms | "
+            f"{1e3 * f['max']:.2f} ms |"
+        )
+    ours, theirs = result["errloop RTDEClient"], result["ur-rtde RTDEReceiveInterface"]
+    print(f"\np99 jitter ratio errloop / ur-rtde: {ours['p99'] / theirs['p99']:.2f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,67 @@
+"""``errloop ur-sim``: a simulated UR controller (RTDE + dashboard) on the MuJoCo UR5.
+
+Point ``ur5+rtde://HOST``, ur-rtde, or any RTDE client at it; it runs until interrupted
+(or for ``--seconds``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+
+from errloop.cli.main import EXIT_USAGE, CliError
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "ur-sim",
+        help="run a simulated UR controller speaking RTDE",
+        description="Serve RTDE (port 30004) and the dashboard (29999) on a loopback address, "
+        "backed by the MuJoCo UR5, running the behaviour of errloop_rtde.urscript.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="loopback address to bind (127.x.y.z)")
+    p.add_argument("--port", type=int, default=30004, help="RTDE port (0: any free port)")
+    p.add_argument("--dashboard-port", type=int, default=29999, help="dashboard server port")
+    p.add_argument(
+        "--series",
+        choices=("e", "cb"),
+        default="e",
+        help="e-Series (500 Hz) or CB-series (125 Hz) controller",
+    )
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from errloop.sims.ur_controller import mujoco_controller
+
+    if not args.host.startswith("127."):
+        raise CliError(
+            f"--host {args.host}: the simulator binds loopback addresses only", EXIT_USAGE
+        )
+    try:
+        sim = mujoco_controller(
+            args.host, args.port, series=args.series, dashboard_port=args.dashboard_port
+        ).start()
+    except OSError as exc:
+        raise CliError(f"cannot bind {args.host}:{args.port}: {exc}") from exc
+    print(
+        f"RTDE on {args.host}:{sim.port}, dashboard on {args.host}:{sim.dashboard_port} "
+        f"({args.series}-series, {sim.rate:g} Hz)",
+        flush=True,
+    )
+    end = None if args.seconds is None else sim.clock.now() + args.seconds
+    idle = threading.Event()
+    try:
+        while end is None or sim.clock.now() < end:
+            sim.check()  # a failed server thread ends the command with its error
+            idle.wait(0.2 if end is None else min(0.2, max(0.0, end - sim.clock.now())))
+    except KeyboardInterrupt:
+        pass
+    except RuntimeError as exc:
+        raise CliError(f"simulated controller failed: {exc.__cause__}") from exc
+    finally:
+        sim.close()
+    return 0
