@@ -36,6 +36,7 @@ DEVICE_KINDS = ("amplifier", "manipulator", "vibrotactile", "camera")
 BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
+    ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
 }
 

@@ -261,7 +261,8 @@ class MujocoUR5Backend(RobotBackend):
         if self._settled:
             return
         if self._trajectory is not None:
-            q_des, v_des, _ = self._trajectory.evaluate(t_next)
+            # the plan at mid-tick: the servo neither leads nor lags the plan on average
+            q_des, v_des, _ = self._trajectory.evaluate(t_next - self.control_dt / 2)
             # velocity feed-forward: kp (ctrl - q) - kv qd = kp (q_des - q) + kv (v_des - qd)
             kp = self.model.actuator_gainprm[:6, 0]
             kv = -self.model.actuator_biasprm[:6, 2]

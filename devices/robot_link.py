@@ -1,0 +1,278 @@
+"""The UDP robot link (version 1): datagram format, HMAC-SHA256 authentication, replay window.
+
+Both ends use this module: the control-side driver (:mod:`.ur5_udp`) and the robot-side
+server (:mod:`.robot_server`). The wire format is specified in ``docs/udp-protocol.md``;
+in short, every datagram is::
+
+    header (32 bytes, big-endian) | payload | HMAC-SHA256 tag (32 bytes)
+    header = magic "ELRL", version u8, type u8, sender u64, seq u64, time f64, length u16
+
+The tag covers header and payload. :func:`decode` checks, in this order, size, magic, tag
+(constant time), version, type and payload layout; every failure raises
+:class:`LinkRejected` with a short ``reason`` the receiver counts. :class:`ReplayWindow`
+then tells new datagrams from duplicates and replays (a 1024-wide sliding window per
+sender, as in IPsec).
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "DEFAULT_PORT",
+    "HEADER",
+    "MAX_DATAGRAM",
+    "PROTOCOL_VERSION",
+    "TAG_SIZE",
+    "Datagram",
+    "LinkRejected",
+    "MsgType",
+    "ReplayWindow",
+    "State",
+    "decode",
+    "encode",
+    "key_from_text",
+]
+
+PROTOCOL_VERSION = 1
+DEFAULT_PORT = 30010
+MAGIC = b"ELRL"
+HEADER = struct.Struct("!4sBBQQdH")
+TAG_SIZE = 32
+MAX_DATAGRAM = 1024
+REPLAY_WINDOW = 1024
+_MAX_REASON = 200
+
+
+class MsgType(enum.IntEnum):
+    # control side -> robot side; the first four are acknowledged (and retransmitted)
+    MOVE_CELL = 0x01
+    MOVE_POSE = 0x02
+    STOP = 0x03
+    REARM = 0x04
+    HEARTBEAT = 0x10
+    QUERY_STATE = 0x11
+    # robot side -> control side
+    ACK = 0x81
+    STATE = 0x82
+
+
+#: Commands that change the arm; each is acknowledged and executed exactly once.
+RELIABLE = frozenset({MsgType.MOVE_CELL, MsgType.MOVE_POSE, MsgType.STOP, MsgType.REARM})
+
+_PAYLOADS: dict[MsgType, struct.Struct] = {
+    MsgType.MOVE_CELL: struct.Struct("!iiIf"),  # cell x, cell y, trial, duration (0: default)
+    MsgType.MOVE_POSE: struct.Struct("!dddIf"),  # x, y, z (m), trial, duration
+    MsgType.STOP: struct.Struct(""),
+    MsgType.REARM: struct.Struct(""),
+    MsgType.HEARTBEAT: struct.Struct(""),
+    MsgType.QUERY_STATE: struct.Struct(""),
+    # acked seq, echoed command time, status (0 ok, 1 rejected); then a UTF-8 reason
+    MsgType.ACK: struct.Struct("!QdB"),
+    # reading time, q[6], qd[6], tool xyz, safety, flags, cell x, cell y, last executed seq,
+    # seq of the move the arm last settled after, the time it settled
+    MsgType.STATE: struct.Struct("!d6d6d3dBBiiQQd"),
+}
+
+ACK_OK, ACK_REJECTED = 0, 1
+
+#: Bits of the STATE flags byte.
+FLAG_MOVING, FLAG_FEEDBACK_OK, FLAG_HAS_CELL, FLAG_LINK_LOST = 1, 2, 4, 8
+SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lost": 3}
+SAFETY_NAMES = {v: k for k, v in SAFETY_CODES.items()}
+
+
+class LinkRejected(ValueError):
+    """A datagram that must not be acted on; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def key_from_text(text: str) -> bytes:
+    """The shared key from its text form: ``hex:...`` or a passphrase (>= 8 characters)."""
+    if text.startswith("hex:"):
+        try:
+            key = bytes.fromhex(text[4:])
+        except ValueError:
+            raise ValueError("key 'hex:...' is not valid hexadecimal") from None
+    else:
+        key = text.encode("utf-8")
+    if len(key) < 8:
+        raise ValueError(f"the shared key must be at least 8 bytes, got {len(key)}")
+    return key
+
+
+@dataclass(frozen=True)
+class Datagram:
+    type: MsgType
+    sender: int
+    seq: int
+    time: float
+    fields: tuple[Any, ...]
+    reason: str = ""  # ACK only: why a command was rejected
+
+
+@dataclass(frozen=True)
+class State:
+    """A decoded STATE report."""
+
+    time: float
+    q: tuple[float, ...]
+    qd: tuple[float, ...]
+    tool: tuple[float, float, float]
+    safety: str
+    moving: bool
+    feedback_ok: bool
+    link_lost: bool
+    cell: tuple[int, int] | None
+    last_seq: int  # highest command seq the server executed for this sender
+    arrived_seq: int  # seq of the move command the arm last settled after (0: none)
+    arrived_time: float  # server time the arm last settled (0: never)
+
+    @classmethod
+    def from_fields(cls, time: float, f: tuple[Any, ...]) -> State:
+        q, qd, tool = f[1:7], f[7:13], f[13:16]
+        safety, flags, cx, cy, last_seq, arrived_seq, arrived = f[16:23]
+        return cls(
+            time=f[0],
+            q=tuple(q),
+            qd=tuple(qd),
+            tool=(tool[0], tool[1], tool[2]),
+            safety=SAFETY_NAMES[safety],
+            moving=bool(flags & FLAG_MOVING),
+            feedback_ok=bool(flags & FLAG_FEEDBACK_OK),
+            link_lost=bool(flags & FLAG_LINK_LOST),
+            cell=(cx, cy) if flags & FLAG_HAS_CELL else None,
+            last_seq=last_seq,
+            arrived_seq=arrived_seq,
+            arrived_time=arrived,
+        )
+
+
+def state_fields(
+    time: float,
+    q: Any,
+    qd: Any,
+    tool: Any,
+    safety: str,
+    moving: bool,
+    feedback_ok: bool,
+    link_lost: bool,
+    cell: tuple[int, int] | None,
+    last_seq: int,
+    arrived_seq: int,
+    arrived_time: float,
+) -> tuple[Any, ...]:
+    flags = (
+        (FLAG_MOVING if moving else 0)
+        | (FLAG_FEEDBACK_OK if feedback_ok else 0)
+        | (FLAG_HAS_CELL if cell is not None else 0)
+        | (FLAG_LINK_LOST if link_lost else 0)
+    )
+    cx, cy = cell if cell is not None else (0, 0)
+    return (
+        float(time), *map(float, q), *map(float, qd), *map(float, tool[:3]),
+        SAFETY_CODES[safety], flags, int(cx), int(cy), int(last_seq), int(arrived_seq),
+        float(arrived_time),
+    )
+
+
+def encode(
+    key: bytes,
+    msg_type: MsgType,
+    sender: int,
+    seq: int,
+    time: float,
+    fields: tuple[Any, ...] = (),
+    reason: str = "",
+) -> bytes:
+    """One authenticated datagram."""
+    payload = _PAYLOADS[msg_type].pack(*fields)
+    if msg_type is MsgType.ACK:
+        payload += reason.encode("utf-8")[:_MAX_REASON]
+    header = HEADER.pack(MAGIC, PROTOCOL_VERSION, int(msg_type), sender, seq, time, len(payload))
+    body = header + payload
+    return body + hmac.new(key, body, hashlib.sha256).digest()
+
+
+def decode(key: bytes, data: bytes) -> Datagram:
+    """Parse and authenticate one datagram; raises :class:`LinkRejected`."""
+    n = len(data)
+    if n < HEADER.size + TAG_SIZE:
+        raise LinkRejected("too_short", f"{n} bytes")
+    if n > MAX_DATAGRAM:
+        raise LinkRejected("too_long", f"{n} bytes")
+    if data[:4] != MAGIC:
+        raise LinkRejected("bad_magic")
+    body, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
+    if not hmac.compare_digest(hmac.new(key, body, hashlib.sha256).digest(), tag):
+        raise LinkRejected("bad_hmac")
+    _, version, type_code, sender, seq, time, length = HEADER.unpack_from(body)
+    if version != PROTOCOL_VERSION:
+        raise LinkRejected("bad_version", f"version {version}, expected {PROTOCOL_VERSION}")
+    try:
+        msg_type = MsgType(type_code)
+    except ValueError:
+        raise LinkRejected("unknown_type", f"type 0x{type_code:02x}") from None
+    payload = body[HEADER.size:]
+    if length != len(payload):
+        raise LinkRejected("bad_length", f"header says {length}, payload has {len(payload)}")
+    layout = _PAYLOADS[msg_type]
+    if msg_type is MsgType.ACK:
+        if len(payload) < layout.size:
+            raise LinkRejected("bad_payload", f"ACK needs >= {layout.size} bytes")
+        try:
+            reason = payload[layout.size:].decode("utf-8")
+        except UnicodeDecodeError:
+            raise LinkRejected("bad_payload", "ACK reason is not UTF-8") from None
+        fields = layout.unpack_from(payload)
+    else:
+        if len(payload) != layout.size:
+            raise LinkRejected(
+                "bad_payload", f"{msg_type.name} needs {layout.size} bytes, got {len(payload)}"
+            )
+        fields, reason = layout.unpack(payload), ""
+    if not math.isfinite(time) or any(isinstance(f, float) and not math.isfinite(f)
+                                      for f in fields):
+        raise LinkRejected("not_finite", f"{msg_type.name} carries NaN or infinity")
+    if msg_type is MsgType.STATE and fields[16] not in SAFETY_NAMES:
+        raise LinkRejected("bad_payload", f"unknown safety code {fields[16]}")
+    return Datagram(msg_type, sender, seq, time, fields, reason)
+
+
+class ReplayWindow:
+    """Per-sender sliding window of seen sequence numbers.
+
+    :meth:`check` answers "new", "duplicate" (seen within the window: a retransmission or a
+    replay, never executed twice) or raises ``LinkRejected("replayed")`` for a sequence
+    number older than the window.
+    """
+
+    def __init__(self, size: int = REPLAY_WINDOW) -> None:
+        self.size = size
+        self.highest = -1
+        self._bits = 0  # bit i: highest - i was seen
+
+    def check(self, seq: int) -> str:
+        if seq > self.highest:
+            return "new"
+        offset = self.highest - seq
+        if offset >= self.size:
+            raise LinkRejected("replayed", f"seq {seq} is older than the window")
+        return "duplicate" if self._bits >> offset & 1 else "new"
+
+    def mark(self, seq: int) -> None:
+        if seq > self.highest:
+            shift = seq - self.highest
+            self._bits = ((self._bits << shift) | 1) & ((1 << self.size) - 1)
+            self.highest = seq
+        else:
+            self._bits |= 1 << (self.highest - seq)
