@@ -37,6 +37,7 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
+    ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
 }
 
