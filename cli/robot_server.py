@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="address to listen on (default: %(default)s; port 0 picks one)")
     p.add_argument("--key", help=f"shared key text (prefer --key-file or ${KEY_ENV})")
     p.add_argument("--key-file", type=Path, help="file holding the shared key")
-    p.add_argument("--backend", choices=("mujoco",), default="mujoco",
-                   help="what executes the motion (default: %(default)s)")
+    p.add_argument("--backend", default="mujoco", metavar="mujoco|rtde://HOST",
+                   help="what executes the motion: the MuJoCo UR5 or a real UR over RTDE "
+                   "(errloop_rtde.urscript playing on it) (default: %(default)s)")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="stop the arm after S s of silence (default: [robot] watchdog_s)")
     p.add_argument("--run-for", type=float, metavar="S", help="exit after S seconds")
@@ -92,7 +93,22 @@ def _run(args: argparse.Namespace) -> int:
 
     space = TaskSpace.from_config(config.robot)
     cells = session_cells(config)
-    backend = MujocoUR5Backend(space, cells=cells)
+    if args.backend == "mujoco":
+        backend = MujocoUR5Backend(space, cells=cells)
+    elif args.backend.startswith("rtde://"):
+        from errloop.devices.ur5_rtde import RTDERobotBackend
+
+        try:
+            backend = RTDERobotBackend.from_url(args.backend)
+            backend.open()
+        except ValueError as exc:
+            raise CliError(f"--backend: {exc}", EXIT_USAGE) from None
+        except RuntimeError as exc:
+            raise CliError(f"--backend {args.backend}: {exc}") from None
+    else:
+        raise CliError(f"--backend {args.backend!r}: expected 'mujoco' or 'rtde://HOST'",
+                       EXIT_USAGE)
+    started = backend.now()
     server = RobotServer(backend, space, cells, key, host=host, port=port, watchdog_s=watchdog,
                          move_duration=config.feedback.move_duration_s)
     done = threading.Event()
@@ -108,13 +124,15 @@ def _run(args: argparse.Namespace) -> int:
         try:
             while not done.wait(0.2):
                 server.check()
-                if args.run_for is not None and backend.now() >= args.run_for:
+                if args.run_for is not None and backend.now() - started >= args.run_for:
                     break
         except KeyboardInterrupt:
             pass
     finally:
         signal.signal(signal.SIGTERM, previous)
         server.close()
+        if hasattr(backend, "close"):
+            backend.close()
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(server.rejected.items())) or "none"
     print(f"executed {len(server.executed)} commands; watchdog stops {server.watchdog_stops}; "
           f"rejected: {rejected}", flush=True)

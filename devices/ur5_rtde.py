@@ -59,6 +59,10 @@ _PROTECTIVE_BITS = (
 )
 
 
+class CommandRejected(DeviceError, ValueError):
+    """The program on the controller refused a command (a ValueError, as backends raise)."""
+
+
 def safety_from_bits(bits: int) -> SafetyState:
     """``safety_status_bits`` -> the manipulator's safety state (emergency wins)."""
     if bits & _EMERGENCY_BITS:
@@ -169,7 +173,7 @@ class URProgramLink:
                 ) from None
         if state[prog.OUT_STATUS] == prog.Status.REJECTED:
             safety = safety_from_bits(state["safety_status_bits"])
-            raise DeviceError(
+            raise CommandRejected(
                 f"{self.host}: command {seq} rejected by the program (safety: {safety.value}; "
                 "a move is refused while moving, safety-stopped, watchdog-stopped or unreachable)"
             )

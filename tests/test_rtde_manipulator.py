@@ -229,3 +229,51 @@ def test_rtde_robot_backend_drives_the_controller(sim):
         assert backend.safety_state() is SafetyState.NORMAL
     finally:
         backend.close()
+
+
+def test_robot_server_runs_on_a_controller_through_rtde():
+    """``errloop robot-server --backend rtde://`` serves the UDP link with a UR behind it."""
+    import subprocess
+    import sys
+
+    from errloop.core.task_space import TaskSpace
+
+    sim = controller(space=TaskSpace())
+    key = "hex:" + "ab" * 16
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "errloop.cli",
+            "robot-server",
+            "--bind",
+            "127.0.0.1:0",
+            "--key",
+            key,
+            "--run-for",
+            "30",
+            "--backend",
+            f"rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = server.stdout.readline()
+        assert line.startswith("robot server listening on"), line + server.stderr.read()
+        port = int(line.split()[4].rsplit(":", 1)[1])
+        context = DeviceContext(WallClock(), EventBus())
+        arm = create_device(
+            "manipulator", f"ur5+udp://127.0.0.1:{port}?key={key}&move_s=0.5", context
+        )
+        with arm:
+            arm.move_to_cell((1, 0))
+            assert arm.wait_until_arrived(10)
+        tool = sim.backend.tool_pose()[:3]
+        assert np.allclose(tool, sim.backend.space.cell_position((1, 0)), atol=1e-3)
+    finally:
+        server.terminate()
+        out, err = server.communicate(timeout=20)
+        sim.close()
+    assert "executed" in out, err
