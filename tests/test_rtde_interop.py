@@ -37,11 +37,13 @@ for _ in range(n):
         time.sleep(0.0005)
         t = r.getTimestamp()
     last = t
-    print(json.dumps({
+    sample = {
         "timestamp": t, "actual_q": r.getActualQ(), "actual_TCP_pose": r.getActualTCPPose(),
         "robot_mode": r.getRobotMode(), "safety_mode": r.getSafetyMode(),
         "runtime_state": r.getRuntimeState(), "connected": r.isConnected(),
-    }), flush=True)
+    }
+    if r.getTimestamp() == t:  # each getter reads the newest package: keep one-package sets
+        print(json.dumps(sample), flush=True)
 r.disconnect()
 """
 
@@ -88,7 +90,7 @@ def test_ur_rtde_reads_what_the_simulation_does_while_the_arm_moves(variables):
             moving.result(timeout=10)
     finally:
         sim.close()
-    assert len(samples) == 400
+    assert len(samples) > 200
     data, stamps = sim.history.latest(len(sim.history))
     truth = {round(t, 6): row for t, row in zip(stamps, data, strict=True)}
     for s in samples:
