@@ -21,6 +21,7 @@ import select
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 from errloop.core.clock import WallClock
@@ -129,7 +130,8 @@ def _start_controller(seconds: float) -> subprocess.Popen:
     return proc
 
 
-def run(seconds: float) -> dict[str, dict[str, float]]:
+def run(seconds: float) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """Per client: receive times, controller timestamps, and the common span (s)."""
     clock = WallClock()
     sim = _start_controller(seconds + 30)
     recv: list[float] = []
@@ -162,9 +164,11 @@ def run(seconds: float) -> dict[str, dict[str, float]]:
         ours = (np.array(stamps) >= start) & (np.array(stamps) <= end)
         span = end - start
         return {
-            "errloop RTDEClient": _figures(np.array(recv)[ours], np.array(stamps)[ours], span),
-            "ur-rtde RTDEReceiveInterface": _figures(
-                np.array(theirs["recv"]), np.array(theirs["stamps"]), span
+            "errloop RTDEClient": (np.array(recv)[ours], np.array(stamps)[ours], span),
+            "ur-rtde RTDEReceiveInterface": (
+                np.array(theirs["recv"]),
+                np.array(theirs["stamps"]),
+                span,
             ),
         }
     finally:
@@ -172,6 +176,32 @@ def run(seconds: float) -> dict[str, dict[str, float]]:
         mover.join(10)
         sim.terminate()
         sim.wait(10)
+
+
+def _plot(raw: dict[str, tuple[np.ndarray, np.ndarray, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    bins = np.linspace(0, 8, 161)
+    for name, (recv, _, _) in raw.items():
+        ax.hist(1e3 * np.diff(recv), bins=bins, histtype="step", label=name)
+    ax.axvline(1e3 * PERIOD, color="grey", linestyle=":", label="2 ms period")
+    ax.set(
+        xlabel="inter-packet interval (ms)",
+        ylabel="packages",
+        yscale="log",
+        title="RTDE at 500 Hz, same controller, same time",
+    )
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+    print(f"histogram written to {path}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -182,8 +212,12 @@ def main(argv: list[str] | None = None) -> None:
         default=60.0 if argv is not None else 10.0,
         help="how long both clients stream (default 60 s; 10 s via 'python -m benchmarks')",
     )
+    parser.add_argument("--plot", type=Path, help="save a histogram of the intervals (PNG)")
     args = parser.parse_args(argv if argv is not None else [])
-    result = run(args.seconds)
+    raw = run(args.seconds)
+    result = {name: _figures(*data) for name, data in raw.items()}
+    if args.plot is not None:
+        _plot(raw, args.plot)
     print(
         f"500 Hz for {args.seconds:g} s: one simulated controller in its own process, the "
         f"same {len(VARIABLES)}-variable recipe to both clients at once, arm moving; "

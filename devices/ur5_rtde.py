@@ -169,7 +169,8 @@ class URProgramLink:
             except TimeoutError:
                 raise DeviceError(
                     f"{self.host}: the program did not take command {seq} within "
-                    f"{self.timeout} s (is errloop_rtde.urscript playing?)"
+                    f"{self.timeout} s (safety: {self.safety().value}; a safety stop pauses "
+                    "the program; is errloop_rtde.urscript playing?)"
                 ) from None
         if state[prog.OUT_STATUS] == prog.Status.REJECTED:
             safety = safety_from_bits(state["safety_status_bits"])
