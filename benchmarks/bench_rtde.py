@@ -130,8 +130,11 @@ def _start_controller(seconds: float) -> subprocess.Popen:
     return proc
 
 
-def run(seconds: float) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-    """Per client: receive times, controller timestamps, and the common span (s)."""
+def run(seconds: float, summary: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """Per client: receive times, controller timestamps, and the common span (s).
+
+    ``summary[0]`` receives the controller's own account of its cycles.
+    """
     clock = WallClock()
     sim = _start_controller(seconds + 30)
     recv: list[float] = []
@@ -175,7 +178,8 @@ def run(seconds: float) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
         stop.set()
         mover.join(10)
         sim.terminate()
-        sim.wait(10)
+        out, _ = sim.communicate(timeout=20)
+        summary[0] = out.strip().splitlines()[-1] if out.strip() else "no summary"
 
 
 def _plot(raw: dict[str, tuple[np.ndarray, np.ndarray, float]], path: Path) -> None:
@@ -214,7 +218,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--plot", type=Path, help="save a histogram of the intervals (PNG)")
     args = parser.parse_args(argv if argv is not None else [])
-    raw = run(args.seconds)
+    summary = [""]
+    raw = run(args.seconds, summary)
     result = {name: _figures(*data) for name, data in raw.items()}
     if args.plot is not None:
         _plot(raw, args.plot)
@@ -223,6 +228,7 @@ def main(argv: list[str] | None = None) -> None:
         f"same {len(VARIABLES)}-variable recipe to both clients at once, arm moving; "
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs\n"
     )
+    print(f"controller: {summary[0]}\n")
     print(
         "| client | packages | rate (Hz) | late cycles | missed | jitter p50 | jitter p99 "
         "| jitter max |"

@@ -7,6 +7,7 @@ Point ``ur5+rtde://HOST``, ur-rtde, or any RTDE client at it; it runs until inte
 from __future__ import annotations
 
 import argparse
+import signal
 import threading
 
 from errloop.cli.main import EXIT_USAGE, CliError
@@ -53,15 +54,25 @@ def _run(args: argparse.Namespace) -> int:
         flush=True,
     )
     end = None if args.seconds is None else sim.clock.now() + args.seconds
-    idle = threading.Event()
+    done = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
         while end is None or sim.clock.now() < end:
             sim.check()  # a failed server thread ends the command with its error
-            idle.wait(0.2 if end is None else min(0.2, max(0.0, end - sim.clock.now())))
+            left = 0.2 if end is None else min(0.2, max(0.0, end - sim.clock.now()))
+            if done.wait(left):
+                break
     except KeyboardInterrupt:
         pass
     except RuntimeError as exc:
         raise CliError(f"simulated controller failed: {exc.__cause__}") from exc
     finally:
+        signal.signal(signal.SIGTERM, previous)
         sim.close()
+    share = sim.late_cycles / max(1, sim.cycles + sim.late_cycles)
+    print(
+        f"{sim.cycles} cycles run, {sim.late_cycles} skipped as late ({100 * share:.3f}%), "
+        f"{len(sim.dropped_clients)} client(s) dropped for not reading",
+        flush=True,
+    )
     return 0

@@ -505,9 +505,13 @@ class SimURController:
                 self._conns.append(conn)
             sel.register(sock, selectors.EVENT_READ, conn)
         else:
+            try:
+                sock.send(b"Connected: Universal Robots Dashboard Server\n")
+            except OSError:
+                sock.close()
+                return
             dashboards[sock] = bytearray()
             sel.register(sock, selectors.EVENT_READ, "dash-conn")
-            sock.sendall(b"Connected: Universal Robots Dashboard Server\n")
 
     def _read_rtde(self, conn: _Conn, sel: Any) -> None:
         try:
@@ -530,6 +534,11 @@ class SimURController:
             _unregister(sel, conn.sock)
             with self._lock:
                 self._drop(conn, f"protocol error: {exc}")
+        except Exception as exc:  # one client's request must not take the controller down
+            log.exception("request from RTDE client %s failed", conn.peer)
+            _unregister(sel, conn.sock)
+            with self._lock:
+                self._drop(conn, f"internal error: {exc}")
 
     # ------------------------------------------------------------- RTDE requests
 
