@@ -8,6 +8,7 @@ dashboard server (port 29999) to unlock a protective stop, which URScript cannot
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 from collections.abc import Callable, Sequence
@@ -28,6 +29,7 @@ from .url import DeviceURL
 __all__ = ["UR5RTDE", "RTDERobotBackend", "URProgramLink", "safety_from_bits"]
 
 Cell = tuple[int, int]
+log = logging.getLogger(__name__)
 
 OUTPUTS = (
     "timestamp",
@@ -296,6 +298,8 @@ class UR5RTDE(Manipulator):
         try:
             if self.link.client.connected:
                 self.link.command(prog.Command.STOP)
+        except DeviceError as exc:  # closing must not fail on a refused stop; say why
+            log.warning("%s: stop on close not taken: %s", self.name, exc)
         finally:
             self.link.close()
 

@@ -163,7 +163,6 @@ def test_state_goes_link_lost_while_the_controller_is_gone():
         assert arm.link.safety() is SafetyState.LINK_LOST
         with pytest.raises(DeviceError, match="down"):
             arm.move_to_cell((1, 0))
-        arm._arrived.set()
         second = controller(host, port)
         try:
             arm.link.client.wait_for(lambda v: arm.link.client.connected, 5)
