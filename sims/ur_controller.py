@@ -118,7 +118,6 @@ class _Program:
         self.quiet = 0.0
         self.tripped = False
         self.moving = False
-        self.started_move = False
         self.move_seq = 0
         outputs[prog.OUT_ACK] = outputs[prog.OUT_DONE] = self.last_seq
         outputs[prog.OUT_STATUS] = prog.Status.IDLE
