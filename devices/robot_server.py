@@ -203,6 +203,8 @@ class RobotServer:
         dt = max(0.0, now - self._t0 - self._advanced)
         self._advanced += dt
         self.backend.advance(dt)
+        if self.backend.safety_state() is not SafetyState.NORMAL:
+            self._cancel_move()  # a protective stop ends the move where it is
         moving = self.backend.is_moving()
         if self._was_moving and not moving:
             # a simulator knows the tick it settled at; a real arm: this tick
@@ -219,7 +221,7 @@ class RobotServer:
             self.watchdog_stops += 1
             self.watchdog_log.append((peer.last_heard, now))
             self.backend.stop()
-            self._move_cell = None
+            self._cancel_move()
             log.warning("control side silent for %.0f ms: arm stopped",
                         1e3 * (now - peer.last_heard))
         if peer.addr is not None:
@@ -296,7 +298,7 @@ class RobotServer:
                 self._move_cell, self._cell, self._move_seq = None, None, dg.seq
             elif dg.type is MsgType.STOP:
                 self.backend.stop()
-                self._move_cell = None
+                self._cancel_move()
             elif dg.type is MsgType.REARM:
                 self.backend.rearm()
         except TaskSpaceError as exc:
@@ -309,6 +311,11 @@ class RobotServer:
             self.rejected["refused"] += 1
             return ACK_REJECTED, str(exc)
         return ACK_OK, ""
+
+    def _cancel_move(self) -> None:
+        """The current move will not reach its target: its arrival is never reported."""
+        self._move_cell = None
+        self._move_seq = 0
 
     def _move(self, q: np.ndarray, duration: float) -> None:
         if not math.isfinite(duration) or duration < 0 or duration > MAX_MOVE_S:

@@ -346,6 +346,7 @@ class UR5UDPManipulator(Manipulator):
     def _watch_link(self, now: float) -> None:
         if self._link_ok and self._first_state.is_set() and now - self._state_t > self.link_timeout_s:
             self._link_ok = False
+            self._abort_move()  # the robot side's watchdog stops the arm
             self.context.bus.publish(DeviceCondition(
                 t=now, device=self.name, condition="link_lost",
                 detail=f"no STATE for {now - self._state_t:.3f} s"))

@@ -1,0 +1,331 @@
+"""The UDP robot link over real sockets on 127.0.0.1: loss, reordering, attacks, safety."""
+
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from errloop.core.clock import WallClock
+from errloop.core.config import SessionConfig
+from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
+from errloop.core.task_space import session_cells
+from errloop.devices.base import DeviceContext, DeviceError, SafetyState
+from errloop.devices.registry import create_device
+from errloop.devices.robot_link import MsgType, decode, encode
+from errloop.devices.robot_server import RobotServer
+from errloop.devices.ur5_udp import UR5UDPManipulator
+from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.udp_proxy import LossyUDPProxy
+
+KEY = b"lab-shared-secret"
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def backend():
+    return MujocoUR5Backend(tool_noise_m=1e-5, seed=3)
+
+
+@pytest.fixture
+def server(backend):
+    srv = RobotServer(backend, backend.space, session_cells(SessionConfig()), KEY, port=0)
+    srv.start()
+    yield srv
+    srv.close()
+
+
+def make_driver(address, **kwargs):
+    bus = EventBus()
+    log = EventLog(bus)
+    driver = UR5UDPManipulator(DeviceContext(WallClock(), bus), address[0], address[1],
+                               kwargs.pop("key", KEY), **kwargs)
+    return driver, log
+
+
+def wait_for(condition, timeout=5.0):
+    """Wait on a condition that another thread makes true (checked every 5 ms)."""
+    done = threading.Event()
+    deadline = WallClock().now() + timeout
+    while not condition():
+        if WallClock().now() > deadline:
+            return False
+        done.wait(0.005)
+    return True
+
+
+def raw_socket():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(1.0)
+    return sock
+
+
+def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(server, backend):
+    with LossyUDPProxy(server.address, loss=0.2, max_delay_s=0.01, seed=1) as proxy:
+        driver, log = make_driver(proxy.address, move_duration=0.3)
+        driver.open(3.0)
+        try:
+            cells = [(1, 0), (2, 0), (2, 1), (1, 1), (0, 1), (0, 0), (0, -1), (0, 0)]
+            for trial, cell in enumerate(cells, start=1):
+                driver.move_to_cell(cell, trial)
+                assert driver.wait_until_arrived(5.0), cell
+            for _ in range(150):
+                driver.rearm()  # reliable no-ops: many round trips through the bad link
+            assert driver.state().cell == (0, 0)
+        finally:
+            driver.close()
+    mine = [c for c in server.executed if c.sender == driver.sender]
+    moves = [c for c in mine if c.type is MsgType.MOVE_CELL]
+    assert [(c.fields[0], c.fields[1]) for c in moves] == cells
+    assert len([c for c in mine if c.type is MsgType.REARM]) == 150
+    assert len({c.seq for c in mine}) == len(mine)  # no command executed twice
+    assert proxy.dropped > 100 and proxy.reordered > 0
+    assert driver.retransmissions > 0 and server.accepted["duplicate"] > 0
+    arrivals = log.of_type(ArrivalEvent)
+    assert [a.cell for a in arrivals] == cells and [a.trial for a in arrivals] == [1, 2, 3, 4,
+                                                                                5, 6, 7, 8]
+    assert len(log.of_type(MovementOnset)) == len(cells)
+    assert np.allclose(backend.tool_pose()[:3], backend.space.cell_position((0, 0)), atol=1e-3)
+
+
+def test_onset_and_arrival_match_the_simulator(server, backend):
+    driver, log = make_driver(server.address, move_duration=0.6)
+    driver.open(3.0)
+    try:
+        for trial, cell in enumerate([(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (0, 0)], 1):
+            driver.move_to_cell(cell, trial)
+            assert driver.wait_until_arrived(5.0)
+    finally:
+        driver.close()
+    onsets = [e.t for e in log.of_type(MovementOnset)]
+    arrivals = [e.t for e in log.of_type(ArrivalEvent)]
+    truth_onsets = [server._t0 + t for t in backend.motion_starts]
+    truth_arrivals = [server._t0 + t for t in backend.arrivals]
+    assert len(onsets) == len(truth_onsets) == 6
+    errors = np.abs(np.array(onsets) - truth_onsets)
+    assert np.all(errors < 0.010), errors
+    assert np.allclose(arrivals, truth_arrivals, atol=0.002)
+    assert abs(driver.clock_offset) < 0.002  # same host: the estimated offset is ~0
+
+
+def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
+    sock = raw_socket()
+    addr = server.address
+    sender = 42
+    try:
+        # a valid command is executed once; its replays are answered, never re-executed
+        move = encode(KEY, MsgType.MOVE_CELL, sender, 10, 0.0, (1, 0, 1, 0.5))
+        for _ in range(20):
+            sock.sendto(move, addr)
+        ack = decode(KEY, sock.recvfrom(2048)[0])
+        assert ack.type is MsgType.ACK and ack.fields[0] == 10 and ack.fields[2] == 0
+        # forged: the wrong key, a flipped bit
+        sock.sendto(encode(b"not-the-key", MsgType.MOVE_CELL, sender, 11, 0.0, (2, 0, 1, 0.5)),
+                    addr)
+        flipped = bytearray(encode(KEY, MsgType.MOVE_CELL, sender, 12, 0.0, (2, 0, 1, 0.5)))
+        flipped[40] ^= 0x01
+        sock.sendto(bytes(flipped), addr)
+        # replayed from far behind the window
+        sock.sendto(encode(KEY, MsgType.HEARTBEAT, sender, 5000, 0.0), addr)
+        sock.sendto(encode(KEY, MsgType.STOP, sender, 11, 0.0), addr)
+        assert wait_for(lambda: server.rejected["replayed"] == 1)
+        assert server.rejected["bad_hmac"] == 2
+        # fuzz: random bytes and mutated valid datagrams
+        rng = np.random.default_rng(7)
+        valid = encode(KEY, MsgType.MOVE_CELL, sender, 6000, 0.0, (0, 1, 1, 0.5))
+        before = sum(server.rejected.values())
+        assert wait_for(lambda: sum(server.rejected.values()) - before >= 0)
+        for i in range(3000):
+            if i % 2:
+                data = rng.bytes(int(rng.integers(0, 200)))
+            else:
+                data = bytearray(valid)
+                for _ in range(int(rng.integers(1, 4))):
+                    data[int(rng.integers(len(data)))] ^= int(rng.integers(1, 256))
+                data = bytes(data)
+            sock.sendto(data, addr)
+            if i % 100 == 99:  # pace the burst: a full socket buffer would drop, not reject
+                assert wait_for(lambda n=i: sum(server.rejected.values()) - before >= n + 1)
+        # the server is alive and answers
+        sock.sendto(encode(KEY, MsgType.QUERY_STATE, sender, 6001, 0.0), addr)
+        assert wait_for(lambda: server.accepted["QUERY_STATE"] >= 1)
+    finally:
+        sock.close()
+    server.check()
+    moves = [c for c in server.executed if c.sender == sender]
+    assert [(c.type, c.seq) for c in moves] == [(MsgType.MOVE_CELL, 10)]
+    assert server.accepted["duplicate"] >= 19
+    assert server.rejected["replayed"] == 1
+    assert server.rejected["bad_hmac"] >= 2 + 1000  # most mutations break the tag
+    assert sum(server.rejected.values()) == before + 3000  # every fuzzed datagram counted
+
+
+def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
+    srv = RobotServer(backend, backend.space, session_cells(SessionConfig()), KEY, port=0)
+    rng = np.random.default_rng(11)
+    templates = [
+        encode(KEY, MsgType.MOVE_CELL, 1, 1, 0.0, (1, 0, 1, 0.5)),
+        encode(KEY, MsgType.MOVE_POSE, 1, 2, 0.0, (0.4, 0.0, 0.1, 1, 0.5)),
+        encode(KEY, MsgType.STOP, 1, 3, 0.0),
+        encode(KEY, MsgType.HEARTBEAT, 1, 4, 0.0),
+    ]
+    for i in range(100_000):
+        kind = i % 4
+        if kind == 0:
+            data = rng.bytes(int(rng.integers(0, 300)))
+        elif kind == 1:  # mutated valid datagram
+            data = bytearray(templates[i % len(templates)])
+            for _ in range(int(rng.integers(1, 5))):
+                data[int(rng.integers(len(data)))] ^= int(rng.integers(1, 256))
+            data = bytes(data)
+        elif kind == 2:  # truncated or extended
+            t = templates[i % len(templates)]
+            cut = int(rng.integers(0, len(t) + 40))
+            cut += cut == len(t)  # never the intact datagram
+            data = t[:cut] if cut < len(t) else t + rng.bytes(cut - len(t))
+        else:  # right magic and size, forged tag
+            data = b"ELRL" + rng.bytes(int(rng.integers(60, 140)))
+        srv.handle(data, ("127.0.0.1", 9))
+    assert srv.executed == []
+    assert sum(srv.rejected.values()) == 100_000
+    assert srv.rejected["internal_error"] == 0
+    assert {"too_short", "bad_hmac", "bad_magic"} <= set(srv.rejected)
+
+
+def test_out_of_range_commands_are_rejected_with_a_reason(server):
+    driver, log = make_driver(server.address)
+    driver.open(3.0)
+    try:
+        with pytest.raises(DeviceError, match=r"cell \(9, 9\) is not a configured grid cell"):
+            driver.move_to_cell((9, 9))
+        with pytest.raises(DeviceError, match="outside the safety box"):
+            driver.move_to_pose((0.45, 0.0, 0.9))
+        assert not driver.state().moving
+        driver.move_to_pose((0.45, 0.03, 0.12))  # inside the box: fine
+        assert driver.wait_until_arrived(5.0)
+    finally:
+        driver.close()
+    assert server.rejected["out_of_range"] == 2
+    sock = raw_socket()
+    try:
+        sock.sendto(encode(KEY, MsgType.MOVE_CELL, 77, 1, 0.0, (1, 0, 1, float("nan"))),
+                    server.address)
+        assert wait_for(lambda: server.rejected["not_finite"] == 1)
+    finally:
+        sock.close()
+
+
+def test_watchdog_stops_the_arm_when_the_link_goes_quiet(server, backend):
+    with LossyUDPProxy(server.address, loss=0.0, max_delay_s=0.0) as proxy:
+        driver, log = make_driver(proxy.address, move_duration=3.0, link_timeout_s=0.3)
+        driver.open(3.0)
+        try:
+            driver.move_to_cell((3, 0), 1)
+            assert wait_for(lambda: backend.is_moving())
+            proxy.blackhole = True  # the cable is cut
+            assert wait_for(lambda: server.watchdog_stops == 1, timeout=2.0)
+            silent_since, stopped_at = server.watchdog_log[0]
+            assert 0.25 <= stopped_at - silent_since <= 0.25 + 0.03
+            assert wait_for(lambda: not backend.is_moving(), timeout=1.0)
+            assert not np.allclose(backend.tool_pose()[:3], backend.space.cell_position((3, 0)),
+                                   atol=0.01)  # stopped on the way
+            assert wait_for(lambda: any(e.condition == "link_lost"
+                                        for e in log.of_type(DeviceCondition)))
+            assert driver.state().safety is SafetyState.LINK_LOST
+            proxy.blackhole = False
+            assert wait_for(lambda: not server.link_lost)
+            assert wait_for(lambda: driver.state().safety is SafetyState.NORMAL)
+            assert not driver.wait_until_arrived(0.5)  # that move will never arrive
+            driver.stop()
+            driver.move_to_cell((0, 0), 2)
+            assert driver.wait_until_arrived(8.0)
+        finally:
+            driver.close()
+
+
+def test_protective_stop_is_reported_and_needs_rearm(server, backend):
+    driver, log = make_driver(server.address, move_duration=2.0)
+    driver.open(3.0)
+    try:
+        driver.move_to_cell((2, 0), 1)
+        assert wait_for(lambda: backend.is_moving())
+        backend.protective_stop("joint torque limit")
+        assert not driver.wait_until_arrived(2.0)
+        assert wait_for(lambda: driver.state().safety is SafetyState.PROTECTIVE_STOP)
+        conditions = [e.condition for e in log.of_type(DeviceCondition)]
+        assert "protective_stop" in conditions
+        with pytest.raises(DeviceError, match="protective_stop.*REARM"):
+            driver.move_to_cell((0, 0), 2)
+        driver.rearm()
+        assert wait_for(lambda: driver.state().safety is SafetyState.NORMAL)
+        driver.move_to_cell((0, 0), 2)
+        assert driver.wait_until_arrived(5.0)
+    finally:
+        driver.close()
+
+
+def test_open_fails_clearly_without_a_server_or_with_the_wrong_key(server):
+    driver, _ = make_driver(server.address, key=b"wrong-key-123")
+    with pytest.raises(DeviceError, match="no STATE from the robot server.*same key"):
+        driver.open(0.3)
+    assert server.rejected["bad_hmac"] >= 1
+    free = raw_socket()
+    port = free.getsockname()[1]
+    free.close()
+    driver, _ = make_driver(("127.0.0.1", port))
+    with pytest.raises(DeviceError, match="no STATE"):
+        driver.open(0.3)
+
+
+def test_driver_from_url(server):
+    bus = EventBus()
+    ctx = DeviceContext(WallClock(), bus)
+    host, port = server.address
+    device = create_device("manipulator", f"ur5+udp://{host}:{port}?key=lab-shared-secret"
+                                          "&move_s=0.4", ctx)
+    with device:
+        device.move_to_cell((0, 1), 1)
+        assert device.wait_until_arrived(5.0)
+        assert device.state().cell == (0, 1)
+    with pytest.raises(ValueError, match="missing required parameter 'key'"):
+        create_device("manipulator", f"ur5+udp://{host}:{port}", ctx)
+    with pytest.raises(ValueError, match="at least 8 bytes"):
+        create_device("manipulator", f"ur5+udp://{host}:{port}?key=short", ctx)
+
+
+def test_robot_server_cli(tmp_path):
+    key_file = tmp_path / "key"
+    key_file.write_text("cli-shared-secret\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
+         "--key-file", str(key_file)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("robot server listening on 127.0.0.1:"), line
+        port = int(line.split()[4].rsplit(":", 1)[1])
+        driver, log = make_driver(("127.0.0.1", port), key=b"cli-shared-secret",
+                                  move_duration=0.3)
+        driver.open(10.0)
+        try:
+            driver.move_to_cell((1, 0), 1)
+            assert driver.wait_until_arrived(5.0)
+        finally:
+            driver.close()
+        proc.terminate()
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "executed 2 commands" in out  # the move and the stop on close
+    r = subprocess.run([sys.executable, "-m", "errloop.cli", "robot-server", "--key", "short"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "at least 8 bytes" in r.stderr
