@@ -24,6 +24,7 @@ import socket
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Self
 
 import numpy as np
 
@@ -163,7 +164,7 @@ class RobotServer:
             self._sock = None
         self.check()
 
-    def __enter__(self) -> RobotServer:
+    def __enter__(self) -> Self:
         self.start()
         return self
 

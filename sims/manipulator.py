@@ -1,15 +1,17 @@
 """Simulated manipulator: the MuJoCo UR5 in-process, in session time (``sim://``).
 
 A move is planned in joint space (inverse kinematics of the target cell, a quintic within
-the joint limits) and executed by the MuJoCo servo model. Physics is advanced lazily, only
-up to the session time someone looks at (an event timer, :meth:`state`), and only while the
-arm moves, so a 1200-move session costs a few milliseconds per move and runs the same in
-virtual and in real time. Onset and arrival events carry the simulator's ground-truth times:
-the tick the arm started moving and the tick it settled at the cell.
+the joint limits). By default the arm follows the plan exactly and MuJoCo computes the
+kinematics (a 1200-move session costs well under a second of arm simulation);
+``physics=true`` executes the plan with the MuJoCo servo dynamics instead. The simulation
+is advanced lazily, only up to the session time someone looks at (an event timer,
+:meth:`state`), so it runs the same in virtual and in real time. Onset and arrival events
+carry the simulator's ground-truth times: the tick the arm started moving and the tick it
+arrived at the cell.
 
-URL: ``sim://?move_s=1.0&latency_s=0.05&lag_joint=-1&lag_factor=0.05``
+URL: ``sim://?move_s=1.0&latency_s=0.05&physics=false&lag_joint=-1&lag_factor=0.05``
 (``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
-with a weak servo, a simulated fault).
+with a weak servo, a simulated fault that needs ``physics``, which it turns on).
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ class SimManipulator(Manipulator):
         config: SessionConfig | None = None,
         lag_joint: int = -1,
         lag_factor: float = 0.05,
+        physics: bool = False,
         name: str = "sim-manipulator",
     ) -> None:
         super().__init__(context, name)
@@ -60,8 +63,10 @@ class SimManipulator(Manipulator):
         self.space = TaskSpace.from_config(config.robot)
         #: The only cells a move may go to: those of the session's grids.
         self.cells: frozenset[Cell] = frozenset(session_cells(config))
-        # 4 ms physics steps under a 125 Hz servo: as accurate as 2 ms here, at half the cost
-        self.backend = MujocoUR5Backend(self.space, cells=self.cells, physics_dt=0.004)
+        # kinematic by default (a session of 1200 moves must take seconds); with physics,
+        # 4 ms steps under the 125 Hz servo are as accurate as 2 ms here at half the cost
+        self.backend = MujocoUR5Backend(self.space, cells=self.cells, physics_dt=0.004,
+                                        physics=physics)
         if lag_joint >= 0:
             self.backend.lag_joint(lag_joint, lag_factor)
         self._t_base = 0.0
@@ -73,7 +78,7 @@ class SimManipulator(Manipulator):
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        url.check_params({"move_s", "latency_s", "lag_joint", "lag_factor"})
+        url.check_params({"move_s", "latency_s", "lag_joint", "lag_factor", "physics"})
         move = url.param("move_s", float, 1.0)
         latency = url.param("latency_s", float, 0.05)
         if not 0.05 <= move <= 10:
@@ -86,7 +91,8 @@ class SimManipulator(Manipulator):
         lag_factor = url.param("lag_factor", float, 0.05)
         if not 0 < lag_factor <= 1:
             raise url.error(f"parameter 'lag_factor'={lag_factor}: expected 0 < factor <= 1")
-        return cls(context, move, latency, lag_joint=lag_joint, lag_factor=lag_factor)
+        return cls(context, move, latency, lag_joint=lag_joint, lag_factor=lag_factor,
+                   physics=url.param("physics", bool, False))
 
     def _open(self, timeout: float) -> None:
         self._t_base = self.context.clock.now()

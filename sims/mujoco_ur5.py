@@ -11,6 +11,8 @@ Public API (what servers and simulated controllers use):
   control ticks of ``control_dt`` (125 Hz, the CB-series controller rate); the readings are
   those of the last tick. Physics is only stepped while the arm moves or settles, so idle
   time costs nothing; the caller decides whether that is virtual or real time.
+  ``physics=False`` (kinematic mode) puts the arm exactly on the planned trajectory and
+  uses MuJoCo only for the kinematics: the cost of a move no longer depends on its length.
 * ``joint_positions()``, ``joint_velocities()`` (rad, rad/s), ``tool_pose()``
   (x, y, z, rx, ry, rz of the flange, base frame), ``is_moving()``, ``safety_state()``.
 * ``move_joints(q, duration)`` starts a quintic move from the current commanded state
@@ -69,6 +71,7 @@ class MujocoUR5Backend(RobotBackend):
         max_acceleration: float = np.radians(800.0),
         tool_noise_m: float = 0.0,
         seed: int = 0,
+        physics: bool = True,
     ) -> None:
         self.space = space or TaskSpace()
         self.kinematics = self.space.kinematics
@@ -79,6 +82,7 @@ class MujocoUR5Backend(RobotBackend):
         self.max_speed = float(max_speed if max_speed is not None else self.kinematics.max_speed)
         self.max_acceleration = float(max_acceleration)
         self.tool_noise_m = float(tool_noise_m)
+        self.physics = physics
         self._rng = np.random.default_rng(seed)
         self._site = self.model.site("tool").id
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
@@ -227,8 +231,10 @@ class MujocoUR5Backend(RobotBackend):
         """Weaken joint ``index``'s servo: stiffness x ``factor`` (< 1: it lags behind).
 
         Damping scales with the square root, so the joint stays as well damped, only slower.
+        A servo fault needs the dynamics: this switches kinematic mode to physics.
         """
         with self._lock:
+            self.physics = True
             kp = self._kp0[index] * factor
             self.model.actuator_gainprm[index, 0] = kp
             self.model.actuator_biasprm[index, 1] = -kp
@@ -242,10 +248,12 @@ class MujocoUR5Backend(RobotBackend):
         with self._lock:
             self._pending += dt
             while self._pending >= self.control_dt - 1e-12:
-                if self._settled:  # idle: skip the whole stretch at once
+                if self._settled or not self.physics:  # jump the whole stretch at once
                     n = int((self._pending + 1e-12) // self.control_dt)
                     self._ticks += n
                     self._pending -= n * self.control_dt
+                    if not self._settled:
+                        self._follow_plan()
                     break
                 self._pending -= self.control_dt
                 self._tick()
@@ -254,6 +262,23 @@ class MujocoUR5Backend(RobotBackend):
         """Advance until :meth:`now` is the last control tick at or before ``t``."""
         with self._lock:
             self.advance(max(0.0, t - self._t - self._pending + 1e-12))
+
+    def _follow_plan(self) -> None:
+        """Kinematic mode: the arm is exactly where the plan says (MuJoCo for the pose)."""
+        t = self._t
+        if self._trajectory is not None:
+            q, v, _ = self._trajectory.evaluate(t)
+            t_end = self._trajectory.t_end
+        else:
+            q, v, t_end = self.target, np.zeros(6), t
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[self._vadr] = v
+        mujoco.mj_kinematics(self.model, self.data)
+        if t >= t_end - 1e-12:
+            self._trajectory = None
+            self._settled = True
+            # the first tick at or after the plan's end
+            self.arrivals.append(np.ceil(t_end / self.control_dt - 1e-9) * self.control_dt)
 
     def _tick(self) -> None:
         self._ticks += 1

@@ -13,6 +13,7 @@ import itertools
 import socket
 import threading
 import time
+from typing import Self
 
 import numpy as np
 
@@ -52,7 +53,7 @@ class LossyUDPProxy:
     def address(self) -> tuple[str, int]:
         return self._sock.getsockname()[:2]
 
-    def start(self) -> LossyUDPProxy:
+    def start(self) -> Self:
         self._thread.start()
         return self
 
@@ -63,7 +64,7 @@ class LossyUDPProxy:
         if self._error is not None:
             raise RuntimeError(f"proxy failed: {self._error!r}") from self._error
 
-    def __enter__(self) -> LossyUDPProxy:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -96,5 +97,5 @@ class LossyUDPProxy:
                     continue
                 due = time.monotonic() + self._rng.uniform(0.0, self.max_delay_s)
                 heapq.heappush(self._queue, (due, next(self._order), data, dest))
-        except BaseException as exc:  # surfaced by close()
+        except Exception as exc:  # surfaced by close()
             self._error = exc

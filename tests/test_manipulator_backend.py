@@ -102,3 +102,23 @@ def test_custom_task_space_and_drawn_cells():
     assert backend.model.geom("cell_1_0").id >= 0
     assert np.allclose(backend.model.geom("cell_1_0").pos[:2],
                        space.cell_position((1, 0))[:2])
+
+
+def test_kinematic_mode_follows_the_plan_exactly():
+    backend = MujocoUR5Backend(physics=False)
+    space = backend.space
+    q1 = space.joints_for_cell((2, 0))
+    backend.advance(0.1)
+    backend.move_joints(q1, 1.0)
+    backend.advance(0.5)
+    planned = backend._commanded()[0]
+    assert np.allclose(backend.joint_positions(), planned)
+    assert np.allclose(backend.tool_pose()[:3], space.kinematics.fk(planned)[:3, 3], atol=1e-12)
+    assert backend.is_moving()
+    backend.advance(0.6)
+    assert not backend.is_moving()
+    assert backend.motion_starts == [pytest.approx(0.096)]  # 12 whole ticks of 8 ms
+    assert backend.arrivals == [pytest.approx(1.096)]
+    assert np.allclose(backend.tool_pose()[:3], space.cell_position((2, 0)), atol=1e-9)
+    backend.lag_joint(0, 0.5)  # a servo fault needs the dynamics
+    assert backend.physics

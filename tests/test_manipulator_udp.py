@@ -198,7 +198,7 @@ def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
 
 
 def test_out_of_range_commands_are_rejected_with_a_reason(server):
-    driver, log = make_driver(server.address)
+    driver, _log = make_driver(server.address)
     driver.open(3.0)
     try:
         with pytest.raises(DeviceError, match=r"cell \(9, 9\) is not a configured grid cell"):
@@ -310,7 +310,7 @@ def test_robot_server_cli(tmp_path):
         line = proc.stdout.readline()
         assert line.startswith("robot server listening on 127.0.0.1:"), line
         port = int(line.split()[4].rsplit(":", 1)[1])
-        driver, log = make_driver(("127.0.0.1", port), key=b"cli-shared-secret",
+        driver, _log = make_driver(("127.0.0.1", port), key=b"cli-shared-secret",
                                   move_duration=0.3)
         driver.open(10.0)
         try:
@@ -327,5 +327,5 @@ def test_robot_server_cli(tmp_path):
     assert proc.returncode == 0, err
     assert "executed 2 commands" in out  # the move and the stop on close
     r = subprocess.run([sys.executable, "-m", "errloop.cli", "robot-server", "--key", "short"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+                       cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2 and "at least 8 bytes" in r.stderr
