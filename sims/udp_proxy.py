@@ -97,5 +97,5 @@ class LossyUDPProxy:
                     continue
                 due = time.monotonic() + self._rng.uniform(0.0, self.max_delay_s)
                 heapq.heappush(self._queue, (due, next(self._order), data, dest))
-        except Exception as exc:  # surfaced by close()
+        except Exception as exc:  # noqa: BLE001 - surfaced by close()
             self._error = exc
