@@ -108,6 +108,7 @@ class UR5UDPManipulator(Manipulator):
         self._state_t = 0.0  # session time of the last STATE
         self._link_ok = True
         self._safety = "normal"
+        self._feedback_ok = True
         self._move: _Move | None = None
         self._cell: Cell | None = None
         self._arrived = context.clock.new_event()
@@ -313,6 +314,12 @@ class UR5UDPManipulator(Manipulator):
             bus.publish(DeviceCondition(t=self._session(state.time), device=self.name,
                                         condition="ok" if state.safety == "normal"
                                         else state.safety, detail=f"was {previous}"))
+        if state.feedback_ok != self._feedback_ok:
+            self._feedback_ok = state.feedback_ok
+            bus.publish(DeviceCondition(
+                t=self._session(state.time), device=self.name,
+                condition="ok" if state.feedback_ok else "feedback_lost",
+                detail="" if state.feedback_ok else "joint and tool readings are frozen"))
         t = self._session(state.time)
         with self._det_lock:
             onset = self.detector.update(t, np.array(state.tool))

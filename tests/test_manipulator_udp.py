@@ -269,6 +269,19 @@ def test_protective_stop_is_reported_and_needs_rearm(server, backend):
         driver.close()
 
 
+def test_lost_feedback_is_reported(server, backend):
+    driver, log = make_driver(server.address)
+    driver.open(3.0)
+    try:
+        backend.feedback_lost = True
+        assert wait_for(lambda: any(e.condition == "feedback_lost"
+                                    for e in log.of_type(DeviceCondition)))
+        backend.feedback_lost = False
+        assert wait_for(lambda: [e.condition for e in log.of_type(DeviceCondition)][-1] == "ok")
+    finally:
+        driver.close()
+
+
 def test_open_fails_clearly_without_a_server_or_with_the_wrong_key(server):
     driver, _ = make_driver(server.address, key=b"wrong-key-123")
     with pytest.raises(DeviceError, match="no STATE from the robot server.*same key"):
