@@ -276,3 +276,24 @@ def test_robot_server_runs_on_a_controller_through_rtde():
         out, err = server.communicate(timeout=20)
         sim.close()
     assert "executed" in out, err
+
+
+def test_cb_series_controller_at_125_hz_moves_and_stamps_events_on_the_session_clock():
+    sim = controller(series="cb")
+    try:
+        arm, log = _arm(sim, move_s=0.1)
+        clock = arm.context.clock
+        try:
+            assert arm.link.client.frequency == 125.0
+            for cell in [(1, 0), (1, 1), (0, 1)]:
+                sent = clock.now()
+                arm.move_to_cell(cell)
+                assert arm.wait_until_arrived(5)
+                done = clock.now()
+                onset, arrival = log.of_type(MovementOnset)[-1], log.of_type(ArrivalEvent)[-1]
+                assert sent < onset.t < arrival.t <= done + 0.008
+                assert arrival.cell == cell
+        finally:
+            arm.close()
+    finally:
+        sim.close()
