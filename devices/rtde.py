@@ -262,8 +262,9 @@ class RTDEClient:
     def _pump(self) -> None:
         assert self._output is not None
         recipe_id = self._output.recipe_id
+        stall = max(self.stall_timeout, 3.0 / self.frequency)  # slow recipes are not stalls
         while not self._stop.is_set():
-            packets = self._receive(self.clock.now() + self.stall_timeout)
+            packets = self._receive(self.clock.now() + stall)
             now = self.clock.now()
             for packet in packets:
                 if packet.type == PacketType.DATA_PACKAGE:

@@ -47,6 +47,8 @@ OUTPUTS = (
 COMMAND_INPUTS = (prog.CMD_SEQ, prog.CMD_KIND, *prog.TARGET, prog.DURATION)
 #: Heartbeats per second; a few per watchdog period so one late packet does not trip it.
 HEARTBEAT_HZ = 50.0
+#: Slowest state stream that still carries enough heartbeats (they are sent on packages).
+MIN_FREQUENCY = 20.0
 
 _EMERGENCY_BITS = (
     (1 << SafetyMode.BIT_SYSTEM_EMERGENCY_STOPPED)
@@ -275,8 +277,11 @@ class UR5RTDE(Manipulator):
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         frequency = url.param("frequency", float, 0.0) or None
-        if frequency is not None and not 0 < frequency <= 500:
-            raise url.error(f"parameter 'frequency'={frequency}: expected 1-500 Hz")
+        if frequency is not None and not MIN_FREQUENCY <= frequency <= 500:
+            raise url.error(
+                f"parameter 'frequency'={frequency}: expected {MIN_FREQUENCY:g}-500 Hz "
+                "(the heartbeat rides on the state stream and must beat the watchdog)"
+            )
         return cls(
             context,
             host,

@@ -182,6 +182,8 @@ def test_url_errors_name_the_problem():
         create_device("manipulator", "ur5+rtde://127.0.0.1?move_s=0", context)
     with pytest.raises(ValueError, match="origin"):
         create_device("manipulator", "ur5+rtde://127.0.0.1?origin=1,2", context)
+    with pytest.raises(ValueError, match="watchdog"):
+        create_device("manipulator", "ur5+rtde://127.0.0.1?frequency=5", context)
     with pytest.raises(ValueError, match="unknown parameter"):
         create_device("manipulator", "ur5+rtde://127.0.0.1?speed=3", context)
     with pytest.raises(ValueError, match="host"):
