@@ -298,10 +298,11 @@ def test_output_rate_follows_the_recipe_and_the_series_cap():
             raw.request(rp.encode_packet(S))
             recipe = Recipe(1, ("timestamp",), ("DOUBLE",))
             stamps = [
-                recipe.unpack(raw.packet(skip_data=False).payload)["timestamp"] for _ in range(30)
+                recipe.unpack(raw.packet(skip_data=False).payload)["timestamp"] for _ in range(60)
             ]
             steps = np.diff(stamps)  # a loaded machine may skip cycles, never add any
-            assert np.isclose(np.median(steps), step) and steps.min() > step - 1e-9, steps
+            assert steps.min() > step - 1e-9, steps
+            assert np.mean(np.isclose(steps, step)) > 0.5, steps
         finally:
             raw.close()
             sim.close()
