@@ -6,8 +6,9 @@ deadlines steps the backend, runs the behaviour of the shipped URScript program
 (:mod:`errloop.devices.ur5_program`) on the registers, and streams each client's output
 recipes. Like a real controller: unknown names answer ``NOT_FOUND``, an input already taken
 by another client ``IN_USE``, a name list may end with a comma, recipes are numbered from 1
-in setup order, each request gets exactly one reply, the output rate is capped by the
-controller series, and a client that stops reading is dropped instead of buffered forever.
+in setup order, each request gets exactly one reply, input data packages apply with or
+without a start, the output rate is capped by the controller series, and a client that stops
+reading is dropped instead of buffered forever.
 """
 
 from __future__ import annotations
@@ -596,8 +597,8 @@ class SimURController:
             if not packet.payload or packet.payload[0] not in conn.inputs:
                 rid = packet.payload[0] if packet.payload else None
                 raise RTDEProtocolError(f"data package for unknown input recipe {rid}")
-            if not conn.started:
-                raise RTDEProtocolError("data package before start")
+            # like a real controller, inputs apply whether or not outputs are started
+            # (ur-rtde's RTDEIOInterface never sends a start)
             self.inputs.update(conn.inputs[packet.payload[0]].unpack(packet.payload))
         else:
             raise RTDEProtocolError(f"{packet.type_name!r} is a reply, not a request")

@@ -17,6 +17,7 @@ import pytest
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext
+from errloop.devices.rtde import RTDEClient
 from errloop.devices.ur5_rtde import UR5RTDE
 from rtde_support import controller, loopback_host
 
@@ -124,3 +125,40 @@ def test_ur_rtde_sees_a_protective_stop():
     finally:
         sim.close()
     assert {s["safety_mode"] for s in samples} == {3}
+
+
+WRITER = r"""
+import sys
+import rtde_io
+io = rtde_io.RTDEIOInterface(sys.argv[1])
+ok = [io.setInputIntRegister(18, 42), io.setInputDoubleRegister(19, 2.5), io.setSpeedSlider(0.25),
+      io.setStandardDigitalOut(3, True)]
+io.disconnect()
+print(all(ok))
+"""
+
+
+def test_ur_rtde_writes_input_registers_through_input_recipes():
+    """RTDEIOInterface sets up 16 input recipes (no start) and writes through them."""
+    sim = controller(loopback_host(), 30004)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", WRITER, sim.host],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr[-2000:]
+        # the writer closed its link after its last write; the controller applied them in order
+        with RTDEClient(sim.host, sim.port, outputs=["input_int_register_18"]) as client:
+            client.wait_for(lambda s: s["input_int_register_18"] == 42, 2)
+        assert sim.inputs["input_double_register_19"] == 2.5
+        assert (sim.inputs["speed_slider_mask"], sim.inputs["speed_slider_fraction"]) == (1, 0.25)
+        assert (
+            sim.inputs["standard_digital_output_mask"] & 8
+            and sim.inputs["standard_digital_output"] & 8
+        )
+        assert not sim.dropped_clients and not sim.text_messages
+    finally:
+        sim.close()
