@@ -24,6 +24,8 @@ SUBCOMMANDS = (
     "errloop.cli.devices",
     "errloop.cli.cuffs",
     "errloop.cli.study",
+    "errloop.cli.robot_server",
+    "errloop.cli.ur_sim",
 )
 
 

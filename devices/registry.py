@@ -36,6 +36,8 @@ DEVICE_KINDS = ("amplifier", "manipulator", "vibrotactile", "camera")
 BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
+    ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
+    ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
     ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",
     ("vibrotactile", "can"): "errloop.devices.can_cuffs:CanCuffs",

@@ -1,0 +1,31 @@
+"""Shared pieces of the RTDE tests: per-test loopback addresses and a fast MuJoCo controller."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from typing import Any
+
+import numpy as np
+from errloop.core.task_space import TaskSpace
+from errloop.sims.ur_controller import SimURController, mujoco_controller
+
+_hosts = itertools.count((os.getpid() * 7) % 252)
+
+
+def loopback_host() -> str:
+    """A 127.0.0.x of its own for each controller, so port 30004 never clashes."""
+    return f"127.0.0.{2 + next(_hosts) % 252}"
+
+
+def fast_space() -> TaskSpace:
+    """The default task space with 2 cm cells and the UR5's top joint speed, so tests move fast."""
+    return TaskSpace(spacing=0.02, max_speed=np.pi, max_acceleration=np.radians(8000.0))
+
+
+def controller(host: str | None = None, port: int = 0, **options: Any) -> SimURController:
+    """A started MuJoCo-backed controller (ephemeral RTDE and dashboard ports by default)."""
+    options.setdefault("dashboard_port", 0)
+    options.setdefault("unlock_delay", 0.2)
+    options.setdefault("space", fast_space())
+    return mujoco_controller(host or loopback_host(), port, **options).start()
