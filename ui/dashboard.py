@@ -103,6 +103,7 @@ class Dashboard:
         self.rate = 0.0
         self._eeg: SampleRingBuffer | None = None
         self.averages: RunningAverages | None = None
+        self._early_commands: deque[tuple[float, bool]] = deque(maxlen=100)
 
     # -------------------------------------------------------------------- events
 
@@ -125,6 +126,8 @@ class Dashboard:
                     self._commands.pop(min(self._commands))
                 if self.averages is not None:
                     self.averages.command(event.t, event.is_error)
+                else:  # no EEG yet: epoch it once the rate is known
+                    self._early_commands.append((event.t, event.is_error))
                 return set()
             if isinstance(event, CursorShown) and event.source == "display":
                 t_cmd = self._commands.get(event.trial)
@@ -187,6 +190,9 @@ class Dashboard:
                 capacity = max(int(rate * max(self.eeg_seconds, 2.5)), 16)
                 self._eeg = SampleRingBuffer(capacity, len(channel_names))
                 self.averages = RunningAverages(rate)
+                for t, is_error in self._early_commands:
+                    self.averages.command(t, is_error)
+                self._early_commands.clear()
             self._eeg.append(data, np.asarray(timestamps, dtype=float))
             if self.averages is not None and self.average_channel in self.channel_names:
                 self.averages.feed(self._eeg, self.channel_names.index(self.average_channel))

@@ -225,7 +225,7 @@ class UiServer:
             web.get("/", self._page("person.html", operator=False)),
             web.get("/operator", self._page("operator.html", operator=True)),
             web.get("/static/{name}", self._static),
-            web.get("/favicon.ico", lambda request: _no_content()),
+            web.get("/favicon.ico", _no_content),
             web.get("/ws/person", self._ws_person),
             web.get("/ws/operator", self._ws_operator),
         ])
@@ -492,7 +492,7 @@ class UiServer:
                 "ok": action != "resume" or self.control.state is ControlState.RUNNING}
 
 
-async def _no_content() -> web.Response:
+async def _no_content(request: web.Request) -> web.Response:
     return web.Response(status=204)
 
 

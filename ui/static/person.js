@@ -78,9 +78,12 @@ function draw(ts) {
   document.body.dataset.grid = state.layout ? state.layout.grid : "";
   document.body.dataset.frames = String(state.frames);
   if (state.pending && sync.ready) {
-    // ts is this frame's requestAnimationFrame time on the performance.now() base
-    const t = sync.toSession(ts);
-    ws.send(JSON.stringify({type: "drawn", seq: state.pending.seq, t: t}));
+    // The cursor is now on the canvas and goes out with this animation frame. ts (the
+    // frame's begin time) can precede the message's arrival, so the report is the end of
+    // drawing inside the requestAnimationFrame callback, on the session clock.
+    const t = sync.toSession(performance.now());
+    ws.send(JSON.stringify({type: "drawn", seq: state.pending.seq, t: t,
+                            frame_t: sync.toSession(ts)}));
     state.drawnSeq = state.pending.seq;
     document.body.dataset.drawnSeq = String(state.pending.seq);
     state.pending = null;

@@ -1,0 +1,130 @@
+"""The GUI on the simulated devices in real time: ``python -m errloop.ui.demo configs/sim.toml``.
+
+Runs the training phase of the config on the wall clock with the GUI attached: the person's
+view shows the grid and cursor (over the simulated camera's video when the config or
+``--camera`` names one), the operator's view shows the EEG, averages at FCz, device health
+and the learning curve, and its controls pause, resume or abort the protocol. It is also
+the reference for wiring :class:`~errloop.ui.server.UiServer` into a session runner.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from errloop.core.clock import Clock, WallClock
+from errloop.core.config import SessionConfig, load_config
+from errloop.core.events import EventBus
+from errloop.devices.base import DeviceContext
+from errloop.protocol.control import SessionAborted, SessionControl
+from errloop.protocol.devices import DeviceSet
+from errloop.protocol.training import TrainingProtocol, TrainingTrial
+from errloop.sims.wiring import attach_simulations
+
+from .server import UiServer
+
+__all__ = ["feed_eeg", "main", "run_demo"]
+
+
+def feed_eeg(devices: DeviceSet, ui: UiServer, clock: Clock, stop: threading.Event,
+             period: float = 0.05) -> None:
+    """Read the amplifier and hand the chunks to the GUI (with stream figures) until ``stop``."""
+    amp = devices.amplifier
+    total, t_first = 0, None
+    while not stop.wait(period):
+        chunk = amp.read(timeout=0.0)
+        if not len(chunk):
+            continue
+        ui.push_eeg(chunk.data, chunk.timestamps, amp.channel_names, amp.sampling_rate)
+        total += len(chunk)
+        t_first = chunk.timestamps[0] if t_first is None else t_first
+        span = chunk.timestamps[-1] - t_first
+        ui.set_health(amp.name, stream=amp.stream_state.value, samples=total,
+                      rate_hz=round(total / span, 1) if span > 0 else 0.0,
+                      gap=bool(chunk.gap_before))
+
+
+def run_demo(config: SessionConfig, host: str = "127.0.0.1", port: int = 8765,
+             camera: str | None = None, wait_start: bool = False,
+             ready: threading.Event | None = None,
+             servers: list[UiServer] | None = None) -> list[TrainingTrial]:
+    """Run the training phase in real time with the GUI; returns the trials made.
+
+    ``ready`` is set once the GUI serves; ``servers`` receives the :class:`UiServer`
+    (both for callers that drive a browser against it).
+    """
+    if camera is not None:
+        config = replace(config, devices=replace(config.devices, camera=camera))
+    clock, bus = WallClock(), EventBus()
+    control = SessionControl(clock, bus)
+    devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
+    devices.open()
+    detach = attach_simulations(devices.amplifier, bus)
+    follow = getattr(devices.camera, "follow", None)
+    if follow is not None:
+        follow(devices.manipulator)
+    homography = getattr(devices.camera, "overlay_homography", None)
+    ui = UiServer(bus, control, clock, host, port, camera=devices.camera,
+                  homography=homography() if homography is not None else None,
+                  line_length=config.training.grid_length,
+                  diamond_radius=config.testing.grid_radius)
+    stop = threading.Event()
+    feeder = threading.Thread(target=feed_eeg, args=(devices, ui, clock, stop),
+                              name="ui-eeg", daemon=True)
+    trials: list[TrainingTrial] = []
+    try:
+        ui.start()
+        if servers is not None:
+            servers.append(ui)
+        feeder.start()
+        if ready is not None:
+            ready.set()
+        if wait_start and not ui.wait_for_start(timeout=3600.0):
+            raise SessionAborted("nobody pressed Start within an hour")
+        protocol = TrainingProtocol(config.training, config.feedback, config.session.condition,
+                                    devices, clock, bus,
+                                    np.random.default_rng(config.session.seed),
+                                    on_trial=lambda trial: control.checkpoint())
+        trials = protocol.run()
+    except SessionAborted as exc:
+        print(f"stopped: {exc}", file=sys.stderr)
+    finally:
+        stop.set()
+        if feeder.is_alive():
+            feeder.join(5.0)
+        ui.stop()
+        for d in detach:
+            d()
+        devices.close()
+    ui.check()
+    return trials
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m errloop.ui.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("config", type=Path, help="session config (TOML), e.g. configs/sim.toml")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default loopback; others need the printed token)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port)")
+    p.add_argument("--camera", help="camera URL overriding the config, e.g. sim://")
+    p.add_argument("--wait-start", action="store_true",
+                   help="wait for Start in the operator's view before the first move")
+    args = p.parse_args(argv)
+    try:
+        config = load_config(args.config)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    trials = run_demo(config, args.host, args.port, args.camera, args.wait_start)
+    print(f"{len(trials)} trials")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
