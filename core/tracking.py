@@ -26,20 +26,28 @@ class Detection:
 
 def detect_marker(
     image: np.ndarray,
-    colour: Sequence[int] = (255, 0, 255),
-    tolerance: float = 60.0,
+    colour: Sequence[int] = (230, 13, 13),
+    tolerance: float = 0.12,
+    min_brightness: int = 20,
     min_pixels: int = 6,
 ) -> Detection | None:
-    """Centroid of the pixels within ``tolerance`` (RGB distance) of ``colour``; None if too few.
+    """Centroid of the marker-coloured pixels; None when fewer than ``min_pixels``.
 
-    ``image`` is (height, width, 3) uint8 RGB. The centroid is taken around the densest
-    blob (pixels within 3 median-absolute-deviations of the median) so a few stray pixels
-    of a similar colour elsewhere do not pull it away.
+    ``image`` is (height, width, 3) uint8 RGB. Pixels match by chromaticity (RGB divided
+    by its sum, so shading of a lit sphere does not matter) within ``tolerance`` of
+    ``colour``'s, and must be brighter than ``min_brightness`` (sum / 3). The centroid is
+    taken over the densest blob (pixels near the median) so stray pixels of a similar
+    colour elsewhere do not pull it away. Coordinates: (0, 0) is the image's top-left
+    corner, pixel centres are at .5 (as in :mod:`errloop.core.overlay`).
     """
     if image.ndim != 3 or image.shape[2] < 3:
         raise ValueError(f"detect_marker needs an (h, w, 3) RGB image, got {image.shape}")
-    diff = image[:, :, :3].astype(np.int32) - np.asarray(colour[:3], dtype=np.int32)
-    mask = np.einsum("ijk,ijk->ij", diff, diff) <= tolerance * tolerance
+    rgb = image[:, :, :3].astype(np.float32)
+    total = rgb.sum(axis=2)
+    ref = np.asarray(colour[:3], dtype=np.float32)
+    ref = ref / max(float(ref.sum()), 1.0)
+    chroma = rgb / np.maximum(total, 1.0)[:, :, None]
+    mask = (np.linalg.norm(chroma - ref, axis=2) <= tolerance) & (total >= 3 * min_brightness)
     ys, xs = np.nonzero(mask)
     if len(xs) < min_pixels:
         return None
@@ -48,7 +56,8 @@ def detect_marker(
     keep = dist <= max(3.0 * np.median(dist), 2.0)
     if keep.sum() < min_pixels:
         return None
-    return Detection(float(xs[keep].mean()), float(ys[keep].mean()), int(keep.sum()))
+    return Detection(float(xs[keep].mean()) + 0.5, float(ys[keep].mean()) + 0.5,
+                     int(keep.sum()))
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
     ("camera", "opencv"): "errloop.devices.camera_opencv:OpenCVCamera",
+    ("camera", "sim"): "errloop.sims.camera:SimCamera",
 }
 
 
