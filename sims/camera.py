@@ -1,7 +1,8 @@
 """Simulated camera: offscreen MuJoCo rendering of the lab scene, on the session clock.
 
 Renders the UR5 scene of :mod:`errloop.sims.ur5_model` (table, grid, red end-effector
-marker) from its ``scene`` camera at a fixed frame rate. The arm follows a manipulator
+marker; task space and cells from the session config) from its ``scene`` camera at a
+fixed frame rate. The arm follows a manipulator
 (:meth:`SimCamera.follow`): its joint angles when it reports them, otherwise inverse
 kinematics of its tool position. Each frame is stamped with the session time at which the
 arm pose was sampled (the "exposure"); rendering happens after, as a camera's readout does.
@@ -23,9 +24,10 @@ from typing import Any, Self
 
 import numpy as np
 
-from errloop.core.grids import Cell, diamond_grid
+from errloop.core.config import SessionConfig
+from errloop.core.grids import Cell
 from errloop.core.overlay import Homography
-from errloop.core.task_space import TaskSpace, TaskSpaceError
+from errloop.core.task_space import TaskSpace, TaskSpaceError, session_cells
 from errloop.devices.base import Camera, DeviceContext, DeviceError, Frame, Manipulator
 from errloop.devices.url import DeviceURL
 
@@ -79,8 +81,9 @@ class SimCamera(Camera):
         from .ur5_model import load_model
 
         self.size, self.fps, self.camera_name, self.shadows = size, float(fps), camera, shadows
-        self.space = space or TaskSpace()
-        self.cells = tuple(cells) if cells is not None else diamond_grid(3).cells
+        config = context.config or SessionConfig()
+        self.space = space or TaskSpace.from_config(config.robot)
+        self.cells = tuple(cells) if cells is not None else tuple(session_cells(config))
         self.model = load_model(self.space.kinematics, self.space, self.cells)
         self._tune_model(antialias)
         try:

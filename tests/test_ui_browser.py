@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import io
 import threading
 import urllib.error
 import urllib.request
@@ -255,3 +257,56 @@ def test_token_required_off_loopback_and_checked_on_loopback(browser):
     off = UiServer(bus, control, clock, host="0.0.0.0", port=0, announce=lines.append)
     assert off.token and len(off.token) >= 20
 
+
+
+def test_overlay_over_the_simulated_video_matches_the_end_effector(browser):
+    """The browser's grid overlay sits on the rendered marker of the simulated arm."""
+    from PIL import Image
+
+    from errloop.core.tracking import detect_marker
+    from errloop.devices.base import DeviceContext
+    from errloop.sims.camera import SimCamera
+    from errloop.sims.manipulator import SimManipulator
+
+    clock, bus = WallClock(), EventBus()
+    ctx = DeviceContext(clock=clock, bus=bus)
+    control = SessionControl(clock, bus)
+    arm = SimManipulator(ctx, move_duration=0.3, onset_latency=0.0)
+    cam = SimCamera(ctx, fps=15.0, queue=2)
+    cam.follow(arm)
+    with arm, cam, UiServer(bus, control, clock, port=0, camera=cam,
+                            homography=cam.overlay_homography(arm),
+                            announce=lambda line: None) as ui:
+        page = browser.new_page()
+        page.goto(ui.url + "/")
+        page.wait_for_function("Number(document.body.dataset.frames) > 2", timeout=20_000)
+        bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))
+        errors = []
+        for trial, (frm, to) in enumerate([((0, 0), (1, 0)), ((1, 0), (1, 1)),
+                                           ((1, 1), (0, 1))], 1):
+            _command(clock, bus, trial, frm, to, target=(0, 3), phase="route_learning")
+            arm.move_to_cell(to, trial)
+            assert arm.wait_until_arrived(5.0)
+            t_arrived = clock.now()
+            page.wait_for_function(f"window.errloopPerson.frame.t > {t_arrived}",
+                                   timeout=10_000)
+            shot = page.evaluate("""() => {
+                const f = window.errloopPerson.frame;
+                const c = document.createElement("canvas");
+                c.width = f.bitmap.width; c.height = f.bitmap.height;
+                c.getContext("2d").drawImage(f.bitmap, 0, 0);
+                const L = window.errloopPerson.layout;
+                return {png: c.toDataURL("image/png"), layout: L};
+            }""")
+            raw = base64.b64decode(shot["png"].split(",", 1)[1])
+            image = np.asarray(Image.open(io.BytesIO(raw)).convert("RGB"))
+            det = detect_marker(image)
+            assert det is not None
+            layout = shot["layout"]
+            (u, v), = [p for c, p in zip(layout["cells"], layout["pixels"], strict=True)
+                       if tuple(c) == to]
+            errors.append(float(np.hypot(det.x - u, det.y - v)))
+        page.wait_for_function("document.body.dataset.recordedSeq === '3'", timeout=10_000)
+        page.screenshot(path=artifact("person_video_overlay.png"))
+        page.close()
+    assert max(errors) < 4.0, errors
