@@ -21,13 +21,13 @@ place in the file (paced playback). Needs the ``camera`` extra (``opencv-python-
 from __future__ import annotations
 
 import threading
-from collections import deque
 from pathlib import Path
 from typing import Any, Self
 
 import numpy as np
 
 from .base import Camera, DeviceContext, DeviceError, Frame
+from .frame_queue import FrameQueue
 from .url import DeviceURL
 
 __all__ = ["OpenCVCamera"]
@@ -67,22 +67,16 @@ class OpenCVCamera(Camera):
         super().__init__(context, name or f"camera:opencv({source})")
         if api not in _APIS:
             raise ValueError(f"api {api!r}: expected one of {sorted(_APIS)}")
-        if queue < 1:
-            raise ValueError("queue must be >= 1")
         self.source, self.api, self.size, self.fps = source, api, size, fps
         self.loop, self.pace, self.latency_s = loop, pace, latency_s
         self.is_file = isinstance(source, str) and Path(source).is_file()
-        self._frames: deque[Frame] = deque(maxlen=queue)
-        self._cond = threading.Condition()
+        self._queue = FrameQueue(self.name, queue)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
-        self._ended = False
         self._cap: Any = None
         self._resolution = (0, 0)
         self._rate = 0.0
         self._index = 0
-        self.dropped = 0
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
@@ -138,27 +132,16 @@ class OpenCVCamera(Camera):
         self._resolution = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
                             int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self._stop.clear()
-        self._error, self._ended, self._index, self.dropped = None, False, 0, 0
-        self._frames.clear()
+        self._queue.reset()
+        self._index = 0
         self._thread = threading.Thread(target=self._grab_loop, name=f"{self.name}-grab",
                                         daemon=True)
         self._thread.start()
-        with self._cond:
-            if not self._cond.wait_for(lambda: self._frames or self._error or self._ended,
-                                       timeout):
-                self._shutdown()
-                raise DeviceError(f"{self.name}: no frame within {timeout} s")
-            if self._error is not None:
-                error = self._error
-                self._shutdown()
-                raise DeviceError(f"{self.name}: {error}") from error
-            if not self._frames:
-                self._shutdown()
-                raise DeviceError(f"{self.name}: {self.source!r} delivered no frame")
-        first = self._frames[0] if self._frames else None
-        if first is not None:
-            h, w = first.image.shape[:2]
-            self._resolution = (w, h)
+        try:
+            self._queue.wait_first(timeout)
+        except DeviceError:
+            self._shutdown()
+            raise
 
     def _shutdown(self) -> None:
         self._stop.set()
@@ -202,42 +185,27 @@ class OpenCVCamera(Camera):
                         self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
                         t0, file_index = t0 + file_index / self._rate, 0
                         continue
-                    with self._cond:
-                        self._ended = True
-                        self._cond.notify_all()
+                    self._queue.end(f"end of video ({self._index} frames)")
                     return
                 t = (t0 + file_index / self._rate if self.is_file and self.pace
                      else grabbed - self.latency_s)
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr.ndim == 3 else np.repeat(
                     bgr[:, :, None], 3, axis=2)
-                self._push(Frame(image=rgb, t=t, index=self._index,
-                                 meta={"source": str(self.source), "file_frame": file_index}))
+                if self._index == 0:  # what the device really delivers
+                    self._resolution = (rgb.shape[1], rgb.shape[0])
+                self._queue.put(Frame(image=rgb, t=t, index=self._index,
+                                      meta={"source": str(self.source), "file_frame": file_index}))
                 self._index += 1
                 file_index += 1
         except Exception as exc:  # noqa: BLE001 - re-raised by read()
-            with self._cond:
-                self._error = exc
-                self._cond.notify_all()
+            self._queue.fail(exc)
 
-    def _push(self, frame: Frame) -> None:
-        with self._cond:
-            if len(self._frames) == self._frames.maxlen:
-                self.dropped += 1
-            self._frames.append(frame)
-            self._cond.notify_all()
+    @property
+    def dropped(self) -> int:
+        """Frames a slow reader lost (the oldest go first)."""
+        return self._queue.dropped
 
     def read(self, timeout: float) -> Frame:
         """The oldest undelivered frame; ``meta["dropped"]`` counts frames a slow reader lost."""
         self._require_open()
-        with self._cond:
-            if not self._cond.wait_for(lambda: self._frames or self._error or self._ended,
-                                       timeout):
-                raise TimeoutError(f"{self.name}: no frame within {timeout} s")
-            if self._frames:
-                frame = self._frames.popleft()
-                return Frame(frame.image, frame.t, frame.index,
-                             {**frame.meta, "dropped": self.dropped})
-            if self._error is not None:
-                raise DeviceError(f"{self.name}: capture failed: {self._error}") from self._error
-            raise DeviceError(f"{self.name}: end of video ({self._index} frames)")
-
+        return self._queue.get(timeout)

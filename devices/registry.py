@@ -37,6 +37,7 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
+    ("camera", "genicam"): "errloop.devices.camera_genicam:GenICamCamera",
     ("camera", "opencv"): "errloop.devices.camera_opencv:OpenCVCamera",
     ("camera", "sim"): "errloop.sims.camera:SimCamera",
 }
