@@ -196,7 +196,7 @@ class GenICamCamera(Camera):
             for path in files:
                 try:
                     harvester.add_file(str(path), check_existence=True, check_validity=True)
-                except Exception as exc:  # noqa: BLE001 - Harvesters raises several types
+                except Exception as exc:  # Harvesters raises several types
                     raise DeviceError(f"{self.name}: {path} is not a usable GenTL producer "
                                       f"(the vendor's .cti library): {exc}") from exc
             harvester.update()
@@ -216,7 +216,7 @@ class GenICamCamera(Camera):
             for node, value in self.features.items():
                 try:
                     getattr(nodes, node).value = value
-                except Exception as exc:  # noqa: BLE001 - name the feature that failed
+                except Exception as exc:  # name the feature that failed
                     acquirer.destroy()
                     raise DeviceError(f"{self.name}: cannot set {node}={value!r}: {exc}") from exc
             self._resolution = (int(nodes.Width.value), int(nodes.Height.value))

@@ -26,7 +26,7 @@ def _frame(i: int) -> np.ndarray:
 
 def _index_of(rgb: np.ndarray) -> int:
     cols = np.nonzero(rgb[40:60].mean(axis=(0, 2)) > 128)[0]
-    return int(round((cols.mean() - 1.5 - 4) / 5))
+    return round((cols.mean() - 1.5 - 4) / 5)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_bad_sources_fail_clearly(tmp_path, ctx):
     with pytest.raises(DeviceURLError, match="device index"):
         create_device("camera", "opencv://cam0", ctx)
     with pytest.raises(DeviceURLError, match="unknown parameter"):
-        create_device("camera", f"opencv://0?widht=3", ctx)
+        create_device("camera", "opencv://0?widht=3", ctx)
     with pytest.raises(DeviceURLError, match="api"):
         create_device("camera", "opencv://0?api=quicktime", ctx)
     with pytest.raises(DeviceURLError, match="width"):

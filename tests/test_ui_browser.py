@@ -75,7 +75,7 @@ def _canvas_rgb(page, x, y):
 
 
 def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
-    clock, bus, log, control, ui = session
+    clock, bus, log, _, ui = session
     page = browser.new_page()
     errors = []
     page.on("pageerror", errors.append)
@@ -122,7 +122,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
 
 
 def test_person_view_is_read_only(session, browser):
-    clock, bus, log, control, ui = session
+    _, _, log, control, ui = session
     page = browser.new_page()
     page.goto(ui.url + "/")
     page.wait_for_function("document.body.dataset.connection === 'open'", timeout=10_000)
@@ -145,7 +145,7 @@ def test_person_view_is_read_only(session, browser):
 
 
 def test_operator_view_panels_and_confirmed_controls(session, browser):
-    clock, bus, log, control, ui = session
+    clock, bus, _, control, ui = session
     page = browser.new_page()
     errors = []
     page.on("pageerror", errors.append)
