@@ -121,12 +121,13 @@ class SimCamera(Camera):
     def _tune_model(self, antialias: bool) -> None:
         """This camera's copy of the scene: software-rendering budget and a visible marker.
 
-        Multisampling and an oversized offscreen buffer cost more than half the frame time
-        on a CPU renderer; the lights are dimmed so the table is not burnt out; the marker
+        Multisampling, an oversized offscreen buffer and finely tessellated capsules cost
+        most of the frame time on a CPU renderer; the lights are dimmed so the table is not burnt out; the marker
         moves from the flange to a point below it on the tool axis, so the scene camera sees it as the one distinguishable point.
         """
         vis = self.model.vis
         vis.quality.offsamples = 4 if antialias else 0
+        vis.quality.numslices, vis.quality.numstacks = 12, 8  # coarser capsules: 1.5-2x faster
         vis.global_.offwidth, vis.global_.offheight = self.size
         vis.headlight.diffuse[:] = 0.25
         vis.headlight.ambient[:] = 0.15
