@@ -22,7 +22,6 @@ from errloop.sims.camera import SimCamera
 from errloop.ui.browser import browser_context
 from errloop.ui.server import UiServer
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 RENDER_SECONDS = 3.0
 N_COMMANDS = 40
 

@@ -219,7 +219,6 @@ class SimCamera(Camera):
         return self.fps
 
     def _open(self, timeout: float) -> None:
-        os.environ.setdefault("MUJOCO_GL", "egl")
         self._stop.clear()
         started = threading.Event()
         failure: list[BaseException] = []
@@ -248,8 +247,9 @@ class SimCamera(Camera):
             failure.append(exc)
             self._available.set()
             raise DeviceError(
-                f"{self.name}: offscreen rendering unavailable ({exc}); set MUJOCO_GL=egl "
-                "or osmesa and install libegl1 / libosmesa6") from exc
+                f"{self.name}: offscreen rendering unavailable with MUJOCO_GL="
+                f"{os.environ.get('MUJOCO_GL', '(unset)')} ({exc}); set MUJOCO_GL=egl or osmesa "
+                "before mujoco is first imported and install libegl1 / libosmesa6") from exc
         data = mujoco.MjData(self.model)
         option = mujoco.MjvOption()
         period, t0, k, index = 1.0 / self.fps, clock.now(), 0, 0

@@ -118,7 +118,14 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
     page.screenshot(path=artifact("person_target_learning.png"))
     assert not errors
     assert all(0 <= d < 1.0 for d in reports)
+    display = ui.dashboard.health_message()["devices"]["person's view"]
+    assert display["condition"] == "ok" and display["connected"] == 1
     page.close()
+    for _ in range(100):  # the server notices the page is gone
+        if ui.dashboard.health_message()["devices"]["person's view"]["connected"] == 0:
+            break
+        clock.sleep(0.05)
+    assert ui.dashboard.health_message()["devices"]["person's view"]["condition"] == "disconnected"
 
 
 def test_person_view_is_read_only(session, browser):

@@ -84,6 +84,7 @@ class _PersonClient:
     wants_frame: bool = True
     last_frame: int = -1
     reported_seq: int = 0
+    visible: bool = True
 
 
 class UiServer:
@@ -400,6 +401,7 @@ class UiServer:
         state = self.scene.state
         client.reported_seq = state.cursor_seq  # only changes after connecting are reported
         self._persons[ws] = client
+        self._display_health()
         try:
             await ws.send_json(self._hello("person"))
             await ws.send_json(grid_layout(state.grid, self.homography))
@@ -413,7 +415,16 @@ class UiServer:
                     await ws.send_json(reply)
         finally:
             self._persons.pop(ws, None)
+            self._display_health()
         return ws
+
+    def _display_health(self) -> None:
+        """The operator sees whether a person's view is connected and on screen."""
+        clients = list(self._persons.values())
+        visible = sum(c.visible for c in clients)
+        link = "ok" if visible else ("hidden" if clients else "disconnected")
+        self.set_health("person's view", condition=link, connected=len(clients),
+                        visible=visible)
 
     def _person_message(self, client: _PersonClient, text: str) -> dict[str, Any] | None:
         """The person's page may only sync clocks, ask for frames and report draw times."""
@@ -431,6 +442,10 @@ class UiServer:
             return None
         if kind == "drawn":
             return self._drawn(client, msg)
+        if kind == "visibility":
+            client.visible = msg.get("visible") is True
+            self._display_health()
+            return None
         return {"type": "error", "error": f"the person's view is read-only; {kind!r} refused"}
 
     def _drawn(self, client: _PersonClient, msg: dict[str, Any]) -> dict[str, Any] | None:

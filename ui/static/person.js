@@ -12,7 +12,12 @@ const ws = new WebSocket(wsUrl("/ws/person"));
 ws.binaryType = "arraybuffer";
 const sync = new ClockSync(ws);
 
-ws.onopen = () => { sync.burst(12); setInterval(() => sync.burst(4), 10000); };
+function reportVisibility() {
+  ws.send(JSON.stringify({type: "visibility", visible: document.visibilityState === "visible"}));
+}
+ws.onopen = () => { sync.burst(12); setInterval(() => sync.burst(4), 10000); reportVisibility(); };
+// A hidden page draws nothing (no animation frames): the operator is told.
+document.addEventListener("visibilitychange", reportVisibility);
 ws.onclose = () => { document.body.dataset.connection = "closed"; };
 ws.onmessage = (ev) => {
   if (typeof ev.data !== "string") { onFrame(ev.data); return; }
