@@ -26,6 +26,7 @@ __all__ = [
     "ConfigError",
     "DevicesConfig",
     "FeedbackConfig",
+    "GuiConfig",
     "LearningConfig",
     "RobotConfig",
     "SessionConfig",
@@ -176,6 +177,19 @@ class RobotConfig:
 
 
 @dataclass
+class GuiConfig:
+    """The session's web GUI (person's and operator's views)."""
+
+    host: str = param("127.0.0.1", help="Address to serve on; off loopback a token is required")
+    port: int = param(8765, min=0, max=65535, help="TCP port (0: any free port)")
+    overlay: str = param(
+        "", help="Grid-to-image homography (JSON from 'errloop calibrate-overlay'); empty: "
+        "projected from the simulated camera, or a plain layout without a camera"
+    )
+    eeg_seconds: float = param(5.0, min=1.0, max=60.0, help="EEG shown in the operator's view")
+
+
+@dataclass
 class SessionConfig:
     session: SessionSection = field(default_factory=SessionSection)
     devices: DevicesConfig = field(default_factory=DevicesConfig)
@@ -185,6 +199,7 @@ class SessionConfig:
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
+    gui: GuiConfig = field(default_factory=GuiConfig)
     #: Where the config came from (not a TOML key).
     source: str = field(default="<defaults>", metadata={"internal": True})
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from errloop.core.events import EventBus
-from errloop.devices.base import Amplifier
+from errloop.devices.base import Amplifier, Camera, Manipulator
 
 from .amplifier import SimAmplifier
 from .person import SimulatedPerson
 
-__all__ = ["attach_simulations"]
+__all__ = ["attach_camera", "attach_simulations"]
 
 
 def attach_simulations(amplifier: Amplifier, bus: EventBus) -> list[Callable[[], None]]:
@@ -18,3 +18,11 @@ def attach_simulations(amplifier: Amplifier, bus: EventBus) -> list[Callable[[],
     if isinstance(amplifier, SimAmplifier):
         return [SimulatedPerson(bus, amplifier).close]
     return []
+
+
+def attach_camera(camera: Camera | None, manipulator: Manipulator) -> None:
+    """A simulated camera films the session's arm (real cameras film whatever is there)."""
+    from .camera import SimCamera
+
+    if isinstance(camera, SimCamera):
+        camera.follow(manipulator)

@@ -24,8 +24,9 @@ from errloop.devices.base import DeviceContext
 from errloop.protocol.control import SessionAborted, SessionControl
 from errloop.protocol.devices import DeviceSet
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
-from errloop.sims.wiring import attach_simulations
+from errloop.sims.wiring import attach_camera, attach_simulations
 
+from .calibrate import session_overlay
 from .server import UiServer
 
 __all__ = ["feed_eeg", "main", "run_demo"]
@@ -62,15 +63,13 @@ def run_demo(config: SessionConfig, host: str = "127.0.0.1", port: int = 8765,
         config = replace(config, devices=replace(config.devices, camera=camera))
     clock, bus = WallClock(), EventBus()
     control = SessionControl(clock, bus)
-    devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
+    devices = DeviceSet.from_config(config.devices,
+                                    DeviceContext(clock=clock, bus=bus, config=config))
     devices.open()
     detach = attach_simulations(devices.amplifier, bus)
-    follow = getattr(devices.camera, "follow", None)
-    if follow is not None:
-        follow(devices.manipulator)
-    homography = getattr(devices.camera, "overlay_homography", None)
+    attach_camera(devices.camera, devices.manipulator)
     ui = UiServer(bus, control, clock, host, port, camera=devices.camera,
-                  homography=homography() if homography is not None else None,
+                  homography=session_overlay(config, devices.camera, devices.manipulator),
                   line_length=config.training.grid_length,
                   diamond_radius=config.testing.grid_radius)
     stop = threading.Event()
