@@ -26,7 +26,6 @@ from errloop.protocol.devices import DeviceSet
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
 from errloop.sims.wiring import attach_camera, attach_simulations
 
-from .calibrate import session_overlay
 from .server import UiServer
 
 __all__ = ["feed_eeg", "main", "run_demo"]
@@ -50,12 +49,13 @@ def feed_eeg(devices: DeviceSet, ui: UiServer, clock: Clock, stop: threading.Eve
                       gap=bool(chunk.gap_before))
 
 
-def run_demo(config: SessionConfig, host: str = "127.0.0.1", port: int = 8765,
+def run_demo(config: SessionConfig, host: str | None = None, port: int | None = None,
              camera: str | None = None, wait_start: bool = False,
              ready: threading.Event | None = None,
              servers: list[UiServer] | None = None) -> list[TrainingTrial]:
     """Run the training phase in real time with the GUI; returns the trials made.
 
+    ``host``/``port`` default to the config's ``[gui]`` section.
     ``ready`` is set once the GUI serves; ``servers`` receives the :class:`UiServer`
     (both for callers that drive a browser against it).
     """
@@ -68,10 +68,9 @@ def run_demo(config: SessionConfig, host: str = "127.0.0.1", port: int = 8765,
     devices.open()
     detach = attach_simulations(devices.amplifier, bus)
     attach_camera(devices.camera, devices.manipulator)
-    ui = UiServer(bus, control, clock, host, port, camera=devices.camera,
-                  homography=session_overlay(config, devices.camera, devices.manipulator),
-                  line_length=config.training.grid_length,
-                  diamond_radius=config.testing.grid_radius)
+    ui = UiServer.for_session(config, bus, control, clock, devices,
+                              host=host or config.gui.host,
+                              port=config.gui.port if port is None else port)
     stop = threading.Event()
     feeder = threading.Thread(target=feed_eeg, args=(devices, ui, clock, stop),
                               name="ui-eeg", daemon=True)
@@ -108,9 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m errloop.ui.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", type=Path, help="session config (TOML), e.g. configs/sim.toml")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to serve on (default loopback; others need the printed token)")
-    p.add_argument("--port", type=int, default=8765, help="TCP port (0 = any free port)")
+    p.add_argument("--host", help="address to serve on (default: [gui] host, loopback); "
+                   "other addresses need the printed token")
+    p.add_argument("--port", type=int, help="TCP port (default: [gui] port; 0 = any free port)")
     p.add_argument("--camera", help="camera URL overriding the config, e.g. sim://")
     p.add_argument("--wait-start", action="store_true",
                    help="wait for Start in the operator's view before the first move")

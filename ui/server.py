@@ -41,11 +41,13 @@ import numpy as np
 from aiohttp import WSMsgType, web
 
 from errloop.core.clock import Clock
+from errloop.core.config import SessionConfig
 from errloop.core.events import CursorShown, Event, EventBus
 from errloop.core.grids import Cell, Grid
 from errloop.core.overlay import Homography, default_homography
 from errloop.devices.base import Camera, Frame
 from errloop.protocol.control import ControlState, SessionControl
+from errloop.protocol.devices import DeviceSet
 
 from .dashboard import Dashboard
 from .scene import PersonScene, SceneState, grid_layout
@@ -138,6 +140,26 @@ class UiServer:
         self._start_gate = threading.Event()
         self.errors: list[BaseException] = []  # failures of background work, newest last
         self.frames_sent = 0
+
+    @classmethod
+    def for_session(cls, config: SessionConfig, bus: EventBus, control: SessionControl,
+                    clock: Clock, devices: DeviceSet, **kwargs: Any) -> UiServer:
+        """The GUI as the config's ``[gui]`` section describes it, on the session's devices
+        (overlay: ``gui.overlay``, else the simulated camera's projection, else a plain
+        layout). ``kwargs`` override (``token=``, ``announce=``...)."""
+        from .calibrate import session_overlay
+
+        options: dict[str, Any] = {
+            "camera": devices.camera,
+            "homography": session_overlay(config, devices.camera, devices.manipulator),
+            "line_length": config.training.grid_length,
+            "diamond_radius": config.testing.grid_radius,
+            "eeg_seconds": config.gui.eeg_seconds,
+        }
+        options.update(kwargs)
+        host = options.pop("host", config.gui.host)
+        port = options.pop("port", config.gui.port)
+        return cls(bus, control, clock, host, port, **options)
 
     # ----------------------------------------------------------------- lifecycle
 
