@@ -171,3 +171,27 @@ def test_draw_reports_are_checked_before_they_are_recorded():
     assert out[2]["type"] == "sync" and out[2]["id"] == 3 and out[2]["server_t"] >= t_cmd
     shown = [e for e in log.of_type(CursorShown) if e.source == "display"]
     assert len(shown) == 1 and shown[0].trial == 7 and shown[0].cell == (1, 0)
+
+
+def test_health_counts_cuff_acks_and_arm_onsets():
+    from errloop.core.events import DeviceCondition, VibrationStarted
+
+    dash = Dashboard()
+    dash.apply(_move(10.0, 1, (0, 0), (1, 0), (3, 0), "training", "right"))
+    dash.apply(VibrationStarted(t=10.004, trial=1, sites=("right_wrist",), duration=1.0,
+                                sent_t=10.001))
+    dash.apply(MovementOnset(t=10.06, trial=1, cell=(1, 0)))
+    dash.apply(DeviceCondition(t=11.0, device="amplifier:lsl", condition="stream_lost",
+                               detail="no samples for 0.5 s"))
+    devices = dash.health_message()["devices"]
+    assert devices["cuffs"] == {"acks": 1, "ack_ms": 3.0}
+    assert devices["arm"] == {"moves": 1, "onset_ms": 60.0}
+    assert devices["amplifier:lsl"]["condition"] == "stream_lost"
+
+
+def test_the_gui_refuses_a_virtual_clock():
+    from errloop.core.clock import VirtualClock
+
+    clock, bus = VirtualClock(), EventBus()
+    with pytest.raises(ValueError, match="--realtime"):
+        UiServer(bus, SessionControl(clock, bus), clock, port=0)

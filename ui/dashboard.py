@@ -22,8 +22,10 @@ from errloop.core.events import (
     Event,
     IterationEnded,
     MoveCommanded,
+    MovementOnset,
     PhaseChanged,
     TrialStarted,
+    VibrationStarted,
 )
 from errloop.core.grids import Cell, Grid
 
@@ -144,6 +146,18 @@ class Dashboard:
             if isinstance(event, IterationEnded):
                 self.curves.setdefault(event.phase, []).append(event.steps)
                 return {"curves"}
+            if isinstance(event, VibrationStarted):  # the cuffs acknowledged a command
+                entry = self.health.setdefault("cuffs", {})
+                entry["acks"] = entry.get("acks", 0) + 1
+                entry["ack_ms"] = round((event.t - event.sent_t) * 1e3, 1)
+                return {"health"}
+            if isinstance(event, MovementOnset) and event.trial > 0:
+                entry = self.health.setdefault("arm", {})
+                entry["moves"] = entry.get("moves", 0) + 1
+                t_cmd = self._commands.get(event.trial)
+                if t_cmd is not None:
+                    entry["onset_ms"] = round((event.t - t_cmd) * 1e3, 1)
+                return {"health"}
             if isinstance(event, DeviceCondition):
                 entry = self.health.setdefault(event.device, {})
                 entry.update(condition=event.condition, detail=event.detail, t=event.t)

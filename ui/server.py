@@ -92,8 +92,8 @@ class _PersonClient:
 class UiServer:
     """The GUI of one session; ``start()`` serves it, ``stop()`` shuts it down (idempotent).
 
-    ``clock`` must run in real time (a WallClock) while browsers are attached: display
-    times are mapped onto it. ``port=0`` picks a free port (see :attr:`url`).
+    ``clock`` must run in real time (a WallClock): display times are mapped onto it.
+    ``port=0`` picks a free port (see :attr:`url`).
     """
 
     def __init__(
@@ -114,6 +114,9 @@ class UiServer:
         average_channel: str = "FCz",
         announce: Callable[[str], None] | None = None,
     ) -> None:
+        if not clock.realtime:
+            raise ValueError("the GUI needs a real-time session clock (display times are "
+                             "mapped onto it): run the session with --realtime")
         self.bus, self.control, self.clock = bus, control, clock
         self.host, self.port = host, port
         self.token = token if token is not None else (
