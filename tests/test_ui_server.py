@@ -195,3 +195,26 @@ def test_the_gui_refuses_a_virtual_clock():
     clock, bus = VirtualClock(), EventBus()
     with pytest.raises(ValueError, match="--realtime"):
         UiServer(bus, SessionControl(clock, bus), clock, port=0)
+
+
+def test_stop_closes_connected_clients_and_frees_the_port():
+    import socket
+
+    clock, bus = WallClock(), EventBus()
+    ui = UiServer(bus, SessionControl(clock, bus), clock, port=0, announce=lambda s: None)
+    ui.start()
+    url = ui.url.replace("http", "ws") + "/ws/person"
+
+    async def client():
+        async with aiohttp.ClientSession() as session, session.ws_connect(url) as ws:
+            await ws.receive()  # hello: connected
+            await asyncio.get_running_loop().run_in_executor(None, ui.stop)
+            msg = await asyncio.wait_for(ws.receive(), 5.0)
+            while msg.type == aiohttp.WSMsgType.TEXT:  # the greeting, then the close
+                msg = await asyncio.wait_for(ws.receive(), 5.0)
+            return msg.type
+
+    assert asyncio.run(client()) in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
+    with socket.socket() as s:  # nothing listens there any more
+        assert s.connect_ex(("127.0.0.1", ui.port)) != 0
+    ui.stop()  # idempotent
