@@ -67,15 +67,24 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
                                     DeviceContext(clock=clock, bus=bus, config=config))
     devices.open()
     detach = attach_simulations(devices.amplifier, bus)
-    attach_camera(devices.camera, devices.manipulator)
-    ui = UiServer.for_session(config, bus, control, clock, devices,
-                              host=host or config.gui.host,
-                              port=config.gui.port if port is None else port)
     stop = threading.Event()
-    feeder = threading.Thread(target=feed_eeg, args=(devices, ui, clock, stop),
-                              name="ui-eeg", daemon=True)
+    feeder_errors: list[BaseException] = []
     trials: list[TrainingTrial] = []
+    ui: UiServer | None = None
+
+    def feed() -> None:
+        try:
+            feed_eeg(devices, ui, clock, stop)
+        except Exception as exc:  # noqa: BLE001 - re-raised once the session is over
+            feeder_errors.append(exc)
+            control.abort(f"EEG to the GUI failed: {exc}")
+
+    feeder = threading.Thread(target=feed, name="ui-eeg", daemon=True)
     try:
+        attach_camera(devices.camera, devices.manipulator)
+        ui = UiServer.for_session(config, bus, control, clock, devices,
+                                  host=host or config.gui.host,
+                                  port=config.gui.port if port is None else port)
         ui.start()
         if servers is not None:
             servers.append(ui)
@@ -95,11 +104,15 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
         stop.set()
         if feeder.is_alive():
             feeder.join(5.0)
-        ui.stop()
+        if ui is not None:
+            ui.stop()
         for d in detach:
             d()
         devices.close()
-    ui.check()
+    if feeder_errors:
+        raise RuntimeError(f"EEG to the GUI failed: {feeder_errors[0]!r}") from feeder_errors[0]
+    if ui is not None:
+        ui.check()
     return trials
 
 
