@@ -126,6 +126,7 @@ class UiServer:
         self.homography = homography or default_homography(size, diamond_radius)
         self.jpeg_quality = jpeg_quality
         self.scene = PersonScene(line_length, diamond_radius)
+        self._layout_sent = self.scene.state.grid.name  # new clients get it on connecting
         self.dashboard = Dashboard(eeg_seconds=eeg_seconds, average_channel=average_channel)
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -290,7 +291,7 @@ class UiServer:
     def show(self, grid: Grid | None = None, target: Cell | None = None,
              target_visible: bool | None = None) -> None:
         """Set the person's grid/target explicitly (otherwise they follow the events)."""
-        self._send_scene(self.scene.show(grid, target, target_visible), layout=True)
+        self._send_scene(self.scene.show(grid, target, target_visible))
 
     def wait_for_start(self, timeout: float) -> bool:
         """Block the session until the operator presses Start (True) or ``timeout`` (False)."""
@@ -307,7 +308,7 @@ class UiServer:
         """Runs in the publisher's thread: update the models, hand sending to the loop."""
         new_scene = self.scene.apply(event)
         if new_scene is not None:
-            self._send_scene(new_scene, layout=True)
+            self._send_scene(new_scene)
         for name in self.dashboard.apply(event):
             self._send_operators(getattr(self.dashboard, f"{name}_message")())
 
@@ -319,19 +320,23 @@ class UiServer:
             except RuntimeError:  # the loop closed between the check and the call
                 pass
 
-    def _send_scene(self, state: SceneState, layout: bool) -> None:
+    def _send_scene(self, state: SceneState) -> None:
+        """The scene to every person's view, preceded by the layout when the grid changed."""
         msgs = []
-        if layout:
+        if state.grid.name != self._layout_sent:
+            self._layout_sent = state.grid.name
             msgs.append(grid_layout(state.grid, self.homography))
         msgs.append(state.to_message())
         for msg in msgs:
-            self._call(self._broadcast, list(self._persons), json.dumps(msg))
+            self._call(self._broadcast, "person", json.dumps(msg))
 
     def _send_operators(self, message: dict[str, Any] | None) -> None:
         if message is not None:
-            self._call(self._broadcast, list(self._operators), json.dumps(message))
+            self._call(self._broadcast, "operator", json.dumps(message))
 
-    def _broadcast(self, sockets: list[web.WebSocketResponse], text: str) -> None:
+    def _broadcast(self, role: str, text: str) -> None:
+        """Send to every client of ``role``; runs on the loop, which owns the client sets."""
+        sockets = list(self._persons) if role == "person" else list(self._operators)
         for ws in sockets:
             if not ws.closed:
                 asyncio.ensure_future(self._safe_send(ws, text))
@@ -352,7 +357,7 @@ class UiServer:
                 continue
             for msg in (self.dashboard.eeg_message(), self.dashboard.averages_message()):
                 if msg is not None:
-                    self._broadcast(list(self._operators), json.dumps(msg))
+                    self._broadcast("operator", json.dumps(msg))
 
     # ---------------------------------------------------------------------- video
 
@@ -423,14 +428,14 @@ class UiServer:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         client = _PersonClient(ws)
-        state = self.scene.state
-        client.reported_seq = state.cursor_seq  # only changes after connecting are reported
+        # registered first: every change from now on is broadcast to it as well
+        client.reported_seq = self.scene.state.cursor_seq  # later changes are reported
         self._persons[ws] = client
         self._display_health()
         try:
             await ws.send_json(self._hello("person"))
-            await ws.send_json(grid_layout(state.grid, self.homography))
-            await ws.send_json(state.to_message())
+            await ws.send_json(grid_layout(self.scene.state.grid, self.homography))
+            await ws.send_json(self.scene.state.to_message())
             self._offer_frame()
             async for msg in ws:
                 if msg.type != WSMsgType.TEXT:
