@@ -16,6 +16,10 @@ from filterpy.kalman import KalmanFilter
 
 __all__ = ["Detection", "MarkerTracker", "TrackState", "detect_marker"]
 
+#: Stride of the coarse search pass and half-size of the refined window (pixels).
+COARSE = 4
+ROI_HALF = 48
+
 
 @dataclass(frozen=True)
 class Detection:
@@ -42,13 +46,29 @@ def detect_marker(
     """
     if image.ndim != 3 or image.shape[2] < 3:
         raise ValueError(f"detect_marker needs an (h, w, 3) RGB image, got {image.shape}")
-    rgb = image[:, :, :3].astype(np.float32)
-    total = rgb.sum(axis=2)
     ref = np.asarray(colour[:3], dtype=np.float32)
     ref = ref / max(float(ref.sum()), 1.0)
-    chroma = rgb / np.maximum(total, 1.0)[:, :, None]
-    mask = (np.linalg.norm(chroma - ref, axis=2) <= tolerance) & (total >= 3 * min_brightness)
-    ys, xs = np.nonzero(mask)
+
+    def mask(region: np.ndarray) -> np.ndarray:
+        rgb = region[:, :, :3].astype(np.float32)
+        total = rgb.sum(axis=2)
+        chroma = rgb / np.maximum(total, 1.0)[:, :, None]
+        return (np.linalg.norm(chroma - ref, axis=2) <= tolerance) & (total >= 3 * min_brightness)
+
+    # a coarse pass on every 4th pixel finds the blob; the full-resolution pass looks only
+    # around it (about 10x faster on a 640x480 frame); a marker too small for the coarse
+    # grid falls back to the full image
+    x0 = y0 = 0
+    region = image
+    ys, xs = np.nonzero(mask(image[::COARSE, ::COARSE]))
+    if len(xs):
+        cx, cy = np.median(xs) * COARSE, np.median(ys) * COARSE
+        y0, x0 = max(0, int(cy) - ROI_HALF), max(0, int(cx) - ROI_HALF)
+        region = image[y0:int(cy) + ROI_HALF, x0:int(cx) + ROI_HALF]
+    ys, xs = np.nonzero(mask(region))
+    if len(xs) < min_pixels and region is not image:
+        x0 = y0 = 0
+        ys, xs = np.nonzero(mask(image))
     if len(xs) < min_pixels:
         return None
     mx, my = np.median(xs), np.median(ys)
@@ -56,7 +76,7 @@ def detect_marker(
     keep = dist <= max(3.0 * np.median(dist), 2.0)
     if keep.sum() < min_pixels:
         return None
-    return Detection(float(xs[keep].mean()) + 0.5, float(ys[keep].mean()) + 0.5,
+    return Detection(float(xs[keep].mean()) + 0.5 + x0, float(ys[keep].mean()) + 0.5 + y0,
                      int(keep.sum()))
 
 

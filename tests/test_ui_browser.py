@@ -316,4 +316,13 @@ def test_overlay_over_the_simulated_video_matches_the_end_effector(browser):
         page.wait_for_function("document.body.dataset.recordedSeq === '3'", timeout=10_000)
         page.screenshot(path=artifact("person_video_overlay.png"))
         page.close()
+        overlay: dict = {}
+        for _ in range(50):  # the live check reports about once a second, once at rest
+            overlay = ui.dashboard.health_message()["devices"].get("overlay", {})
+            if overlay.get("cell") == [0, 1]:
+                break
+            clock.sleep(0.1)
     assert max(errors) < 4.0, errors
+    # the server's own live check saw the marker where the overlay puts it
+    assert overlay.get("condition") == "ok", overlay
+    assert overlay["error_px"] < 4.0 and overlay["cell"] == [0, 1]

@@ -128,3 +128,27 @@ def test_cli_without_a_camera_is_bad_input(tmp_path, capsys):
     cfg.write_text('[devices]\ncamera = "sim://"\n')
     assert main(["calibrate-overlay", str(cfg), "--output", "/nonexistent/dir/o.json"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_live_overlay_check_flags_a_shifted_overlay():
+    from errloop.ui.overlay_check import OverlayCheck
+
+    clock, arm, cam = _sim()
+    with clock.participant(), arm, cam:
+        good = cam.overlay_homography(arm)
+        shifted = Homography(np.array([[1, 0, 12.0], [0, 1, 0], [0, 0, 1]]) @ good.matrix,
+                             good.size)
+        checks = [OverlayCheck(good), OverlayCheck(shifted)]
+        arm.move_to_cell((2, 1))
+        for check in checks:
+            check.moving()
+        assert arm.wait_until_arrived(5.0)
+        for check in checks:
+            check.arrived((2, 1), clock.now())
+        for _ in range(10):
+            frame = cam.read(timeout=1.0)
+            for check in checks:
+                check.frame(frame)
+    ok, bad = (c.health() for c in checks)
+    assert ok["condition"] == "ok" and ok["error_px"] < 2.0 and ok["cell"] == [2, 1]
+    assert bad["condition"] == "misaligned" and 10.0 < bad["error_px"] < 14.0

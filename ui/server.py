@@ -42,7 +42,7 @@ from aiohttp import WSMsgType, web
 
 from errloop.core.clock import Clock
 from errloop.core.config import SessionConfig
-from errloop.core.events import CursorShown, Event, EventBus
+from errloop.core.events import ArrivalEvent, CursorShown, Event, EventBus, MovementOnset
 from errloop.core.grids import Cell, Grid
 from errloop.core.overlay import Homography, default_homography
 from errloop.devices.base import Camera, Frame
@@ -50,6 +50,7 @@ from errloop.protocol.control import ControlState, SessionControl
 from errloop.protocol.devices import DeviceSet
 
 from .dashboard import Dashboard
+from .overlay_check import OverlayCheck
 from .scene import PersonScene, SceneState, grid_layout
 
 __all__ = ["FRAME_HEADER", "UiServer", "is_loopback"]
@@ -112,6 +113,7 @@ class UiServer:
         jpeg_quality: int = 80,
         eeg_seconds: float = 5.0,
         average_channel: str = "FCz",
+        marker_colour: Sequence[int] | None = (230, 13, 13),
         announce: Callable[[str], None] | None = None,
     ) -> None:
         if not clock.realtime:
@@ -125,6 +127,10 @@ class UiServer:
         size = camera.resolution if camera is not None else (640, 480)
         self.homography = homography or default_homography(size, diamond_radius)
         self.jpeg_quality = jpeg_quality
+        #: Live overlay-vs-marker check on the video (None: no camera or no marker colour).
+        self.overlay_check = (OverlayCheck(self.homography, marker_colour)
+                              if camera is not None and marker_colour is not None else None)
+        self._check_pushed = 0.0
         self.scene = PersonScene(line_length, diamond_radius)
         self._layout_sent = self.scene.state.grid.name  # new clients get it on connecting
         self.dashboard = Dashboard(eeg_seconds=eeg_seconds, average_channel=average_channel)
@@ -306,6 +312,11 @@ class UiServer:
 
     def _on_event(self, event: Event) -> None:
         """Runs in the publisher's thread: update the models, hand sending to the loop."""
+        if self.overlay_check is not None:
+            if isinstance(event, ArrivalEvent):
+                self.overlay_check.arrived(event.cell, event.t)
+            elif isinstance(event, MovementOnset):
+                self.overlay_check.moving()
         new_scene = self.scene.apply(event)
         if new_scene is not None:
             self._send_scene(new_scene)
@@ -374,6 +385,12 @@ class UiServer:
                 return
             self._frame = (_jpeg(frame.image, self.jpeg_quality), frame.t, frame.index)
             self._call(self._offer_frame)
+            check = self.overlay_check
+            if check is not None:
+                check.frame(frame)
+                if frame.t - self._check_pushed >= 1.0:
+                    self._check_pushed = frame.t
+                    self.set_health("overlay", **check.health())
 
     def _offer_frame(self) -> None:
         """Send the newest frame to every person client that drew its previous one."""
