@@ -26,6 +26,7 @@ SUBCOMMANDS = (
     "errloop.cli.study",
     "errloop.cli.robot_server",
     "errloop.cli.ur_sim",
+    "errloop.cli.overlay",
 )
 
 

@@ -41,6 +41,9 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
     ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",
     ("vibrotactile", "can"): "errloop.devices.can_cuffs:CanCuffs",
+    ("camera", "genicam"): "errloop.devices.camera_genicam:GenICamCamera",
+    ("camera", "opencv"): "errloop.devices.camera_opencv:OpenCVCamera",
+    ("camera", "sim"): "errloop.sims.camera:SimCamera",
 }
 
 
