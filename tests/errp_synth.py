@@ -1,0 +1,52 @@
+"""Small synthetic ErrP epochs with a known response latency, for the decoding tests."""
+
+from __future__ import annotations
+
+import numpy as np
+from errloop.core.preprocessing import preprocess_offline
+from scipy import signal
+
+MONTAGE = (
+    "Fz", "FC3", "FC1", "FCz", "FC2", "FC4", "C3", "C1",
+    "Cz", "C2", "C4", "CP3", "CP1", "CPz", "CP2", "CP4",
+)
+FS = 256.0
+EPOCH_SAMPLES = 461  # 1.8 s: delay 1.0 s + 0.8 s window
+
+
+def errp_waveform(t: np.ndarray, latency: float) -> np.ndarray:
+    """Two cycles of 2.5 Hz spanning [latency, latency + 0.8 s), zero elsewhere."""
+    u = t - latency
+    inside = (u >= 0) & (u < 0.8)
+    return np.where(inside, np.sin(2 * np.pi * 2.5 * u), 0.0)
+
+
+def make_epochs(
+    n_trials: int = 300,
+    latency: float = 0.4,
+    amplitude: float = 3.0,
+    error_rate: float = 0.25,
+    seed: int = 0,
+    n_channels: int = 16,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pre-processed onset-locked epochs (n, ch, 461) and labels (1 = error)."""
+    rng = np.random.default_rng(seed)
+    labels = (rng.random(n_trials) < error_rate).astype(int)
+    labels[:2] = (1, 0)  # both classes present whatever the seed
+    pad = 256
+    n = EPOCH_SAMPLES + pad
+    # background: many brain sources seen by every electrode, plus sensor noise
+    n_sources = 40
+    mixing = rng.standard_normal((n_channels, n_sources))
+    raw = rng.standard_normal((n_trials, n, n_sources)) @ mixing.T * (10.0 / np.sqrt(n_sources))
+    raw += rng.standard_normal((n_trials, n, n_channels)) * 3.0
+    b, a = signal.butter(1, 8.0, fs=FS)  # more low-frequency power, like EEG
+    raw = signal.lfilter(b, a, raw, axis=1)
+    t = (np.arange(n) - pad) / FS
+    topo = np.exp(-0.5 * ((np.arange(n_channels) - 3) / 3.0) ** 2)
+    topo -= topo.mean()  # common-average referenced like the background
+    epochs = np.stack([preprocess_offline(trial, FS) for trial in raw])
+    # added after filtering, so the latency is exact in the pre-processed signal
+    epochs += labels[:, None, None] * amplitude * errp_waveform(t, latency)[None, :, None] * topo
+    epochs = epochs[:, pad:, :]
+    return np.ascontiguousarray(epochs.transpose(0, 2, 1)), labels
