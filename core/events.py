@@ -18,6 +18,7 @@ __all__ = [
     "CursorShown",
     "DeviceCondition",
     "ErrPDecision",
+    "ErrPWindowLost",
     "Event",
     "EventBus",
     "EventLog",
@@ -108,6 +109,14 @@ class ErrPDecision(Event):
     score: float
     delay: float
     latency: float = 0.0  # seconds from the window's end to the decision
+
+
+@dataclass(frozen=True, kw_only=True)
+class ErrPWindowLost(Event):
+    """No decision for ``trial``: its EEG window was incomplete or overlapped a stream gap."""
+
+    trial: int
+    reason: str
 
 
 @dataclass(frozen=True, kw_only=True)

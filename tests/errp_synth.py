@@ -50,3 +50,33 @@ def make_epochs(
     epochs += labels[:, None, None] * amplitude * errp_waveform(t, latency)[None, :, None] * topo
     epochs = epochs[:, pad:, :]
     return np.ascontiguousarray(epochs.transpose(0, 2, 1)), labels
+
+
+def make_stream(
+    n_trials: int = 200,
+    latency: float = 0.4,
+    amplitude: float = 3.0,
+    error_rate: float = 0.25,
+    seed: int = 0,
+    spacing_s: float = 2.5,
+    t0: float = 100.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A continuous raw recording (n, 16) with timestamps, onset times and labels."""
+    rng = np.random.default_rng(seed)
+    labels = (rng.random(n_trials) < error_rate).astype(int)
+    labels[:2] = (1, 0)
+    n = int((n_trials * spacing_s + 4.0) * FS)
+    n_ch = len(MONTAGE)
+    mixing = rng.standard_normal((n_ch, 40))
+    data = rng.standard_normal((n, 40)) @ mixing.T * (10.0 / np.sqrt(40))
+    data += rng.standard_normal((n, n_ch)) * 3.0 + 50.0  # with a DC offset, like an amplifier
+    timestamps = t0 + np.arange(n) / FS
+    onsets = t0 + 1.0 + np.arange(n_trials) * spacing_s + rng.uniform(0, 0.01, n_trials)
+    topo = np.exp(-0.5 * ((np.arange(n_ch) - 3) / 3.0) ** 2)
+    topo -= topo.mean()
+    for t, is_error in zip(onsets, labels):
+        if is_error:
+            rel = timestamps - t
+            sel = (rel >= latency) & (rel < latency + 0.8)
+            data[sel] += amplitude * errp_waveform(rel[sel], latency)[:, None] * topo
+    return data, timestamps, onsets, labels

@@ -1,0 +1,179 @@
+"""Online ErrP decoding: live samples + onset events in, one decision per move out.
+
+Usage (the same on the wall clock and in virtual time)::
+
+    decoder = OnlineDecoder(model, bus, clock, amp.channel_names, amp.sampling_rate)
+    while running:
+        decoder.pump(amp, timeout=0.5)     # or decoder.feed(chunk) with chunks you read
+    decoder.close()
+
+The decoder subscribes to the onset event type (``MoveCommanded`` by default, or
+``CursorShown``) on the bus and remembers each onset ``t``. Every chunk fed is
+pre-processed with carried filter state (:class:`StreamingPreprocessor` — the very filter
+the calibration data went through), buffered, and every pending move whose window
+``[t + delay, t + delay + window)`` is now complete is classified immediately. It
+publishes :class:`~errloop.core.events.ErrPDecision` stamped with ``clock.now()`` and
+``latency`` = decision time − window end (last window sample's timestamp + one sample
+period), or
+:class:`~errloop.core.events.ErrPWindowLost` with the reason when the window cannot be
+had (gap in the stream, onset older than the buffer). It owns no thread: it runs in the
+thread that feeds it, so in a :class:`VirtualClock` session it is driven by the chunks.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from errloop.core.buffer import SampleRingBuffer
+from errloop.core.clock import Clock
+from errloop.core.epochs import find_window
+from errloop.core.events import ErrPDecision, ErrPWindowLost, Event, EventBus, MoveCommanded
+from errloop.core.model import ErrPModel
+from errloop.core.preprocessing import StreamingPreprocessor
+
+__all__ = ["OnlineDecoder"]
+
+
+@dataclass
+class _Pending:
+    trial: int
+    onset: float
+
+
+class OnlineDecoder:
+    """Classifies the window at the model's delay after every onset event."""
+
+    def __init__(
+        self,
+        model: ErrPModel,
+        bus: EventBus,
+        clock: Clock,
+        channel_names: Sequence[str],
+        sampling_rate: float,
+        onset_event: type[Event] = MoveCommanded,
+        buffer_s: float = 10.0,
+        band: tuple[float, float] = (1.0, 10.0),
+    ) -> None:
+        model.check_stream(channel_names, sampling_rate)
+        self.model = model
+        self.bus = bus
+        self.clock = clock
+        self.sampling_rate = float(sampling_rate)
+        n_channels = len(model.channel_names)
+        self._pre = StreamingPreprocessor(self.sampling_rate, n_channels, band)
+        needed = model.start_sample + model.window_samples
+        capacity = max(int(buffer_s * self.sampling_rate), needed + int(self.sampling_rate))
+        self._buffer = SampleRingBuffer(capacity, n_channels)
+        self._piece = capacity - needed
+        self._window_offset = model.delay
+        self._window_end = model.delay + model.window_samples / self.sampling_rate
+        self._pending: list[_Pending] = []
+        self._lock = threading.Lock()
+        self._gap_at: list[float] = []  # timestamps of the first sample after each gap
+        self.decisions: list[ErrPDecision] = []
+        self.lost: list[ErrPWindowLost] = []
+        self._unsubscribe = bus.subscribe(onset_event, self._on_event)
+
+    def _on_event(self, event: Event) -> None:
+        self.add_onset(event.t, int(getattr(event, "trial", 0)))
+
+    def add_onset(self, t: float, trial: int) -> None:
+        """Register a move whose onset (time zero of the epoch) was at ``t``."""
+        with self._lock:
+            self._pending.append(_Pending(trial, float(t)))
+
+    @property
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def feed(
+        self, data: np.ndarray, timestamps: np.ndarray, gap_before: bool = False
+    ) -> list[ErrPDecision]:
+        """Add samples (n, channels) with their timestamps; returns the decisions made."""
+        data = np.asarray(data, dtype=float)
+        timestamps = np.asarray(timestamps, dtype=float)
+        if len(timestamps) == 0:
+            return []
+        if gap_before:
+            # the carried filter state belongs to samples before the gap
+            self._pre.reset()
+            self._gap_at.append(float(timestamps[0]))
+        filtered = self._pre.process(data)
+        made: list[ErrPDecision] = []
+        # a chunk longer than the buffer's slack is taken in pieces, so no window in it is lost
+        for i in range(0, len(filtered), self._piece):
+            self._buffer.append(filtered[i : i + self._piece], timestamps[i : i + self._piece])
+            made.extend(self._decide())
+        horizon = float(timestamps[-1]) - self._buffer.capacity / self.sampling_rate - 1.0
+        self._gap_at = [g for g in self._gap_at if g > horizon]
+        return made
+
+    def feed_chunk(self, chunk) -> list[ErrPDecision]:
+        """Feed a :class:`~errloop.devices.base.SampleChunk`."""
+        return self.feed(chunk.data, chunk.timestamps, chunk.gap_before)
+
+    def pump(self, amplifier, timeout: float) -> list[ErrPDecision]:
+        """Read one chunk from ``amplifier`` (waiting at most ``timeout``) and feed it."""
+        return self.feed_chunk(amplifier.read(timeout))
+
+    def _decide(self) -> list[ErrPDecision]:
+        last = self._buffer.last_timestamp()
+        if last is None:
+            return []
+        period = 1.0 / self.sampling_rate
+        with self._lock:
+            ready = [p for p in self._pending if p.onset + self._window_end - period <= last + 1e-9]
+            self._pending = [p for p in self._pending if p not in ready]
+        if not ready:
+            return []
+        data, stamps = self._buffer.latest(len(self._buffer))
+        made = []
+        n = self.model.window_samples
+        for p in sorted(ready, key=lambda p: p.onset):
+            start_t = p.onset + self._window_offset
+            reason = ""
+            i0 = -1
+            if len(stamps) and stamps[0] > start_t + period / 2:
+                reason = "window start is no longer buffered"
+            elif np.searchsorted(stamps, start_t - 1e-9 * period) + n > len(stamps):
+                with self._lock:  # not all samples yet (timestamps jitter): wait for more
+                    self._pending.append(p)
+                continue
+            else:
+                i0, reason = find_window(stamps, start_t, n, self.sampling_rate)
+            if not reason and any(start_t - 1.0 < g <= start_t + n * period for g in self._gap_at):
+                reason = "stream gap within 1 s before or inside the window (filter restarted)"
+            if reason:
+                lost = ErrPWindowLost(t=self.clock.now(), trial=p.trial, reason=reason)
+                self.lost.append(lost)
+                self.bus.publish(lost)
+                continue
+            window = data[i0 : i0 + n].T[None]
+            score = float(self.model.decoder.decision_windows(window)[0])
+            now = self.clock.now()
+            decision = ErrPDecision(
+                t=now,
+                trial=p.trial,
+                is_error=score > 0,
+                score=score,
+                delay=self.model.delay,
+                latency=now - (float(stamps[i0 + n - 1]) + period),
+            )
+            self.decisions.append(decision)
+            made.append(decision)
+            self.bus.publish(decision)
+        return made
+
+    def close(self) -> None:
+        """Stop listening for onsets; moves still pending are reported lost."""
+        self._unsubscribe()
+        with self._lock:
+            pending, self._pending = self._pending, []
+        for p in pending:
+            lost = ErrPWindowLost(t=self.clock.now(), trial=p.trial, reason="decoder closed")
+            self.lost.append(lost)
+            self.bus.publish(lost)
