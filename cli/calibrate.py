@@ -1,0 +1,72 @@
+"""``errloop calibrate``: calibrate an ErrP decoder from a dataset file; write report + model.
+
+Input: a ``.npz`` (``epochs`` (n, channels, samples) in µV from the onset, ``labels`` 1 =
+error, ``sampling_rate``, optional ``channel_names``) or an MNE epochs ``.fif``
+(``--error-event`` names the error events). Output folder: ``report.json``,
+``summary.md``, ``auc_per_delay.png``, ``grand_average.png`` and ``model.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.core.calibration import DEFAULT_DELAYS, calibrate
+from errloop.core.calibration_report import write_calibration_report
+from errloop.core.datasets import DatasetError, load_dataset
+from errloop.core.decoding import DECODERS
+from errloop.core.model_io import save_model
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "calibrate",
+        help="calibrate an ErrP decoder from a dataset file (.npz or MNE .fif)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("input", type=Path, help="dataset file (.npz or MNE epochs -epo.fif)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="report folder to write")
+    p.add_argument("--decoder", default="best", choices=[*DECODERS, "best"],
+                   help="decoder to cross-validate; 'best' compares paper and xdawn "
+                        "(default: %(default)s)")
+    p.add_argument("--error-event", action="append", default=[], metavar="NAME",
+                   help="event name or code of error trials in a .fif (repeatable)")
+    p.add_argument("--delays", type=float, nargs="+", default=list(DEFAULT_DELAYS),
+                   metavar="S", help="candidate window delays in s (default: 0.0 ... 1.0)")
+    p.add_argument("--window", type=float, default=0.8, metavar="S",
+                   help="window length in s (default: %(default)s)")
+    p.add_argument("--folds", type=int, default=10, help="CV folds (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--subject", default=None, help="subject label (default: file name)")
+    p.add_argument("--preprocess", action="store_true",
+                   help="apply CAR + 1-10 Hz band-pass to each epoch (data not yet filtered)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        ds = load_dataset(args.input, args.error_event, args.preprocess)
+        result = calibrate(
+            ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
+            folds=args.folds, decoder=args.decoder, seed=args.seed,
+            channel_names=ds.channel_names, progress=True,
+        )
+    except DatasetError as exc:
+        raise CliError(str(exc), EXIT_USAGE) from None
+    except ValueError as exc:
+        raise CliError(f"{args.input}: {exc}", EXIT_USAGE) from None
+    subject = args.subject or args.input.name.split(".")[0]
+    out = write_calibration_report(result, ds.epochs, ds.labels, args.output, subject=subject,
+                                   extra={"input": str(args.input), "source": ds.source})
+    save_model(result.model, out / "model.npz")
+    for name, scores in result.scores.items():
+        mark = "*" if name == result.selected else " "
+        i = scores.best_index
+        print(f"{mark} {name:<6} delay {scores.best_delay:.2f} s  C {scores.c[i]:.2f}  "
+              f"E {scores.e[i]:.2f}  AUC {scores.auc[i]:.3f}")
+    print(f"report and model written to {out}")
+    return 0
