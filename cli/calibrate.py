@@ -41,6 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="window length in s (default: %(default)s)")
     p.add_argument("--folds", type=int, default=10, help="CV folds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--jobs", type=int, default=2, help="delays cross-validated in parallel "
+                   "(default: %(default)s)")
     p.add_argument("--subject", default=None, help="subject label (default: file name)")
     p.add_argument("--preprocess", action="store_true",
                    help="apply CAR + 1-10 Hz band-pass to each epoch (data not yet filtered)")
@@ -53,7 +55,7 @@ def _run(args: argparse.Namespace) -> int:
         result = calibrate(
             ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
             folds=args.folds, decoder=args.decoder, seed=args.seed,
-            channel_names=ds.channel_names, progress=True,
+            channel_names=ds.channel_names, progress=True, n_jobs=args.jobs,
         )
     except DatasetError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None

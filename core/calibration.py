@@ -31,6 +31,7 @@ import numpy as np
 from errloop.core.decoding import DECODERS, ErrPDecoder, decoder_settings, make_decoder
 from errloop.core.features import window_length, window_start
 from errloop.core.model import ErrPModel
+from joblib import Parallel, delayed
 from sklearn.base import clone
 from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
@@ -243,12 +244,14 @@ def calibrate(
     time_step: int = 4,
     band_width_hz: float = 2.0,
     progress: bool = False,
+    n_jobs: int = 1,
 ) -> CalibrationResult:
     """Cross-validate every decoder at every delay; fit the best one at its best delay.
 
     ``decoder`` is a name from :data:`~errloop.core.decoding.DECODERS`, a sequence of names,
     or ``"best"`` (the paper's SVM against xDAWN + tangent space). ``time_step`` and
     ``band_width_hz`` set the paper-feature counts (4 and 2.0 Hz give 51 + 4 per channel).
+    ``n_jobs`` delays are cross-validated in parallel threads (results do not depend on it).
     """
     delays = [float(d) for d in delays]
     epochs, labels, names = _check_inputs(
@@ -276,20 +279,30 @@ def calibrate(
 
     n_win = window_length(window_s, sampling_rate)
     results = {name: np.empty((len(delays), 4)) for name in wanted}
-    steps = [(i, d) for i, d in enumerate(delays)]
-    if progress:
-        from tqdm import tqdm
 
-        steps = tqdm(steps, desc="calibrating", unit="delay")
-    for i, d in steps:
+    def one_delay(d: float) -> dict[str, tuple[float, float, float, float]]:
         start = window_start(d, sampling_rate)
         windows = epochs[:, :, start : start + n_win]
         prepared: dict[tuple[Any, ...], np.ndarray] = {}
+        out = {}
         for name, proto in protos.items():
             key = proto.prepare_key()
             if key not in prepared:
                 prepared[key] = proto.prepare(windows)
-            results[name][i] = _cross_validate(proto, prepared[key], labels, splits)
+            out[name] = _cross_validate(proto, prepared[key], labels, splits)
+        return out
+
+    # threads: the solvers and FFTs release the GIL, and nothing is copied to workers
+    runs = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(
+        delayed(one_delay)(d) for d in delays
+    )
+    if progress:
+        from tqdm import tqdm
+
+        runs = tqdm(runs, total=len(delays), desc="calibrating", unit="delay")
+    for i, per_decoder in enumerate(runs):
+        for name, row in per_decoder.items():
+            results[name][i] = row
 
     scores = {
         name: DelayScores(name, np.array(delays), r[:, 0], r[:, 1], r[:, 2], r[:, 3])

@@ -44,9 +44,11 @@ def _summary_markdown(result: CalibrationResult, subject: str) -> str:
     lines = [
         f"# ErrP calibration — {subject}",
         "",
-        f"{result.n_trials} trials ({result.n_errors} errors), {result.folds}-fold CV, "
-        f"seed {result.seed}; selected decoder: **{result.selected}** at "
-        f"{result.best_delay:.2f} s.",
+        (
+            f"{result.n_trials} trials ({result.n_errors} errors), {result.folds}-fold CV, "
+            f"seed {result.seed}; selected decoder: **{result.selected}** at "
+            f"{result.best_delay:.2f} s."
+        ),
         "",
         "| subject | decoder | delay s | C | E | AUC |",
         "|---|---|---|---|---|---|",

@@ -154,7 +154,7 @@ def from_mne_raw(
         raise DatasetError("none of the events has an error or correct code")
     onsets = (events[keep, 0] - picks.first_samp) / fs
     labels = np.isin(events[keep, 2], list(error_codes)).astype(int)
-    n = n_samples if n_samples is not None else int(round(1.8 * fs))
+    n = n_samples if n_samples is not None else round(1.8 * fs)
     cut = extract_epochs(preprocess_offline(data, fs), timestamps, onsets, fs, n_samples=n,
                          labels=labels)
     ds = from_arrays(cut.epochs, cut.labels, fs, picks.ch_names, source="mne.Raw")

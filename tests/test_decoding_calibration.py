@@ -55,7 +55,7 @@ def test_final_model_scores_epochs_like_the_cv():
 def test_calibration_is_deterministic_for_a_seed():
     X, y = make_epochs(120, latency=0.4, amplitude=2.0, seed=2)
     a = calibrate(X, y, FS, delays=(0.2, 0.4), folds=5, seed=4)
-    b = calibrate(X, y, FS, delays=(0.2, 0.4), folds=5, seed=4)
+    b = calibrate(X, y, FS, delays=(0.2, 0.4), folds=5, seed=4, n_jobs=2)
     np.testing.assert_array_equal(a.auc_per_delay, b.auc_per_delay)
     np.testing.assert_array_equal(a.model.decoder.coef_, b.model.decoder.coef_)
 

@@ -81,7 +81,7 @@ def test_report_folder(tmp_path):
 
 def _errloop(*args):
     return subprocess.run([sys.executable, "-m", "errloop.cli", *args], capture_output=True,
-                          text=True, timeout=240)
+                          text=True, timeout=240, check=False)
 
 
 @pytest.mark.timeout(300)
