@@ -14,6 +14,7 @@ paper's stated 8).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -63,6 +64,23 @@ def time_features(windows: np.ndarray, time_step: int = 4) -> np.ndarray:
     return sub.reshape(len(windows), -1)
 
 
+@functools.lru_cache(maxsize=32)
+def _band_plan(
+    n: int, sampling_rate: float, band_width_hz: float, fmin: float, fmax: float
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Taper, FFT length and the (frequency bin -> band mean) matrix for one window shape."""
+    n_fft = 1 << math.ceil(math.log2(max(n, 2.0 * sampling_rate / band_width_hz)))
+    freqs = np.fft.rfftfreq(n_fft, 1.0 / sampling_rate)
+    bands = band_edges(band_width_hz, fmin, fmax)
+    averaging = np.zeros((len(freqs), len(bands)))
+    for i, (lo, hi) in enumerate(bands):
+        sel = (freqs >= lo) & (freqs < hi)
+        if not sel.any():
+            raise ValueError(f"band {lo}-{hi} Hz is above Nyquist ({sampling_rate / 2} Hz)")
+        averaging[sel, i] = 1.0 / sel.sum()
+    return np.blackman(n), n_fft, averaging
+
+
 def band_power_features(
     windows: np.ndarray,
     sampling_rate: float,
@@ -75,19 +93,12 @@ def band_power_features(
     The FFT is zero-padded to a power of two giving at least two bins per band, so narrow
     bands (1 Hz) are never empty.
     """
-    n = windows.shape[-1]
-    n_fft = 1 << math.ceil(math.log2(max(n, 2.0 * sampling_rate / band_width_hz)))
-    spectrum = np.fft.rfft(windows * np.blackman(n), n=n_fft, axis=-1)
+    taper, n_fft, averaging = _band_plan(
+        windows.shape[-1], float(sampling_rate), float(band_width_hz), float(fmin), float(fmax)
+    )
+    spectrum = np.fft.rfft(windows * taper, n=n_fft, axis=-1)
     power = spectrum.real**2 + spectrum.imag**2
-    freqs = np.fft.rfftfreq(n_fft, 1.0 / sampling_rate)
-    bands = band_edges(band_width_hz, fmin, fmax)
-    out = np.empty(windows.shape[:2] + (len(bands),))
-    for i, (lo, hi) in enumerate(bands):
-        sel = (freqs >= lo) & (freqs < hi)
-        if not sel.any():
-            raise ValueError(f"band {lo}-{hi} Hz is above Nyquist ({sampling_rate / 2} Hz)")
-        out[:, :, i] = power[:, :, sel].mean(axis=-1)
-    return out.reshape(len(windows), -1)
+    return (power @ averaging).reshape(len(windows), -1)
 
 
 def errp_features(

@@ -130,7 +130,10 @@ class OnlineDecoder:
             self._pending = [p for p in self._pending if p not in ready]
         if not ready:
             return []
-        data, stamps = self._buffer.latest(len(self._buffer))
+        # only the tail that reaches back to the earliest window start (plus jitter margin)
+        earliest = min(p.onset for p in ready) + self._window_offset
+        n_back = int(np.ceil((last - earliest) * self.sampling_rate)) + 16
+        data, stamps = self._buffer.latest(min(n_back, len(self._buffer)))
         made = []
         n = self.model.window_samples
         for p in sorted(ready, key=lambda p: p.onset):
