@@ -103,6 +103,8 @@ class CalibrationConfig:
     )
     window_s: float = param(0.8, min=0.1, max=3.0, help="Epoch length")
     folds: int = param(10, min=2, help="Stratified cross-validation folds")
+    decoder: str = param("paper", choices=("paper", "xdawn", "best"),
+                         help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
 
 
 @dataclass

@@ -87,3 +87,14 @@ def test_bad_input_is_named(kwargs, message):
     args.update(kwargs)
     with pytest.raises(ValueError, match=message):
         calibrate(**args)
+
+
+def test_session_config_offers_every_decoder():
+    import dataclasses
+
+    from errloop.core.config import CalibrationConfig
+    from errloop.core.decoding import DECODERS
+
+    field = {f.name: f for f in dataclasses.fields(CalibrationConfig)}["decoder"]
+    assert set(field.metadata["choices"]) == {*DECODERS, "best"}
+    assert CalibrationConfig().decoder == "paper"

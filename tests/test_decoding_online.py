@@ -20,6 +20,8 @@ from errloop.core.model_io import ModelFileError, load_model, save_model
 from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.preprocessing import preprocess_offline
 from errp_synth import FS, MONTAGE, make_stream
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 @pytest.fixture(scope="module")
@@ -169,3 +171,24 @@ def test_online_decoder_refuses_a_mismatched_stream(session):
     *_, result = session
     with pytest.raises(MontageMismatchError):
         OnlineDecoder(result.model, EventBus(), VirtualClock(), MONTAGE[:-1], FS)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    gaps=st.lists(st.tuples(st.integers(1, 1999), st.floats(0.01, 2.0)), max_size=4),
+    onsets=st.lists(st.floats(-1.0, 10.0), min_size=1, max_size=12),
+)
+def test_every_event_is_either_epoched_cleanly_or_reported(gaps, onsets):
+    steps = np.full(2000, 1 / FS)
+    for index, extra in gaps:
+        steps[index] += extra
+    stamps = np.cumsum(steps)
+    data = np.arange(2000.0)[:, None]
+    out = extract_epochs(data, stamps, onsets, FS, n_samples=128)
+    assert sorted([*out.kept.tolist(), *(r.index for r in out.rejected)]) == list(
+        range(len(onsets)))
+    for k, epoch in zip(out.kept, out.epochs):
+        idx = epoch[0].astype(int)
+        assert np.all(np.diff(stamps[idx]) < 1.5 / FS)
+        assert 0 <= stamps[idx[0]] - onsets[k] < 1.5 / FS
+    assert all(r.reason for r in out.rejected)
