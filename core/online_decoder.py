@@ -13,8 +13,7 @@ pre-processed with carried filter state (:class:`StreamingPreprocessor` — the 
 the calibration data went through), buffered, and every pending move whose window
 ``[t + delay, t + delay + window)`` is now complete is classified immediately. It
 publishes :class:`~errloop.core.events.ErrPDecision` stamped with ``clock.now()`` and
-``latency`` = decision time − window end (last window sample's timestamp + one sample
-period), or
+``latency`` = decision time − timestamp of the window's last sample, or
 :class:`~errloop.core.events.ErrPWindowLost` with the reason when the window cannot be
 had (gap in the stream, onset older than the buffer). It owns no thread: it runs in the
 thread that feeds it, so in a :class:`VirtualClock` session it is driven by the chunks.
@@ -164,7 +163,7 @@ class OnlineDecoder:
                 is_error=score > 0,
                 score=score,
                 delay=self.model.delay,
-                latency=now - (float(stamps[i0 + n - 1]) + period),
+                latency=now - float(stamps[i0 + n - 1]),
             )
             self.decisions.append(decision)
             made.append(decision)

@@ -146,7 +146,7 @@ def test_online_decision_as_soon_as_the_window_is_complete(session):
     assert decoder.pending == 1
     made = decoder.feed(data[end - 1 : end], stamps[end - 1 : end])
     assert [d.trial for d in made] == [7]
-    assert made[0].latency == pytest.approx(clock.now() - (stamps[end - 1] + 1 / FS))
+    assert made[0].latency == pytest.approx(clock.now() - stamps[end - 1])
 
 
 def test_online_gap_reports_the_window_lost(session):
