@@ -39,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    metavar="S", help="candidate window delays in s (default: 0.0 ... 1.0)")
     p.add_argument("--window", type=float, default=0.8, metavar="S",
                    help="window length in s (default: %(default)s)")
+    p.add_argument("--band-width", type=float, default=2.0, metavar="HZ",
+                   help="band-power band width; 1 with --window 0.703125 gives the paper's "
+                        "stated 45 time + 8 band features (default: %(default)s)")
     p.add_argument("--folds", type=int, default=10, help="CV folds (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=2, help="delays cross-validated in parallel "
@@ -56,6 +59,7 @@ def _run(args: argparse.Namespace) -> int:
             ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
             folds=args.folds, decoder=args.decoder, seed=args.seed,
             channel_names=ds.channel_names, progress=True, n_jobs=args.jobs,
+            band_width_hz=args.band_width,
         )
     except DatasetError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
