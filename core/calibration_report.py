@@ -25,7 +25,9 @@ from errloop.core.recording import write_json_atomic
 __all__ = ["table_row", "write_calibration_report"]
 
 
-def table_row(result: CalibrationResult, subject: str, decoder: str | None = None) -> dict[str, Any]:
+def table_row(
+    result: CalibrationResult, subject: str, decoder: str | None = None
+) -> dict[str, Any]:
     """The Table I/II row: subject, decoder, delay, C, E, AUC (at that decoder's best delay)."""
     scores = result.scores[decoder or result.selected]
     i = scores.best_index

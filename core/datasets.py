@@ -123,7 +123,9 @@ def from_mne_epochs(
 ) -> ErrPDataset:
     """Use MNE ``Epochs``; ``error_events`` are the event names or codes of error trials."""
     if epochs.tmin > 1e-9:
-        raise DatasetError(f"epochs start at {epochs.tmin} s; they must include the onset (tmin <= 0)")
+        raise DatasetError(
+            f"epochs start at {epochs.tmin} s; they must include the onset (tmin <= 0)"
+        )
     picks = epochs.copy().pick("eeg") if "eeg" in epochs.get_channel_types() else epochs
     zero = int(np.argmin(np.abs(picks.times)))
     data = picks.get_data(units="uV")[:, :, zero:]
@@ -165,8 +167,12 @@ def from_mne_raw(
 def load_fif(
     path: str | os.PathLike[str], error_events: Sequence[str | int], preprocess: bool = False
 ) -> ErrPDataset:
-    import mne
-
+    try:
+        import mne
+    except ImportError:
+        raise DatasetError(
+            f"{path}: reading .fif needs MNE-Python (pip install 'errloop[mne]')"
+        ) from None
     try:
         epochs = mne.read_epochs(path, preload=True, verbose="error")
     except (OSError, ValueError) as exc:

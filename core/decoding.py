@@ -219,7 +219,7 @@ def make_decoder(name: str, sampling_rate: float, **settings: Any) -> ErrPDecode
 
 
 def decoder_settings(decoder: ErrPDecoder) -> dict[str, Any]:
-    """The constructor parameters that, with the name, rebuild ``decoder`` by :func:`make_decoder`."""
+    """Constructor parameters that, with the name, rebuild ``decoder`` (:func:`make_decoder`)."""
     params = decoder.get_params()
     params.pop("sampling_rate", None)
     params.pop("classifier", None)

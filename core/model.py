@@ -47,7 +47,9 @@ class ErrPModel:
         windows = np.asarray(windows, dtype=float)
         expected = (len(self.channel_names), self.window_samples)
         if windows.ndim != 3 or windows.shape[1:] != expected:
-            raise ValueError(f"expected windows (n, {expected[0]}, {expected[1]}), got {windows.shape}")
+            raise ValueError(
+                f"expected windows (n, {expected[0]}, {expected[1]}), got {windows.shape}"
+            )
         return self.decoder.decision_windows(windows)
 
     def score_epochs(self, epochs: np.ndarray) -> np.ndarray:
@@ -80,4 +82,6 @@ class ErrPModel:
                     f"channel order differs: stream {', '.join(live)}; model {', '.join(model)}"
                 )
         if problems:
-            raise MontageMismatchError("stream does not match the ErrP model: " + "; ".join(problems))
+            raise MontageMismatchError(
+                "stream does not match the ErrP model: " + "; ".join(problems)
+            )

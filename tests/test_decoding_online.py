@@ -90,7 +90,8 @@ def test_montage_and_rate_mismatch_is_named(session, tmp_path):
     swapped[0], swapped[1] = swapped[1], swapped[0]
     with pytest.raises(MontageMismatchError, match="channel order differs"):
         load_model(path, channel_names=swapped)
-    with pytest.raises(MontageMismatchError, match=r"missing from the stream: CP4.*does not know: O1"):
+    mismatch = r"missing from the stream: CP4.*does not know: O1"
+    with pytest.raises(MontageMismatchError, match=mismatch):
         load_model(path, channel_names=[*MONTAGE[:-1], "O1"])
     with pytest.raises(MontageMismatchError, match="sampling rate is 512 Hz"):
         load_model(path, sampling_rate=512.0)
