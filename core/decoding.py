@@ -26,7 +26,6 @@ from typing import Any, ClassVar
 import numpy as np
 from errloop.core.features import errp_features
 from sklearn.base import BaseEstimator, ClassifierMixin
-from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
 
@@ -82,11 +81,7 @@ class ErrPDecoder(ClassifierMixin, BaseEstimator, metaclass=ABCMeta):
 
 
 class FeatureDecoder(ErrPDecoder):
-    """Time + band-power features, standardised, then a linear classifier.
-
-    ``classifier="svm"`` is the paper's linear SVM; ``"lda"`` is shrinkage LDA (slower
-    to fit on the paper's 880 features, so not among the calibration's defaults).
-    """
+    """The paper's decoder: time + band-power features, standardised, linear SVM."""
 
     _array_names = ("mean_", "scale_", "coef_", "intercept_")
 
@@ -95,18 +90,14 @@ class FeatureDecoder(ErrPDecoder):
         sampling_rate: float = 256.0,
         time_step: int = 4,
         band_width_hz: float = 2.0,
-        classifier: str = "svm",
         C: float = 1.0,
     ) -> None:
         self.sampling_rate = sampling_rate
         self.time_step = time_step
         self.band_width_hz = band_width_hz
-        self.classifier = classifier
         self.C = C
 
-    @property
-    def name(self) -> str:  # type: ignore[override]
-        return "paper" if self.classifier == "svm" else self.classifier
+    name = "paper"
 
     def prepare_key(self) -> tuple[Any, ...]:
         return ("features", self.sampling_rate, self.time_step, self.band_width_hz)
@@ -120,13 +111,7 @@ class FeatureDecoder(ErrPDecoder):
         scale = X.std(axis=0)
         self.scale_ = np.where(scale > 0, scale, 1.0)
         Z = (X - self.mean_) / self.scale_
-        if self.classifier == "svm":
-            clf = LinearSVC(C=self.C, dual="auto", max_iter=5000, random_state=0)
-        elif self.classifier == "lda":
-            clf = LinearDiscriminantAnalysis(solver="lsqr", shrinkage="auto")
-        else:
-            raise ValueError(f"unknown classifier {self.classifier!r} (svm, lda)")
-        clf.fit(Z, y)
+        clf = LinearSVC(C=self.C, dual="auto", max_iter=5000, random_state=0).fit(Z, y)
         self.coef_ = clf.coef_.ravel().astype(float)
         self.intercept_ = np.asarray(clf.intercept_, dtype=float).ravel()
         self.classes_ = np.array([0, 1])
@@ -212,7 +197,7 @@ def make_decoder(name: str, sampling_rate: float, **settings: Any) -> ErrPDecode
     """A fresh decoder by name; ``settings`` are its constructor parameters
     (see :func:`decoder_settings`)."""
     if name == "paper":
-        return FeatureDecoder(sampling_rate=sampling_rate, classifier="svm", **settings)
+        return FeatureDecoder(sampling_rate=sampling_rate, **settings)
     if name == "xdawn":
         return XdawnTangentDecoder(**settings)
     raise ValueError(f"unknown decoder {name!r}; choose one of {', '.join(DECODERS)}")
@@ -222,5 +207,4 @@ def decoder_settings(decoder: ErrPDecoder) -> dict[str, Any]:
     """Constructor parameters that, with the name, rebuild ``decoder`` (:func:`make_decoder`)."""
     params = decoder.get_params()
     params.pop("sampling_rate", None)
-    params.pop("classifier", None)
     return params

@@ -50,3 +50,14 @@ def test_transformers_compose_with_sklearn():
                          LinearSVC(dual="auto"))
     scores = cross_val_score(pipe, X, y, cv=3, scoring="roc_auc")
     assert scores.mean() > 0.7
+
+
+def test_decoders_tune_with_grid_search():
+    from errloop.core.decoding import FeatureDecoder
+    from sklearn.model_selection import GridSearchCV
+
+    X, y = make_epochs(120, latency=0.4, amplitude=2.0, seed=6)
+    pipe = make_pipeline(WindowSelector(FS, 0.4), ErrPFeatures(FS), FeatureDecoder(FS))
+    search = GridSearchCV(pipe, {"featuredecoder__C": [0.01, 1.0]}, cv=3, scoring="roc_auc")
+    search.fit(X, y)
+    assert search.best_score_ > 0.7
