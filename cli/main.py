@@ -27,6 +27,7 @@ SUBCOMMANDS = (
     "errloop.cli.robot_server",
     "errloop.cli.ur_sim",
     "errloop.cli.overlay",
+    "errloop.cli.calibrate",
 )
 
 
