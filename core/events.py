@@ -25,6 +25,7 @@ __all__ = [
     "MoveCommanded",
     "MovementOnset",
     "PhaseChanged",
+    "StimulusPerceived",
     "TrialStarted",
     "VibrationStarted",
     "event_from_dict",
@@ -125,6 +126,16 @@ class DeviceCondition(Event):
     device: str
     condition: str  # "ok", "stream_lost", "link_lost", "disconnected", "protective_stop", ...
     detail: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StimulusPerceived(Event):
+    """A (simulated) person perceived a move; ``t`` is when, on the session clock."""
+
+    trial: int
+    is_error: bool  # the truth for the person's target
+    judged_error: bool  # what the brain signals (an ErrP follows it when attended)
+    attended: bool  # False: an attention lapse, no ErrP
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}

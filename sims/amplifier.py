@@ -1,9 +1,9 @@
 """Simulated EEG amplifier: synthetic EEG on the session clock, behind ``Amplifier``.
 
-Samples are generated lazily up to the clock's ``now`` in fixed blocks, so the signal
-is the same for a seed whatever the read pattern. Stimulus-locked responses (ErrPs and
-the evoked response every move produces) are added by the simulated person through
-:meth:`SimAmplifier.add_response`.
+Samples are generated lazily up to the clock's ``now`` (sample ``i`` exists from session
+time ``t0 + i / rate`` on), in virtual or in real time; the signal for a seed is the same
+whatever the read pattern. Stimulus-locked responses are added by the simulated person
+through :meth:`SimAmplifier.add_response`.
 """
 
 from __future__ import annotations
@@ -16,39 +16,74 @@ import numpy as np
 from errloop.devices.base import Amplifier, DeviceContext, SampleChunk
 from errloop.devices.url import DeviceURL
 
-from .eeg import PAPER_MONTAGE, SyntheticEEG
+from .eeg import RESPONSE_START_S, ResponseInfo, SyntheticEEG
+from .montage import PAPER_MONTAGE
+from .presets import CALIBRATION_SEED, PRESETS, subject_eeg
 
 __all__ = ["SimAmplifier"]
+
+_PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "channels", "max_read_s"}
 
 
 class SimAmplifier(Amplifier):
     scheme = "sim"
-    summary = "synthetic ErrP EEG (sim://?subject=S01&rate=256&seed=0)"
+    summary = (
+        "synthetic ErrP EEG (sim://?subject=S01&seed=1&rate=256&difficulty=&condition=&"
+        "lapse=&channels=Fz,FCz,...)"
+    )
 
     def __init__(
         self,
         context: DeviceContext,
         generator: SyntheticEEG,
         name: str = "sim-amplifier",
+        max_read_s: float = 60.0,
     ) -> None:
         super().__init__(context, name)
         self.generator = generator
+        self.max_read_s = max_read_s
         self._t0 = 0.0
         self._next_index = 0
+        #: Responses registered after part of them had already been read out.
+        self.late_responses = 0
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        url.check_params({"subject", "rate", "seed"})
+        url.check_params(_PARAMS)
         rate = url.param("rate", float, 256.0)
         if not 32 <= rate <= 4096:
             raise url.error(f"parameter 'rate'={rate}: expected 32-4096 Hz")
-        generator = SyntheticEEG(
-            channel_names=PAPER_MONTAGE,
-            sampling_rate=rate,
-            subject=url.param("subject", str, "S01"),
-            seed=url.param("seed", int, 0),
-        )
-        return cls(context, generator)
+        subject = url.param("subject", str, "S01").upper()
+        if subject not in PRESETS:
+            raise url.error(f"parameter 'subject'={subject!r}: presets are {sorted(PRESETS)}")
+        changes: dict[str, object] = {}
+        if "difficulty" in url.params:
+            difficulty = url.param("difficulty", float)
+            if not 0 <= difficulty <= 1:
+                raise url.error(f"parameter 'difficulty'={difficulty}: expected 0-1")
+            changes["difficulty"] = difficulty
+        if "lapse" in url.params:
+            lapse = url.param("lapse", float)
+            if not 0 <= lapse <= 1:
+                raise url.error(f"parameter 'lapse'={lapse}: expected 0-1")
+            changes["lapse_rate"] = lapse
+        if "condition" in url.params:
+            condition = url.param("condition", str).upper()
+            if condition not in ("V", "VT"):
+                raise url.error(f"parameter 'condition'={condition!r}: expected V or VT")
+            changes["condition"] = condition
+        channels = PAPER_MONTAGE
+        if "channels" in url.params:
+            channels = tuple(c.strip() for c in url.param("channels", str).split(",") if c.strip())
+        max_read = url.param("max_read_s", float, 60.0)
+        if max_read <= 0:
+            raise url.error(f"parameter 'max_read_s'={max_read}: expected > 0")
+        try:
+            generator = subject_eeg(subject, url.param("seed", int, CALIBRATION_SEED), channels,
+                                    rate, **changes)
+        except ValueError as exc:
+            raise url.error(str(exc)) from None
+        return cls(context, generator, max_read_s=max_read)
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -57,6 +92,11 @@ class SimAmplifier(Amplifier):
     @property
     def sampling_rate(self) -> float:
         return self.generator.sampling_rate
+
+    @property
+    def t0(self) -> float:
+        """Session time of sample 0."""
+        return self._t0
 
     def _open(self, timeout: float) -> None:
         self._t0 = self.context.clock.now()
@@ -68,21 +108,27 @@ class SimAmplifier(Amplifier):
     def sample_time(self, index: int) -> float:
         return self._t0 + index / self.sampling_rate
 
-    def add_response(self, onset_t: float, is_error: bool) -> None:
+    def add_response(
+        self, onset_t: float, is_error: bool, attended: bool | None = None
+    ) -> ResponseInfo:
         """Add the brain's response to a stimulus perceived at session time ``onset_t``."""
         self._require_open()
         onset_index = (onset_t - self._t0) * self.sampling_rate
-        self.generator.add_response(onset_index, is_error)
+        if onset_index + RESPONSE_START_S * self.sampling_rate < self._next_index:
+            self.late_responses += 1
+        return self.generator.add_response(onset_index, is_error, attended)
+
+    def _available(self) -> int:
+        return math.floor((self.context.clock.now() - self._t0) * self.sampling_rate + 1e-9) + 1
 
     def read(self, timeout: float) -> SampleChunk:
         self._require_open()
         clock = self.context.clock
-        available = math.floor((clock.now() - self._t0) * self.sampling_rate) + 1
-        if available <= self._next_index:
+        if self._available() <= self._next_index and timeout > 0:
             clock.sleep_until(min(self.sample_time(self._next_index), clock.now() + timeout))
-            available = math.floor((clock.now() - self._t0) * self.sampling_rate) + 1
-        n = max(0, available - self._next_index)
-        data = self.generator.samples(self._next_index, n)
-        timestamps = self._t0 + (self._next_index + np.arange(n)) / self.sampling_rate
+        start = self._next_index
+        n = max(0, min(self._available() - start, int(self.max_read_s * self.sampling_rate)))
+        data = self.generator.samples(start, n)
+        timestamps = self._t0 + (start + np.arange(n)) / self.sampling_rate
         self._next_index += n
         return SampleChunk(data=data, timestamps=timestamps)

@@ -8,13 +8,16 @@ from errloop.core.events import EventBus
 from errloop.devices.base import Amplifier
 
 from .amplifier import SimAmplifier
-from .person import SimulatedPerson
+from .person import PersonModel, SimulatedPerson
 
 __all__ = ["attach_simulations"]
 
 
-def attach_simulations(amplifier: Amplifier, bus: EventBus) -> list[Callable[[], None]]:
-    """Wire a simulated person to a simulated amplifier; returns the detach functions."""
+def attach_simulations(
+    amplifier: Amplifier, bus: EventBus, person: PersonModel | None = None
+) -> list[Callable[[], None]]:
+    """Wire a simulated person (``person`` options, see :class:`PersonModel`) to a
+    simulated amplifier; returns the detach functions. Real amplifiers get nothing."""
     if isinstance(amplifier, SimAmplifier):
-        return [SimulatedPerson(bus, amplifier).close]
+        return [SimulatedPerson(bus, amplifier, person).close]
     return []

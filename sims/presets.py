@@ -1,0 +1,90 @@
+"""Eight synthetic subjects modelled on the paper's Tables I/II (spec §3).
+
+Each preset sets the ErrP's latency and difficulty so that the paper's decoding pipeline,
+run on a simulated 600-trial training phase (seed :data:`CALIBRATION_SEED`), lands
+within ±0.05 of the subject's published 10-fold CV AUC and within ±0.1 s of its best
+delay. ``python -m errloop.sims.calibrate_presets`` re-derives the values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .eeg import BackgroundModel, ResponseModel, SyntheticEEG
+from .montage import PAPER_MONTAGE
+
+__all__ = ["CALIBRATION_SEED", "PRESETS", "Published", "SubjectPreset", "preset", "subject_eeg"]
+
+#: The seed the presets were calibrated on (training labels and EEG).
+CALIBRATION_SEED = 1
+
+
+@dataclass(frozen=True)
+class Published:
+    """The subject's row of the paper's results table."""
+
+    delay_s: float
+    train_c: float
+    train_e: float
+    train_auc: float
+    test_c: float
+    test_e: float
+    test_auc: float
+
+
+@dataclass(frozen=True)
+class SubjectPreset:
+    name: str
+    condition: str  # "V" or "VT"
+    latency_s: float  # ErrP latency shift of this subject
+    difficulty: float  # 0 = full ErrP ... 1 = none
+    published: Published
+    lapse_rate: float = 0.1
+
+    def response_model(self) -> ResponseModel:
+        return ResponseModel(condition=self.condition, latency_s=self.latency_s,
+                             difficulty=self.difficulty, lapse_rate=self.lapse_rate)
+
+
+def _p(delay: float, *row: float) -> Published:
+    return Published(delay, *row)
+
+
+PRESETS: dict[str, SubjectPreset] = {
+    p.name: p
+    for p in (
+        SubjectPreset("S01", "V", 0.20, 0.00, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
+        SubjectPreset("S03", "V", 0.30, 0.70, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
+        SubjectPreset("S05", "V", 0.10, 0.55, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
+        SubjectPreset("S07", "V", 0.30, 0.35, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
+        SubjectPreset("S02", "VT", 0.30, 0.40, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
+        SubjectPreset("S04", "VT", 0.00, 0.70, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
+        SubjectPreset("S06", "VT", 0.00, 0.45, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
+        SubjectPreset("S08", "VT", 0.10, 0.55, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
+    )
+}
+
+
+def preset(name: str) -> SubjectPreset:
+    try:
+        return PRESETS[name.upper()]
+    except KeyError:
+        raise ValueError(f"unknown subject preset {name!r}; presets: {sorted(PRESETS)}") from None
+
+
+def subject_eeg(
+    name: str,
+    seed: int = CALIBRATION_SEED,
+    channel_names: Sequence[str] = PAPER_MONTAGE,
+    sampling_rate: float = 256.0,
+    background: BackgroundModel | None = None,
+    **response_changes: object,
+) -> SyntheticEEG:
+    """A generator for preset ``name`` (optionally with some response parameters changed)."""
+    model = preset(name).response_model()
+    if response_changes:
+        model = dataclasses.replace(model, **response_changes)
+    return SyntheticEEG(channel_names, sampling_rate, seed, background, model,
+                        subject=preset(name).name)
