@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import butter, lfilter, lfilter_zi, sosfiltfilt
+from scipy.signal import butter, lfilter, sosfiltfilt
 
 from .montage import PAPER_MONTAGE, electrode_positions
 
@@ -184,7 +184,7 @@ class SyntheticEEG:
         self.background = background or BackgroundModel()
         self.response = response or ResponseModel()
         fs = self.sampling_rate
-        self._block = max(16, int(round(block_s * fs)))
+        self._block = max(16, round(block_s * fs))
         self._positions = electrode_positions(self.channel_names)
         n = len(self.channel_names)
         # Spatial mixing of the 1/f sources: Cholesky factor of an exponential covariance.
