@@ -35,6 +35,8 @@ DEVICE_KINDS = ("amplifier", "manipulator", "vibrotactile", "camera")
 #: (kind, scheme) -> "module:Class" of the in-tree implementations.
 BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
+    ("amplifier", "lsl"): "errloop.devices.lsl_amplifier:LSLAmplifier",
+    ("amplifier", "playback"): "errloop.devices.playback:PlaybackAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
 }

@@ -1,0 +1,252 @@
+"""LSL on loopback: outlet -> errloop's LSL amplifier, mne-lsl as an independent reader."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pylsl
+import pytest
+
+from errloop.core.clock import VirtualClock, WallClock
+from errloop.core.events import DeviceCondition, EventBus, EventLog, MoveCommanded
+from errloop.devices.base import DeviceContext, DeviceError, StreamState
+from errloop.devices.lsl_amplifier import LSLAmplifier, MontageMismatch
+from errloop.devices.lsl_outlet import EEGOutlet, EventMarkerOutlet
+from errloop.devices.registry import create_device
+from errloop.sims.montage import PAPER_MONTAGE
+
+pytestmark = pytest.mark.timeout(60)
+FS = 256.0
+
+
+def _name() -> str:
+    return f"errloop-test-{uuid.uuid4().hex[:10]}"
+
+
+@pytest.fixture
+def ctx():
+    bus = EventBus()
+    return DeviceContext(WallClock(), bus), EventLog(bus)
+
+
+def _block(start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Samples whose values encode their index, and their timestamps."""
+    k = start + np.arange(n)
+    data = (k[:, None] * 16 + np.arange(16)).astype(np.float32) % 100_000
+    return data, 5000.0 + k / FS
+
+
+def _read_until(amp, n: int, timeout: float = 10.0):
+    chunks, got, deadline = [], 0, time.monotonic() + timeout
+    while got < n and time.monotonic() < deadline:
+        chunk = amp.read(0.5)
+        if len(chunk):
+            chunks.append(chunk)
+            got += len(chunk)
+    return chunks
+
+
+def test_round_trip_loses_and_duplicates_nothing_and_keeps_timestamps(ctx):
+    context, _ = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = create_device("amplifier", f"lsl://?name={name}&type=EEG&source_id={name}", context)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        total = 0
+        for size in (1, 7, 64, 256, 3, 500):
+            outlet.push(*_block(total, size))
+            total += size
+        chunks = _read_until(amp, total)
+        data = np.concatenate([c.data for c in chunks])
+        stamps = np.concatenate([c.timestamps for c in chunks])
+        expected, expected_t = _block(0, total)
+        assert data.shape == expected.shape and np.array_equal(data, expected)
+        assert np.allclose(stamps - amp.clock_offset, expected_t, atol=1e-9, rtol=0)
+        assert abs(amp.clock_offset) < 0.01 and amp.clock_offsets  # same host: ~0
+        assert not any(c.gap_before for c in chunks)
+        assert len(amp.read(0.05)) == 0  # nothing duplicated afterwards
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def test_wrong_montage_is_a_clear_error(ctx):
+    context, _ = ctx
+    name = _name()
+    wrong = ("Fz", "FC3", "FC1", "FCz", "FC2", "FC4", "C3", "C1",
+             "Cz", "C2", "C4", "CP3", "CP1", "Pz", "CP2", "CP4")
+    outlet = EEGOutlet(name, wrong, 512.0)
+    try:
+        amp = LSLAmplifier(context, stream_name=name)
+        with pytest.raises(MontageMismatch) as info:
+            amp.open(5.0)
+        message = str(info.value)
+        assert "#14 'Pz' (expected 'CPz')" in message and "rate 512 Hz, configured 256 Hz" in message
+        assert not amp.is_open
+        amp8 = LSLAmplifier(context, stream_name=name, channels=PAPER_MONTAGE[:8], rate=512.0)
+        with pytest.raises(MontageMismatch, match="16 channels, configured 8"):
+            amp8.open(5.0)
+    finally:
+        outlet.close()
+
+
+def test_missing_stream_and_virtual_clock_are_refused():
+    bus = EventBus()
+    amp = LSLAmplifier(DeviceContext(WallClock(), bus), stream_name=_name())
+    with pytest.raises(DeviceError, match="no LSL stream matching name="):
+        amp.open(0.5)
+    with pytest.raises(DeviceError, match="wall clock"):
+        LSLAmplifier(DeviceContext(VirtualClock(), bus), stream_name="x").open(0.5)
+
+
+def _pusher(outlet: EEGOutlet, start: int, stop: threading.Event, step: int = 8) -> threading.Thread:
+    """Push in real time (step samples every step/FS s) until ``stop``."""
+
+    def run():
+        k = start
+        while not stop.wait(step / FS):
+            outlet.push(*_block(k, step))
+            k += step
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_outlet_killed_and_restarted_is_reported_and_the_gap_marked(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
+    amp = LSLAmplifier(context, stream_name=name, source_id=name, stall_s=0.5)
+    stop = threading.Event()
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        pusher = _pusher(outlet, 0, stop)
+        assert _read_until(amp, 64)
+        stop.set()
+        pusher.join(2)
+        killed = time.monotonic()
+        outlet.close()
+        del outlet
+        while amp.stream_state is StreamState.OK and time.monotonic() - killed < 3:
+            amp.read(0.05)
+        assert amp.stream_state is StreamState.LOST
+        assert time.monotonic() - killed < 1.0
+        lost = [e for e in log.of_type(DeviceCondition) if e.condition == "stream_lost"]
+        assert len(lost) == 1 and lost[0].device == amp.name
+        while len(amp.read(0.05)):
+            pass  # drain what arrived before the loss
+        outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
+        assert outlet.wait_for_consumers(5.0)  # the driver found the new outlet by itself
+        stop.clear()
+        pusher = _pusher(outlet, 10_000, stop)
+        chunks = _read_until(amp, 32)
+        assert chunks and chunks[0].gap_before
+        assert not any(c.gap_before for c in chunks[1:])
+        assert chunks[0].data[0, 0] == _block(10_000, 1)[0][0, 0]
+        assert amp.stream_state is StreamState.OK
+        assert log.of_type(DeviceCondition)[-1].condition == "ok"
+    finally:
+        stop.set()
+        amp.close()
+        if "outlet" in locals():
+            outlet.close()
+
+
+def test_nan_and_inf_samples_are_flagged(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        data, stamps = _block(0, 40)
+        data[10, 3] = np.nan
+        data[11, 5] = np.inf
+        outlet.push(data, stamps)
+        outlet.push(*_block(40, 10))
+        chunks = _read_until(amp, 50)
+        got = np.concatenate([c.data for c in chunks])
+        assert np.isnan(got[10, 3]) and np.isnan(got[11, 5]) and np.isfinite(got[12:]).all()
+        assert amp.bad_samples == 2
+        conditions = [(e.condition, e.detail) for e in log.of_type(DeviceCondition)]
+        assert conditions[0][0] == "bad_samples" and "['FCz', 'FC4']" in conditions[0][1]
+        assert conditions[-1][0] == "ok"
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def test_mne_lsl_reads_our_stream_and_markers_carry_event_times():
+    from mne_lsl.stream import StreamLSL
+
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
+    bus = EventBus()
+    markers = EventMarkerOutlet(bus, name + "-markers")
+    stream = StreamLSL(bufsize=4, name=name, source_id=name)
+    inlet = None
+    try:
+        stream.connect(acquisition_delay=0.001, timeout=5)
+        assert stream.ch_names == list(PAPER_MONTAGE)
+        assert stream.info["sfreq"] == FS
+        found = pylsl.resolve_bypred(f"name='{name}-markers'", 1, 5.0)
+        inlet = pylsl.StreamInlet(found[0], recover=False)
+        inlet.open_stream(5.0)
+        assert markers.wait_for_consumers(5.0)
+        now = pylsl.local_clock()
+        data, stamps = _block(0, 256)
+        outlet.push(data, now - 1.0 + np.arange(256) / FS)
+        event = MoveCommanded(t=now - 0.5, phase="training", trial=1, from_cell=(0, 0),
+                              to_cell=(1, 0), direction="right", target=(3, 0), is_error=False)
+        bus.publish(event)
+        sample, t = inlet.pull_sample(timeout=5.0)
+        assert '"MoveCommanded"' in sample[0]
+        assert t == pytest.approx(event.t, abs=1e-6)
+        deadline = time.monotonic() + 5
+        while stream.n_new_samples < 256 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        got, _ = stream.get_data(winsize=1.0)
+        assert got.shape == (16, 256)
+        assert np.array_equal(got.T, data)
+    finally:
+        del inlet
+        stream.disconnect()
+        markers.close()
+        outlet.close()
+
+
+def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
+    context, _ = ctx
+    name = _name()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "errloop.cli", "stream", "--sim", "--name", name,
+         "--seconds", "6", "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
+    amp = LSLAmplifier(context, stream_name=name)
+    inlet = None
+    try:
+        amp.open(10.0)
+        found = pylsl.resolve_bypred(f"name='{name}-markers'", 1, 5.0)
+        inlet = pylsl.StreamInlet(found[0], recover=False)
+        inlet.open_stream(5.0)
+        chunks = _read_until(amp, int(1.5 * FS))
+        data = np.concatenate([c.data for c in chunks])
+        assert data.shape[1] == 16 and 2 < data.std() < 100
+        stamps = np.concatenate([c.timestamps for c in chunks])
+        assert np.allclose(np.diff(stamps), 1 / FS, atol=1e-6)
+        markers, _ = inlet.pull_chunk(timeout=2.0, max_samples=100, min_samples=1)
+        assert any('"MoveCommanded"' in m[0] for m in markers)
+    finally:
+        del inlet
+        amp.close()
+        _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
