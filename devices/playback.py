@@ -157,7 +157,7 @@ class PlaybackAmplifier(Amplifier):
         if not url.path:
             raise url.error("expected a recording path, e.g. playback:///data/run-1")
         speed_text = url.param("speed", str, "1")
-        speed = math.inf if speed_text.lower() == "max" else url.param("speed", float)
+        speed = math.inf if speed_text.lower() == "max" else url.param("speed", float, 1.0)
         if not speed > 0:
             raise url.error(f"parameter 'speed'={speed_text}: expected > 0 or 'max'")
         stamps = url.param("timestamps", str, "original")
