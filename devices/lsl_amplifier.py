@@ -178,7 +178,8 @@ class LSLAmplifier(Amplifier):
         self._thread.start()
 
     def _connect(self, found: pylsl.StreamInfo, timeout: float) -> None:
-        inlet = pylsl.StreamInlet(found, max_buflen=max(1, int(np.ceil(self.buffer_s))),
+        # liblsl buffers at least 10 s, so a slow pull loop never drops samples unseen
+        inlet = pylsl.StreamInlet(found, max_buflen=max(10, int(np.ceil(self.buffer_s))),
                                   recover=False)
         try:
             info = inlet.info(timeout)
@@ -277,7 +278,7 @@ class LSLAmplifier(Amplifier):
                     continue
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=max_chunk,
-                                                      as_numpy=True)
+                                                      min_samples=1, as_numpy=True)
             except LostError:
                 self._inlet = None
                 self._lost("the stream vanished (LSL connection lost)")

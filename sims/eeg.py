@@ -228,6 +228,8 @@ class SyntheticEEG:
         self._onsets: list[float] = []
         self._responses: list[ResponseInfo] = []
         self._theta_rms: np.ndarray | None = None
+        self._theta_bursts: dict[int, np.ndarray] = {}
+        self._line_cache: np.ndarray | None = None
 
     # ----------------------------------------------------------------- configuration
 
@@ -266,8 +268,7 @@ class SyntheticEEG:
         out += drift * self._drift_gain
         out += rng.standard_normal((n, c)) * m.sensor_uv
         if 0 < m.line_hz < fs / 2:
-            k = (b * n + np.arange(n))[:, None]
-            out += self._line_amp * np.sin(2 * np.pi * m.line_hz * k / fs + self._line_phase)
+            out += self._line_block(b)
         # Blinks and muscle bursts land in a buffer that spills into the next block.
         events = np.zeros((n + st.carry.shape[0], c))
         events[: st.carry.shape[0]] += st.carry
@@ -289,6 +290,19 @@ class SyntheticEEG:
         st.carry = events[n:].copy()
         st.next_block += 1
         return out
+
+    def _line_block(self, b: int) -> np.ndarray:
+        """Line noise of block ``b``; the same for every block when the block holds whole
+        cycles (50 Hz at 256 Hz: 25 cycles per 128 samples), so it is computed once."""
+        n, fs, hz = self._block, self.sampling_rate, self.background.line_hz
+        periodic = abs(n * hz / fs - round(n * hz / fs)) < 1e-9
+        if periodic and self._line_cache is not None:
+            return self._line_cache
+        k = ((0 if periodic else b * n) + np.arange(n))[:, None]
+        block = self._line_amp * np.sin(2 * np.pi * hz * k / fs + self._line_phase)
+        if periodic:
+            self._line_cache = block
+        return block
 
     def _background_block(self, b: int) -> np.ndarray:
         block = self._cache.get(b)
@@ -374,14 +388,17 @@ class SyntheticEEG:
         out += np.outer(errp * ramp, self._errp_topo)
         gain = m.theta_gain * (m.theta_vt_factor if m.condition == "VT" else 1.0)
         if gain > 0 and self._theta_sos is not None and m.difficulty < 1.0:
+            burst = self._theta_bursts.get(info.index)
             length = int(RESPONSE_END_S * fs) + 1
-            noise = np.random.default_rng([self.seed, 2, info.index]).standard_normal(length)
-            burst = sosfiltfilt(self._theta_sos, noise)
-            burst /= np.sqrt((burst**2).mean())
             k0 = int(np.floor(info.onset))
-            tb = (k0 + np.arange(length) - info.onset) / fs
-            window = np.clip(1 - ((tb - 1.25) / 0.45) ** 2, 0, None)  # peaks 1-1.5 s
-            burst *= np.sqrt(gain * (1.0 - m.difficulty)) * window
+            if burst is None:
+                rng = np.random.default_rng([self.seed, 2, info.index])
+                burst = sosfiltfilt(self._theta_sos, rng.standard_normal(length))
+                burst /= np.sqrt((burst**2).mean())
+                tb = (k0 + np.arange(length) - info.onset) / fs
+                window = np.clip(1 - ((tb - 1.25) / 0.45) ** 2, 0, None)  # peaks 1-1.5 s
+                burst *= np.sqrt(gain * (1.0 - m.difficulty)) * window
+                self._theta_bursts[info.index] = burst
             k = first + np.arange(n) - k0
             ok = (k >= 0) & (k < length)
             theta = np.zeros(n)

@@ -250,3 +250,47 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
         amp.close()
         _, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
+
+
+def test_stalled_stream_is_reported_and_the_resumed_data_marked(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name, stall_s=0.3)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 64))
+        assert _read_until(amp, 64)
+        stalled = time.monotonic()
+        while amp.stream_state is StreamState.OK and time.monotonic() - stalled < 3:
+            amp.read(0.05)
+        assert time.monotonic() - stalled < 1.0
+        outlet.push(*_block(1000, 16))  # the source skipped samples 64..999
+        chunks = _read_until(amp, 16)
+        assert chunks[0].gap_before and amp.stream_state is StreamState.OK
+        assert [e.condition for e in log.of_type(DeviceCondition)] == ["stream_lost", "ok"]
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def test_a_reader_that_falls_behind_gets_a_marked_gap(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name, buffer_s=1.0)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 600))
+        deadline = time.monotonic() + 5
+        while amp._buffer.total_written < 600 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        chunk = amp.read(1.0)
+        assert chunk.gap_before and len(chunk) == 256 and amp.lost_samples == 344
+        assert np.array_equal(chunk.data, _block(344, 256)[0])
+        assert "overflow" in [e.condition for e in log.of_type(DeviceCondition)]
+    finally:
+        amp.close()
+        outlet.close()
