@@ -36,8 +36,8 @@ def _generator() -> list[tuple[str, str]]:
     wall = time.perf_counter() - start
     rows.append((f"{SESSION_S:.0f} s x 16 ch @ 256 Hz with 1200 responses: wall time",
                  f"{wall:.2f} s"))
-    rows.append(("generator throughput", f"{n / wall:,.0f} samples/s "
-                 f"({SESSION_S / wall:,.0f}x real time)"))
+    rows.append(("generator throughput",
+                 f"{n / wall:,.0f} samples/s ({SESSION_S / wall:,.0f}x real time)"))
     start = time.perf_counter()
     simulate_training(subject_eeg("S02"), n_trials=600)
     rows.append(("600-trial training recording (1500 s)",

@@ -257,7 +257,7 @@ class LSLAmplifier(Amplifier):
     def _run(self) -> None:
         try:
             self._pull_loop()
-        except BaseException as exc:  # surfaced to the reader by read()
+        except BaseException as exc:  # noqa: BLE001 - surfaced to the reader by read()
             with self._cond:
                 self._error = exc
                 self._cond.notify_all()

@@ -19,6 +19,7 @@ from errloop.core.config import SessionConfig
 from errloop.core.events import Event, EventBus
 from errloop.core.recording import RunRecorder, write_json_atomic
 from errloop.devices.base import DeviceContext
+from errloop.devices.lsl_outlet import EventMarkerOutlet
 from errloop.sims.wiring import attach_simulations
 
 from .devices import DeviceSet
@@ -72,6 +73,8 @@ def run_session(
     run_dir = run_dir or make_run_dir(config)
     devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
     rng = np.random.default_rng(config.session.seed)
+    # On the wall clock event times are LSL times: any LSL recorder gets the markers.
+    markers = EventMarkerOutlet(bus, f"errloop-{config.session.name}-markers") if realtime else None
     with clock.participant():
         devices.open()
         recorder = RunRecorder(run_dir, devices.amplifier.channel_names,
@@ -95,6 +98,8 @@ def run_session(
                 for d in detach:
                     d()
                 unsubscribe()
+                if markers is not None:
+                    markers.close()
                 recorder.close()
                 devices.close()
     summary = {

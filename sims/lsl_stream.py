@@ -71,7 +71,7 @@ class SimStreamer:
     def _guarded(self) -> None:
         try:
             self._run()
-        except BaseException as exc:  # re-raised by stop() / check()
+        except BaseException as exc:  # noqa: BLE001 - re-raised by stop() / check()
             self._error = exc
 
     def _run(self) -> None:

@@ -204,7 +204,7 @@ def test_mne_lsl_reads_our_stream_and_markers_carry_event_times():
         inlet.open_stream(5.0)
         assert markers.wait_for_consumers(5.0)
         now = pylsl.local_clock()
-        data, stamps = _block(0, 256)
+        data, _ = _block(0, 256)
         outlet.push(data, now - 1.0 + np.arange(256) / FS)
         event = MoveCommanded(t=now - 0.5, phase="training", trial=1, from_cell=(0, 0),
                               to_cell=(1, 0), direction="right", target=(3, 0), is_error=False)
