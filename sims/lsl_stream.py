@@ -50,7 +50,9 @@ class SimStreamer:
         self.bus = EventBus()
         generator = subject_eeg(settings.subject, settings.seed, sampling_rate=settings.rate)
         self.amplifier = SimAmplifier(DeviceContext(self.clock, self.bus), generator)
-        self.person = SimulatedPerson(self.bus, self.amplifier, person)
+        # a stream runs indefinitely: no attention drift unless asked for
+        self.person = SimulatedPerson(self.bus, self.amplifier,
+                                      person or PersonModel(lapse_end=None))
         self.eeg = EEGOutlet(settings.name, generator.channel_names, settings.rate,
                              source_id=f"{settings.name}-eeg")
         self.markers = (EventMarkerOutlet(self.bus, f"{settings.name}-markers",

@@ -14,9 +14,11 @@ Options (:class:`PersonModel`):
 * ``accuracy=p`` - a fixed detection accuracy (the simulation study's 1.0 / 0.8 / 0.6):
   the judgement is flipped with probability ``1 - p`` on every move, independently;
   lapses are then off unless set explicitly.
-* Attention lapses (no ErrP on an error) drift linearly over the session from
-  ``lapse_start`` (default: the preset's rate) to ``lapse_end`` after ``drift_s`` seconds,
-  which reproduces the paper's drop from training to testing AUC.
+* Attention lapses (no ErrP on an error) stay at ``lapse_start`` (default: the preset's
+  rate, which the presets were calibrated with) during ``steady_phases`` (training) and
+  then drift linearly to ``lapse_end`` over ``drift_s`` seconds: the paper's drop from
+  training to testing AUC (mean 0.71 -> 0.60). ``steady_phases=()`` drifts from the first
+  move; ``lapse_end=None`` keeps the rate constant.
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ __all__ = ["PersonModel", "SimulatedPerson"]
 class PersonModel:
     accuracy: float | None = None  # None: as the EEG allows
     lapse_start: float | None = None  # None: the EEG preset's lapse rate (0 with accuracy)
-    lapse_end: float | None = 0.5  # None: no drift
-    drift_s: float = 3000.0  # session time over which the lapse rate drifts
+    lapse_end: float | None = 0.8  # None: no drift
+    drift_s: float = 1500.0  # session time over which the lapse rate drifts
+    steady_phases: tuple[str, ...] = ("training",)  # no drift during these phases
     perception_delay_s: float = 0.0  # from the stimulus to the brain's time zero
     seed: int = 0
 
@@ -98,8 +101,8 @@ class SimulatedPerson:
         if move is None:  # not a trial, or this trial was already perceived
             return
         t = event.t + self.model.perception_delay_s
-        if self._t_first is None:
-            self._t_first = t
+        if self._t_first is None and move.phase not in self.model.steady_phases:
+            self._t_first = t  # the drift starts here
         is_error = manhattan(move.to_cell, move.target) > manhattan(move.from_cell, move.target)
         flip, lapse = self._rng.random(2)
         judged = is_error

@@ -294,3 +294,48 @@ def test_a_reader_that_falls_behind_gets_a_marked_gap(ctx):
     finally:
         amp.close()
         outlet.close()
+
+
+def _info(labels, unit="microvolts", fmt=pylsl.cf_float32, rate=FS):
+    info = pylsl.StreamInfo("x", "EEG", len(labels), rate, fmt, "x")
+    channels = info.desc().append_child("channels")
+    for label in labels:
+        ch = channels.append_child("channel")
+        ch.append_child_value("label", label)
+        ch.append_child_value("unit", unit)
+    return info
+
+
+def test_montage_check_units_and_formats(ctx):
+    context, _ = ctx
+    amp = LSLAmplifier(context, stream_name="x")
+    assert amp.check_montage(_info(PAPER_MONTAGE)) == 1.0
+    assert amp.check_montage(_info(PAPER_MONTAGE, unit="volts")) == 1e6
+    with pytest.raises(MontageMismatch, match="format int16"):
+        amp.check_montage(_info(PAPER_MONTAGE, fmt=pylsl.cf_int16))
+    with pytest.raises(MontageMismatch, match="channel units \\['furlongs'\\]"):
+        amp.check_montage(_info(PAPER_MONTAGE, unit="furlongs"))
+    relaxed = LSLAmplifier(context, stream_name="x", check_labels=False)
+    assert relaxed.check_montage(_info([f"ch{i}" for i in range(16)])) == 1.0
+
+
+def test_a_failing_pull_thread_surfaces_in_read(ctx, monkeypatch):
+    context, _ = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name)
+
+    def broken(data, stamps):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(amp, "_ingest", broken)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 8))
+        with pytest.raises(DeviceError, match="pull thread failed.*disk on fire"):
+            for _ in range(50):
+                amp.read(0.1)
+    finally:
+        amp.close()
+        outlet.close()

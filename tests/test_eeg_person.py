@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -92,7 +94,7 @@ def test_person_judges_against_their_target_and_locks_to_the_first_stimulus():
     assert [i.is_error for i in infos] == [True, False]
 
 
-def _session(model: PersonModel, n: int = 1500, interval: float = 2.0):
+def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training"):
     clock, bus, amp = _amp()
     log = EventLog(bus, StimulusPerceived)
     rng = np.random.default_rng(1)
@@ -102,7 +104,8 @@ def _session(model: PersonModel, n: int = 1500, interval: float = 2.0):
         for k in range(1, n + 1):
             t = k * interval
             error = bool(rng.random() < 0.5)
-            bus.publish(_move(k, t, (0, 0), (-1, 0) if error else (1, 0)))
+            move = _move(k, t, (0, 0), (-1, 0) if error else (1, 0))
+            bus.publish(dataclasses.replace(move, phase=phase))
             bus.publish(CursorShown(t=t, trial=k, cell=(0, 0)))
         for d in detach:
             d()
@@ -117,13 +120,16 @@ def test_fixed_detection_accuracy(accuracy):
     assert all(p.attended for p in perceived)  # no lapses on top of a fixed accuracy
 
 
-def test_attention_lapses_drift_over_the_session():
-    perceived = _session(PersonModel(lapse_start=0.1, lapse_end=0.6, drift_s=3000.0))
+def test_attention_lapses_drift_after_training():
+    model = PersonModel(lapse_start=0.1, lapse_end=0.6, drift_s=3000.0)
+    perceived = _session(model, phase="route_learning")
     errors = [p for p in perceived if p.is_error]
     early = np.mean([not p.attended for p in errors if p.t < 800])
     late = np.mean([not p.attended for p in errors if p.t > 2200])
     assert early == pytest.approx(0.15, abs=0.07) and late == pytest.approx(0.55, abs=0.07)
     assert all(p.attended for p in perceived if not p.is_error)
+    steady = [p for p in _session(model) if p.is_error]  # training: the preset's rate
+    assert np.mean([not p.attended for p in steady if p.t > 2200]) == pytest.approx(0.1, abs=0.05)
 
 
 def test_real_amplifiers_get_no_person():
