@@ -53,6 +53,8 @@ def _stream(args: argparse.Namespace) -> int:
             streamer.check()
             if args.seconds and streamer.clock.now() - streamer.amplifier.t0 >= args.seconds:
                 break
+    except KeyboardInterrupt:  # Ctrl-C is how a stream without --seconds ends
+        pass
     finally:
         streamer.stop()
     print(f"pushed {streamer.eeg.pushed} samples, {streamer.trials} moves", file=sys.stderr)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -20,7 +21,7 @@ from errloop.devices.lsl_outlet import EEGOutlet, EventMarkerOutlet
 from errloop.devices.registry import create_device
 from errloop.sims.montage import PAPER_MONTAGE
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(120)
 FS = 256.0
 
 
@@ -230,11 +231,11 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
     name = _name()
     proc = subprocess.Popen(
         [sys.executable, "-m", "errloop.cli", "stream", "--sim", "--name", name,
-         "--seconds", "6", "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
+         "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
     amp = LSLAmplifier(context, stream_name=name)
     inlet = None
     try:
-        amp.open(10.0)
+        amp.open(60.0)  # the process may take a while to start on a busy machine
         found = pylsl.resolve_bypred(f"name='{name}-markers'", 1, 5.0)
         inlet = pylsl.StreamInlet(found[0], recover=False)
         inlet.open_stream(5.0)
@@ -248,8 +249,10 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
     finally:
         del inlet
         amp.close()
-        _, err = proc.communicate(timeout=20)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
+    assert "pushed" in err
 
 
 def test_stalled_stream_is_reported_and_the_resumed_data_marked(ctx):
