@@ -107,12 +107,41 @@ def _table(checks: Sequence[PresetCheck]) -> str:
     return "\n".join(lines)
 
 
+def plot_checks(checks: Sequence[PresetCheck], path: str) -> None:
+    """AUC per delay of every preset, with the paper's best delay and AUC marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from errloop.core.calibration import DEFAULT_DELAYS
+
+    fig, axes = plt.subplots(2, 4, figsize=(13, 5.5), sharex=True, sharey=True)
+    for ax, c in zip(axes.flat, sorted(checks, key=lambda c: c.name), strict=False):
+        pub = preset(c.name).published
+        ax.plot(DEFAULT_DELAYS, c.auc_per_delay, "o-", label="synthetic")
+        ax.plot([pub.delay_s], [pub.train_auc], "r*", markersize=12, label="paper")
+        ax.axhspan(pub.train_auc - AUC_TOLERANCE, pub.train_auc + AUC_TOLERANCE,
+                   color="r", alpha=0.08)
+        ax.set_title(f"{c.name} ({preset(c.name).condition})")
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("delay (s)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("10-fold CV AUC")
+    axes.flat[0].legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m errloop.sims.calibrate_presets",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--tune", action="store_true", help="search the preset values again")
     parser.add_argument("--seed", type=int, default=CALIBRATION_SEED)
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes")
+    parser.add_argument("--plot", metavar="PNG", help="also draw AUC per delay per preset")
     parser.add_argument("subjects", nargs="*", default=sorted(PRESETS))
     args = parser.parse_args(argv)
     from joblib import Parallel, delayed
@@ -120,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     func = tune_preset if args.tune else check_preset
     checks = Parallel(n_jobs=args.jobs)(delayed(func)(s, args.seed) for s in args.subjects)
     print(_table(checks))
+    if args.plot:
+        plot_checks(checks, args.plot)
     return 0 if all(c.ok for c in checks) else 1
 
 
