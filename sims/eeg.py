@@ -237,12 +237,6 @@ class SyntheticEEG:
     def n_channels(self) -> int:
         return len(self.channel_names)
 
-    def with_response(self, **changes: object) -> SyntheticEEG:
-        """A fresh generator (no responses yet) with some response parameters changed."""
-        return SyntheticEEG(self.channel_names, self.sampling_rate, self.seed, self.background,
-                            dataclasses.replace(self.response, **changes),
-                            self._block / self.sampling_rate, self.subject)
-
     # -------------------------------------------------------------------- background
 
     def _reset(self) -> None:
