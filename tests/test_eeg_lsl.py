@@ -19,6 +19,7 @@ from errloop.devices.base import DeviceContext, DeviceError, StreamState
 from errloop.devices.lsl_amplifier import LSLAmplifier, MontageMismatch
 from errloop.devices.lsl_outlet import EEGOutlet, EventMarkerOutlet
 from errloop.devices.registry import create_device
+from pylsl.util import LostError
 from errloop.sims.montage import PAPER_MONTAGE
 
 pytestmark = pytest.mark.timeout(120)
@@ -342,3 +343,43 @@ def test_a_failing_pull_thread_surfaces_in_read(ctx, monkeypatch):
     finally:
         amp.close()
         outlet.close()
+
+
+def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
+    import json
+
+    from errloop.core.config import parse_config
+    from errloop.core.recording import read_events
+    from errloop.protocol.session import run_session
+
+    session = _name()
+    config = parse_config(f'[session]\nname = "{session}"\n[training]\ntrials = 3\n'
+                          "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n")
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(
+        run=run_session(config, realtime=True, run_dir=tmp_path / "run")), daemon=True)
+    thread.start()
+    found = pylsl.resolve_bypred(f"name='errloop-{session}-markers'", 1, 20.0)
+    assert found, "no marker stream"
+    inlet = pylsl.StreamInlet(found[0], recover=False)
+    markers = []
+    try:
+        inlet.open_stream(5.0)
+        deadline = time.monotonic() + 60
+        while thread.is_alive() and time.monotonic() < deadline:
+            try:
+                sample, t = inlet.pull_sample(timeout=0.1)
+            except LostError:  # the session ended and took its outlet with it
+                break
+            if sample is not None:
+                markers.append((json.loads(sample[0]), t))
+        thread.join(10)
+    finally:
+        del inlet
+    assert "run" in result
+    moves = [(m, t) for m, t in markers if m["type"] == "MoveCommanded"]
+    recorded = [e for e in read_events(tmp_path / "run") if e["type"] == "MoveCommanded"]
+    # markers pushed before the inlet connected are not replayed by LSL
+    by_trial = {e["trial"]: e["t"] for e in recorded}
+    assert len(recorded) == 3 and len(moves) >= 2
+    assert all(t == pytest.approx(by_trial[m["trial"]], abs=1e-9) for m, t in moves)

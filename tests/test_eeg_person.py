@@ -136,3 +136,21 @@ def test_real_amplifiers_get_no_person():
     assert attach_simulations(object(), EventBus()) == []  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="accuracy"):
         PersonModel(accuracy=1.5)
+
+
+def test_sim_amplifier_in_real_time():
+    from errloop.core.clock import WallClock
+    from errloop.sims.presets import subject_eeg
+
+    clock = WallClock()
+    amp = SimAmplifier(DeviceContext(clock, EventBus()), subject_eeg("S01"))
+    amp.open()
+    total = len(amp.read(1.0))
+    clock.sleep(0.3)
+    chunk = amp.read(1.0)
+    now = clock.now()
+    total += len(chunk)
+    assert chunk.timestamps[-1] <= now < chunk.timestamps[-1] + 0.1
+    assert abs(total - ((chunk.timestamps[-1] - amp.t0) * 256 + 1)) < 1e-6
+    assert 0.3 * 256 <= total <= 0.6 * 256
+    amp.close()
