@@ -28,6 +28,7 @@ SUBCOMMANDS = (
     "errloop.cli.ur_sim",
     "errloop.cli.overlay",
     "errloop.cli.calibrate",
+    "errloop.cli.stream",
 )
 
 
