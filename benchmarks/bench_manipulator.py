@@ -114,7 +114,8 @@ def _ik_figures() -> list[tuple[str, str]]:
              f"{1e6 * (time.perf_counter() - start) / len(poses):.0f} us per pose")]
 
 
-def _onset_figures(n_moves: int = 200, noise: float = 1e-5) -> list[tuple[str, str]]:
+def _onset_figures(n_moves: int = 200, noise: float = 1e-5,
+                   known_duration: bool = True) -> list[tuple[str, str]]:
     backend = MujocoUR5Backend(tool_noise_m=noise, seed=5)
     detector = OnsetDetector(noise_m=noise)
     rng = np.random.default_rng(2)
@@ -123,7 +124,7 @@ def _onset_figures(n_moves: int = 200, noise: float = 1e-5) -> list[tuple[str, s
         for _ in range(int(rng.integers(5, 15))):
             backend.advance(backend.control_dt)
             detector.update(backend.now(), backend.tool_pose()[:3])
-        detector.arm(backend.now())
+        detector.arm(backend.now(), 1.0 if known_duration else None)
         for _ in range(int(rng.integers(0, 6))):  # command latency before the arm moves
             backend.advance(backend.control_dt)
             detector.update(backend.now(), backend.tool_pose()[:3])
@@ -135,13 +136,15 @@ def _onset_figures(n_moves: int = 200, noise: float = 1e-5) -> list[tuple[str, s
         errors.append(abs(found - truth) if found is not None else np.inf)
     e = np.array(errors) * 1e3
     p50, p99, worst = np.percentile(e, [50, 99, 100])
-    return [(f"Kalman onset error, {n_moves} moves, {noise * 1e6:.0f} um noise: p50 / p99 / max",
-             f"{p50:.1f} / {p99:.1f} / {worst:.1f} ms")]
+    how = "duration known" if known_duration else "duration unknown"
+    return [(f"Kalman onset error, {n_moves} moves, {noise * 1e6:.0f} um noise, {how}: "
+             "p50 / p99 / max", f"{p50:.1f} / {p99:.1f} / {worst:.1f} ms")]
 
 
 def main() -> None:
     rows = [*_udp_figures(), *_mujoco_figures(), *_sim_manipulator_figures(), *_ik_figures(),
-            *_onset_figures()]
+            *_onset_figures(), *_onset_figures(known_duration=False),
+            *_onset_figures(100, 2e-5)]
     print("| measure | value |")
     print("|---|---|")
     for name, value in rows:

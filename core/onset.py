@@ -4,9 +4,9 @@ The command time is not when the arm moves: the robot side adds latency and a sm
 (quintic) start moves the tool by micrometres in its first tens of milliseconds. A
 constant-velocity Kalman filter (filterpy) on the 3-D tool position gives a clean velocity;
 once the speed exceeds a threshold the move is certain, and the onset is found by going
-back: near its start a quintic move's displacement grows as ``(t - t0)^3``, so the cube
-root of the displacement from rest is a straight line in time whose zero is ``t0``. The
-line is fitted to the samples between the noise floor and the detection.
+back: the displacement from rest is fitted with the minimum-jerk profile of the planned
+duration, or, when the duration is unknown, its cube root (the profile starts as
+``(t - t0)^3``) with a straight line whose zero is ``t0``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ class OnsetDetector:
         acceleration_noise: float = 0.5,
         speed_threshold: float = 0.02,
         confirm_samples: int = 3,
-        fit_span_m: float = 2e-3,
+        fit_span_m: float = 1e-3,
+        model_span_m: float = 6e-3,
         order: int = 3,
         rest_samples: int = 4,
     ) -> None:
@@ -37,8 +38,10 @@ class OnsetDetector:
         self.acceleration_noise = acceleration_noise
         self.speed_threshold = speed_threshold
         self.confirm_samples = confirm_samples
-        #: Fit the samples whose displacement lies between the noise floor and this.
+        #: Fit the samples whose displacement lies between the noise floor and this
+        #: (the cubic term alone; the whole profile when the duration is known).
         self.fit_span_m = max(fit_span_m, 10 * self.floor)
+        self.model_span_m = max(model_span_m, 10 * self.floor)
         self.order = order
         self._kf = KalmanFilter(dim_x=6, dim_z=3)  # state ordered x, vx, y, vy, z, vz
         self._kf.H = np.zeros((3, 6))
@@ -54,6 +57,7 @@ class OnsetDetector:
         self._since_arm: list[tuple[float, np.ndarray]] = []
         self._rest: np.ndarray | None = None
         self._t_command: float | None = None
+        self._duration: float | None = None
 
     @property
     def floor(self) -> float:
@@ -69,17 +73,24 @@ class OnsetDetector:
     def position(self) -> np.ndarray:
         return self._kf.x[[0, 2, 4], 0].copy()
 
-    def arm(self, t_command: float | None = None) -> None:
+    def arm(self, t_command: float | None = None, duration: float | None = None) -> None:
         """A move was commanded at ``t_command``: the next onset belongs to it.
 
-        The onset is never placed before ``t_command``.
+        The onset is never placed before ``t_command``. With the move's planned
+        ``duration`` (also settable later, :meth:`set_duration`) the onset is fitted with
+        the whole minimum-jerk start instead of its cubic term alone.
         """
         self._armed = True
         self._t_command = t_command
+        self._duration = duration
         self._rest = np.mean([p for _, p in self._recent], axis=0) if self._recent else None
         self._since_arm = []
         self._above = 0
         self._detected_t = None
+
+    def set_duration(self, duration: float) -> None:
+        """The planned duration of the armed move, once the robot side has told it."""
+        self._duration = duration if duration > 0 else None
 
     def disarm(self) -> None:
         self._armed = False
@@ -117,17 +128,22 @@ class OnsetDetector:
             if self._above < self.confirm_samples:
                 return None
             self._detected_t = t
-        if np.linalg.norm(z - self._rest) < self.fit_span_m and t - self._detected_t < 0.25:
+        span = self.model_span_m if self._duration else self.fit_span_m
+        if np.linalg.norm(z - self._rest) < span and t - self._detected_t < 0.25:
             return None
         self._armed = False
         return self._back_extrapolate()
 
     def _back_extrapolate(self) -> float:
-        """Zero of the line through the cube root of the displacement along the motion.
+        """The onset from the samples between the noise floor and ``fit_span_m``.
 
         ``s`` is the displacement from rest projected on the direction of motion (its noise
-        stays zero-mean, unlike a distance); the fit uses the samples between the noise
-        floor and ``fit_span_m``, where the quintic's cubic term dominates.
+        stays zero-mean, unlike a distance). With a known duration T the samples (up to
+        ``model_span_m``) are fitted
+        with ``h * m((t - t0) / T)``, m the minimum-jerk profile (t0 on a 0.25 ms grid, h
+        linear); without, the cube root of ``s`` (its leading term, up to ``fit_span_m``) is
+        fitted with a line,
+        weighted by ``s^(2/3)`` since the root amplifies the noise of small displacements.
         """
         ts = np.array([t for t, _ in self._since_arm])
         p = np.array([p for _, p in self._since_arm]) - self._rest
@@ -136,11 +152,25 @@ class OnsetDetector:
         at_rest = np.nonzero(s <= self.floor)[0]
         first = int(at_rest[-1]) + 1 if len(at_rest) else 0
         tt, ss = ts[first:], s[first:]
-        keep = ss <= self.fit_span_m
+        keep = ss <= (self.model_span_m if self._duration else self.fit_span_m)
         tt, ss = tt[keep], ss[keep]
-        if len(tt) >= 3:
-            slope, intercept = np.polyfit(tt, ss ** (1.0 / self.order), 1)
-            if slope > 0:  # the zero of the line, no later than the first moving sample
-                earliest = self._t_command if self._t_command is not None else ts[0] - 0.1
-                return float(np.clip(-intercept / slope, min(earliest, tt[0]), tt[0]))
-        return float(ts[first - 1]) if first > 0 else float(ts[0])
+        earliest = self._t_command if self._t_command is not None else ts[0] - 0.1
+        earliest = min(earliest, tt[0]) if len(tt) else earliest
+        if len(tt) < 3:
+            return float(ts[first - 1]) if first > 0 else float(ts[0])
+        if self._duration:
+            # every sample since the command: those at rest pin t0 down from below
+            t_all, s_all = ts[: first + len(tt)], s[: first + len(tt)]
+            best, best_cost = float(tt[0]), np.inf
+            for t0 in np.arange(earliest, tt[0], 2.5e-4):
+                u = np.clip((t_all - t0) / self._duration, 0.0, 1.0)
+                m = u**3 * (10 - 15 * u + 6 * u**2)
+                h = float(m @ s_all) / max(float(m @ m), 1e-30)
+                cost = float(np.sum((h * m - s_all) ** 2))
+                if cost < best_cost:
+                    best, best_cost = float(t0), cost
+            return best
+        slope, intercept = np.polyfit(tt, ss ** (1.0 / self.order), 1, w=ss ** (2.0 / 3.0))
+        if slope <= 0:
+            return float(tt[0])
+        return float(np.clip(-intercept / slope, earliest, tt[0]))

@@ -123,6 +123,7 @@ class RobotServer:
         self._error: BaseException | None = None
         self._t0 = 0.0
         self._advanced = 0.0  # seconds handed to backend.advance so far
+        self._planned = 0.0  # duration of the move the last command started
         self._seq = 0
         self._sender = int.from_bytes(np.random.default_rng().bytes(8), "big")
 
@@ -274,11 +275,12 @@ class RobotServer:
         if dg.type is MsgType.QUERY_STATE:
             self._send(self._state_datagram(peer), addr)
         elif dg.type in RELIABLE:
+            self._planned = 0.0
             status, reason = self._execute(dg)
             if status == ACK_OK:
                 peer.last_seq = max(peer.last_seq, dg.seq)
                 self.executed.append(ExecutedCommand(now, dg.sender, dg.seq, dg.type, dg.fields))
-            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status), reason)
+            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned), reason)
             peer.acks[dg.seq] = ack
             while len(peer.acks) > ACK_CACHE:
                 peer.acks.popitem(last=False)
@@ -326,9 +328,9 @@ class RobotServer:
                 "refused", f"arm is in {self.backend.safety_state().value}; send REARM first"
             )
         requested = duration or self.move_duration
-        self.backend.move_joints(
-            q, self.space.move_duration(self.backend.joint_positions(), q, requested)
-        )
+        planned = self.space.move_duration(self.backend.joint_positions(), q, requested)
+        self.backend.move_joints(q, planned)
+        self._planned = planned
         self._was_moving = True
 
     # -- sending ------------------------------------------------------------------------

@@ -284,7 +284,7 @@ class UR5UDPManipulator(Manipulator):
             self._on_state(State.from_fields(dg.time, dg.fields), t_recv)
 
     def _on_ack(self, dg: Datagram, t_recv: float) -> None:
-        seq, sent, _status = dg.fields
+        seq, sent, _status, _planned = dg.fields
         rtt = t_recv - sent
         self.last_rtt = rtt
         if rtt <= 1.2 * self._best_rtt:  # near-minimal round trips bound the offset best
@@ -378,6 +378,8 @@ class UR5UDPManipulator(Manipulator):
             self._abort_move()
             raise
         move.executed_at = ack.time
+        with self._det_lock:
+            self.detector.set_duration(float(ack.fields[3]))
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         cell = (int(cell[0]), int(cell[1]))

@@ -67,7 +67,8 @@ def raw_socket():
 
 def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(server, backend):
     with LossyUDPProxy(server.address, loss=0.2, max_delay_s=0.01, seed=1) as proxy:
-        driver, log = make_driver(proxy.address, move_duration=0.3)
+        # heartbeats every 20 ms: 12 in a row must be lost to trip the 250 ms watchdog
+        driver, log = make_driver(proxy.address, move_duration=0.3, heartbeat_s=0.02)
         driver.open(3.0)
         try:
             cells = [(1, 0), (2, 0), (2, 1), (1, 1), (0, 1), (0, 0), (0, -1), (0, 0)]
@@ -79,6 +80,7 @@ def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(ser
             assert driver.state().cell == (0, 0)
         finally:
             driver.close()
+    assert server.watchdog_stops == 0
     mine = [c for c in server.executed if c.sender == driver.sender]
     moves = [c for c in mine if c.type is MsgType.MOVE_CELL]
     assert [(c.fields[0], c.fields[1]) for c in moves] == cells
