@@ -137,8 +137,8 @@ def _onset_figures(n_moves: int = 200, noise: float = 1e-5,
     e = np.array(errors) * 1e3
     p50, p99, worst = np.percentile(e, [50, 99, 100])
     how = "duration known" if known_duration else "duration unknown"
-    return [(f"Kalman onset error, {n_moves} moves, {noise * 1e6:.0f} um noise, {how}: "
-             "p50 / p99 / max", f"{p50:.1f} / {p99:.1f} / {worst:.1f} ms")]
+    name = f"Kalman onset error, {n_moves} moves, {noise * 1e6:.0f} um noise, {how}"
+    return [(f"{name}: p50 / p99 / max", f"{p50:.1f} / {p99:.1f} / {worst:.1f} ms")]
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ watchdog quiet. The server streams STATE reports; from them the driver
   :class:`DeviceCondition` when the link is lost or restored or the arm stops for safety.
 
 URL parameters: ``key`` (shared secret, required; ``hex:...`` or a passphrase),
-``move_s`` (1.0), ``rto_ms`` (20), ``ack_timeout_s`` (1.0), ``heartbeat_ms`` (50),
+``move_s`` (the session's ``feedback.move_duration_s``), ``rto_ms`` (20), ``ack_timeout_s`` (1.0), ``heartbeat_ms`` (50),
 ``link_timeout_s`` (0.5), ``noise_m`` (position noise for the onset filter, 1e-5).
 """
 
@@ -124,7 +124,9 @@ class UR5UDPManipulator(Manipulator):
             key = key_from_text(url.param("key", str))
         except ValueError as exc:
             raise url.error(f"parameter 'key': {exc}") from None
-        move = url.param("move_s", float, 1.0)
+        config = context.config
+        move = url.param("move_s", float,
+                         config.feedback.move_duration_s if config is not None else 1.0)
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         rto = url.param("rto_ms", float, 20.0) / 1e3

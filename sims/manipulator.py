@@ -10,7 +10,7 @@ carry the simulator's ground-truth times: the tick the arm started moving and th
 arrived at the cell.
 
 URL: ``sim://?move_s=1.0&latency_s=0.05&physics=false&lag_joint=-1&lag_factor=0.05``
-(``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
+(``move_s`` defaults to the session's ``feedback.move_duration_s``; ``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
 with a weak servo, a simulated fault that needs ``physics``, which it turns on).
 """
 
@@ -48,7 +48,7 @@ class SimManipulator(Manipulator):
     def __init__(
         self,
         context: DeviceContext,
-        move_duration: float = 1.0,
+        move_duration: float | None = None,
         onset_latency: float = 0.05,
         config: SessionConfig | None = None,
         lag_joint: int = -1,
@@ -57,9 +57,10 @@ class SimManipulator(Manipulator):
         name: str = "sim-manipulator",
     ) -> None:
         super().__init__(context, name)
-        self.move_duration = move_duration
-        self.onset_latency = onset_latency
         config = config or context.config or SessionConfig()
+        #: Seconds per move (default: the session's feedback.move_duration_s).
+        self.move_duration = move_duration or config.feedback.move_duration_s
+        self.onset_latency = onset_latency
         self.space = TaskSpace.from_config(config.robot)
         #: The only cells a move may go to: those of the session's grids.
         self.cells: frozenset[Cell] = frozenset(session_cells(config))
@@ -79,9 +80,9 @@ class SimManipulator(Manipulator):
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
         url.check_params({"move_s", "latency_s", "lag_joint", "lag_factor", "physics"})
-        move = url.param("move_s", float, 1.0)
+        move = url.param("move_s", float, None)
         latency = url.param("latency_s", float, 0.05)
-        if not 0.05 <= move <= 10:
+        if move is not None and not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         if not 0 <= latency <= 1:
             raise url.error(f"parameter 'latency_s'={latency}: expected 0-1 s")

@@ -173,3 +173,15 @@ def test_menagerie_root_unset_or_bad(monkeypatch, tmp_path):
     with pytest.raises(MenagerieError, match=r"MENAGERIE_ROOT=.*expected the UR5e model at .*"
                                              r"universal_robots_ur5e/ur5e.xml"):
         menagerie_ur5e_xml(str(tmp_path))
+
+
+def test_cli_names_unreachable_cells(tmp_path, capsys):
+    from errloop.cli.main import main
+
+    config = tmp_path / "far.toml"
+    config.write_text(f"[session]\noutput_dir = '{tmp_path}'\n"
+                      "[robot]\norigin = [0.8, 0.0, 0.1]\nbox_max = [2, 2, 2]\n")
+    assert main(["run", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "invalid config" in err and "far.toml:3: robot: 4 unreachable cell(s)" in err
+    assert "(0, -3) at [0.98, 0.0, 0.1] m: out of reach" in err

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from errloop.core.clock import VirtualClock
+from errloop.core.clock import VirtualClock, WallClock
 from errloop.core.config import parse_config
 from errloop.core.recording import read_events
 from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
@@ -120,3 +120,34 @@ def test_physics_mode_over_the_url():
         device.move_to_cell((0, 1), 1)
         assert device.wait_until_arrived(5.0)
         assert np.allclose(device.state().tool_position, device.cell_position((0, 1)), atol=3e-4)
+
+
+def test_move_duration_comes_from_the_session_config():
+    config = parse_config("[feedback]\nmove_duration_s = 0.5\n")
+    device, clock, log = make(config=config)
+    assert device.move_duration == 0.5
+    with clock.participant():
+        device.open()
+        device.move_to_cell((1, 0), 1)
+        assert device.wait_until_arrived(5.0)
+    (onset,), (arrival,) = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
+    space = device.space
+    planned = space.move_duration(space.joints_for_cell((0, 0)), space.joints_for_cell((1, 0)),
+                                  0.5)  # 0.5 s, or longer if the joint limits need it
+    assert planned < 1.0
+    assert arrival.t - onset.t == pytest.approx(planned, abs=0.01)
+
+
+@pytest.mark.timeout(30)
+def test_runs_in_real_time_too():
+    clock, bus = WallClock(), EventBus()
+    log = EventLog(bus)
+    device = create_device("manipulator", "sim://?move_s=0.2&latency_s=0.02",
+                           DeviceContext(clock, bus))
+    with device:
+        t0 = clock.now()
+        device.move_to_cell((0, 1), 1)
+        assert device.wait_until_arrived(3.0)
+        assert clock.now() - t0 >= 0.2
+    (onset,), (arrival,) = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
+    assert t0 < onset.t < arrival.t <= clock.now()
