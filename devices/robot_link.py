@@ -74,8 +74,8 @@ _PAYLOADS: dict[MsgType, struct.Struct] = {
     MsgType.HEARTBEAT: struct.Struct(""),
     MsgType.QUERY_STATE: struct.Struct(""),
     # acked seq, echoed command time, status (0 ok, 1 rejected), planned move duration (s,
-    # 0 for other commands); then a UTF-8 reason
-    MsgType.ACK: struct.Struct("!QdBf"),
+    # 0 for other commands), server time the command was received; then a UTF-8 reason
+    MsgType.ACK: struct.Struct("!QdBfd"),
     # reading time, q[6], qd[6], tool xyz, safety, flags, cell x, cell y, last executed seq,
     # seq of the move the arm last settled after, the time it settled
     MsgType.STATE: struct.Struct("!d6d6d3dBBiiQQd"),

@@ -280,7 +280,8 @@ class RobotServer:
             if status == ACK_OK:
                 peer.last_seq = max(peer.last_seq, dg.seq)
                 self.executed.append(ExecutedCommand(now, dg.sender, dg.seq, dg.type, dg.fields))
-            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned), reason)
+            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned, now),
+                               reason)
             peer.acks[dg.seq] = ack
             while len(peer.acks) > ACK_CACHE:
                 peer.acks.popitem(last=False)

@@ -56,7 +56,7 @@ log = logging.getLogger("errloop.ur5_udp")
 class _Move:
     def __init__(self, seq: int, trial: int, cell: Cell | None) -> None:
         self.seq, self.trial, self.cell = seq, trial, cell
-        self.executed_at: float | None = None  # server time of its ACK (it started then)
+        self.executed_at: float | None = None  # server time it was received and started
         self.onset_published = False
 
 
@@ -286,12 +286,17 @@ class UR5UDPManipulator(Manipulator):
             self._on_state(State.from_fields(dg.time, dg.fields), t_recv)
 
     def _on_ack(self, dg: Datagram, t_recv: float) -> None:
-        seq, sent, _status, _planned = dg.fields
-        rtt = t_recv - sent
+        seq, sent, status, planned, received = dg.fields
+        # NTP's estimate: the server's own processing time is not part of the round trip
+        rtt = (t_recv - sent) - (dg.time - received)
         self.last_rtt = rtt
         if rtt <= 1.2 * self._best_rtt:  # near-minimal round trips bound the offset best
             self._best_rtt = min(self._best_rtt, rtt)
-            self.clock_offset = dg.time - (sent + t_recv) / 2
+            self.clock_offset = ((received - sent) + (dg.time - t_recv)) / 2
+        move = self._move
+        if move is not None and move.seq == seq and status == ACK_OK:
+            with self._det_lock:
+                self.detector.set_duration(float(planned))
         with self._lock:
             waiter = self._acks.get(seq)
         if waiter is not None:
@@ -379,9 +384,7 @@ class UR5UDPManipulator(Manipulator):
         except BaseException:
             self._abort_move()
             raise
-        move.executed_at = ack.time
-        with self._det_lock:
-            self.detector.set_duration(float(ack.fields[3]))
+        move.executed_at = ack.fields[4]
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         cell = (int(cell[0]), int(cell[1]))

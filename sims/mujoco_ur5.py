@@ -154,11 +154,15 @@ class MujocoUR5Backend(RobotBackend):
 
     # -- commands ---------------------------------------------------------------------
 
-    def _commanded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _commanded(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._trajectory is None:
             zero = np.zeros(6)
             return self.target.copy(), zero, zero.copy()
-        return self._trajectory.evaluate(self._t)
+        return self._trajectory.evaluate(self._t if t is None else t)
+
+    def _command_time(self) -> float:
+        """Now, between ticks: a command takes effect when it is given, not at the last tick."""
+        return self._t + self._pending
 
     def move_joints(self, q: np.ndarray, duration: float) -> None:
         q = np.asarray(q, dtype=float)
@@ -173,7 +177,8 @@ class MujocoUR5Backend(RobotBackend):
                 raise BackendError(f"joint target {np.round(q, 4).tolist()} is outside the limits")
             if not np.isfinite(duration) or duration <= 0:
                 raise BackendError(f"move duration must be > 0 s, got {duration}")
-            q0, v0, a0 = self._commanded()
+            t_cmd = self._command_time()
+            q0, v0, a0 = self._commanded(t_cmd)
             span = float(np.max(np.abs(q - q0)))
             moving = bool(np.any(v0 != 0))
             if not moving:
@@ -187,21 +192,22 @@ class MujocoUR5Backend(RobotBackend):
                         f"{duration:.3f} s for {np.degrees(span):.1f} deg exceeds the joint "
                         f"acceleration limit {np.degrees(self.max_acceleration):.0f} deg/s^2"
                     )
-            self._trajectory = Quintic.between(self._t, duration, q0, q, v0, a0)
+            self._trajectory = Quintic.between(t_cmd, duration, q0, q, v0, a0)
             self.target = q.copy()
             if self._settled and span > 0:
-                self.motion_starts.append(self._t)
+                self.motion_starts.append(t_cmd)
             self._settled = span == 0 and not moving
             if self._settled:  # already there: arrived without moving
                 self._trajectory = None
-                self.arrivals.append(self._t)
+                self.arrivals.append(t_cmd)
 
     def stop(self) -> None:
         with self._lock:
             self._stop_now()
 
     def _stop_now(self) -> None:
-        q0, v0, a0 = self._commanded()
+        t_cmd = self._command_time()
+        q0, v0, a0 = self._commanded(t_cmd)
         speed = float(np.max(np.abs(v0)))
         if speed == 0.0:
             self._trajectory = None
@@ -209,7 +215,7 @@ class MujocoUR5Backend(RobotBackend):
             return
         duration = max(0.05, 2.0 * speed / self.max_acceleration)
         q1 = q0 + v0 * duration / 2
-        self._trajectory = Quintic.between(self._t, duration, q0, q1, v0, a0)
+        self._trajectory = Quintic.between(t_cmd, duration, q0, q1, v0, a0)
         self.target = q1
 
     def rearm(self) -> None:
