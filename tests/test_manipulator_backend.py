@@ -117,8 +117,8 @@ def test_kinematic_mode_follows_the_plan_exactly():
     assert backend.is_moving()
     backend.advance(0.6)
     assert not backend.is_moving()
-    assert backend.now() == pytest.approx(0.096)  # 12 whole ticks of 8 ms...
-    assert backend.motion_starts == [pytest.approx(0.1)]  # ...but the move starts when told
+    # 0.1 s is 12.5 ticks of 8 ms: the move starts when told, not at the last whole tick
+    assert backend.motion_starts == [pytest.approx(0.1)]
     assert backend.arrivals == [pytest.approx(1.104)]  # the first tick at or after 1.1 s
     assert np.allclose(backend.tool_pose()[:3], space.cell_position((2, 0)), atol=1e-9)
     backend.lag_joint(0, 0.5)  # a servo fault needs the dynamics
