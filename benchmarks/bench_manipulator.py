@@ -84,9 +84,10 @@ def _mujoco_figures(n_moves: int = 600) -> list[tuple[str, str]]:
     ]
 
 
-def _sim_manipulator_figures(n_moves: int = 1200) -> list[tuple[str, str]]:
+def _sim_manipulator_figures(n_moves: int = 1200, physics: bool = False) -> list[tuple[str, str]]:
     clock = VirtualClock()
-    device = SimManipulator(DeviceContext(clock, EventBus()))
+    device = SimManipulator(DeviceContext(clock, EventBus()), physics=physics)
+    mode = "physics" if physics else "kinematic"
     with clock.participant():
         device.open()
         start = time.perf_counter()
@@ -98,8 +99,9 @@ def _sim_manipulator_figures(n_moves: int = 1200) -> list[tuple[str, str]]:
         wall = time.perf_counter() - start
         session = clock.now()
     return [
-        (f"sim:// manipulator, {n_moves} moves: cost per move", f"{1e3 * wall / n_moves:.2f} ms"),
-        (f"sim:// manipulator, {n_moves} moves: session / wall",
+        (f"sim:// manipulator ({mode}), {n_moves} moves: cost per move",
+         f"{1e3 * wall / n_moves:.2f} ms"),
+        (f"sim:// manipulator ({mode}), {n_moves} moves: session / wall",
          f"{session:.0f} s / {wall:.2f} s ({session / wall:,.0f}x)"),
     ]
 
@@ -142,7 +144,8 @@ def _onset_figures(n_moves: int = 200, noise: float = 1e-5,
 
 
 def main() -> None:
-    rows = [*_udp_figures(), *_mujoco_figures(), *_sim_manipulator_figures(), *_ik_figures(),
+    rows = [*_udp_figures(), *_mujoco_figures(), *_sim_manipulator_figures(),
+            *_sim_manipulator_figures(physics=True), *_ik_figures(),
             *_onset_figures(), *_onset_figures(known_duration=False),
             *_onset_figures(100, 2e-5)]
     print("| measure | value |")
