@@ -7,7 +7,8 @@ in short, every datagram is::
     header (32 bytes, big-endian) | payload | HMAC-SHA256 tag (32 bytes)
     header = magic "ELRL", version u8, type u8, sender u64, seq u64, time f64, length u16
 
-The tag covers header and payload. :func:`decode` checks, in this order, size, magic, tag
+The tag covers header and payload; the control side signs with a per-server-run key
+(:func:`session_key`). :func:`decode` checks, in this order, size, magic, tag
 (constant time), version, type and payload layout; every failure raises
 :class:`LinkRejected` with a short ``reason`` the receiver counts. :class:`ReplayWindow`
 then tells new datagrams from duplicates and replays (a 1024-wide sliding window per
@@ -38,6 +39,8 @@ __all__ = [
     "decode",
     "encode",
     "key_from_text",
+    "peek_type",
+    "session_key",
 ]
 
 PROTOCOL_VERSION = 1
@@ -95,6 +98,22 @@ class LinkRejected(ValueError):
     def __init__(self, reason: str, detail: str = "") -> None:
         self.reason = reason
         super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def session_key(key: bytes, server_id: int) -> bytes:
+    """The key of the control side's datagrams for one run of one robot server.
+
+    Everything sent to the server except QUERY_STATE is authenticated with this key,
+    derived from the shared key and the server's random id (the ``sender`` of its STATE
+    reports), so datagrams recorded before a server restart are not valid after it.
+    """
+    return hmac.new(key, b"errloop-link-v1" + server_id.to_bytes(8, "big"),
+                    hashlib.sha256).digest()
+
+
+def peek_type(data: bytes) -> int | None:
+    """The (unauthenticated) type byte, to choose the key to verify with."""
+    return data[5] if len(data) > 5 else None
 
 
 def key_from_text(text: str) -> bytes:

@@ -46,6 +46,8 @@ from .robot_link import (
     ReplayWindow,
     decode,
     encode,
+    peek_type,
+    session_key,
     state_fields,
 )
 
@@ -126,8 +128,15 @@ class RobotServer:
         self._planned = 0.0  # duration of the move the last command started
         self._seq = 0
         self._sender = int.from_bytes(np.random.default_rng().bytes(8), "big")
+        #: What commands must be signed with: bound to this run (see ``session_key``).
+        self._command_key = session_key(key, self._sender)
 
     # -- lifecycle ----------------------------------------------------------------------
+
+    @property
+    def server_id(self) -> int:
+        """Random id of this run; the ``sender`` of everything the server sends."""
+        return self._sender
 
     @property
     def address(self) -> tuple[str, int]:
@@ -249,7 +258,10 @@ class RobotServer:
             log.exception("error while handling a datagram")
 
     def _handle(self, data: bytes, addr: tuple[str, int]) -> None:
-        dg = decode(self._key, data)
+        # only a state query may use the bare shared key (the client learns our id from the
+        # answer); anything that moves the arm or feeds the watchdog is bound to this run
+        key = self._key if peek_type(data) == MsgType.QUERY_STATE else self._command_key
+        dg = decode(key, data)
         if dg.type in (MsgType.ACK, MsgType.STATE):
             raise LinkRejected("unexpected_type", f"{dg.type.name} is sent by the robot side")
         peer = self._peers.get(dg.sender)

@@ -45,6 +45,7 @@ from .robot_link import (
     decode,
     encode,
     key_from_text,
+    session_key,
 )
 from .url import DeviceURL
 
@@ -99,6 +100,8 @@ class UR5UDPManipulator(Manipulator):
         self._det_lock = threading.Lock()
         self._acks: dict[int, tuple[threading.Event, list[Datagram]]] = {}
         self._windows: dict[int, ReplayWindow] = {}
+        self._server_id: int | None = None
+        self._command_key: bytes | None = None
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -197,9 +200,16 @@ class UR5UDPManipulator(Manipulator):
             self._seq += 1
             return self._seq
 
+    def _key_for(self, msg_type: MsgType) -> bytes | None:
+        """QUERY_STATE goes with the shared key, the rest with the server run's key."""
+        return self._key if msg_type is MsgType.QUERY_STATE else self._command_key
+
     def _send(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> int:
+        key = self._key_for(msg_type)
+        if key is None:  # the server's id is not known yet
+            return 0
         seq = self._next_seq() if seq is None else seq
-        data = encode(self._key, msg_type, self.sender, seq, self.context.clock.now(), fields)
+        data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
         if self._sock is not None:
             self._sock.sendto(data, self.server)
         return seq
@@ -211,7 +221,10 @@ class UR5UDPManipulator(Manipulator):
             event, box = threading.Event(), []
             with self._lock:
                 self._acks[seq] = (event, box)
-            data = encode(self._key, msg_type, self.sender, seq, self.context.clock.now(), fields)
+            key = self._key_for(msg_type)
+            if key is None:
+                raise DeviceError(f"{self.name}: no STATE from the robot server yet")
+            data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
             clock = self.context.clock
             deadline = clock.now() + self.ack_timeout_s
             try:
@@ -249,6 +262,8 @@ class UR5UDPManipulator(Manipulator):
                 now = self.context.clock.now()
                 if now >= next_heartbeat:
                     self._send(MsgType.HEARTBEAT)
+                    if not self._link_ok:  # maybe the server restarted: ask who it is now
+                        self._send(MsgType.QUERY_STATE)
                     next_heartbeat = now + self.heartbeat_s
                 self._watch_link(now)
                 sock.settimeout(max(0.001, next_heartbeat - now))
@@ -280,6 +295,11 @@ class UR5UDPManipulator(Manipulator):
             log.debug("%s: dropped datagram: %s", self.name, exc)
             return
         t_recv = self.context.clock.now()
+        if dg.type is MsgType.STATE and dg.sender != self._server_id:
+            if self._server_id is not None:
+                log.warning("%s: robot server restarted (new id)", self.name)
+            self._server_id = dg.sender
+            self._command_key = session_key(self._key, dg.sender)
         if dg.type is MsgType.ACK:
             self._on_ack(dg, t_recv)
         else:

@@ -15,7 +15,7 @@ from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLo
 from errloop.core.task_space import session_cells
 from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
-from errloop.devices.robot_link import MsgType, decode, encode
+from errloop.devices.robot_link import MsgType, decode, encode, session_key
 from errloop.devices.robot_server import RobotServer
 from errloop.devices.ur5_udp import UR5UDPManipulator
 from errloop.sims.mujoco_ur5 import MujocoUR5Backend
@@ -119,9 +119,10 @@ def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
     sock = raw_socket()
     addr = server.address
     sender = 42
+    run_key = session_key(KEY, server.server_id)
     try:
         # a valid command is executed once; its replays are answered, never re-executed
-        move = encode(KEY, MsgType.MOVE_CELL, sender, 10, 0.0, (1, 0, 1, 0.5))
+        move = encode(run_key, MsgType.MOVE_CELL, sender, 10, 0.0, (1, 0, 1, 0.5))
         for _ in range(20):
             sock.sendto(move, addr)
         ack = decode(KEY, sock.recvfrom(2048)[0])
@@ -129,17 +130,17 @@ def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
         # forged: the wrong key, a flipped bit
         sock.sendto(encode(b"not-the-key", MsgType.MOVE_CELL, sender, 11, 0.0, (2, 0, 1, 0.5)),
                     addr)
-        flipped = bytearray(encode(KEY, MsgType.MOVE_CELL, sender, 12, 0.0, (2, 0, 1, 0.5)))
+        flipped = bytearray(encode(run_key, MsgType.MOVE_CELL, sender, 12, 0.0, (2, 0, 1, 0.5)))
         flipped[40] ^= 0x01
         sock.sendto(bytes(flipped), addr)
         # replayed from far behind the window
-        sock.sendto(encode(KEY, MsgType.HEARTBEAT, sender, 5000, 0.0), addr)
-        sock.sendto(encode(KEY, MsgType.STOP, sender, 11, 0.0), addr)
+        sock.sendto(encode(run_key, MsgType.HEARTBEAT, sender, 5000, 0.0), addr)
+        sock.sendto(encode(run_key, MsgType.STOP, sender, 11, 0.0), addr)
         assert wait_for(lambda: server.rejected["replayed"] == 1)
         assert server.rejected["bad_hmac"] == 2
         # fuzz: random bytes and mutated valid datagrams
         rng = np.random.default_rng(7)
-        valid = encode(KEY, MsgType.MOVE_CELL, sender, 6000, 0.0, (0, 1, 1, 0.5))
+        valid = encode(run_key, MsgType.MOVE_CELL, sender, 6000, 0.0, (0, 1, 1, 0.5))
         before = sum(server.rejected.values())
         assert wait_for(lambda: sum(server.rejected.values()) - before >= 0)
         for i in range(3000):
@@ -170,11 +171,13 @@ def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
 def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
     srv = RobotServer(backend, backend.space, session_cells(SessionConfig()), KEY, port=0)
     rng = np.random.default_rng(11)
+    run_key = session_key(KEY, srv.server_id)
     templates = [
-        encode(KEY, MsgType.MOVE_CELL, 1, 1, 0.0, (1, 0, 1, 0.5)),
-        encode(KEY, MsgType.MOVE_POSE, 1, 2, 0.0, (0.4, 0.0, 0.1, 1, 0.5)),
-        encode(KEY, MsgType.STOP, 1, 3, 0.0),
-        encode(KEY, MsgType.HEARTBEAT, 1, 4, 0.0),
+        encode(run_key, MsgType.MOVE_CELL, 1, 1, 0.0, (1, 0, 1, 0.5)),
+        encode(run_key, MsgType.MOVE_POSE, 1, 2, 0.0, (0.4, 0.0, 0.1, 1, 0.5)),
+        encode(run_key, MsgType.STOP, 1, 3, 0.0),
+        encode(run_key, MsgType.HEARTBEAT, 1, 4, 0.0),
+        encode(KEY, MsgType.QUERY_STATE, 1, 5, 0.0),
     ]
     for i in range(100_000):
         kind = i % 4
@@ -199,6 +202,51 @@ def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
     assert {"too_short", "bad_hmac", "bad_magic"} <= set(srv.rejected)
 
 
+def test_datagrams_recorded_before_a_server_restart_are_rejected(backend):
+    cells = session_cells(SessionConfig())
+    first = RobotServer(backend, backend.space, cells, KEY, port=0)
+    second = RobotServer(backend, backend.space, cells, KEY, port=0)  # the same arm, restarted
+    recorded = encode(session_key(KEY, first.server_id), MsgType.MOVE_CELL, 5, 1, 0.0,
+                      (1, 0, 1, 0.5))
+    first.handle(recorded, ("127.0.0.1", 9))
+    assert [c.seq for c in first.executed] == [1]
+    second.handle(recorded, ("127.0.0.1", 9))
+    assert second.executed == [] and second.rejected["bad_hmac"] == 1
+    # a state query with the shared key is answered by any run (it cannot move the arm)
+    second.handle(encode(KEY, MsgType.QUERY_STATE, 5, 2, 0.0), ("127.0.0.1", 9))
+    assert second.accepted["QUERY_STATE"] == 1
+    second.handle(encode(KEY, MsgType.STOP, 5, 3, 0.0), ("127.0.0.1", 9))
+    assert second.rejected["bad_hmac"] == 2  # commands need the run's key
+
+
+def test_driver_reconnects_to_a_restarted_server(backend):
+    cells = session_cells(SessionConfig())
+    first = RobotServer(backend, backend.space, cells, KEY, port=0)
+    first.start()
+    port = first.address[1]
+    driver, log = make_driver(first.address, move_duration=0.3, link_timeout_s=0.2)
+    driver.open(3.0)
+    try:
+        driver.move_to_cell((1, 0), 1)
+        assert driver.wait_until_arrived(5.0)
+        first.close()
+        assert wait_for(lambda: driver.state().safety is SafetyState.LINK_LOST)
+        second = RobotServer(backend, backend.space, cells, KEY, port=port)
+        second.start()
+        try:
+            assert wait_for(lambda: driver.state().safety is SafetyState.NORMAL)
+            driver.move_to_cell((0, 0), 2)
+            assert driver.wait_until_arrived(5.0)
+            assert [c.seq for c in second.executed if c.type is MsgType.MOVE_CELL]
+        finally:
+            driver.close()
+            second.close()
+    finally:
+        if driver.is_open:
+            driver.close()
+    assert [e.cell for e in log.of_type(ArrivalEvent)] == [(1, 0), (0, 0)]
+
+
 def test_out_of_range_commands_are_rejected_with_a_reason(server):
     driver, _log = make_driver(server.address)
     driver.open(3.0)
@@ -215,8 +263,8 @@ def test_out_of_range_commands_are_rejected_with_a_reason(server):
     assert server.rejected["out_of_range"] == 2
     sock = raw_socket()
     try:
-        sock.sendto(encode(KEY, MsgType.MOVE_CELL, 77, 1, 0.0, (1, 0, 1, float("nan"))),
-                    server.address)
+        sock.sendto(encode(session_key(KEY, server.server_id), MsgType.MOVE_CELL, 77, 1, 0.0,
+                           (1, 0, 1, float("nan"))), server.address)
         assert wait_for(lambda: server.rejected["not_finite"] == 1)
     finally:
         sock.close()
