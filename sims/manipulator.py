@@ -74,6 +74,7 @@ class SimManipulator(Manipulator):
         self._cell: Cell | None = (0, 0)
         self._generation = 0
         self._busy = False
+        self._aborted = False
         self._arrived = context.clock.new_event()
         self._arrived.set()
 
@@ -149,6 +150,7 @@ class SimManipulator(Manipulator):
         self._generation += 1
         generation = self._generation
         self._busy = True
+        self._aborted = False
         self._cell = None
         self._arrived.clear()
         n_arrivals = len(self.backend.arrivals)
@@ -190,18 +192,26 @@ class SimManipulator(Manipulator):
             self._busy = False
             self._arrived.set()
 
-    def stop(self) -> None:
-        self._sync()
-        self.backend.stop()
+    def _abort(self) -> None:
+        """The current move will not arrive: waiters return False now."""
         self._generation += 1
         self._busy = False
+        self._aborted = True
+        self._arrived.set()
+
+    def stop(self) -> None:
+        self._sync()
+        was_busy = self._busy
+        self.backend.stop()
+        if was_busy:
+            self._abort()
 
     def protective_stop(self, reason: str = "simulated protective stop") -> None:
         """Simulated fault: the arm stops; moves fail until :meth:`rearm`."""
         self._sync()
         self.backend.protective_stop(reason)
-        self._generation += 1
-        self._busy = False
+        if self._busy:
+            self._abort()
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition="protective_stop", detail=reason))
 
@@ -228,4 +238,5 @@ class SimManipulator(Manipulator):
         )
 
     def wait_until_arrived(self, timeout: float) -> bool:
-        return self.context.clock.wait(self._arrived, timeout)
+        """True once the move arrived; False on timeout or when it was stopped."""
+        return self.context.clock.wait(self._arrived, timeout) and not self._aborted

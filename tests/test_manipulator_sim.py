@@ -71,7 +71,9 @@ def test_protective_stop_needs_rearm():
         device.move_to_cell((2, 0), 1)
         clock.sleep(0.5)
         device.protective_stop("collision")
+        t = clock.now()
         assert not device.wait_until_arrived(3.0)
+        assert clock.now() == t  # the waiter hears at once that this move is over
         assert device.state().safety is SafetyState.PROTECTIVE_STOP
         with pytest.raises(DeviceError, match="protective_stop.*rearm"):
             device.move_to_cell((0, 0), 2)
@@ -151,3 +153,18 @@ def test_runs_in_real_time_too():
         assert clock.now() - t0 >= 0.2
     (onset,), (arrival,) = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
     assert t0 < onset.t < arrival.t <= clock.now()
+
+
+def test_stop_ends_the_move_without_arrival():
+    device, clock, log = make()
+    with clock.participant():
+        device.open()
+        device.move_to_cell((3, 0), 1)
+        clock.sleep(0.4)
+        device.stop()
+        assert not device.wait_until_arrived(2.0)
+        clock.sleep(1.0)
+        assert not device.state().moving
+        device.move_to_cell((0, 0), 2)
+        assert device.wait_until_arrived(5.0)
+    assert [e.trial for e in log.of_type(ArrivalEvent)] == [2]

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from errloop.core.clock import WallClock
+from errloop.core.clock import VirtualClock, WallClock
 from errloop.core.config import SessionConfig
 from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
 from errloop.core.task_space import session_cells
@@ -359,6 +359,10 @@ def test_driver_from_url(server):
         create_device("manipulator", f"ur5+udp://{host}:{port}", ctx)
     with pytest.raises(ValueError, match="at least 8 bytes"):
         create_device("manipulator", f"ur5+udp://{host}:{port}?key=short", ctx)
+    virtual = create_device("manipulator", f"ur5+udp://{host}:{port}?key=lab-shared-secret",
+                            DeviceContext(VirtualClock(), bus))
+    with pytest.raises(DeviceError, match="real-time session clock"):
+        virtual.open(1.0)
 
 
 def test_robot_server_cli(tmp_path):
