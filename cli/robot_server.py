@@ -17,7 +17,7 @@ import threading
 from pathlib import Path
 
 from errloop.core.config import SessionConfig, load_config
-from errloop.core.task_space import TaskSpace, session_cells
+from errloop.core.task_space import TaskSpace, TaskSpaceError, session_cells
 from errloop.devices.robot_link import DEFAULT_PORT, key_from_text
 from errloop.devices.robot_server import RobotServer
 
@@ -41,8 +41,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="address to listen on (default: %(default)s; port 0 picks one)")
     p.add_argument("--key", help=f"shared key text (prefer --key-file or ${KEY_ENV})")
     p.add_argument("--key-file", type=Path, help="file holding the shared key")
-    p.add_argument("--backend", choices=("mujoco",), default="mujoco",
-                   help="what executes the motion (default: %(default)s)")
+    p.add_argument("--backend", choices=("mujoco", "menagerie"), default="mujoco",
+                   help="what executes the motion: the MuJoCo UR5 built from its DH table, or "
+                   "the UR5e of a local MuJoCo Menagerie at $MENAGERIE_ROOT "
+                   "(default: %(default)s)")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="stop the arm after S s of silence (default: [robot] watchdog_s)")
     p.add_argument("--run-for", type=float, metavar="S", help="exit after S seconds")
@@ -88,11 +90,29 @@ def _run(args: argparse.Namespace) -> int:
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"errloop robot-server: listening on {host}, not loopback", file=sys.stderr)
 
+    from errloop.core.ur5_kinematics import UR5, UR5E
     from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+    from errloop.sims.ur5_model import MenagerieError, menagerie_ur5e_xml
 
-    space = TaskSpace.from_config(config.robot)
+    menagerie = None
+    if args.backend == "menagerie":
+        try:
+            menagerie = menagerie_ur5e_xml()
+        except MenagerieError as exc:
+            raise CliError(str(exc), EXIT_USAGE) from None
+        if menagerie is None:
+            raise CliError("--backend menagerie needs $MENAGERIE_ROOT (a local MuJoCo "
+                           "Menagerie checkout)", EXIT_USAGE)
     cells = session_cells(config)
-    backend = MujocoUR5Backend(space, cells=cells)
+    try:
+        space = TaskSpace.from_config(config.robot, UR5E if menagerie else UR5)
+        space.check(cells)
+    except TaskSpaceError as exc:
+        raise CliError(f"[robot]: {exc}", EXIT_USAGE) from None
+    try:
+        backend = MujocoUR5Backend(space, cells=cells, menagerie=menagerie)
+    except MenagerieError as exc:
+        raise CliError(str(exc), EXIT_USAGE) from None
     server = RobotServer(backend, space, cells, key, host=host, port=port, watchdog_s=watchdog,
                          move_duration=config.feedback.move_duration_s)
     done = threading.Event()

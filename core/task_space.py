@@ -103,9 +103,10 @@ class TaskSpace:
         self._cell_joints: dict[Cell, np.ndarray] = {}
 
     @classmethod
-    def from_config(cls, robot: Any) -> TaskSpace:
+    def from_config(cls, robot: Any, kinematics: DHParameters = UR5) -> TaskSpace:
         """From a :class:`~errloop.core.config.RobotConfig` section."""
         return cls(
+            kinematics=kinematics,
             origin=robot.origin,
             x_axis=robot.x_axis,
             y_axis=robot.y_axis,

@@ -22,6 +22,9 @@ Public API (what servers and simulated controllers use):
 * ``stop()`` decelerates smoothly to a standstill; ``rearm()`` clears a protective stop.
 * Ground truth for tests: ``motion_starts`` (time every move actually started),
   ``arrivals`` (time the arm settled at each target), ``target``.
+* ``menagerie=path`` (the ``ur5e.xml`` of a local MuJoCo Menagerie, see
+  :func:`~errloop.sims.ur5_model.menagerie_ur5e_xml`) uses that meshed UR5e instead of the
+  DH-built UR5; give it a task space with ``kinematics=UR5E``.
 * Simulated faults: ``protective_stop(reason)``, ``lag_joint(index, factor)`` (weak servo
   on one joint), ``feedback_lost`` (readings freeze at their last value), ``tool_noise_m``
   (Gaussian noise on the reported tool position).
@@ -31,6 +34,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterable
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -42,7 +46,7 @@ from errloop.core.trajectory import PEAK_ACCELERATION, PEAK_VELOCITY, Quintic
 from errloop.devices.base import SafetyState
 from errloop.devices.robot_backend import RobotBackend
 
-from .ur5_model import JOINT_NAMES, load_model
+from .ur5_model import JOINT_NAMES, MENAGERIE_JOINTS, load_menagerie_model, load_model
 
 __all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend"]
 
@@ -72,10 +76,17 @@ class MujocoUR5Backend(RobotBackend):
         tool_noise_m: float = 0.0,
         seed: int = 0,
         physics: bool = True,
+        menagerie: Path | None = None,
     ) -> None:
         self.space = space or TaskSpace()
         self.kinematics = self.space.kinematics
-        self.model = load_model(self.kinematics, self.space, cells, physics_dt)
+        if menagerie is None:
+            self.model = load_model(self.kinematics, self.space, cells, physics_dt)
+            joints = JOINT_NAMES
+        else:
+            self.model = load_menagerie_model(menagerie, self.kinematics, self.space, cells,
+                                              physics_dt)
+            joints = MENAGERIE_JOINTS
         self.data = mujoco.MjData(self.model)
         self.control_dt = float(control_dt)
         self._substeps = max(1, round(self.control_dt / physics_dt))
@@ -85,8 +96,8 @@ class MujocoUR5Backend(RobotBackend):
         self.physics = physics
         self._rng = np.random.default_rng(seed)
         self._site = self.model.site("tool").id
-        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
-        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in joints])
+        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in joints])
         self._kp0 = self.model.actuator_gainprm[:6, 0].copy()
         self._kv0 = -self.model.actuator_biasprm[:6, 2].copy()
         self._lock = threading.RLock()

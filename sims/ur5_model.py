@@ -12,7 +12,8 @@ gravity compensated (as the UR's controller does). Names other code relies on:
 * cameras ``scene`` (the person's view, from the front) and ``top`` (plan view)
 
 ``MENAGERIE_ROOT`` may point at a local MuJoCo Menagerie checkout; :func:`menagerie_ur5e_xml`
-finds its UR5e there (nothing is downloaded).
+finds its UR5e there (nothing is downloaded) and :func:`load_menagerie_model` puts it in the
+same scene, calibrated onto the UR5e DH kinematics.
 """
 
 from __future__ import annotations
@@ -31,13 +32,19 @@ from errloop.core.ur5_kinematics import UR5, DHParameters
 
 __all__ = [
     "JOINT_NAMES",
+    "MENAGERIE_JOINTS",
     "MenagerieError",
     "build_mjcf",
+    "load_menagerie_model",
     "load_model",
     "menagerie_ur5e_xml",
 ]
 
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+#: Joint names of the Menagerie UR5e, attached under the prefix ``arm/``.
+MENAGERIE_JOINTS = tuple(f"arm/{name}_joint" for name in JOINT_NAMES)
+#: Largest disagreement (m or rad) allowed between the Menagerie model and the UR5e DH table.
+MENAGERIE_TOLERANCE = 0.01
 _LINK_RADIUS = (0.06, 0.05, 0.04, 0.035, 0.035, 0.035)
 #: Servo stiffness (N m / rad) and damping (N m s / rad) per joint: stiff enough that the
 #: tool lags a 1 s move by well under a millimetre.
@@ -107,8 +114,12 @@ def build_mjcf(
     space: TaskSpace | None = None,
     cells: Iterable[Cell] = (),
     timestep: float = 0.002,
+    arm: bool = True,
 ) -> str:
-    """MJCF text of the scene; ``cells`` are drawn on the table for ``space``."""
+    """MJCF text of the scene; ``cells`` are drawn on the table for ``space``.
+
+    ``arm=False`` leaves the arm out (for attaching another model of it).
+    """
     space = space or TaskSpace(kinematics=kinematics)
     centre = space.origin
     scene_pos = np.array([centre[0] + 0.95, centre[1], centre[2] + 0.75])
@@ -140,10 +151,12 @@ def build_mjcf(
         'fovy="50"/>'),
         (f'<camera name="top" pos="{centre[0]:.4g} {centre[1]:.4g} 1.6" xyaxes="0 1 0 -1 0 0" '
         'fovy="45"/>'),
-        '<body name="base" pos="0 0 0">',
-        ('<geom name="base_geom" type="cylinder" size="0.075 0.04" pos="0 0 0.04" '
-        'rgba="0.3 0.3 0.35 1"/>'),
     ]
+    if not arm:
+        return "\n".join([*lines, "</worldbody>", "</mujoco>"])
+    lines.append('<body name="base" pos="0 0 0">')
+    lines.append('<geom name="base_geom" type="cylinder" size="0.075 0.04" pos="0 0 0.04" '
+                 'rgba="0.3 0.3 0.35 1"/>')
     closers = ["</body>"]
     pos, quat = np.zeros(3), (1.0, 0.0, 0.0, 0.0)
     for i, name in enumerate(JOINT_NAMES):
@@ -212,3 +225,78 @@ def menagerie_ur5e_xml(root: str | None = None) -> Path | None:
             "built-in UR5"
         )
     return path
+
+
+def _body_pose(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = data.xmat[body].reshape(3, 3)
+    T[:3, 3] = data.xpos[body]
+    return T
+
+
+def load_menagerie_model(
+    xml: Path,
+    kinematics: DHParameters,
+    space: TaskSpace,
+    cells: Iterable[Cell] = (),
+    timestep: float = 0.002,
+) -> mujoco.MjModel:
+    """The lab scene with the Menagerie UR5e in it, its tool site on the DH flange.
+
+    The Menagerie arm is built from meshes and its own frames; its joint angles are the
+    controller's, but its base and flange frames differ from the DH ones by fixed
+    transforms. They are found here (a base rotation about z, then the flange offset) and
+    checked on random configurations, so the task space's inverse kinematics drive it;
+    a model that does not fit the DH table within 1 cm raises :class:`MenagerieError`.
+    """
+    def compile_with(base_yaw: float, flange: np.ndarray | None) -> mujoco.MjModel:
+        scene = mujoco.MjSpec.from_string(build_mjcf(kinematics, space, cells, timestep,
+                                                     arm=False))
+        robot = mujoco.MjSpec.from_file(str(xml))
+        frame = scene.worldbody.add_frame()
+        frame.quat = [np.cos(base_yaw / 2), 0.0, 0.0, np.sin(base_yaw / 2)]
+        scene.attach(robot, prefix="arm/", frame=frame)
+        if flange is not None:
+            wrist = scene.body("arm/wrist_3_link")
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, flange[:3, :3].flatten())
+            site = wrist.add_site()
+            site.name, site.pos, site.quat = "tool", flange[:3, 3], quat
+            marker = wrist.add_geom()
+            marker.name, marker.type = "ee_marker", mujoco.mjtGeom.mjGEOM_SPHERE
+            marker.size, marker.pos, marker.rgba = [0.018, 0, 0], flange[:3, 3], [0.9, 0.05,
+                                                                                0.05, 1]
+            marker.contype = marker.conaffinity = 0
+        try:
+            return scene.compile()
+        except Exception as exc:  # MuJoCo reports compile errors as plain exceptions
+            raise MenagerieError(f"{xml}: cannot compile the Menagerie UR5e: {exc}") from exc
+
+    rng = np.random.default_rng(0)
+    samples = [np.zeros(6), *rng.uniform(-2.0, 2.0, (5, 6))]
+
+    def fit(model: mujoco.MjModel) -> tuple[float, np.ndarray]:
+        data = mujoco.MjData(model)
+        qadr = [model.joint(n).qposadr[0] for n in MENAGERIE_JOINTS]
+        body = model.body("arm/wrist_3_link").id
+        poses = []
+        for q in samples:
+            data.qpos[qadr] = q
+            mujoco.mj_kinematics(model, data)
+            poses.append(_body_pose(model, data, body))
+        F = np.linalg.inv(kinematics.fk(samples[0])) @ poses[0]  # DH flange -> wrist body
+        err = max(float(np.max(np.abs(kinematics.fk(q) @ F - T)))
+                  for q, T in zip(samples, poses, strict=True))
+        return err, F
+
+    first = compile_with(0.0, None)
+    best = min((fit(compile_with(yaw, None) if yaw else first)[0], yaw)
+               for yaw in np.radians([0.0, 90.0, 180.0, 270.0]))
+    err, yaw = best
+    if err > MENAGERIE_TOLERANCE:
+        raise MenagerieError(
+            f"{xml}: the model does not match the {kinematics.name} DH parameters "
+            f"(off by {err:.3f} m/rad); is it the UR5e?"
+        )
+    _, F = fit(compile_with(yaw, None))
+    return compile_with(yaw, np.linalg.inv(F))

@@ -185,3 +185,43 @@ def test_cli_names_unreachable_cells(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "invalid config" in err and "far.toml:3: robot: 4 unreachable cell(s)" in err
     assert "(0, -3) at [0.98, 0.0, 0.1] m: out of reach" in err
+
+
+def _fake_menagerie(root):
+    """A Menagerie-shaped UR5e: its names, its base turned about z, no meshes."""
+    from errloop.core.ur5_kinematics import UR5E
+    from errloop.sims.ur5_model import JOINT_NAMES
+
+    text = build_mjcf(UR5E).replace('<body name="base" pos="0 0 0">',
+                                    '<body name="base" pos="0 0 0" quat="0 0 0 1">')
+    for name in JOINT_NAMES:
+        text = text.replace(f'<joint name="{name}"', f'<joint name="{name}_joint"')
+        text = text.replace(f'joint="{name}"', f'joint="{name}_joint"')
+    folder = root / "universal_robots_ur5e"
+    folder.mkdir()
+    (folder / "ur5e.xml").write_text(text)
+    return folder / "ur5e.xml"
+
+
+def test_menagerie_layout_is_calibrated_onto_the_dh_kinematics(tmp_path, monkeypatch):
+    from errloop.core.ur5_kinematics import UR5E
+    from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+
+    _fake_menagerie(tmp_path)
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    xml = menagerie_ur5e_xml()
+    space = TaskSpace(kinematics=UR5E)
+    backend = MujocoUR5Backend(space, cells=diamond_grid(3).cells, menagerie=xml)
+    assert backend.model.camera("scene").id >= 0 and backend.model.geom("ee_marker").id >= 0
+    assert np.allclose(backend.tool_pose()[:3], space.cell_position((0, 0)), atol=1e-6)
+    backend.move_joints(space.joints_for_cell((2, 1)), 1.0)
+    backend.advance(1.5)
+    assert np.allclose(backend.tool_pose()[:3], space.cell_position((2, 1)), atol=3e-4)
+
+
+def test_menagerie_model_that_does_not_fit_is_refused(tmp_path):
+    from errloop.sims.ur5_model import load_menagerie_model
+
+    xml = _fake_menagerie(tmp_path)  # a UR5e model, checked against the UR5's table
+    with pytest.raises(MenagerieError, match="does not match the ur5 DH parameters"):
+        load_menagerie_model(xml, UR5, TaskSpace())

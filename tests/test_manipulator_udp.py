@@ -1,5 +1,6 @@
 """The UDP robot link over real sockets on 127.0.0.1: loss, reordering, attacks, safety."""
 
+import os
 import socket
 import subprocess
 import sys
@@ -396,3 +397,8 @@ def test_robot_server_cli(tmp_path):
     r = subprocess.run([sys.executable, "-m", "errloop.cli", "robot-server", "--key", "short"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 2 and "at least 8 bytes" in r.stderr
+    env = {**os.environ, "MENAGERIE_ROOT": str(tmp_path / "nowhere")}
+    r = subprocess.run([sys.executable, "-m", "errloop.cli", "robot-server", "--key-file",
+                        str(key_file), "--backend", "menagerie"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 2 and "MENAGERIE_ROOT=" in r.stderr and "ur5e.xml" in r.stderr
