@@ -17,7 +17,7 @@ import threading
 from pathlib import Path
 
 from errloop.core.config import SessionConfig, load_config
-from errloop.core.task_space import TaskSpace, session_cells
+from errloop.core.task_space import TaskSpace, TaskSpaceError, session_cells
 from errloop.devices.robot_link import DEFAULT_PORT, key_from_text
 from errloop.devices.robot_server import RobotServer
 
@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="address to listen on (default: %(default)s; port 0 picks one)")
     p.add_argument("--key", help=f"shared key text (prefer --key-file or ${KEY_ENV})")
     p.add_argument("--key-file", type=Path, help="file holding the shared key")
-    p.add_argument("--backend", default="mujoco", metavar="mujoco|rtde://HOST",
-                   help="what executes the motion: the MuJoCo UR5 or a real UR over RTDE "
+    p.add_argument("--backend", default="mujoco", metavar="mujoco|menagerie|rtde://HOST",
+                   help="what executes the motion: the MuJoCo UR5 built from its DH table, the "
+                   "UR5e of a local MuJoCo Menagerie at $MENAGERIE_ROOT, or a real UR over RTDE "
                    "(errloop_rtde.urscript playing on it) (default: %(default)s)")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="stop the arm after S s of silence (default: [robot] watchdog_s)")
@@ -89,15 +90,38 @@ def _run(args: argparse.Namespace) -> int:
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"errloop robot-server: listening on {host}, not loopback", file=sys.stderr)
 
+    from errloop.core.ur5_kinematics import UR5, UR5E
     from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+    from errloop.sims.ur5_model import MenagerieError, menagerie_ur5e_xml
 
-    space = TaskSpace.from_config(config.robot)
+    menagerie = None
+    if args.backend == "menagerie":
+        try:
+            menagerie = menagerie_ur5e_xml()
+        except MenagerieError as exc:
+            raise CliError(str(exc), EXIT_USAGE) from None
+        if menagerie is None:
+            raise CliError("--backend menagerie needs $MENAGERIE_ROOT (a local MuJoCo "
+                           "Menagerie checkout)", EXIT_USAGE)
     cells = session_cells(config)
-    if args.backend == "mujoco":
-        backend = MujocoUR5Backend(space, cells=cells)
+    if args.backend in ("mujoco", "menagerie"):
+        try:
+            space = TaskSpace.from_config(config.robot, UR5E if menagerie else UR5)
+            space.check(cells)
+        except TaskSpaceError as exc:
+            raise CliError(f"[robot]: {exc}", EXIT_USAGE) from None
+        try:
+            backend = MujocoUR5Backend(space, cells=cells, menagerie=menagerie)
+        except MenagerieError as exc:
+            raise CliError(str(exc), EXIT_USAGE) from None
     elif args.backend.startswith("rtde://"):
         from errloop.devices.ur5_rtde import RTDERobotBackend
 
+        try:
+            space = TaskSpace.from_config(config.robot, UR5)
+            space.check(cells)
+        except TaskSpaceError as exc:
+            raise CliError(f"[robot]: {exc}", EXIT_USAGE) from None
         try:
             backend = RTDERobotBackend.from_url(args.backend)
             backend.open()
@@ -106,8 +130,10 @@ def _run(args: argparse.Namespace) -> int:
         except RuntimeError as exc:
             raise CliError(f"--backend {args.backend}: {exc}") from None
     else:
-        raise CliError(f"--backend {args.backend!r}: expected 'mujoco' or 'rtde://HOST'",
-                       EXIT_USAGE)
+        raise CliError(
+            f"--backend {args.backend!r}: expected 'mujoco', 'menagerie' or 'rtde://HOST'",
+            EXIT_USAGE,
+        )
     started = backend.now()
     server = RobotServer(backend, space, cells, key, host=host, port=port, watchdog_s=watchdog,
                          move_duration=config.feedback.move_duration_s)

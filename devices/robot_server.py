@@ -46,6 +46,8 @@ from .robot_link import (
     ReplayWindow,
     decode,
     encode,
+    peek_type,
+    session_key,
     state_fields,
 )
 
@@ -123,10 +125,18 @@ class RobotServer:
         self._error: BaseException | None = None
         self._t0 = 0.0
         self._advanced = 0.0  # seconds handed to backend.advance so far
+        self._planned = 0.0  # duration of the move the last command started
         self._seq = 0
         self._sender = int.from_bytes(np.random.default_rng().bytes(8), "big")
+        #: What commands must be signed with: bound to this run (see ``session_key``).
+        self._command_key = session_key(key, self._sender)
 
     # -- lifecycle ----------------------------------------------------------------------
+
+    @property
+    def server_id(self) -> int:
+        """Random id of this run; the ``sender`` of everything the server sends."""
+        return self._sender
 
     @property
     def address(self) -> tuple[str, int]:
@@ -248,7 +258,10 @@ class RobotServer:
             log.exception("error while handling a datagram")
 
     def _handle(self, data: bytes, addr: tuple[str, int]) -> None:
-        dg = decode(self._key, data)
+        # only a state query may use the bare shared key (the client learns our id from the
+        # answer); anything that moves the arm or feeds the watchdog is bound to this run
+        key = self._key if peek_type(data) == MsgType.QUERY_STATE else self._command_key
+        dg = decode(key, data)
         if dg.type in (MsgType.ACK, MsgType.STATE):
             raise LinkRejected("unexpected_type", f"{dg.type.name} is sent by the robot side")
         peer = self._peers.get(dg.sender)
@@ -274,11 +287,13 @@ class RobotServer:
         if dg.type is MsgType.QUERY_STATE:
             self._send(self._state_datagram(peer), addr)
         elif dg.type in RELIABLE:
+            self._planned = 0.0
             status, reason = self._execute(dg)
             if status == ACK_OK:
                 peer.last_seq = max(peer.last_seq, dg.seq)
                 self.executed.append(ExecutedCommand(now, dg.sender, dg.seq, dg.type, dg.fields))
-            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status), reason)
+            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned, now),
+                               reason)
             peer.acks[dg.seq] = ack
             while len(peer.acks) > ACK_CACHE:
                 peer.acks.popitem(last=False)
@@ -326,9 +341,9 @@ class RobotServer:
                 "refused", f"arm is in {self.backend.safety_state().value}; send REARM first"
             )
         requested = duration or self.move_duration
-        self.backend.move_joints(
-            q, self.space.move_duration(self.backend.joint_positions(), q, requested)
-        )
+        planned = self.space.move_duration(self.backend.joint_positions(), q, requested)
+        self.backend.move_joints(q, planned)
+        self._planned = planned
         self._was_moving = True
 
     # -- sending ------------------------------------------------------------------------

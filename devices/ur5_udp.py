@@ -13,7 +13,7 @@ watchdog quiet. The server streams STATE reports; from them the driver
   :class:`DeviceCondition` when the link is lost or restored or the arm stops for safety.
 
 URL parameters: ``key`` (shared secret, required; ``hex:...`` or a passphrase),
-``move_s`` (1.0), ``rto_ms`` (20), ``ack_timeout_s`` (1.0), ``heartbeat_ms`` (50),
+``move_s`` (the session's ``feedback.move_duration_s``), ``rto_ms`` (20), ``ack_timeout_s`` (1.0), ``heartbeat_ms`` (50),
 ``link_timeout_s`` (0.5), ``noise_m`` (position noise for the onset filter, 1e-5).
 """
 
@@ -45,6 +45,7 @@ from .robot_link import (
     decode,
     encode,
     key_from_text,
+    session_key,
 )
 from .url import DeviceURL
 
@@ -56,7 +57,7 @@ log = logging.getLogger("errloop.ur5_udp")
 class _Move:
     def __init__(self, seq: int, trial: int, cell: Cell | None) -> None:
         self.seq, self.trial, self.cell = seq, trial, cell
-        self.executed_at: float | None = None  # server time of its ACK (it started then)
+        self.executed_at: float | None = None  # server time it was received and started
         self.onset_published = False
 
 
@@ -99,6 +100,8 @@ class UR5UDPManipulator(Manipulator):
         self._det_lock = threading.Lock()
         self._acks: dict[int, tuple[threading.Event, list[Datagram]]] = {}
         self._windows: dict[int, ReplayWindow] = {}
+        self._server_id: int | None = None
+        self._command_key: bytes | None = None
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -124,7 +127,9 @@ class UR5UDPManipulator(Manipulator):
             key = key_from_text(url.param("key", str))
         except ValueError as exc:
             raise url.error(f"parameter 'key': {exc}") from None
-        move = url.param("move_s", float, 1.0)
+        config = context.config
+        move = url.param("move_s", float,
+                         config.feedback.move_duration_s if config is not None else 1.0)
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         rto = url.param("rto_ms", float, 20.0) / 1e3
@@ -195,9 +200,16 @@ class UR5UDPManipulator(Manipulator):
             self._seq += 1
             return self._seq
 
+    def _key_for(self, msg_type: MsgType) -> bytes | None:
+        """QUERY_STATE goes with the shared key, the rest with the server run's key."""
+        return self._key if msg_type is MsgType.QUERY_STATE else self._command_key
+
     def _send(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> int:
+        key = self._key_for(msg_type)
+        if key is None:  # the server's id is not known yet
+            return 0
         seq = self._next_seq() if seq is None else seq
-        data = encode(self._key, msg_type, self.sender, seq, self.context.clock.now(), fields)
+        data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
         if self._sock is not None:
             self._sock.sendto(data, self.server)
         return seq
@@ -209,7 +221,10 @@ class UR5UDPManipulator(Manipulator):
             event, box = threading.Event(), []
             with self._lock:
                 self._acks[seq] = (event, box)
-            data = encode(self._key, msg_type, self.sender, seq, self.context.clock.now(), fields)
+            key = self._key_for(msg_type)
+            if key is None:
+                raise DeviceError(f"{self.name}: no STATE from the robot server yet")
+            data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
             clock = self.context.clock
             deadline = clock.now() + self.ack_timeout_s
             try:
@@ -247,6 +262,8 @@ class UR5UDPManipulator(Manipulator):
                 now = self.context.clock.now()
                 if now >= next_heartbeat:
                     self._send(MsgType.HEARTBEAT)
+                    if not self._link_ok:  # maybe the server restarted: ask who it is now
+                        self._send(MsgType.QUERY_STATE)
                     next_heartbeat = now + self.heartbeat_s
                 self._watch_link(now)
                 sock.settimeout(max(0.001, next_heartbeat - now))
@@ -278,18 +295,28 @@ class UR5UDPManipulator(Manipulator):
             log.debug("%s: dropped datagram: %s", self.name, exc)
             return
         t_recv = self.context.clock.now()
+        if dg.type is MsgType.STATE and dg.sender != self._server_id:
+            if self._server_id is not None:
+                log.warning("%s: robot server restarted (new id)", self.name)
+            self._server_id = dg.sender
+            self._command_key = session_key(self._key, dg.sender)
         if dg.type is MsgType.ACK:
             self._on_ack(dg, t_recv)
         else:
             self._on_state(State.from_fields(dg.time, dg.fields), t_recv)
 
     def _on_ack(self, dg: Datagram, t_recv: float) -> None:
-        seq, sent, _status = dg.fields
-        rtt = t_recv - sent
+        seq, sent, status, planned, received = dg.fields
+        # NTP's estimate: the server's own processing time is not part of the round trip
+        rtt = (t_recv - sent) - (dg.time - received)
         self.last_rtt = rtt
         if rtt <= 1.2 * self._best_rtt:  # near-minimal round trips bound the offset best
             self._best_rtt = min(self._best_rtt, rtt)
-            self.clock_offset = dg.time - (sent + t_recv) / 2
+            self.clock_offset = ((received - sent) + (dg.time - t_recv)) / 2
+        move = self._move
+        if move is not None and move.seq == seq and status == ACK_OK:
+            with self._det_lock:
+                self.detector.set_duration(float(planned))
         with self._lock:
             waiter = self._acks.get(seq)
         if waiter is not None:
@@ -377,7 +404,7 @@ class UR5UDPManipulator(Manipulator):
         except BaseException:
             self._abort_move()
             raise
-        move.executed_at = ack.time
+        move.executed_at = ack.fields[4]
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         cell = (int(cell[0]), int(cell[1]))

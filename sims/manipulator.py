@@ -10,7 +10,7 @@ carry the simulator's ground-truth times: the tick the arm started moving and th
 arrived at the cell.
 
 URL: ``sim://?move_s=1.0&latency_s=0.05&physics=false&lag_joint=-1&lag_factor=0.05``
-(``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
+(``move_s`` defaults to the session's ``feedback.move_duration_s``; ``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
 with a weak servo, a simulated fault that needs ``physics``, which it turns on).
 """
 
@@ -48,7 +48,7 @@ class SimManipulator(Manipulator):
     def __init__(
         self,
         context: DeviceContext,
-        move_duration: float = 1.0,
+        move_duration: float | None = None,
         onset_latency: float = 0.05,
         config: SessionConfig | None = None,
         lag_joint: int = -1,
@@ -57,9 +57,10 @@ class SimManipulator(Manipulator):
         name: str = "sim-manipulator",
     ) -> None:
         super().__init__(context, name)
-        self.move_duration = move_duration
-        self.onset_latency = onset_latency
         config = config or context.config or SessionConfig()
+        #: Seconds per move (default: the session's feedback.move_duration_s).
+        self.move_duration = move_duration or config.feedback.move_duration_s
+        self.onset_latency = onset_latency
         self.space = TaskSpace.from_config(config.robot)
         #: The only cells a move may go to: those of the session's grids.
         self.cells: frozenset[Cell] = frozenset(session_cells(config))
@@ -73,15 +74,16 @@ class SimManipulator(Manipulator):
         self._cell: Cell | None = (0, 0)
         self._generation = 0
         self._busy = False
+        self._aborted = False
         self._arrived = context.clock.new_event()
         self._arrived.set()
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
         url.check_params({"move_s", "latency_s", "lag_joint", "lag_factor", "physics"})
-        move = url.param("move_s", float, 1.0)
+        move = url.param("move_s", float, None)
         latency = url.param("latency_s", float, 0.05)
-        if not 0.05 <= move <= 10:
+        if move is not None and not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         if not 0 <= latency <= 1:
             raise url.error(f"parameter 'latency_s'={latency}: expected 0-1 s")
@@ -148,6 +150,7 @@ class SimManipulator(Manipulator):
         self._generation += 1
         generation = self._generation
         self._busy = True
+        self._aborted = False
         self._cell = None
         self._arrived.clear()
         n_arrivals = len(self.backend.arrivals)
@@ -189,18 +192,26 @@ class SimManipulator(Manipulator):
             self._busy = False
             self._arrived.set()
 
-    def stop(self) -> None:
-        self._sync()
-        self.backend.stop()
+    def _abort(self) -> None:
+        """The current move will not arrive: waiters return False now."""
         self._generation += 1
         self._busy = False
+        self._aborted = True
+        self._arrived.set()
+
+    def stop(self) -> None:
+        self._sync()
+        was_busy = self._busy
+        self.backend.stop()
+        if was_busy:
+            self._abort()
 
     def protective_stop(self, reason: str = "simulated protective stop") -> None:
         """Simulated fault: the arm stops; moves fail until :meth:`rearm`."""
         self._sync()
         self.backend.protective_stop(reason)
-        self._generation += 1
-        self._busy = False
+        if self._busy:
+            self._abort()
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition="protective_stop", detail=reason))
 
@@ -227,4 +238,5 @@ class SimManipulator(Manipulator):
         )
 
     def wait_until_arrived(self, timeout: float) -> bool:
-        return self.context.clock.wait(self._arrived, timeout)
+        """True once the move arrived; False on timeout or when it was stopped."""
+        return self.context.clock.wait(self._arrived, timeout) and not self._aborted

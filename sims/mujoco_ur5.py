@@ -22,6 +22,9 @@ Public API (what servers and simulated controllers use):
 * ``stop()`` decelerates smoothly to a standstill; ``rearm()`` clears a protective stop.
 * Ground truth for tests: ``motion_starts`` (time every move actually started),
   ``arrivals`` (time the arm settled at each target), ``target``.
+* ``menagerie=path`` (the ``ur5e.xml`` of a local MuJoCo Menagerie, see
+  :func:`~errloop.sims.ur5_model.menagerie_ur5e_xml`) uses that meshed UR5e instead of the
+  DH-built UR5; give it a task space with ``kinematics=UR5E``.
 * Simulated faults: ``protective_stop(reason)``, ``lag_joint(index, factor)`` (weak servo
   on one joint), ``feedback_lost`` (readings freeze at their last value), ``tool_noise_m``
   (Gaussian noise on the reported tool position).
@@ -31,6 +34,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterable
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -42,7 +46,7 @@ from errloop.core.trajectory import PEAK_ACCELERATION, PEAK_VELOCITY, Quintic
 from errloop.devices.base import SafetyState
 from errloop.devices.robot_backend import RobotBackend
 
-from .ur5_model import JOINT_NAMES, load_model
+from .ur5_model import JOINT_NAMES, MENAGERIE_JOINTS, load_menagerie_model, load_model
 
 __all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend"]
 
@@ -72,10 +76,17 @@ class MujocoUR5Backend(RobotBackend):
         tool_noise_m: float = 0.0,
         seed: int = 0,
         physics: bool = True,
+        menagerie: Path | None = None,
     ) -> None:
         self.space = space or TaskSpace()
         self.kinematics = self.space.kinematics
-        self.model = load_model(self.kinematics, self.space, cells, physics_dt)
+        if menagerie is None:
+            self.model = load_model(self.kinematics, self.space, cells, physics_dt)
+            joints = JOINT_NAMES
+        else:
+            self.model = load_menagerie_model(menagerie, self.kinematics, self.space, cells,
+                                              physics_dt)
+            joints = MENAGERIE_JOINTS
         self.data = mujoco.MjData(self.model)
         self.control_dt = float(control_dt)
         self._substeps = max(1, round(self.control_dt / physics_dt))
@@ -85,8 +96,8 @@ class MujocoUR5Backend(RobotBackend):
         self.physics = physics
         self._rng = np.random.default_rng(seed)
         self._site = self.model.site("tool").id
-        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
-        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in joints])
+        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in joints])
         self._kp0 = self.model.actuator_gainprm[:6, 0].copy()
         self._kv0 = -self.model.actuator_biasprm[:6, 2].copy()
         self._lock = threading.RLock()
@@ -154,11 +165,15 @@ class MujocoUR5Backend(RobotBackend):
 
     # -- commands ---------------------------------------------------------------------
 
-    def _commanded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _commanded(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._trajectory is None:
             zero = np.zeros(6)
             return self.target.copy(), zero, zero.copy()
-        return self._trajectory.evaluate(self._t)
+        return self._trajectory.evaluate(self._t if t is None else t)
+
+    def _command_time(self) -> float:
+        """Now, between ticks: a command takes effect when it is given, not at the last tick."""
+        return self._t + self._pending
 
     def move_joints(self, q: np.ndarray, duration: float) -> None:
         q = np.asarray(q, dtype=float)
@@ -173,7 +188,8 @@ class MujocoUR5Backend(RobotBackend):
                 raise BackendError(f"joint target {np.round(q, 4).tolist()} is outside the limits")
             if not np.isfinite(duration) or duration <= 0:
                 raise BackendError(f"move duration must be > 0 s, got {duration}")
-            q0, v0, a0 = self._commanded()
+            t_cmd = self._command_time()
+            q0, v0, a0 = self._commanded(t_cmd)
             span = float(np.max(np.abs(q - q0)))
             moving = bool(np.any(v0 != 0))
             if not moving:
@@ -187,21 +203,22 @@ class MujocoUR5Backend(RobotBackend):
                         f"{duration:.3f} s for {np.degrees(span):.1f} deg exceeds the joint "
                         f"acceleration limit {np.degrees(self.max_acceleration):.0f} deg/s^2"
                     )
-            self._trajectory = Quintic.between(self._t, duration, q0, q, v0, a0)
+            self._trajectory = Quintic.between(t_cmd, duration, q0, q, v0, a0)
             self.target = q.copy()
             if self._settled and span > 0:
-                self.motion_starts.append(self._t)
+                self.motion_starts.append(t_cmd)
             self._settled = span == 0 and not moving
             if self._settled:  # already there: arrived without moving
                 self._trajectory = None
-                self.arrivals.append(self._t)
+                self.arrivals.append(t_cmd)
 
     def stop(self) -> None:
         with self._lock:
             self._stop_now()
 
     def _stop_now(self) -> None:
-        q0, v0, a0 = self._commanded()
+        t_cmd = self._command_time()
+        q0, v0, a0 = self._commanded(t_cmd)
         speed = float(np.max(np.abs(v0)))
         if speed == 0.0:
             self._trajectory = None
@@ -209,7 +226,7 @@ class MujocoUR5Backend(RobotBackend):
             return
         duration = max(0.05, 2.0 * speed / self.max_acceleration)
         q1 = q0 + v0 * duration / 2
-        self._trajectory = Quintic.between(self._t, duration, q0, q1, v0, a0)
+        self._trajectory = Quintic.between(t_cmd, duration, q0, q1, v0, a0)
         self.target = q1
 
     def rearm(self) -> None:
