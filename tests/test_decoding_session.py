@@ -12,7 +12,8 @@ from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.preprocessing import StreamingPreprocessor
 from errloop.devices.base import DeviceContext
 from errloop.sims.amplifier import SimAmplifier
-from errloop.sims.eeg import SyntheticEEG
+from errloop.sims.eeg import ResponseModel, SyntheticEEG
+from errloop.sims.person import PersonModel
 from errloop.sims.wiring import attach_simulations
 from sklearn.metrics import roc_auc_score
 
@@ -24,18 +25,19 @@ def _moves(clock, bus, first_trial, n, rng, labels):
         is_error = bool(rng.random() < 0.25) or k == 0
         labels.append(int(is_error))
         t, trial = clock.now(), first_trial + k
+        to_cell, direction = ((-1, 0), "left") if is_error else ((1, 0), "right")
         bus.publish(MoveCommanded(t=t, phase="p", trial=trial, from_cell=(0, 0),
-                                  to_cell=(1, 0), direction="right", target=(3, 0),
+                                  to_cell=to_cell, direction=direction, target=(3, 0),
                                   is_error=is_error))
-        bus.publish(CursorShown(t=t, trial=trial, cell=(1, 0)))
+        bus.publish(CursorShown(t=t, trial=trial, cell=to_cell))
     clock.sleep(2.5)
 
 
 @pytest.mark.timeout(240)
 def test_calibrate_then_decode_online_in_virtual_time():
     clock, bus = VirtualClock(), EventBus()
-    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3, errp_uv=8.0))
-    detach = attach_simulations(amp, bus)
+    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3, response=ResponseModel(errp_uv=25.0, lapse_rate=0.0)))
+    detach = attach_simulations(amp, bus, PersonModel(lapse_end=None))  # no attention drift
     rng = np.random.default_rng(0)
     onsets = EventLog(bus, MoveCommanded)
     decisions = EventLog(bus, ErrPDecision)
