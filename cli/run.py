@@ -1,48 +1,95 @@
-"""``errloop run CONFIG``: run a session (simulated or on hardware) into a run folder."""
+"""``errloop run CONFIG`` / ``errloop run --resume RUN_DIR``: run or continue a session."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from errloop.core.config import load_config
-from errloop.protocol.session import run_session
-from errloop.protocol.training import TrainingTrial
+from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
 
-__all__ = ["register"]
+from .main import CliError
+
+__all__ = ["ProgressLine", "register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "run", help="run a session from a TOML config",
+        "run", help="run a session from a TOML config, or resume an interrupted one",
         description="Run a session. With simulated devices it runs in virtual time "
         "(as fast as possible) unless --realtime is given.",
     )
-    p.add_argument("config", type=Path, help="session config (TOML), e.g. configs/sim.toml")
+    p.add_argument("config", type=Path, nargs="?", help="session config (TOML), e.g. configs/sim.toml")
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                   help="continue the interrupted session in RUN_DIR from its last trial")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--output", type=Path, help="run folder (default: under session.output_dir)")
+    p.add_argument("--report", action="store_true", help="write the HTML report at the end")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
 
 
+class ProgressLine:
+    """One terminal line: phase, trial n of N, decoder accuracy so far, ETA (wall time)."""
+
+    def __init__(self, stream=sys.stderr, min_interval: float = 0.1) -> None:
+        self.stream, self.min_interval = stream, min_interval
+        self._last = 0.0
+        self._phase_start: dict[str, tuple[float, int]] = {}
+        self.text = ""
+
+    def __call__(self, p: Progress) -> None:
+        now = time.monotonic()
+        group = "training" if p.phase == "training" else "testing"
+        start_t, start_n = self._phase_start.setdefault(group, (now, p.done - 1))
+        if now - self._last < self.min_interval and p.done < p.total:
+            return
+        self._last = now
+        rate = (p.done - start_n) / max(now - start_t, 1e-9)
+        eta = (p.total - p.done) / rate if rate > 0 else float("nan")
+        acc = f"  decoder acc {p.accuracy:.2f}" if p.accuracy is not None else ""
+        self.text = (f"{p.phase:<16} trial {p.done:>4}/{p.total}{acc}  "
+                     f"session t {p.session_t:7.0f} s  ETA {eta:5.1f} s")
+        self.stream.write("\r" + self.text)
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.text:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
 def _run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    config = load_config(args.config)
-    bar = tqdm(total=config.training.trials, desc="training", unit="trial",
-               disable=args.quiet, file=sys.stderr)
-
-    def on_trial(trial: TrainingTrial) -> None:
-        bar.update(1)
-
+    if (args.config is None) == (args.resume is None):
+        raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
+    line = None if args.quiet else ProgressLine()
     try:
-        result = run_session(config, realtime=args.realtime, run_dir=args.output,
-                             on_trial=on_trial)
+        if args.resume is not None:
+            try:
+                result = resume_session(args.resume, realtime=args.realtime, on_progress=line)
+            except ResumeError as exc:
+                raise CliError(str(exc), code=2) from None
+        else:
+            config = load_config(args.config)
+            result = run_session(config, realtime=args.realtime, run_dir=args.output,
+                                 on_progress=line)
     finally:
-        bar.close()
+        if line is not None:
+            line.close()
     s = result.summary
-    print(f"{s['training_trials']} trials ({s['training_errors']} errors), "
-          f"{s['eeg_samples']} EEG samples, {s['session_seconds']:.0f} s of session time")
+    cal = s["calibration"]
+    acc = s["decoder_accuracy"]
+    print(f"training: {s['training_trials']} trials ({s['training_errors']} errors); "
+          f"calibration: delay {cal['delay']:.1f} s, AUC {cal['auc']:.2f}; "
+          f"testing: {s['testing_trials']} trials, decoder accuracy "
+          + (f"{acc:.2f}" if acc is not None else "n/a"))
+    print(f"{s['eeg_samples']} EEG samples, {s['session_seconds']:.0f} s of session time")
+    print(f"recording: {result.run_dir / 'session.xdf'}")
+    if args.report:
+        from errloop.protocol.report import write_report
+
+        print(f"report: {write_report([result.run_dir], result.run_dir / 'report')}")
     print(f"results: {result.run_dir}")
     return 0

@@ -25,6 +25,7 @@ __all__ = [
     "CalibrationConfig",
     "ConfigError",
     "DevicesConfig",
+    "FaultsConfig",
     "FeedbackConfig",
     "LearningConfig",
     "SessionConfig",
@@ -103,6 +104,10 @@ class CalibrationConfig:
     )
     window_s: float = param(0.8, min=0.1, max=3.0, help="Epoch length")
     folds: int = param(10, min=2, help="Stratified cross-validation folds")
+    review: str = param("auto", choices=("auto", "operator"),
+                        help="Accept the calibration automatically or ask the operator")
+    min_auc: float = param(0.0, min=0.0, max=1.0,
+                           help="In auto review: re-run training once if the CV AUC is below this")
 
 
 @dataclass
@@ -125,6 +130,9 @@ class LearningConfig:
     epsilon_after_best: float = param(0.2, min=0.0, max=1.0, help="Exploration once best found")
     target_reward: float = param(100.0, help="Reward set on arrival at the target")
     errp_decay: float = param(0.9, min=0.0, max=1.0, help="r <- decay * r - 1 on an ErrP")
+    reward_before_update: bool = param(False, help="Set the target reward before that step's update")
+    switch_sign: str = param("text", choices=("text", "listing"),
+                             help="Sign of the switch reward in target learning (spec §5)")
 
 
 @dataclass
@@ -132,6 +140,17 @@ class FeedbackConfig:
     vibration_s: float = param(1.0, min=0.0, max=5.0, help="Vibration length at command time")
     intensity: float = param(1.0, min=0.0, max=1.0, help="Vibration intensity")
     move_duration_s: float = param(1.0, min=0.1, max=2.4, help="Robot move time between cells")
+
+
+@dataclass
+class FaultsConfig:
+    policy: str = param("pause", choices=("pause", "abort"),
+                        help="On a device fault: stop the robot and pause, or abort the session")
+    recovery: str = param("auto", choices=("auto", "operator"),
+                          help="After a fault clears: resume by itself, or wait for the operator")
+    max_pause_s: float = param(600.0, min=1.0, help="Abort when paused by a fault longer than this")
+    cuffs_lost: str = param("pause", choices=("pause", "visual_only"),
+                            help="Cuffs gone: pause like any fault, or continue visual-only")
 
 
 @dataclass
@@ -143,6 +162,7 @@ class SessionConfig:
     testing: TestingConfig = field(default_factory=TestingConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
     #: Where the config came from (not a TOML key).
     source: str = field(default="<defaults>", metadata={"internal": True})
 

@@ -25,6 +25,8 @@ __all__ = [
     "MoveCommanded",
     "MovementOnset",
     "PhaseChanged",
+    "SessionResumed",
+    "CalibrationFinished",
     "TrialStarted",
     "VibrationStarted",
     "event_from_dict",
@@ -125,6 +127,24 @@ class DeviceCondition(Event):
     device: str
     condition: str  # "ok", "stream_lost", "link_lost", "disconnected", "protective_stop", ...
     detail: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionResumed(Event):
+    """A session continues from a checkpoint; recorded events from ``from_t`` on are superseded."""
+
+    from_t: float
+    phase: str
+    trial: int  # trials of ``phase`` already completed
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrationFinished(Event):
+    delay: float
+    auc: float
+    c: float
+    e: float
+    accepted: bool
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}

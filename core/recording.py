@@ -1,21 +1,32 @@
-"""Run folder recording: events as JSON lines and EEG as raw binary, written as they come.
+"""The session recording: one XDF file with every stream of the experiment.
 
-Each write is flushed, so a crash loses at most what was not yet handed to the recorder;
-the files stay readable up to the last complete record.
+Streams: ``EEG`` (the amplifier's samples), ``events`` (every session event as JSON, the
+marker stream), ``robot`` (tool position, moving flag, cell, safety state at 10 Hz),
+``cuffs`` (vibration commands and the controller's acknowledged start), ``decoder`` (one
+ErrP decision per testing step) and ``learner`` (a JSON snapshot after every trial, from
+which a session resumes). The header holds the software version and the full config.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .events import Event
+from .events import ErrPDecision, Event, VibrationStarted
+from .xdf import StreamSpec, XdfWriter
 
-__all__ = ["RunRecorder", "read_eeg", "read_events", "write_json_atomic"]
+__all__ = ["RECORDING_NAME", "Recording", "SessionRecorder", "load_recording", "write_json_atomic"]
+
+RECORDING_NAME = "session.xdf"
+ROBOT_CHANNELS = ("x", "y", "z", "moving", "cell_x", "cell_y", "safety")
+SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lost": 3}
+DECODER_CHANNELS = ("trial", "is_error", "score", "delay", "latency", "run")
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -28,49 +39,147 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-class RunRecorder:
-    def __init__(self, run_dir: Path, channel_names: tuple[str, ...], sampling_rate: float):
-        self.run_dir = run_dir
-        run_dir.mkdir(parents=True, exist_ok=True)
-        self.n_channels = len(channel_names)
-        write_json_atomic(
-            run_dir / "eeg.json",
-            {"channels": list(channel_names), "sampling_rate": sampling_rate, "unit": "uV",
-             "data": "eeg.f32 (n, channels) little-endian float32",
-             "timestamps": "eeg_t.f64 little-endian float64, session clock"},
-        )
-        self._events = open(run_dir / "events.jsonl", "a", encoding="utf-8")
-        self._eeg = open(run_dir / "eeg.f32", "ab")
-        self._eeg_t = open(run_dir / "eeg_t.f64", "ab")
+def _specs(channel_names: Sequence[str], rate: float, units: str) -> list[StreamSpec]:
+    return [
+        StreamSpec("EEG", "EEG", len(channel_names), rate, "float32",
+                   channels=[{"label": c, "unit": units, "type": "EEG"} for c in channel_names]),
+        StreamSpec("events", "Markers", 1, 0.0, "string", desc={"encoding": "JSON per event"}),
+        StreamSpec("robot", "Mocap", len(ROBOT_CHANNELS), 0.0, "float32",
+                   channels=[{"label": c} for c in ROBOT_CHANNELS],
+                   desc={"safety_codes": json.dumps(SAFETY_CODES)}),
+        StreamSpec("cuffs", "Markers", 1, 0.0, "string",
+                   desc={"encoding": "JSON: command at send time, started at acknowledged start"}),
+        StreamSpec("decoder", "ErrP", len(DECODER_CHANNELS), 0.0, "double64",
+                   channels=[{"label": c} for c in DECODER_CHANNELS]),
+        StreamSpec("learner", "Snapshots", 1, 0.0, "string",
+                   desc={"encoding": "JSON: protocol state and learner state after each trial"}),
+    ]
+
+
+class SessionRecorder:
+    """Feeds the session's streams into an :class:`XdfWriter` (new or continued)."""
+
+    def __init__(self, path: Path, channel_names: Sequence[str], sampling_rate: float,
+                 created_at: float, header: dict[str, Any] | None = None, *,
+                 units: str = "uV", resume: bool = False) -> None:
+        self.path = Path(path)
+        self.run = 0
+        if resume:
+            existing = load_recording(self.path)
+            self.run = existing.runs
+            self._eeg_after = float(existing.eeg_t[-1]) if len(existing.eeg_t) else -np.inf
+            self._robot_after = existing.robot_last_t
+            self.writer = XdfWriter.append(self.path)
+        else:
+            self._eeg_after = self._robot_after = -np.inf
+            self.writer = XdfWriter(self.path, header)
+        for spec in _specs(channel_names, sampling_rate, units):
+            self.writer.add_stream(spec, created_at)
         self.n_samples = 0
 
-    def event(self, event: Event) -> None:
-        self._events.write(json.dumps(event.to_dict()) + "\n")
-        self._events.flush()
-
-    def samples(self, data: np.ndarray, timestamps: np.ndarray) -> None:
-        if data.shape[1:] != (self.n_channels,):
-            raise ValueError(f"expected {self.n_channels} channels, got shape {data.shape}")
-        self._eeg.write(np.ascontiguousarray(data, dtype="<f4").tobytes())
-        self._eeg_t.write(np.ascontiguousarray(timestamps, dtype="<f8").tobytes())
-        self._eeg.flush()
-        self._eeg_t.flush()
+    def eeg(self, data: np.ndarray, timestamps: np.ndarray) -> None:
+        keep = timestamps > self._eeg_after  # a resumed run does not record samples twice
+        if not keep.all():
+            data, timestamps = data[keep], timestamps[keep]
+        self.writer.push("EEG", data, timestamps)
         self.n_samples += len(timestamps)
 
+    def robot(self, t: float, position: Sequence[float], moving: bool,
+              cell: tuple[int, int] | None, safety: str) -> None:
+        if t <= self._robot_after:
+            return
+        cx, cy = cell if cell is not None else (np.nan, np.nan)
+        row = [*position, float(moving), cx, cy, SAFETY_CODES.get(safety, -1)]
+        self.writer.push("robot", np.array([row], dtype=np.float32), np.array([t]))
+
+    def event(self, event: Event) -> None:
+        self.writer.push_strings("events", [json.dumps({**event.to_dict(), "run": self.run})],
+                                 [event.t])
+        if isinstance(event, VibrationStarted):
+            base = {"trial": event.trial, "sites": list(event.sites), "duration": event.duration}
+            self.writer.push_strings(
+                "cuffs", [json.dumps({"kind": "command", **base}),
+                          json.dumps({"kind": "started", **base})], [event.sent_t, event.t])
+        elif isinstance(event, ErrPDecision):
+            row = [event.trial, float(event.is_error), event.score, event.delay, event.latency,
+                   self.run]
+            self.writer.push("decoder", np.array([row]), np.array([event.t]))
+
+    def snapshot(self, t: float, data: dict[str, Any]) -> None:
+        self.writer.push_strings("learner", [json.dumps({**data, "run": self.run})], [t])
+
+    def clock_offsets(self, t: float, offsets: dict[str, float]) -> None:
+        for name, value in offsets.items():
+            self.writer.clock_offset(name, t, value)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
     def close(self) -> None:
-        for f in (self._events, self._eeg, self._eeg_t):
-            if not f.closed:
-                f.close()
+        self.writer.close()
 
 
-def read_events(run_dir: Path) -> list[dict[str, Any]]:
-    with open(run_dir / "events.jsonl", encoding="utf-8") as f:
-        return [json.loads(line) for line in f if line.strip()]
+@dataclass
+class Recording:
+    """A session recording read back with pyxdf (superseded records after a resume dropped)."""
+
+    header: dict[str, Any]
+    channel_names: list[str]
+    sampling_rate: float
+    eeg: np.ndarray  # (n, channels)
+    eeg_t: np.ndarray
+    events: list[dict[str, Any]]
+    decisions: list[dict[str, float]]
+    snapshots: list[dict[str, Any]]
+    robot_last_t: float
+    runs: int  # 1 + the number of resumes
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return json.loads(self.header["config"])
 
 
-def read_eeg(run_dir: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    meta = json.loads((run_dir / "eeg.json").read_text())
-    t = np.fromfile(run_dir / "eeg_t.f64", dtype="<f8")
-    data = np.fromfile(run_dir / "eeg.f32", dtype="<f4")
-    n = min(len(t), len(data) // len(meta["channels"]))
-    return data[: n * len(meta["channels"])].reshape(n, -1), t[:n], meta
+def _header_dict(raw: dict[str, Any]) -> dict[str, Any]:
+    info = raw["info"]
+    return {k: (v[0] if isinstance(v, list) and v else v) for k, v in info.items()}
+
+
+def _supersede(rows: list[tuple[float, dict[str, Any]]],
+               resumes: list[tuple[int, float]]) -> list[dict[str, Any]]:
+    """Drop what a resume re-did: records of earlier runs stamped at or after its ``from_t``."""
+    return [r for t, r in rows
+            if not any(run > r["run"] and t >= from_t for run, from_t in resumes)]
+
+
+def load_recording(path: Path) -> Recording:
+    """Read a session file (complete, or cut short by a crash)."""
+    import pyxdf
+
+    streams, header = pyxdf.load_xdf(str(path), synchronize_clocks=False,
+                                     dejitter_timestamps=False)
+    by_name = {s["info"]["name"][0]: s for s in streams}
+    eeg = by_name["EEG"]
+    channels = [c["label"][0] for c in eeg["info"]["desc"][0]["channels"][0]["channel"]]
+
+    def rows(name: str, parse: Any) -> list[tuple[float, dict[str, Any]]]:
+        s = by_name[name]
+        return [(float(t), parse(v)) for t, v in zip(s["time_stamps"], s["time_series"],
+                                                       strict=True)]
+
+    events = rows("events", lambda v: json.loads(v[0]))
+    resumes = [(int(e["run"]), float(e["from_t"])) for _, e in events
+               if e["type"] == "SessionResumed"]
+    decisions = rows("decoder", lambda v: dict(zip(DECODER_CHANNELS, map(float, v), strict=True)))
+    for _, d in decisions:
+        d["run"] = int(d["run"])
+    snapshots = rows("learner", lambda v: json.loads(v[0]))
+    robot_t = by_name["robot"]["time_stamps"]
+    return Recording(
+        header=_header_dict(header), channel_names=channels,
+        sampling_rate=float(eeg["info"]["nominal_srate"][0]),
+        eeg=np.asarray(eeg["time_series"]), eeg_t=np.asarray(eeg["time_stamps"]),
+        events=_supersede(events, resumes), decisions=_supersede(decisions, resumes),
+        snapshots=_supersede(snapshots, resumes),
+        robot_last_t=float(robot_t[-1]) if len(robot_t) else -np.inf,
+        runs=1 + max((r for r, _ in resumes), default=0),
+    )

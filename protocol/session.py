@@ -1,38 +1,107 @@
-"""Session runner: config -> devices -> protocol phases -> recording in a run folder.
+"""Session runner: config -> devices -> training -> calibration -> testing -> one XDF file.
 
 The same code runs against simulators on the virtual clock (as fast as the CPU allows)
-or against hardware on the wall clock (``realtime=True``).
+or against hardware on the wall clock (``realtime=True``). After every trial the protocol
+state and the learners are snapshotted into the recording, so :func:`resume_session`
+continues an interrupted run from its last completed trial, appending to the same file.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from errloop.core.clock import Clock, VirtualClock, WallClock
-from errloop.core.config import SessionConfig
-from errloop.core.events import Event, EventBus
-from errloop.core.recording import RunRecorder, write_json_atomic
-from errloop.devices.base import DeviceContext
+from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
+from errloop.core.config import SessionConfig, parse_config
+from errloop.core.events import (
+    CalibrationFinished,
+    DeviceCondition,
+    Event,
+    EventBus,
+    MoveCommanded,
+    PhaseChanged,
+    SessionResumed,
+)
+from errloop.core.recording import (
+    RECORDING_NAME,
+    Recording,
+    SessionRecorder,
+    load_recording,
+    write_json_atomic,
+)
+from errloop.devices.base import DeviceContext, StreamState
 from errloop.sims.wiring import attach_simulations
 
+from .control import SessionControl
 from .devices import DeviceSet
-from .training import TrainingProtocol, TrainingTrial
+from .errp import CalibrationResult, ErrPModel, FilteredSignal, calibrate
+from .faults import FaultMonitor
+from .steps import StepContext, reposition
+from .testing import TestingProtocol, TestingStep
+from .training import TrainingProtocol, TrainingState, TrainingTrial
 
-__all__ = ["RunResult", "make_run_dir", "run_session"]
+__all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "resume_session",
+           "run_session"]
 
 ACQUISITION_PERIOD_S = 0.1
+MODEL_NAME = "decoder.npz"
+#: Calibration re-runs of the training phase allowed in ``review = "auto"``.
+MAX_AUTO_RERUNS = 1
+
+
+class ResumeError(RuntimeError):
+    """The run folder cannot be resumed (finished, or not a session recording)."""
 
 
 @dataclass(frozen=True)
 class RunResult:
     run_dir: Path
     summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the progress line shows; ``accuracy`` is the decoder's so far (testing only)."""
+
+    phase: str
+    done: int
+    total: int
+    session_t: float
+    accuracy: float | None = None
+
+
+@dataclass
+class _Session:
+    config: SessionConfig
+    run_dir: Path
+    clock: Clock
+    bus: EventBus
+    devices: DeviceSet
+    ctx: StepContext
+    recorder: SessionRecorder
+    signal: FilteredSignal
+    new_data: ClockEvent
+    rng: np.random.Generator
+    on_progress: Callable[[Progress], None] | None
+    review: Callable[[CalibrationResult], bool] | None
+    training_moves: list[tuple[float, bool]] = field(default_factory=list)
+    feed_after: float = -np.inf  # the filter already holds the recorded EEG up to here
+    decoder_hits: int = 0
+    decoder_total: int = 0
+
+
+def _software_version() -> str:
+    try:
+        return version("errloop")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def make_run_dir(config: SessionConfig) -> Path:
@@ -45,48 +114,172 @@ def make_run_dir(config: SessionConfig) -> Path:
     return run_dir
 
 
-def _acquire(devices: DeviceSet, recorder: RunRecorder, clock: Clock, stop: Any) -> None:
-    """Move EEG from the amplifier into the recording until ``stop`` is set."""
-    amplifier = devices.amplifier
+# ----------------------------------------------------------------------------- acquisition
+
+
+def _acquire(s: _Session, stop: ClockEvent) -> None:
+    """Move EEG into the recording and the filter; sample the robot; watch the stream."""
+    amplifier, clock = s.devices.amplifier, s.clock
+    state = StreamState.OK
     while True:
         stopped = clock.wait(stop, ACQUISITION_PERIOD_S)
         chunk = amplifier.read(timeout=0.0)
         if len(chunk):
             if not np.all(np.isfinite(chunk.data)):
                 raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
-            recorder.samples(chunk.data, chunk.timestamps)
+            s.recorder.eeg(chunk.data, chunk.timestamps)
+            keep = chunk.timestamps >= s.feed_after
+            s.signal.feed(chunk.data[keep], chunk.timestamps[keep])
+            s.new_data.set()
+        robot = s.devices.manipulator.state()
+        s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
+                         robot.safety.value)
+        if amplifier.stream_state is not state:
+            state = amplifier.stream_state
+            s.bus.publish(DeviceCondition(t=clock.now(), device=amplifier.name,
+                                          condition=state.value))
         if stopped:
             return
 
 
-def run_session(
-    config: SessionConfig,
-    *,
-    realtime: bool = False,
-    run_dir: Path | None = None,
-    on_trial: Callable[[TrainingTrial], None] | None = None,
-) -> RunResult:
-    """Run the session the config describes; everything lands in ``run_dir``."""
+# ---------------------------------------------------------------------------------- phases
+
+
+def _snapshot(s: _Session, phase: str, training: TrainingState | None,
+              testing: TestingProtocol | None) -> None:
+    data = {"phase": phase, "rng": s.rng.bit_generator.state,
+            "training": training.to_dict() if training else None,
+            "testing": testing.snapshot() if testing else None}
+    s.recorder.snapshot(s.clock.now(), data)
+
+
+def _run_training(s: _Session, state: TrainingState | None) -> list[TrainingTrial]:
+    cfg = s.config.training
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="training"))
+
+    def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
+        _snapshot(s, "training", st, None)
+        if s.on_progress:
+            s.on_progress(Progress("training", st.trials_done, cfg.trials, s.clock.now()))
+
+    protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
+    return protocol.run()
+
+
+def _run_calibration(s: _Session) -> CalibrationResult | None:
+    """Train the decoder on the training moves; None when the review asks for a re-run."""
+    c = s.config.calibration
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="calibration", previous="training"))
+    # the last epoch must be complete before calibrating
+    s.clock.sleep(c.window_s + max(c.delays_s) + 2 * ACQUISITION_PERIOD_S)
+    onsets = np.array([t for t, _ in s.training_moves])
+    labels = np.array([e for _, e in s.training_moves])
+    if labels.all() or not labels.any():
+        raise RuntimeError("calibration needs both error and correct training moves")
+    result = calibrate(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
+                       s.devices.amplifier.channel_names, s.config.session.seed)
+    best = result.best
+    if s.review is not None:
+        accepted = s.review(result)
+    else:
+        accepted = best["auc"] >= c.min_auc
+    s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
+                                      c=best["c"], e=best["e"], accepted=accepted))
+    write_json_atomic(s.run_dir / "calibration.json",
+                      {"table": result.table, "best": best, "n_trials": result.n_trials,
+                       "n_errors": result.n_errors, "accepted": accepted})
+    if not accepted:
+        return None
+    result.model.save(s.run_dir / MODEL_NAME, {"table": result.table})
+    return result
+
+
+def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> TestingProtocol:
+    cfg = s.config.testing
+    seed = s.config.session.seed
+    protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model, s.signal, s.new_data,
+                               rng=np.random.default_rng([seed, 2]),
+                               learner_rng=np.random.default_rng([seed, 3]))
+    if snap is not None:
+        protocol.restore(snap)
+    else:
+        _snapshot(s, "testing", None, protocol)
+
+    def on_step(step: TestingStep, p: TestingProtocol) -> None:
+        if step.decision is not None:
+            s.decoder_total += 1
+            s.decoder_hits += int(step.decision == step.is_error)
+        _snapshot(s, "testing", None, p)
+        if s.on_progress:
+            acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
+            s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
+                                   s.clock.now(), acc))
+
+    protocol.on_step = on_step
+    protocol.run()
+    return protocol
+
+
+# ---------------------------------------------------------------------------------- runner
+
+
+def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
+             on_progress: Callable[[Progress], None] | None,
+             review: Callable[[CalibrationResult], bool] | None,
+             control_hook: Callable[[SessionControl], None] | None,
+             resume: Recording | None) -> dict[str, Any]:
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
-    run_dir = run_dir or make_run_dir(config)
     devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
+    control = SessionControl(clock, bus)
+    if control_hook is not None:
+        control_hook(control)
+    ctx = StepContext(devices, clock, bus, control, config.feedback, config.session.condition)
     rng = np.random.default_rng(config.session.seed)
+    snap = resume.snapshots[-1] if resume is not None and resume.snapshots else None
     with clock.participant():
         devices.open()
-        recorder = RunRecorder(run_dir, devices.amplifier.channel_names,
-                               devices.amplifier.sampling_rate)
-        unsubscribe = bus.subscribe(Event, recorder.event)
-        detach = attach_simulations(devices.amplifier, bus)
-        write_json_atomic(run_dir / "config.json", config.to_dict())
+        amp = devices.amplifier
+        header = {"software": f"errloop {_software_version()}", "created": dt.datetime.now(
+            dt.UTC).isoformat(), "subject": config.session.subject,
+            "condition": config.session.condition, "config": json.dumps(config.to_dict())}
+        recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
+                                   clock.now(), header, units=amp.units, resume=resume is not None)
+        s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
+                     FilteredSignal(len(amp.channel_names), amp.sampling_rate), clock.new_event(),
+                     rng, on_progress, review)
+        unsubscribe = [bus.subscribe(Event, recorder.event),
+                       bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
+                           (e.t, e.is_error)) if e.phase == "training" else None)]
+        faults = FaultMonitor(config.faults, ctx)
+        detach = attach_simulations(amp, bus)
+        training_state = testing_snap = None
+        phase = "training"
+        if resume is not None:
+            phase, training_state, testing_snap = _prepare_resume(s, resume, snap)
+        recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
         stop = clock.new_event()
-        acquisition = clock.spawn(lambda: _acquire(devices, recorder, clock, stop), "acquisition")
+        acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
         try:
-            training = TrainingProtocol(config.training, config.feedback,
-                                        config.session.condition, devices, clock, bus, rng,
-                                        on_trial=on_trial)
-            trials = training.run()
-            clock.sleep(config.calibration.window_s + max(config.calibration.delays_s))
+            model: ErrPModel | None = None
+            reruns = 0
+            if phase == "training":
+                while model is None:
+                    _run_training(s, training_state)
+                    result = _run_calibration(s)
+                    if result is None:
+                        reruns += 1
+                        if review is None and reruns > MAX_AUTO_RERUNS:
+                            raise RuntimeError("calibration rejected after a re-run of training")
+                        s.training_moves.clear()
+                        training_state = None
+                        continue
+                    model = result.model
+            else:
+                model = ErrPModel.load(run_dir / MODEL_NAME)
+            testing = _run_testing(s, model, testing_snap)
+            clock.sleep(2 * ACQUISITION_PERIOD_S)
+            bus.publish(PhaseChanged(t=clock.now(), phase="done"))
         finally:
             stop.set()
             try:
@@ -94,15 +287,109 @@ def run_session(
             finally:
                 for d in detach:
                     d()
-                unsubscribe()
+                faults.close()
+                for u in unsubscribe:
+                    u()
                 recorder.close()
                 devices.close()
+    steps = testing.steps
+    decided = [st for st in steps if st.decision is not None]
     summary = {
         "run_dir": str(run_dir),
         "session_seconds": clock.now(),
-        "training_trials": len(trials),
-        "training_errors": sum(t.is_error for t in trials),
+        "training_trials": len(s.training_moves),
+        "training_errors": int(sum(e for _, e in s.training_moves)),
+        "testing_trials": testing.state.trials_done,
+        "calibration": json.loads((run_dir / "calibration.json").read_text())["best"],
+        "decoder_accuracy": (float(np.mean([st.decision == st.is_error for st in decided]))
+                             if decided else None),
+        "route_iterations": list(testing.route.iterations),
         "eeg_samples": recorder.n_samples,
+        "final_learner": testing.snapshot(),
     }
     write_json_atomic(run_dir / "summary.json", summary)
+    return summary
+
+
+def _prepare_resume(s: _Session, rec: Recording, snap: dict[str, Any] | None
+                    ) -> tuple[str, TrainingState | None, dict[str, Any] | None]:
+    """Restore counters, random state and EEG history; put the robot where it was."""
+    if snap is None:
+        phase, training, testing, from_t, cell = "training", None, None, 0.0, (0, 0)
+    else:
+        s.rng.bit_generator.state = snap["rng"]
+        phase = snap["phase"]
+        training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
+        testing = snap["testing"]
+        st = training if training is not None else None
+        if st is not None:
+            from_t, cell = st.next_t, st.cell
+        else:
+            from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
+    keep = rec.eeg_t < from_t
+    s.signal.feed(rec.eeg[keep], rec.eeg_t[keep])
+    s.feed_after = from_t
+    s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
+                            if e["type"] == "MoveCommanded" and e["phase"] == "training"
+                            and e["t"] < from_t)
+    reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)
+    s.clock.sleep_until(from_t)
+    trial = (training.trials_done if training is not None
+             else testing["state"]["trials_done"] if testing else 0)
+    s.bus.publish(SessionResumed(t=s.clock.now(), from_t=from_t, phase=phase, trial=trial))
+    return phase, training, testing
+
+
+def run_session(
+    config: SessionConfig,
+    *,
+    realtime: bool = False,
+    run_dir: Path | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+    review: Callable[[CalibrationResult], bool] | None = None,
+    control_hook: Callable[[SessionControl], None] | None = None,
+) -> RunResult:
+    """Run the session the config describes; everything lands in ``run_dir``."""
+    run_dir = run_dir or make_run_dir(config)
+    if (run_dir / RECORDING_NAME).exists():
+        raise FileExistsError(f"{run_dir} already holds a recording; use resume to continue it")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run_dir / "config.json", config.to_dict())
+    summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
+                       review=review, control_hook=control_hook, resume=None)
     return RunResult(run_dir=run_dir, summary=summary)
+
+
+def resume_session(
+    run_dir: Path,
+    *,
+    realtime: bool = False,
+    on_progress: Callable[[Progress], None] | None = None,
+    review: Callable[[CalibrationResult], bool] | None = None,
+    control_hook: Callable[[SessionControl], None] | None = None,
+) -> RunResult:
+    """Continue an interrupted session from its last completed trial."""
+    path = Path(run_dir) / RECORDING_NAME
+    if not path.exists():
+        raise ResumeError(f"{run_dir}: no {RECORDING_NAME} to resume")
+    if (Path(run_dir) / "summary.json").exists():
+        raise ResumeError(f"{run_dir}: the session finished; nothing to resume")
+    rec = load_recording(path)
+    config = parse_config_dict(rec.config, source=str(path))
+    summary = _execute(config, Path(run_dir), realtime=realtime, on_progress=on_progress,
+                       review=review, control_hook=control_hook, resume=rec)
+    return RunResult(run_dir=Path(run_dir), summary=summary)
+
+
+def config_toml(data: dict[str, Any]) -> str:
+    """A config dict as TOML (JSON scalars and arrays are valid TOML values)."""
+    lines = []
+    for section, values in data.items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {json.dumps(value)}" for key, value in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def parse_config_dict(data: dict[str, Any], source: str) -> SessionConfig:
+    """The config stored in a recording, validated like a TOML file."""
+    return parse_config(config_toml(data), source)

@@ -4,36 +4,40 @@ An iteration starts at the middle cell with a random end target and ends on the 
 the return to the middle is not a trial. Trials are split into sub-sessions whose grid
 orientation alternates (horizontal, vertical, ...), so all four directions appear. An
 error move that would leave the grid is drawn again as a correct move.
+
+The phase keeps its progress in :class:`TrainingState` (JSON-ready), saved after every
+trial, so a resumed session continues from the last completed trial.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
-from errloop.core.clock import Clock
-from errloop.core.config import FeedbackConfig, TrainingConfig
-from errloop.core.events import CursorShown, EventBus, IterationEnded, MoveCommanded, TrialStarted
+from errloop.core.config import TrainingConfig
+from errloop.core.events import IterationEnded
 from errloop.core.grids import Cell, Grid, line_grid
-from errloop.devices.base import DeviceError
 
-from .devices import DeviceSet
 from .machine import StateMachine, Transition
+from .steps import StepContext, execute_move, reposition
 
-__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingTrial"]
+__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial", "plan_move"]
 
 PHASE = "training"
 
 TRAINING_TRANSITIONS = (
-    Transition("idle", "start", "ready", "first sub-session begins"),
-    Transition("ready", "command", "moving", "cursor (and vibration) at command time"),
+    Transition("idle", "start", "ready", "first sub-session begins (or resume)"),
+    Transition("ready", "command", "moving", "cursor (and VT vibration) at command time"),
     Transition("moving", "arrived", "waiting", "robot reached the commanded cell"),
-    Transition("waiting", "interval_elapsed", "ready", "next move of the iteration"),
+    Transition("waiting", "interval_elapsed", "ready", "2.5 s after the command: next move"),
     Transition("waiting", "target_reached", "returning", "iteration over: back to the middle"),
     Transition("returning", "at_start", "ready", "back at the middle (not a trial)"),
     Transition("waiting", "trials_done", "done", "all trials made"),
+    Transition("ready", "return", "returning", "resumed just before a return move"),
+    Transition("ready", "trials_done", "done", "resumed with every trial made"),
 )
 
 
@@ -47,6 +51,31 @@ class TrainingTrial:
     target: Cell
     is_error: bool
     t: float  # command time
+
+
+@dataclass
+class TrainingState:
+    """Where the phase is; after a trial, what happens next and when."""
+
+    trials_done: int = 0
+    subsession: int = 0  # index into the orientations
+    made_in_subsession: int = 0
+    iteration: int = 0
+    steps: int = 0  # trials of the current iteration
+    cell: Cell = (0, 0)
+    target: Cell | None = None  # None: the next trial starts a new iteration
+    next_t: float = 0.0  # session time of the next command (or return move)
+    returning: bool = False  # the next action is the return to the middle
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainingState:
+        d = dict(data)
+        d["cell"] = tuple(d["cell"])
+        d["target"] = tuple(d["target"]) if d["target"] is not None else None
+        return cls(**d)
 
 
 def plan_move(
@@ -64,97 +93,74 @@ def plan_move(
 
 
 class TrainingProtocol:
-    """Runs the training phase on the session's devices; returns the trials it made."""
+    """Runs (or continues) the training phase; ``on_trial`` sees every completed trial."""
 
     def __init__(
         self,
         config: TrainingConfig,
-        feedback: FeedbackConfig,
-        condition: str,
-        devices: DeviceSet,
-        clock: Clock,
-        bus: EventBus,
+        ctx: StepContext,
         rng: np.random.Generator,
-        on_trial: Callable[[TrainingTrial], None] | None = None,
+        state: TrainingState | None = None,
+        on_trial: Callable[[TrainingTrial, TrainingState], None] | None = None,
     ) -> None:
-        self.config, self.feedback, self.condition = config, feedback, condition
-        self.devices, self.clock, self.bus, self.rng = devices, clock, bus, rng
+        self.config, self.ctx, self.rng = config, ctx, rng
+        self.state = state or TrainingState(next_t=ctx.clock.now())
         self.on_trial = on_trial
-        self.machine = StateMachine(PHASE, TRAINING_TRANSITIONS, "idle", clock, bus)
+        self.machine = StateMachine(PHASE, TRAINING_TRANSITIONS, "idle", ctx.clock, ctx.bus)
         self.trials: list[TrainingTrial] = []
-        self._iteration = 0
 
     def subsession_sizes(self) -> list[int]:
         k = len(self.config.orientations)
         base, extra = divmod(self.config.trials, k)
         return [base + (1 if i < extra else 0) for i in range(k)]
 
+    def grid(self) -> Grid:
+        return line_grid(self.config.grid_length, self.config.orientations[self.state.subsession])
+
     def run(self) -> list[TrainingTrial]:
+        st, clock, sizes = self.state, self.ctx.clock, self.subsession_sizes()
+        timeout = self.config.inter_move_s + 5.0
         self.machine.fire("start")
-        for sub, (orientation, n_trials) in enumerate(
-            zip(self.config.orientations, self.subsession_sizes(), strict=True), start=1
-        ):
-            grid = line_grid(self.config.grid_length, orientation)
-            made = 0
-            while made < n_trials:
-                made += self._iteration_run(grid, sub, orientation, n_trials - made)
+        while st.trials_done < self.config.trials:
+            clock.sleep_until(st.next_t)
+            if st.returning:
+                self.machine.fire("return" if self.machine.state == "ready" else "target_reached")
+                self.ctx.control.checkpoint()
+                reposition(self.ctx, self.grid().start, timeout)
+                st.returning, st.cell = False, self.grid().start
+                st.next_t = st.next_t + self.config.inter_move_s
+                self.machine.fire("at_start")
+                clock.sleep_until(st.next_t)
+            elif self.machine.state == "waiting":
+                self.machine.fire("interval_elapsed")
+            grid = self.grid()
+            if st.target is None:
+                st.iteration += 1
+                st.target = grid.target_pairs[0][int(self.rng.integers(2))]
+                st.cell, st.steps = grid.start, 0
+            nxt = plan_move(grid, st.cell, st.target, self.config.error_rate, self.rng)
+            trial = st.trials_done + 1
+            self.machine.fire("command")
+            t = execute_move(self.ctx, PHASE, trial, st.iteration, grid, st.cell, nxt,
+                             st.target, timeout)
+            self.machine.fire("arrived")
+            record = TrainingTrial(trial, st.subsession + 1, grid.name.split("-")[-1], st.cell,
+                                   nxt, st.target, grid.is_error(st.cell, nxt, st.target), t)
+            self.trials.append(record)
+            st.trials_done, st.made_in_subsession, st.cell = trial, st.made_in_subsession + 1, nxt
+            st.steps += 1
+            st.next_t = t + self.config.inter_move_s
+            sub_over = st.made_in_subsession >= sizes[st.subsession]
+            if nxt == st.target or sub_over:
+                self.ctx.bus.publish(IterationEnded(t=clock.now(), phase=PHASE,
+                                                    iteration=st.iteration, steps=st.steps,
+                                                    target=st.target))
+                st.target = None
+                st.returning = st.trials_done < self.config.trials
+                if sub_over and st.subsession + 1 < len(sizes):
+                    st.subsession, st.made_in_subsession = st.subsession + 1, 0
+            if self.on_trial is not None:
+                self.on_trial(record, st)
+        clock.sleep_until(st.next_t)
         self.machine.fire("trials_done")
         return self.trials
-
-    def _iteration_run(self, grid: Grid, sub: int, orientation: str, budget: int) -> int:
-        """One iteration from the middle to a random end (or until ``budget`` trials)."""
-        self._iteration += 1
-        target = grid.target_pairs[0][int(self.rng.integers(2))]
-        cell, steps = grid.start, 0
-        while cell != target and steps < budget:
-            if self.machine.state == "waiting":
-                self.machine.fire("interval_elapsed")
-            nxt = plan_move(grid, cell, target, self.config.error_rate, self.rng)
-            self._trial(sub, orientation, grid, cell, nxt, target)
-            cell, steps = nxt, steps + 1
-        self.bus.publish(
-            IterationEnded(t=self.clock.now(), phase=PHASE, iteration=self._iteration,
-                           steps=steps, target=target)
-        )
-        if len(self.trials) < self.config.trials:
-            self.machine.fire("target_reached")
-            self._return_to_start(grid)
-            self.machine.fire("at_start")
-        return steps
-
-    def _trial(
-        self, sub: int, orientation: str, grid: Grid, cell: Cell, nxt: Cell, target: Cell
-    ) -> None:
-        trial = len(self.trials) + 1
-        t = self.clock.now()
-        direction = grid.direction(cell, nxt)
-        record = TrainingTrial(trial, sub, orientation, cell, nxt, target,
-                               grid.is_error(cell, nxt, target), t)
-        self.bus.publish(TrialStarted(t=t, phase=PHASE, trial=trial, iteration=self._iteration))
-        self.bus.publish(MoveCommanded(t=t, phase=PHASE, trial=trial, from_cell=cell, to_cell=nxt,
-                                       direction=direction, target=target,
-                                       is_error=record.is_error))
-        self.bus.publish(CursorShown(t=t, trial=trial, cell=nxt))
-        if self.condition == "VT" and self.devices.vibrotactile is not None:
-            self.devices.vibrotactile.vibrate_direction(
-                direction, self.feedback.vibration_s, self.feedback.intensity, trial
-            )
-        self.machine.fire("command")
-        self._move(nxt, trial)
-        self.machine.fire("arrived")
-        self.trials.append(record)
-        if self.on_trial is not None:
-            self.on_trial(record)
-        self.clock.sleep_until(t + self.config.inter_move_s)
-
-    def _move(self, cell: Cell, trial: int) -> None:
-        manipulator = self.devices.manipulator
-        manipulator.move_to_cell(cell, trial)
-        timeout = self.config.inter_move_s + 5.0
-        if not manipulator.wait_until_arrived(timeout):
-            raise DeviceError(f"{manipulator.name} did not reach {cell} within {timeout} s")
-
-    def _return_to_start(self, grid: Grid) -> None:
-        t = self.clock.now()
-        self._move(grid.start, trial=0)
-        self.clock.sleep_until(t + self.config.inter_move_s)

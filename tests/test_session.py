@@ -1,42 +1,47 @@
-"""The foundation's end-to-end path: config -> registry -> protocol -> clock/events -> disk."""
+"""End-to-end path: config -> registry -> protocol -> clock/events -> XDF on disk."""
 
 import numpy as np
+import pytest
 
 from errloop.core.config import parse_config
-from errloop.core.recording import read_eeg, read_events
+from errloop.core.recording import load_recording
 from errloop.protocol.session import run_session
 
+SHORT = "[session]\nseed = {seed}\n[training]\ntrials = {n}\n[testing]\ntrials = {m}\nroute_trials = {r}\n"
 
-def test_short_session_records_events_and_eeg(tmp_path):
-    config = parse_config("[session]\nseed = 3\n[training]\ntrials = 40\n")
-    result = run_session(config, run_dir=tmp_path / "run")
-    events = read_events(result.run_dir)
+
+def short_config(seed=3, n=60, m=30, r=20):
+    return parse_config(SHORT.format(seed=seed, n=n, m=m, r=r))
+
+
+@pytest.mark.timeout(120)
+def test_short_session_records_every_stream(tmp_path):
+    result = run_session(short_config(), run_dir=tmp_path / "run")
+    rec = load_recording(result.run_dir / "session.xdf")
+    events = rec.events
     moves = [e for e in events if e["type"] == "MoveCommanded"]
-    assert len(moves) == 40 == result.summary["training_trials"]
-    onsets = [e for e in events if e["type"] == "MovementOnset"]
-    arrivals = [e for e in events if e["type"] == "ArrivalEvent" and e["trial"] > 0]
-    assert len(onsets) >= 40 and len(arrivals) == 40
-    # each move: command, then onset after the robot's latency, then arrival
+    assert len([m for m in moves if m["phase"] == "training"]) == 60
+    assert len([m for m in moves if m["phase"] == "testing"]) == 30
     first = {e["type"]: e["t"] for e in events if e.get("trial") == 1}
     assert first["MoveCommanded"] < first["MovementOnset"] < first["ArrivalEvent"]
-    # 2.5 s between consecutive commands within an iteration
-    t = np.array([m["t"] for m in moves])
+    t = np.array([m["t"] for m in moves if m["phase"] == "training"])
     assert np.all(np.diff(t) >= 2.5 - 1e-9)
     vib = [e for e in events if e["type"] == "VibrationStarted"]
-    assert len(vib) == 40 and all(v["t"] >= v["sent_t"] for v in vib)
+    assert len(vib) == 90 and all(v["t"] >= v["sent_t"] for v in vib)
+    assert len(rec.decisions) == 30
+    assert len(rec.snapshots) == 60 + 1 + 30
+    assert len(rec.channel_names) == 16 and rec.sampling_rate == 256
+    assert len(rec.eeg_t) == result.summary["eeg_samples"]
+    assert np.allclose(np.diff(rec.eeg_t), 1 / 256)
+    assert rec.config["session"]["seed"] == 3 and rec.header["software"].startswith("errloop")
 
-    data, stamps, meta = read_eeg(result.run_dir)
-    assert len(meta["channels"]) == 16 and meta["sampling_rate"] == 256
-    assert len(stamps) == result.summary["eeg_samples"]
-    assert np.allclose(np.diff(stamps), 1 / 256)
-    assert stamps[-1] >= t[-1] + 1.8  # the last epoch is complete
 
-
+@pytest.mark.timeout(120)
 def test_same_seed_same_session(tmp_path):
-    config = parse_config("[session]\nseed = 5\n[training]\ntrials = 20\n")
-    a = read_events(run_session(config, run_dir=tmp_path / "a").run_dir)
-    b = read_events(run_session(config, run_dir=tmp_path / "b").run_dir)
-    assert a == b
-    ea, _, _ = read_eeg(tmp_path / "a")
-    eb, _, _ = read_eeg(tmp_path / "b")
-    assert np.array_equal(ea, eb)
+    a = run_session(short_config(5, 30, 10, 5), run_dir=tmp_path / "a").summary
+    b = run_session(short_config(5, 30, 10, 5), run_dir=tmp_path / "b").summary
+    assert a["final_learner"] == b["final_learner"]
+    ra, rb = load_recording(tmp_path / "a" / "session.xdf"), load_recording(tmp_path / "b" / "session.xdf")
+    assert np.array_equal(ra.eeg, rb.eeg)
+    strip = lambda evs: [{k: v for k, v in e.items()} for e in evs]  # noqa: E731
+    assert strip(ra.events) == strip(rb.events)

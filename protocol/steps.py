@@ -1,0 +1,74 @@
+"""One robot step, shared by training and testing: command -> cursor (and vibration) -> move.
+
+The command time is time zero of the ErrP epoch: the cursor jumps to the commanded cell and,
+in the VT condition, the cuffs vibrate the direction, at that instant; then the robot moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from errloop.core.clock import Clock
+from errloop.core.config import FeedbackConfig
+from errloop.core.events import CursorShown, DeviceCondition, EventBus, MoveCommanded, TrialStarted
+from errloop.core.grids import Cell, Grid
+from errloop.devices.base import DeviceError
+
+from .control import ControlState, SessionControl
+from .devices import DeviceSet
+
+__all__ = ["StepContext", "execute_move", "reposition"]
+
+
+@dataclass
+class StepContext:
+    """What a phase needs to move the robot and give feedback."""
+
+    devices: DeviceSet
+    clock: Clock
+    bus: EventBus
+    control: SessionControl
+    feedback: FeedbackConfig
+    condition: str
+    #: Turned off when the cuffs are lost and the fault policy continues visual-only.
+    tactile: bool = True
+
+
+def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> None:
+    """Move to ``cell``; a move cut short by a fault pause is re-issued after the resume."""
+    manipulator = ctx.devices.manipulator
+    manipulator.move_to_cell(cell, trial)
+    while not manipulator.wait_until_arrived(timeout) or manipulator.state().cell != cell:
+        if ctx.control.state is ControlState.PAUSED:
+            ctx.control.checkpoint()
+            manipulator.move_to_cell(cell, trial)
+            continue
+        manipulator.stop()
+        ctx.bus.publish(DeviceCondition(t=ctx.clock.now(), device=manipulator.name,
+                                        condition="move_timeout",
+                                        detail=f"did not reach {cell} within {timeout} s"))
+        raise DeviceError(f"{manipulator.name} did not reach {cell} within {timeout} s")
+
+
+def execute_move(ctx: StepContext, phase: str, trial: int, iteration: int, grid: Grid,
+                 cell: Cell, nxt: Cell, target: Cell, timeout: float) -> float:
+    """Issue the move (cursor, vibration, robot) and wait for arrival; returns the command time."""
+    ctx.control.checkpoint()
+    t = ctx.clock.now()
+    direction = grid.direction(cell, nxt)
+    bus = ctx.bus
+    bus.publish(TrialStarted(t=t, phase=phase, trial=trial, iteration=iteration))
+    bus.publish(MoveCommanded(t=t, phase=phase, trial=trial, from_cell=cell, to_cell=nxt,
+                              direction=direction, target=target,
+                              is_error=grid.is_error(cell, nxt, target)))
+    bus.publish(CursorShown(t=t, trial=trial, cell=nxt))
+    cuffs = ctx.devices.vibrotactile
+    if ctx.condition == "VT" and ctx.tactile and cuffs is not None:
+        cuffs.vibrate_direction(direction, ctx.feedback.vibration_s, ctx.feedback.intensity, trial)
+    _move_and_wait(ctx, nxt, trial, timeout)
+    return t
+
+
+def reposition(ctx: StepContext, cell: Cell, timeout: float) -> None:
+    """Move without a trial (back to the start, or to the resume position)."""
+    _move_and_wait(ctx, cell, 0, timeout)

@@ -1,0 +1,241 @@
+"""Testing phase (paper §2, §4-5): online learning on the diamond from decoded ErrPs.
+
+Trials 1..route_trials: route learning, the learner is told the true target; targets
+alternate by iteration until each got its share of steps. The rest: target learning, the
+person's target is drawn at random per iteration and the learner must infer it. Every step:
+command -> cursor/vibration -> robot moves -> EEG window -> decision -> learner update.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from errloop.core.clock import ClockEvent
+from errloop.core.config import LearningConfig, TestingConfig
+from errloop.core.events import ErrPDecision, IterationEnded, PhaseChanged
+from errloop.core.grids import Cell, diamond_grid
+
+from .errp import ErrPModel, FilteredSignal
+from .learners import RouteLearner, TargetLearner
+from .machine import StateMachine, Transition
+from .steps import StepContext, execute_move, reposition
+
+__all__ = ["TESTING_TRANSITIONS", "TestingProtocol", "TestingState", "TestingStep"]
+
+PHASE = "testing"
+
+TESTING_TRANSITIONS = (
+    Transition("idle", "start", "ready", "route learning begins (or resume)"),
+    Transition("ready", "command", "moving", "cursor (and VT vibration) at command time"),
+    Transition("moving", "arrived", "listening", "robot reached the commanded cell"),
+    Transition("listening", "window_complete", "deciding", "EEG up to command + delay + window"),
+    Transition("listening", "window_missing", "learning", "stream gap: no decision, no ErrP"),
+    Transition("deciding", "decision", "learning", "ErrPDecision published"),
+    Transition("learning", "updated", "waiting", "learner updated (Eq. 2 every step)"),
+    Transition("waiting", "interval_elapsed", "ready", "2.5 s after the command: next step"),
+    Transition("waiting", "target_reached", "returning", "iteration over: back to the start"),
+    Transition("returning", "at_start", "ready", "at the start (not a trial)"),
+    Transition("waiting", "trials_done", "done", "all testing trials made"),
+    Transition("ready", "return", "returning", "resumed just before a return move"),
+    Transition("ready", "trials_done", "done", "resumed with every trial made"),
+)
+
+
+@dataclass(frozen=True)
+class TestingStep:
+    trial: int
+    mode: str  # "route" | "target"
+    from_cell: Cell
+    to_cell: Cell
+    target: Cell  # the person's target
+    is_error: bool  # true label from the task logic
+    decision: bool | None  # decoded ErrP (None: window missing)
+    guess: int | None  # target learning: the guessed target index after the update
+    t: float
+
+
+@dataclass
+class TestingState:
+    trials_done: int = 0
+    iteration: int = 0
+    steps: int = 0  # trials of the current iteration
+    correct_guesses: int = 0  # target learning: steps with the right guess
+    route_steps: list[int] = field(default_factory=lambda: [0, 0])  # per target
+    last_route_target: int = 1  # so the first iteration goes to target 0
+    cell: Cell = (0, 0)
+    target: int | None = None  # index of the person's target; None: a new iteration
+    next_t: float = 0.0
+    returning: bool = False
+
+    def mode(self, config: TestingConfig) -> str:
+        return "route" if self.trials_done < config.route_trials else "target"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TestingState:
+        d = dict(data)
+        d["cell"] = tuple(d["cell"])
+        return cls(**d)
+
+
+class TestingProtocol:
+    """Runs (or continues) the testing phase with the calibrated decoder."""
+
+    #: Seconds of session time to wait for late EEG before a decision is declared missing.
+    EEG_GRACE_S = 2.0
+
+    def __init__(
+        self,
+        config: TestingConfig,
+        learning: LearningConfig,
+        ctx: StepContext,
+        model: ErrPModel,
+        signal: FilteredSignal,
+        new_data: ClockEvent,
+        rng: np.random.Generator,
+        learner_rng: np.random.Generator,
+        state: TestingState | None = None,
+        on_step: Callable[[TestingStep, TestingProtocol], None] | None = None,
+    ) -> None:
+        self.config, self.ctx, self.model, self.signal = config, ctx, model, signal
+        self.new_data, self.rng, self.on_step = new_data, rng, on_step
+        self.grid = diamond_grid(config.grid_radius)
+        pair = 0 if config.targets == "vertical" else 1
+        self.targets: tuple[Cell, Cell] = self.grid.target_pairs[pair]
+        self.route = RouteLearner(self.grid, self.targets, learning, learner_rng)
+        self.target_learner = TargetLearner(self.route, learning)
+        self.state = state or TestingState(next_t=ctx.clock.now())
+        self.machine = StateMachine(PHASE, TESTING_TRANSITIONS, "idle", ctx.clock, ctx.bus)
+        self.steps: list[TestingStep] = []
+
+    # -- snapshots ------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        return {"state": self.state.to_dict(), "route": self.route.state_dict(),
+                "target": self.target_learner.state_dict(), "rng": self.rng.bit_generator.state}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        self.state = TestingState.from_dict(snap["state"])
+        self.route.load_state_dict(snap["route"])
+        self.target_learner.load_state_dict(snap["target"])
+        self.rng.bit_generator.state = snap["rng"]
+
+    # -- the phase ------------------------------------------------------------------------
+
+    def _route_share(self) -> int:
+        return -(-self.config.route_trials // 2)
+
+    def _new_iteration(self) -> None:
+        st = self.state
+        st.iteration += 1
+        st.steps = st.correct_guesses = 0
+        st.cell = self.grid.start
+        if st.mode(self.config) == "route":
+            k = 1 - st.last_route_target
+            if st.route_steps[k] >= self._route_share():
+                k = 1 - k
+            st.target = st.last_route_target = k
+        else:
+            st.target = int(self.rng.integers(2))
+            self.target_learner.start_iteration()
+
+    def run(self) -> list[TestingStep]:
+        st, clock = self.state, self.ctx.clock
+        timeout = self.config.inter_move_s + 5.0
+        self.machine.fire("start")
+        self._announce(None)
+        while st.trials_done < self.config.trials:
+            clock.sleep_until(st.next_t)
+            if st.returning:
+                self.machine.fire("return" if self.machine.state == "ready" else "target_reached")
+                self.ctx.control.checkpoint()
+                reposition(self.ctx, self.grid.start, timeout)
+                st.returning, st.cell = False, self.grid.start
+                st.next_t += self.config.inter_move_s
+                self.machine.fire("at_start")
+                clock.sleep_until(st.next_t)
+            elif self.machine.state == "waiting":
+                self.machine.fire("interval_elapsed")
+            previous_mode = st.mode(self.config) if st.trials_done else None
+            if st.target is None:
+                self._new_iteration()
+            self._step(timeout)
+            if st.mode(self.config) != previous_mode and previous_mode is not None:
+                self._announce(previous_mode)
+        clock.sleep_until(st.next_t)
+        self.machine.fire("trials_done")
+        return self.steps
+
+    def _announce(self, previous: str | None) -> None:
+        mode = self.state.mode(self.config)
+        if self.state.trials_done < self.config.trials:
+            self.ctx.bus.publish(PhaseChanged(
+                t=self.ctx.clock.now(), phase=f"{mode}_learning",
+                previous=f"{previous}_learning" if previous else None))
+
+    def _step(self, timeout: float) -> None:
+        st, clock = self.state, self.ctx.clock
+        mode = st.mode(self.config)
+        assert st.target is not None
+        target_cell = self.targets[st.target]
+        cell = st.cell
+        nxt = (self.route.choose(cell, st.target) if mode == "route"
+               else self.target_learner.choose(cell))
+        trial = st.trials_done + 1
+        self.machine.fire("command")
+        t = execute_move(self.ctx, PHASE, trial, st.iteration, self.grid, cell, nxt,
+                         target_cell, timeout)
+        self.machine.fire("arrived")
+        decision = self._decide(trial, t)
+        errp = bool(decision)
+        guess: int | None = None
+        if mode == "route":
+            self.route.update(cell, nxt, errp, st.target)
+            st.route_steps[st.target] += 1
+        else:
+            self.target_learner.update(cell, nxt, errp)
+            guess = self.target_learner.guess
+            st.correct_guesses += int(guess == st.target)
+        self.machine.fire("updated")
+        is_error = self.grid.is_error(cell, nxt, target_cell)
+        record = TestingStep(trial, mode, cell, nxt, target_cell, is_error, decision, guess, t)
+        self.steps.append(record)
+        st.trials_done, st.cell, st.steps = trial, nxt, st.steps + 1
+        st.next_t = t + self.config.inter_move_s
+        switching = st.trials_done == self.config.route_trials
+        if nxt == target_cell or switching:
+            self.ctx.bus.publish(IterationEnded(t=clock.now(), phase=f"{mode}_learning",
+                                                iteration=st.iteration, steps=st.steps,
+                                                target=target_cell))
+            st.target = None
+            st.returning = st.trials_done < self.config.trials and nxt != self.grid.start
+        if self.on_step is not None:
+            self.on_step(record, self)
+
+    def _decide(self, trial: int, t: float) -> bool | None:
+        """Wait for the epoch's EEG, classify it, publish the decision (None when missing)."""
+        clock, model = self.ctx.clock, self.model
+        start = t + model.delay
+        last_sample_t = start + (model.n_samples - 1) / model.sampling_rate
+        clock.sleep_until(last_sample_t)
+        give_up = last_sample_t + self.EEG_GRACE_S
+        while self.signal.last_time < last_sample_t and clock.now() < give_up:
+            self.new_data.clear()
+            clock.wait(self.new_data, give_up - clock.now())
+        epoch = self.signal.window(start, model.n_samples)
+        if epoch is None:
+            self.machine.fire("window_missing")
+            return None
+        self.machine.fire("window_complete")
+        score = model.score(epoch)
+        now = clock.now()
+        self.ctx.bus.publish(ErrPDecision(t=now, trial=trial, is_error=score > 0, score=score,
+                                          delay=model.delay, latency=now - last_sample_t))
+        self.machine.fire("decision")
+        return score > 0
