@@ -76,6 +76,7 @@ class SessionRecorder:
         for spec in _specs(channel_names, sampling_rate, units):
             self.writer.add_stream(spec, created_at)
         self.n_samples = 0
+        self._last_flush_t = -np.inf
 
     def eeg(self, data: np.ndarray, timestamps: np.ndarray) -> None:
         keep = timestamps > self._eeg_after  # a resumed run does not record samples twice
@@ -112,8 +113,11 @@ class SessionRecorder:
         for name, value in offsets.items():
             self.writer.clock_offset(name, t, value)
 
-    def flush(self) -> None:
-        self.writer.flush()
+    def flush_due(self, session_t: float, every_s: float = 1.0) -> None:
+        """Also flush each second of *session* time (virtual sessions outrun the wall clock)."""
+        if session_t - self._last_flush_t >= every_s:
+            self.writer.flush(sync=False)
+            self._last_flush_t = session_t
 
     def close(self) -> None:
         self.writer.close()

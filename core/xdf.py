@@ -232,8 +232,8 @@ class XdfWriter:
 
     # -- flushing -----------------------------------------------------------------------
 
-    def flush(self) -> None:
-        """Write every buffered sample as complete chunks (and fsync if configured)."""
+    def flush(self, sync: bool = True) -> None:
+        """Write every buffered sample as complete chunks (and fsync if configured and ``sync``)."""
         with self._lock:
             if self._closed:
                 return
@@ -242,7 +242,7 @@ class XdfWriter:
             if time.monotonic() - self._last_boundary >= self.BOUNDARY_EVERY_S:
                 self._write(_chunk(TAG_BOUNDARY, BOUNDARY_UUID))
                 self._last_boundary = time.monotonic()
-            if self._fsync:
+            if self._fsync and sync:
                 os.fsync(self._fd)
 
     def close(self) -> None:

@@ -134,6 +134,7 @@ def _acquire(s: _Session, stop: ClockEvent) -> None:
         robot = s.devices.manipulator.state()
         s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
                          robot.safety.value)
+        s.recorder.flush_due(clock.now())
         if amplifier.stream_state is not state:
             state = amplifier.stream_state
             s.bus.publish(DeviceCondition(t=clock.now(), device=amplifier.name,
