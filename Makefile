@@ -26,7 +26,7 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/errloop run configs/sim.toml
+	$(BIN)/errloop run configs/sim.toml --report
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest

@@ -22,6 +22,7 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 SUBCOMMANDS = (
     "errloop.cli.run",
     "errloop.cli.devices",
+    "errloop.cli.report",
 )
 
 

@@ -21,7 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run a session. With simulated devices it runs in virtual time "
         "(as fast as possible) unless --realtime is given.",
     )
-    p.add_argument("config", type=Path, nargs="?", help="session config (TOML), e.g. configs/sim.toml")
+    p.add_argument("config", type=Path, nargs="?",
+                   help="session config (TOML), e.g. configs/sim.toml")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
                    help="continue the interrupted session in RUN_DIR from its last trial")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")

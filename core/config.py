@@ -130,7 +130,7 @@ class LearningConfig:
     epsilon_after_best: float = param(0.2, min=0.0, max=1.0, help="Exploration once best found")
     target_reward: float = param(100.0, help="Reward set on arrival at the target")
     errp_decay: float = param(0.9, min=0.0, max=1.0, help="r <- decay * r - 1 on an ErrP")
-    reward_before_update: bool = param(False, help="Set the target reward before that step's update")
+    reward_before_update: bool = param(False, help="Target reward before that step's update")
     switch_sign: str = param("text", choices=("text", "listing"),
                              help="Sign of the switch reward in target learning (spec §5)")
 

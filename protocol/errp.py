@@ -56,7 +56,7 @@ class FilteredSignal:
         return float(self._t[self.n - 1]) if self.n else -np.inf
 
     def window(self, start: float, n_samples: int) -> np.ndarray | None:
-        """(channels, n) from the first sample at or after ``start``; None if incomplete or gapped."""
+        """(channels, n) from the first sample at or after ``start``; None if incomplete/gapped."""
         i = int(np.searchsorted(self._t[: self.n], start - 0.25 / self.rate))
         if i + n_samples > self.n:
             return None

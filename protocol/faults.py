@@ -46,7 +46,8 @@ class FaultMonitor:
             return
         self.faulted[event.device] = event.condition
         self._safe_state()
-        reason = f"{event.device}: {event.condition}" + (f" ({event.detail})" if event.detail else "")
+        detail = f" ({event.detail})" if event.detail else ""
+        reason = f"{event.device}: {event.condition}{detail}"
         if self.config.policy == "abort":
             ctx.control.abort(reason)
             return
@@ -56,10 +57,11 @@ class FaultMonitor:
     def _expire(self, device: str) -> None:
         if device in self.faulted:
             self.ctx.control.abort(
-                f"{device} still faulted ({self.faulted[device]}) after {self.config.max_pause_s} s")
+                f"{device} still faulted ({self.faulted[device]}) "
+                f"after {self.config.max_pause_s} s")
 
     def _safe_state(self) -> None:
-        """Robot stopped, motors off; each step separately so one failure does not skip the other."""
+        """Robot stopped, motors off; a failure of the first does not skip the second."""
         devices = self.ctx.devices
         try:
             devices.manipulator.stop()

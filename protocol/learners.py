@@ -73,7 +73,8 @@ class RouteLearner:
             self.r[k, s, s2] = c.target_reward
         g = self.gamma(k) if gamma is None else gamma
         future = self.Q[k, s2, self._neighbours[nxt]].max()
-        self.Q[k, s, s2] = (1 - c.alpha) * self.Q[k, s, s2] + c.alpha * (self.r[k, s, s2] + g * future)
+        q = self.Q[k, s, s2]
+        self.Q[k, s, s2] = (1 - c.alpha) * q + c.alpha * (self.r[k, s, s2] + g * future)
         if at_target:
             self.r[k, s, s2] = c.target_reward
             self.iterations[k] += 1

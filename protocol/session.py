@@ -180,10 +180,7 @@ def _run_calibration(s: _Session) -> CalibrationResult | None:
     result = calibrate(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
                        s.devices.amplifier.channel_names, s.config.session.seed)
     best = result.best
-    if s.review is not None:
-        accepted = s.review(result)
-    else:
-        accepted = best["auc"] >= c.min_auc
+    accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
     s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
                                       c=best["c"], e=best["e"], accepted=accepted))
     write_json_atomic(s.run_dir / "calibration.json",
@@ -322,9 +319,8 @@ def _prepare_resume(s: _Session, rec: Recording, snap: dict[str, Any] | None
         phase = snap["phase"]
         training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
         testing = snap["testing"]
-        st = training if training is not None else None
-        if st is not None:
-            from_t, cell = st.next_t, st.cell
+        if training is not None:
+            from_t, cell = training.next_t, training.cell
         else:
             from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
     keep = rec.eeg_t < from_t

@@ -24,7 +24,8 @@ from errloop.core.grids import Cell, Grid, line_grid
 from .machine import StateMachine, Transition
 from .steps import StepContext, execute_move, reposition
 
-__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial", "plan_move"]
+__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial",
+           "plan_move"]
 
 PHASE = "training"
 

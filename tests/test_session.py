@@ -7,7 +7,8 @@ from errloop.core.config import parse_config
 from errloop.core.recording import load_recording
 from errloop.protocol.session import run_session
 
-SHORT = "[session]\nseed = {seed}\n[training]\ntrials = {n}\n[testing]\ntrials = {m}\nroute_trials = {r}\n"
+SHORT = ("[session]\nseed = {seed}\n[training]\ntrials = {n}\n"
+         "[testing]\ntrials = {m}\nroute_trials = {r}\n")
 
 
 def short_config(seed=3, n=60, m=30, r=20):
@@ -41,7 +42,7 @@ def test_same_seed_same_session(tmp_path):
     a = run_session(short_config(5, 30, 10, 5), run_dir=tmp_path / "a").summary
     b = run_session(short_config(5, 30, 10, 5), run_dir=tmp_path / "b").summary
     assert a["final_learner"] == b["final_learner"]
-    ra, rb = load_recording(tmp_path / "a" / "session.xdf"), load_recording(tmp_path / "b" / "session.xdf")
+    ra = load_recording(tmp_path / "a" / "session.xdf")
+    rb = load_recording(tmp_path / "b" / "session.xdf")
     assert np.array_equal(ra.eeg, rb.eeg)
-    strip = lambda evs: [{k: v for k, v in e.items()} for e in evs]  # noqa: E731
-    assert strip(ra.events) == strip(rb.events)
+    assert ra.events == rb.events

@@ -5,14 +5,15 @@ import signal
 import subprocess
 import sys
 
-import pyxdf
 import pytest
+import pyxdf
 
 from errloop.core.config import parse_config
 from errloop.core.recording import load_recording
 from errloop.protocol.session import ResumeError, resume_session, run_session
 
-CONFIG = "[session]\nseed = 11\n[training]\ntrials = 40\n[testing]\ntrials = 60\nroute_trials = 40\n"
+CONFIG = ("[session]\nseed = 11\n[training]\ntrials = 40\n"
+          "[testing]\ntrials = 60\nroute_trials = 40\n")
 
 CHILD = """
 import sys

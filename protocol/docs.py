@@ -1,0 +1,62 @@
+"""Generate docs/protocol.md from the transition tables: ``python -m errloop.protocol.docs``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .machine import Transition
+from .testing import TESTING_TRANSITIONS
+from .training import TRAINING_TRANSITIONS
+
+__all__ = ["CALIBRATION_TRANSITIONS", "render"]
+
+#: The calibration phase as the session runner drives it (protocol/session.py).
+CALIBRATION_TRANSITIONS = (
+    Transition("training_done", "last_epoch_complete", "calibrating", "EEG up to the last window"),
+    Transition("calibrating", "cv_done", "review", "per-delay AUC table, best delay"),
+    Transition("review", "accept", "accepted", "model saved; testing starts"),
+    Transition("review", "rerun", "training", "operator (or min_auc) asks for new training data"),
+)
+
+CONTROL = """Every phase calls `SessionControl.checkpoint()` before each command, so pause, resume
+and abort work in any state: *pause* holds the protocol before the next command; *resume*
+continues from the same state; *abort* ends the session (the recording is closed cleanly).
+A `DeviceCondition` other than `ok` (stream lost, link lost, cuffs gone, protective stop)
+stops the robot and the cuffs and pauses (`[faults] policy = "pause"`) or aborts
+(`"abort"`); lost cuffs may continue visual-only (`cuffs_lost = "visual_only"`). When every
+faulted device reports `ok` the session resumes by itself (`recovery = "auto"`) or waits for
+the operator; a fault longer than `max_pause_s` aborts. A move cut short by a pause is
+re-issued after the resume; a testing step whose EEG window overlaps a gap gets no decision
+(`window_missing`) and the learner sees no ErrP for it."""
+
+
+def _mermaid(transitions: tuple[Transition, ...]) -> str:
+    lines = ["```mermaid", "stateDiagram-v2"]
+    lines += [f"    {t.source} --> {t.target}: {t.trigger}" for t in transitions]
+    return "\n".join([*lines, "```"])
+
+
+def _table(transitions: tuple[Transition, ...]) -> str:
+    rows = ["| state | trigger | next state | note |", "|---|---|---|---|"]
+    rows += [f"| {t.source} | {t.trigger} | {t.target} | {t.note} |" for t in transitions]
+    return "\n".join(rows)
+
+
+def render() -> str:
+    parts = ["# Protocol state machines", "",
+             "Generated from the transition tables in `protocol/` by "
+             "`python -m errloop.protocol.docs`; do not edit by hand.", ""]
+    for title, table in (("Training", TRAINING_TRANSITIONS),
+                         ("Calibration", CALIBRATION_TRANSITIONS),
+                         ("Testing (route learning, then target learning)", TESTING_TRANSITIONS)):
+        parts += [f"## {title}", "", _table(table), "", _mermaid(table), ""]
+    parts += ["## Pause, resume, abort and device faults", "", CONTROL, ""]
+    return "\n".join(parts)
+
+
+if __name__ == "__main__":
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("docs/protocol.md")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(), encoding="utf-8")
+    print(out)

@@ -1,0 +1,85 @@
+"""Phases, faults, reports and docs of the session, on simulated devices in virtual time."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from errloop.core.config import parse_config
+from errloop.core.events import DeviceCondition
+from errloop.core.recording import load_recording
+from errloop.protocol.control import SessionAborted
+from errloop.protocol.docs import render
+from errloop.protocol.report import analyse, write_report
+from errloop.protocol.session import run_session
+
+CFG = ("[session]\nseed = {seed}\ncondition = \"{cond}\"\n[training]\ntrials = {n}\n"
+       "[testing]\ntrials = {m}\nroute_trials = {r}\n{extra}")
+
+
+def config(seed=2, cond="VT", n=120, m=20, r=12, extra=""):
+    return parse_config(CFG.format(seed=seed, cond=cond, n=n, m=m, r=r, extra=extra))
+
+
+@pytest.mark.timeout(180)
+def test_errp_visible_in_grand_average_and_report(tmp_path):
+    a = run_session(config(), run_dir=tmp_path / "a").run_dir
+    b = run_session(config(seed=4, cond="V"), run_dir=tmp_path / "b").run_dir
+    fig = analyse(a)
+    diff = fig.error - fig.correct
+    window = (fig.times > 0.1) & (fig.times < 1.2)
+    t_min = fig.times[window][np.argmin(diff[window])]
+    assert abs(t_min - 0.65) < 0.1 and diff[window].min() < -1.0  # the simulated ErrP latency
+    index = write_report([a, b], tmp_path / "report")
+    page = index.read_text()
+    assert "mean VT" in page and "mean V" in page
+    for png in ("grand_average.png", "tf.png", "route_learning.png", "target_learning.png"):
+        assert (tmp_path / "report" / png).stat().st_size > 1000
+
+
+@pytest.mark.timeout(120)
+def test_v_condition_has_no_vibration(tmp_path):
+    run = run_session(config(cond="V", n=30, m=5, r=3), run_dir=tmp_path / "v").run_dir
+    events = load_recording(run / "session.xdf").events
+    assert not [e for e in events if e["type"] == "VibrationStarted"]
+    assert len([e for e in events if e["type"] == "CursorShown"]) == 35
+
+
+def _inject(at, condition, device="sim-amplifier"):
+    def hook(control):
+        clock, bus = control._clock, control._bus
+        clock.call_at(at, lambda: bus.publish(
+            DeviceCondition(t=clock.now(), device=device, condition=condition)))
+    return hook
+
+
+@pytest.mark.timeout(120)
+def test_fault_pauses_then_recovers(tmp_path):
+    hooks = [_inject(30.0, "stream_lost"), _inject(50.0, "ok")]
+
+    def hook(control):
+        for h in hooks:
+            h(control)
+
+    result = run_session(config(n=30, m=5, r=3), run_dir=tmp_path / "f", control_hook=hook)
+    events = load_recording(result.run_dir / "session.xdf").events
+    phases = [(e["t"], e["phase"]) for e in events if e["type"] == "PhaseChanged"
+              and e["phase"].startswith("control.")]
+    assert [p for _, p in phases] == ["control.paused", "control.running"]
+    assert phases[0][0] == pytest.approx(30.0) and phases[1][0] == pytest.approx(50.0)
+    commands = [e["t"] for e in events if e["type"] == "MoveCommanded"]
+    assert not [t for t in commands if 30.0 < t < 50.0]  # nothing commanded while paused
+    assert result.summary["testing_trials"] == 5
+
+
+@pytest.mark.timeout(60)
+def test_fault_policy_abort(tmp_path):
+    with pytest.raises(SessionAborted, match="stream_lost"):
+        run_session(config(n=30, m=5, r=3, extra="[faults]\npolicy = \"abort\"\n"),
+                    run_dir=tmp_path / "x", control_hook=_inject(20.0, "stream_lost"))
+    assert load_recording(tmp_path / "x" / "session.xdf").events  # closed cleanly, readable
+
+
+def test_protocol_docs_are_generated_from_the_tables():
+    docs = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
+    assert docs.read_text(encoding="utf-8") == render()
