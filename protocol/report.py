@@ -94,13 +94,10 @@ def analyse(run_dir: Path) -> SessionFigures:
     iterations = [e for e in rec.events if e["type"] == "IterationEnded"]
     route = [e["steps"] for e in iterations if e["phase"] == "route_learning"]
     target = [e["steps"] for e in iterations if e["phase"] == "target_learning"]
-    guesses = [s for s in rec.snapshots if s.get("testing")
-               and s["testing"]["state"]["trials_done"] > rec.config["testing"]["route_trials"]]
-    target_correct = None
-    if guesses:
-        steps = [s["testing"]["target"]["guess"] == s["testing"]["state"]["target"]
-                 for s in guesses if s["testing"]["state"]["target"] is not None]
-        target_correct = float(np.mean(steps)) if steps else None
+    guessed = [s["testing"]["last_step"] for s in rec.snapshots if s.get("testing")
+               and s["testing"]["last_step"] and s["testing"]["last_step"]["mode"] == "target"]
+    target_correct = (float(np.mean([g["guess_correct"] for g in guessed])) if guessed
+                      else None)
     return SessionFigures(
         name=run_dir.name, condition=rec.header.get("condition", "?"), times=times,
         error=f[labels].mean(0), correct=f[~labels].mean(0), tf_freqs=freqs, tf_times=tf_t

@@ -19,8 +19,10 @@ from errloop.core.config import LearningConfig, TestingConfig
 from errloop.core.events import ErrPDecision, IterationEnded, PhaseChanged
 from errloop.core.grids import Cell, diamond_grid
 
+from errloop.core.route_learning import RouteLearner
+from errloop.core.target_learning import TargetLearner
+
 from .errp import ErrPModel, FilteredSignal
-from .learners import RouteLearner, TargetLearner
 from .machine import StateMachine, Transition
 from .steps import StepContext, execute_move, reposition
 
@@ -54,7 +56,7 @@ class TestingStep:
     target: Cell  # the person's target
     is_error: bool  # true label from the task logic
     decision: bool | None  # decoded ErrP (None: window missing)
-    guess: int | None  # target learning: the guessed target index after the update
+    guess_correct: bool | None  # target learning: the guess after the update is the target
     t: float
 
 
@@ -106,10 +108,9 @@ class TestingProtocol:
         self.config, self.ctx, self.model, self.signal = config, ctx, model, signal
         self.new_data, self.rng, self.on_step = new_data, rng, on_step
         self.grid = diamond_grid(config.grid_radius)
-        pair = 0 if config.targets == "vertical" else 1
-        self.targets: tuple[Cell, Cell] = self.grid.target_pairs[pair]
+        self.targets: tuple[Cell, Cell] = self.grid.targets(config.targets)
         self.route = RouteLearner(self.grid, self.targets, learning, learner_rng)
-        self.target_learner = TargetLearner(self.route, learning)
+        self.target_learner = TargetLearner(self.route)
         self.state = state or TestingState(next_t=ctx.clock.now())
         self.machine = StateMachine(PHASE, TESTING_TRANSITIONS, "idle", ctx.clock, ctx.bus)
         self.steps: list[TestingStep] = []
@@ -117,13 +118,15 @@ class TestingProtocol:
     # -- snapshots ------------------------------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
-        return {"state": self.state.to_dict(), "route": self.route.state_dict(),
-                "target": self.target_learner.state_dict(), "rng": self.rng.bit_generator.state}
+        """Protocol state, both learners (the route maps inside the target learner's state),
+        the protocol's random state and the last step."""
+        last = asdict(self.steps[-1]) if self.steps else None
+        return {"state": self.state.to_dict(), "learner": self.target_learner.state_dict(),
+                "rng": self.rng.bit_generator.state, "last_step": last}
 
     def restore(self, snap: dict[str, Any]) -> None:
         self.state = TestingState.from_dict(snap["state"])
-        self.route.load_state_dict(snap["route"])
-        self.target_learner.load_state_dict(snap["target"])
+        self.target_learner.load_state_dict(snap["learner"])
         self.rng.bit_generator.state = snap["rng"]
 
     # -- the phase ------------------------------------------------------------------------
@@ -185,7 +188,7 @@ class TestingProtocol:
         assert st.target is not None
         target_cell = self.targets[st.target]
         cell = st.cell
-        nxt = (self.route.choose(cell, st.target) if mode == "route"
+        nxt = (self.route.choose(cell, target_cell) if mode == "route"
                else self.target_learner.choose(cell))
         trial = st.trials_done + 1
         self.machine.fire("command")
@@ -194,17 +197,21 @@ class TestingProtocol:
         self.machine.fire("arrived")
         decision = self._decide(trial, t)
         errp = bool(decision)
-        guess: int | None = None
+        guess_correct: bool | None = None
         if mode == "route":
-            self.route.update(cell, nxt, errp, st.target)
+            self.route.update(cell, nxt, target_cell, errp)
             st.route_steps[st.target] += 1
         else:
-            self.target_learner.update(cell, nxt, errp)
-            guess = self.target_learner.guess
-            st.correct_guesses += int(guess == st.target)
+            guess = self.targets.index(self.target_learner.guess)
+            self.target_learner.update(cell, nxt, errp, at_target=nxt == target_cell)
+            if self.target_learner.g is not None:
+                guess = self.target_learner.g
+            guess_correct = guess == st.target
+            st.correct_guesses += int(guess_correct)
         self.machine.fire("updated")
         is_error = self.grid.is_error(cell, nxt, target_cell)
-        record = TestingStep(trial, mode, cell, nxt, target_cell, is_error, decision, guess, t)
+        record = TestingStep(trial, mode, cell, nxt, target_cell, is_error, decision, guess_correct,
+                             t)
         self.steps.append(record)
         st.trials_done, st.cell, st.steps = trial, nxt, st.steps + 1
         st.next_t = t + self.config.inter_move_s
