@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from errloop.cli.main import EXIT_USAGE, CliError
 from errloop.core.config import LearningConfig, load_config, parse_config
 
@@ -111,9 +112,10 @@ def _learning(args: argparse.Namespace) -> tuple[LearningConfig, int | None, str
 
 
 def _run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     from errloop.sims.study import Condition, StudySettings, run_study
     from errloop.sims.study_report import comparison_table, write_outputs
-    from tqdm import tqdm
 
     learning, radius, targets = _learning(args)
     accuracies = parse_accuracies(args.accuracies)

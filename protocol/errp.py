@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from joblib import Parallel, delayed
 from scipy import signal
 from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
@@ -85,7 +86,7 @@ def _balanced(labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def _fit(x: np.ndarray, y: np.ndarray) -> tuple[StandardScaler, LinearSVC]:
     scaler = StandardScaler().fit(x)
-    svm = LinearSVC(C=0.01, dual=False, max_iter=5000).fit(scaler.transform(x), y)
+    svm = LinearSVC(C=0.01, dual=True, max_iter=5000).fit(scaler.transform(x), y)
     return scaler, svm
 
 
@@ -148,7 +149,7 @@ class CalibrationResult:
 
 def calibrate(sig: FilteredSignal, onsets: np.ndarray, labels: np.ndarray, delays: list[float],
               window_s: float, folds: int, channel_names: tuple[str, ...],
-              seed: int) -> CalibrationResult:
+              seed: int, n_jobs: int = -1) -> CalibrationResult:
     """Per delay: stratified k-fold AUC with the majority class downsampled in training folds."""
     labels = np.asarray(labels, dtype=bool)
     minority = int(min(labels.sum(), (~labels).sum()))
@@ -157,13 +158,12 @@ def calibrate(sig: FilteredSignal, onsets: np.ndarray, labels: np.ndarray, delay
                          f"{int(labels.sum())} errors in {len(labels)} trials")
     folds = min(folds, minority)  # stratified folds need a trial of each class
     n_samples = int(window_s * sig.rate)
-    table, feats = [], {}
-    for delay in delays:
+
+    def one_delay(delay: float) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
         windows = [sig.window(t + delay, n_samples) for t in onsets]
         keep = np.array([w is not None for w in windows])
         epochs = np.stack([w for w in windows if w is not None])
         x, y = features(epochs, sig.rate), labels[keep]
-        feats[delay] = (x, y)
         rng = np.random.default_rng([seed, int(round(delay * 1000))])
         aucs, pred, truth = [], [], []
         cv = StratifiedKFold(n_splits=folds, shuffle=True, random_state=seed)
@@ -175,8 +175,14 @@ def calibrate(sig: FilteredSignal, onsets: np.ndarray, labels: np.ndarray, delay
             pred.append(scores > 0)
             truth.append(y[test])
         p, t = np.concatenate(pred), np.concatenate(truth)
-        table.append({"delay": float(delay), "auc": float(np.mean(aucs)),
-                      "c": float(np.mean(~p[~t])), "e": float(np.mean(p[t]))})
+        row = {"delay": float(delay), "auc": float(np.mean(aucs)),
+               "c": float(np.mean(~p[~t])), "e": float(np.mean(p[t]))}
+        return row, x, y
+
+    # liblinear releases the GIL: threads use both cores without copying the signal
+    results = Parallel(n_jobs=n_jobs, prefer="threads")(delayed(one_delay)(d) for d in delays)
+    table = [r for r, _, _ in results]
+    feats = {r["delay"]: (x, y) for r, x, y in results}
     best = max(table, key=lambda row: row["auc"])
     x, y = feats[best["delay"]]
     idx = _balanced(y, np.random.default_rng([seed, 1]))

@@ -18,7 +18,6 @@ from errloop.core.clock import ClockEvent
 from errloop.core.config import LearningConfig, TestingConfig
 from errloop.core.events import ErrPDecision, IterationEnded, PhaseChanged
 from errloop.core.grids import Cell, diamond_grid
-
 from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner
 
