@@ -86,7 +86,7 @@ def _balanced(labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def _fit(x: np.ndarray, y: np.ndarray) -> tuple[StandardScaler, LinearSVC]:
     scaler = StandardScaler().fit(x)
-    svm = LinearSVC(C=0.01, dual=True, max_iter=5000).fit(scaler.transform(x), y)
+    svm = LinearSVC(C=0.01, dual=True, max_iter=5000, random_state=0).fit(scaler.transform(x), y)
     return scaler, svm
 
 
