@@ -24,6 +24,7 @@ SUBCOMMANDS = (
     "errloop.cli.devices",
     "errloop.cli.report",
     "errloop.cli.study",
+    "errloop.cli.stream",
 )
 
 

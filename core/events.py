@@ -27,6 +27,7 @@ __all__ = [
     "PhaseChanged",
     "SessionResumed",
     "CalibrationFinished",
+    "StimulusPerceived",
     "TrialStarted",
     "VibrationStarted",
     "event_from_dict",
@@ -145,6 +146,16 @@ class CalibrationFinished(Event):
     c: float
     e: float
     accepted: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class StimulusPerceived(Event):
+    """A (simulated) person perceived a move; ``t`` is when, on the session clock."""
+
+    trial: int
+    is_error: bool  # the truth for the person's target
+    judged_error: bool  # what the brain signals (an ErrP follows it when attended)
+    attended: bool  # False: an attention lapse, no ErrP
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}

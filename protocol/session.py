@@ -37,12 +37,12 @@ from errloop.core.recording import (
     write_json_atomic,
 )
 from errloop.devices.base import DeviceContext, StreamState
-from errloop.sims.wiring import attach_simulations
 
 from .control import SessionControl
 from .devices import DeviceSet
 from .errp import CalibrationResult, ErrPModel, FilteredSignal, calibrate
 from .faults import FaultMonitor
+from .simlink import SimulationLink
 from .steps import StepContext, reposition
 from .testing import TestingProtocol, TestingStep
 from .training import TrainingProtocol, TrainingState, TrainingTrial
@@ -250,11 +250,11 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                        bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
                            (e.t, e.is_error)) if e.phase == "training" else None)]
         faults = FaultMonitor(config.faults, ctx)
-        detach = attach_simulations(amp, bus)
+        sims = SimulationLink(amp, bus)
         training_state = testing_snap = None
         phase = "training"
         if resume is not None:
-            phase, training_state, testing_snap = _prepare_resume(s, resume, snap)
+            phase, training_state, testing_snap = _prepare_resume(s, resume, snap, sims)
         recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
         stop = clock.new_event()
         acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
@@ -283,8 +283,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
             try:
                 clock.join(acquisition, timeout=10.0)
             finally:
-                for d in detach:
-                    d()
+                sims.close()
                 faults.close()
                 for u in unsubscribe:
                     u()
@@ -309,8 +308,9 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
     return summary
 
 
-def _prepare_resume(s: _Session, rec: Recording, snap: dict[str, Any] | None
-                    ) -> tuple[str, TrainingState | None, dict[str, Any] | None]:
+def _prepare_resume(
+    s: _Session, rec: Recording, snap: dict[str, Any] | None, sims: SimulationLink
+) -> tuple[str, TrainingState | None, dict[str, Any] | None]:
     """Restore counters, random state and EEG history; put the robot where it was."""
     if snap is None:
         phase, training, testing, from_t, cell = "training", None, None, 0.0, (0, 0)
@@ -330,6 +330,8 @@ def _prepare_resume(s: _Session, rec: Recording, snap: dict[str, Any] | None
                             if e["type"] == "MoveCommanded" and e["phase"] == "training"
                             and e["t"] < from_t)
     reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)
+    # simulations re-live the recorded stimuli, so they continue as the interrupted run would
+    sims.replay(e for e in rec.events if e["t"] < from_t)
     s.clock.sleep_until(from_t)
     trial = (training.trials_done if training is not None
              else testing["state"]["trials_done"] if testing else 0)

@@ -12,6 +12,7 @@ from errloop.protocol.control import SessionAborted
 from errloop.protocol.docs import render
 from errloop.protocol.report import analyse, write_report
 from errloop.protocol.session import run_session
+from errloop.sims.presets import subject_eeg
 
 CFG = ("[session]\nseed = {seed}\ncondition = \"{cond}\"\n[training]\ntrials = {n}\n"
        "[testing]\ntrials = {m}\nroute_trials = {r}\n{extra}")
@@ -21,15 +22,20 @@ def config(seed=2, cond="VT", n=120, m=20, r=12, extra=""):
     return parse_config(CFG.format(seed=seed, cond=cond, n=n, m=m, r=r, extra=extra))
 
 
+AMP = "[devices]\namplifier = \"sim://?subject=S01&difficulty=0&lapse=0\"\n"
+
+
 @pytest.mark.timeout(180)
 def test_errp_visible_in_grand_average_and_report(tmp_path):
-    a = run_session(config(), run_dir=tmp_path / "a").run_dir
-    b = run_session(config(seed=4, cond="V"), run_dir=tmp_path / "b").run_dir
+    a = run_session(config(cond="V", extra=AMP), run_dir=tmp_path / "a").run_dir
+    b = run_session(config(seed=4, n=60), run_dir=tmp_path / "b").run_dir
     fig = analyse(a)
     diff = fig.error - fig.correct
-    window = (fig.times > 0.1) & (fig.times < 1.2)
+    # the preset's main negativity: 650 ms shifted by the subject's configured latency
+    expected = 0.65 + subject_eeg("S01").response.shift_s
+    window = (fig.times > 0.1) & (fig.times < 1.4)
     t_min = fig.times[window][np.argmin(diff[window])]
-    assert abs(t_min - 0.65) < 0.1 and diff[window].min() < -1.0  # the simulated ErrP latency
+    assert abs(t_min - expected) < 0.1 and diff[window].min() < -5.0
     index = write_report([a, b], tmp_path / "report")
     page = index.read_text()
     assert "mean VT" in page and "mean V" in page
