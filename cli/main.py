@@ -25,6 +25,7 @@ SUBCOMMANDS = (
     "errloop.cli.report",
     "errloop.cli.study",
     "errloop.cli.stream",
+    "errloop.cli.cuffs",
 )
 
 

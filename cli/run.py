@@ -80,12 +80,14 @@ def _run(args: argparse.Namespace) -> int:
         if line is not None:
             line.close()
     s = result.summary
-    cal = s["calibration"]
-    acc = s["decoder_accuracy"]
-    print(f"training: {s['training_trials']} trials ({s['training_errors']} errors); "
-          f"calibration: delay {cal['delay']:.1f} s, AUC {cal['auc']:.2f}; "
-          f"testing: {s['testing_trials']} trials, decoder accuracy "
-          + (f"{acc:.2f}" if acc is not None else "n/a"))
+    cal, acc = s["calibration"], s["decoder_accuracy"]
+    line = f"training: {s['training_trials']} trials ({s['training_errors']} errors)"
+    if cal is not None:
+        line += f"; calibration: delay {cal['delay']:.1f} s, AUC {cal['auc']:.2f}"
+    line += f"; testing: {s['testing_trials']} trials"
+    if acc is not None:
+        line += f", decoder accuracy {acc:.2f}"
+    print(line)
     print(f"{s['eeg_samples']} EEG samples, {s['session_seconds']:.0f} s of session time")
     print(f"recording: {result.run_dir / 'session.xdf'}")
     if args.report:

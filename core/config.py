@@ -112,7 +112,8 @@ class CalibrationConfig:
 
 @dataclass
 class TestingConfig:
-    trials: int = param(600, min=1, help="Robot steps in the testing phase")
+    trials: int = param(600, min=0,
+                        help="Robot steps in the testing phase; 0 = training only (no decoder)")
     route_trials: int = param(500, min=0, help="Of those, route learning with the target known")
     grid_radius: int = param(3, min=1, help="Diamond |x| + |y| <= radius")
     targets: str = param(
@@ -155,6 +156,11 @@ class FeedbackConfig:
     vibration_s: float = param(1.0, min=0.0, max=5.0, help="Vibration length at command time")
     intensity: float = param(1.0, min=0.0, max=1.0, help="Vibration intensity")
     move_duration_s: float = param(1.0, min=0.1, max=2.4, help="Robot move time between cells")
+    on_cuffs_lost: str = param(
+        "pause", choices=("pause", "visual_only"),
+        help="VT session whose cuffs' link is lost: pause until it returns, or go on with "
+        "visual feedback only (marked in the recording)",
+    )
 
 
 @dataclass
@@ -164,8 +170,6 @@ class FaultsConfig:
     recovery: str = param("auto", choices=("auto", "operator"),
                           help="After a fault clears: resume by itself, or wait for the operator")
     max_pause_s: float = param(600.0, min=1.0, help="Abort when paused by a fault longer than this")
-    cuffs_lost: str = param("pause", choices=("pause", "visual_only"),
-                            help="Cuffs gone: pause like any fault, or continue visual-only")
 
 
 @dataclass
@@ -353,7 +357,7 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             )
     if not config.training.orientations:
         problems.append(f"{where(('training', 'orientations'))}training.orientations: is empty")
-    if config.testing.route_trials > config.testing.trials:
+    if 0 < config.testing.trials < config.testing.route_trials:
         problems.append(
             f"{where(('testing', 'route_trials'))}testing.route_trials: "
             f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"

@@ -21,6 +21,7 @@ __all__ = [
     "Event",
     "EventBus",
     "EventLog",
+    "FeedbackModeChanged",
     "IterationEnded",
     "MoveCommanded",
     "MovementOnset",
@@ -156,6 +157,14 @@ class StimulusPerceived(Event):
     is_error: bool  # the truth for the person's target
     judged_error: bool  # what the brain signals (an ErrP follows it when attended)
     attended: bool  # False: an attention lapse, no ErrP
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeedbackModeChanged(Event):
+    """The feedback given from now on changed (e.g. cuffs lost: visual only)."""
+
+    mode: str  # "visual" | "visuotactile"
+    reason: str = ""
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}

@@ -2,10 +2,11 @@
 
 Devices report health as :class:`DeviceCondition` events. Any condition other than ``ok``
 stops the arm and the motors and pauses the protocol through :class:`SessionControl`
-(policy ``abort`` ends the session instead). Lost cuffs may instead continue visual-only
-(policy ``cuffs_lost = "visual_only"``), which the recording shows as a condition. When every
-faulted device reports ``ok`` again, the session resumes by itself (``recovery = "auto"``) or
-waits for the operator; a fault that lasts longer than ``max_pause_s`` aborts.
+(policy ``abort`` ends the session instead). The cuffs are the exception: their loss is
+handled by :class:`~errloop.protocol.tactile.TactileFeedback` (``feedback.on_cuffs_lost``:
+pause, or continue visual-only). When every faulted device reports ``ok`` again, the
+session resumes by itself (``recovery = "auto"``) or waits for the operator; a fault that
+lasts longer than ``max_pause_s`` aborts.
 """
 
 from __future__ import annotations
@@ -32,17 +33,13 @@ class FaultMonitor:
     def _on_condition(self, event: DeviceCondition) -> None:
         self.history.append(event)
         ctx = self.ctx
+        if self._is_cuffs(event.device):
+            return  # the tactile feedback's lost-cuffs policy decides
         if event.condition == "ok":
             if self.faulted.pop(event.device, None) is None:
                 return
-            if self._is_cuffs(event.device):
-                ctx.tactile = True
             if not self.faulted and self.config.recovery == "auto":
                 ctx.control.resume(f"{event.device} recovered")
-            return
-        if self._is_cuffs(event.device) and self.config.cuffs_lost == "visual_only":
-            ctx.tactile = False
-            self.faulted[event.device] = event.condition
             return
         self.faulted[event.device] = event.condition
         self._safe_state()

@@ -44,6 +44,7 @@ from .errp import CalibrationResult, ErrPModel, FilteredSignal, calibrate
 from .faults import FaultMonitor
 from .simlink import SimulationLink
 from .steps import StepContext, reposition
+from .tactile import TactileFeedback
 from .testing import TestingProtocol, TestingStep
 from .training import TrainingProtocol, TrainingState, TrainingTrial
 
@@ -218,6 +219,30 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
     return protocol
 
 
+def _phases(s: _Session, phase: str, training_state: TrainingState | None,
+            testing_snap: dict[str, Any] | None) -> TestingProtocol | None:
+    """Training (re-run while the calibration review rejects), calibration, testing."""
+    model: ErrPModel | None = None
+    reruns = 0
+    if phase == "training":
+        while model is None:
+            _run_training(s, training_state)
+            if not s.config.testing.trials:
+                return None  # a training-only session: calibration data for later
+            result = _run_calibration(s)
+            if result is None:
+                reruns += 1
+                if s.review is None and reruns > MAX_AUTO_RERUNS:
+                    raise RuntimeError("calibration rejected after a re-run of training")
+                s.training_moves.clear()
+                training_state = None
+                continue
+            model = result.model
+    else:
+        model = ErrPModel.load(s.run_dir / MODEL_NAME)
+    return _run_testing(s, model, testing_snap)
+
+
 # ---------------------------------------------------------------------------------- runner
 
 
@@ -233,6 +258,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
     if control_hook is not None:
         control_hook(control)
     ctx = StepContext(devices, clock, bus, control, config.feedback, config.session.condition)
+    if config.session.condition == "VT" and devices.vibrotactile is not None:
+        ctx.tactile = TactileFeedback(devices.vibrotactile, config.feedback, clock, bus, control)
     rng = np.random.default_rng(config.session.seed)
     snap = resume.snapshots[-1] if resume is not None and resume.snapshots else None
     with clock.participant():
@@ -259,23 +286,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         stop = clock.new_event()
         acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
         try:
-            model: ErrPModel | None = None
-            reruns = 0
-            if phase == "training":
-                while model is None:
-                    _run_training(s, training_state)
-                    result = _run_calibration(s)
-                    if result is None:
-                        reruns += 1
-                        if review is None and reruns > MAX_AUTO_RERUNS:
-                            raise RuntimeError("calibration rejected after a re-run of training")
-                        s.training_moves.clear()
-                        training_state = None
-                        continue
-                    model = result.model
-            else:
-                model = ErrPModel.load(run_dir / MODEL_NAME)
-            testing = _run_testing(s, model, testing_snap)
+            testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)
             bus.publish(PhaseChanged(t=clock.now(), phase="done"))
         finally:
@@ -285,24 +296,28 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
             finally:
                 sims.close()
                 faults.close()
+                if ctx.tactile is not None:
+                    ctx.tactile.close()
                 for u in unsubscribe:
                     u()
                 recorder.close()
                 devices.close()
-    steps = testing.steps
+    steps = testing.steps if testing is not None else []
     decided = [st for st in steps if st.decision is not None]
+    calibration = run_dir / "calibration.json"
     summary = {
         "run_dir": str(run_dir),
         "session_seconds": clock.now(),
         "training_trials": len(s.training_moves),
         "training_errors": int(sum(e for _, e in s.training_moves)),
-        "testing_trials": testing.state.trials_done,
-        "calibration": json.loads((run_dir / "calibration.json").read_text())["best"],
+        "testing_trials": testing.state.trials_done if testing is not None else 0,
+        "calibration": (json.loads(calibration.read_text())["best"] if calibration.exists()
+                        else None),
         "decoder_accuracy": (float(np.mean([st.decision == st.is_error for st in decided]))
                              if decided else None),
-        "route_iterations": list(testing.route.iterations),
+        "route_iterations": list(testing.route.iterations) if testing is not None else [],
         "eeg_samples": recorder.n_samples,
-        "final_learner": testing.snapshot(),
+        "final_learner": testing.snapshot() if testing is not None else None,
     }
     write_json_atomic(run_dir / "summary.json", summary)
     return summary

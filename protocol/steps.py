@@ -16,6 +16,7 @@ from errloop.devices.base import DeviceError
 
 from .control import ControlState, SessionControl
 from .devices import DeviceSet
+from .tactile import TactileFeedback
 
 __all__ = ["StepContext", "execute_move", "reposition"]
 
@@ -30,8 +31,8 @@ class StepContext:
     control: SessionControl
     feedback: FeedbackConfig
     condition: str
-    #: Turned off when the cuffs are lost and the fault policy continues visual-only.
-    tactile: bool = True
+    #: The VT vibration and the lost-cuffs policy (None: condition V or no cuffs).
+    tactile: TactileFeedback | None = None
 
 
 def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> None:
@@ -62,9 +63,8 @@ def execute_move(ctx: StepContext, phase: str, trial: int, iteration: int, grid:
                               direction=direction, target=target,
                               is_error=grid.is_error(cell, nxt, target)))
     bus.publish(CursorShown(t=t, trial=trial, cell=nxt))
-    cuffs = ctx.devices.vibrotactile
-    if ctx.condition == "VT" and ctx.tactile and cuffs is not None:
-        cuffs.vibrate_direction(direction, ctx.feedback.vibration_s, ctx.feedback.intensity, trial)
+    if ctx.tactile is not None:
+        ctx.tactile.on_command(direction, trial)
     _move_and_wait(ctx, nxt, trial, timeout)
     return t
 
