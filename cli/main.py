@@ -26,6 +26,8 @@ SUBCOMMANDS = (
     "errloop.cli.study",
     "errloop.cli.stream",
     "errloop.cli.cuffs",
+    "errloop.cli.robot_server",
+    "errloop.cli.overlay",
 )
 
 

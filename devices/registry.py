@@ -38,9 +38,13 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "lsl"): "errloop.devices.lsl_amplifier:LSLAmplifier",
     ("amplifier", "playback"): "errloop.devices.playback:PlaybackAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
+    ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
     ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",
     ("vibrotactile", "can"): "errloop.devices.can_cuffs:CanCuffs",
+    ("camera", "genicam"): "errloop.devices.camera_genicam:GenICamCamera",
+    ("camera", "opencv"): "errloop.devices.camera_opencv:OpenCVCamera",
+    ("camera", "sim"): "errloop.sims.camera:SimCamera",
 }
 
 

@@ -26,6 +26,7 @@ from errloop.core.events import (
     Event,
     EventBus,
     MoveCommanded,
+    MovementOnset,
     PhaseChanged,
     SessionResumed,
 )
@@ -119,9 +120,25 @@ def make_run_dir(config: SessionConfig) -> Path:
 
 
 def _acquire(s: _Session, stop: ClockEvent) -> None:
-    """Move EEG into the recording and the filter; sample the robot; watch the stream."""
+    """Move EEG into the recording and the filter; sample the robot; watch the stream.
+
+    The robot is sampled every period while it moves (from its onset event until a sample
+    shows it still) and once a second otherwise: its state is costly to read on a simulated
+    arm and does not change at rest.
+    """
     amplifier, clock = s.devices.amplifier, s.clock
     state = StreamState.OK
+    moving = [True]
+    unsubscribe = s.bus.subscribe(MovementOnset, lambda e: moving.__setitem__(0, True))
+    last_robot_t = -np.inf
+    try:
+        _acquire_loop(s, stop, amplifier, clock, state, moving, last_robot_t)
+    finally:
+        unsubscribe()
+
+
+def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
+                  state: StreamState, moving: list[bool], last_robot_t: float) -> None:
     while True:
         stopped = clock.wait(stop, ACQUISITION_PERIOD_S)
         chunk = amplifier.read(timeout=0.0)
@@ -132,9 +149,11 @@ def _acquire(s: _Session, stop: ClockEvent) -> None:
             keep = chunk.timestamps >= s.feed_after
             s.signal.feed(chunk.data[keep], chunk.timestamps[keep])
             s.new_data.set()
-        robot = s.devices.manipulator.state()
-        s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
-                         robot.safety.value)
+        if moving[0] or clock.now() - last_robot_t >= 1.0:
+            robot = s.devices.manipulator.state()
+            s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
+                             robot.safety.value)
+            moving[0], last_robot_t = robot.moving, robot.t
         s.recorder.flush_due(clock.now())
         if amplifier.stream_state is not state:
             state = amplifier.stream_state
@@ -253,7 +272,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              resume: Recording | None) -> dict[str, Any]:
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
-    devices = DeviceSet.from_config(config.devices, DeviceContext(clock=clock, bus=bus))
+    devices = DeviceSet.from_config(config.devices,
+                                    DeviceContext(clock=clock, bus=bus, config=config))
     control = SessionControl(clock, bus)
     if control_hook is not None:
         control_hook(control)
