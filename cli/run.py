@@ -26,6 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", type=Path, metavar="RUN_DIR",
                    help="continue the interrupted session in RUN_DIR from its last trial")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
+    p.add_argument("--ui", action="store_true",
+                   help="serve the GUI (person's and operator's views; implies --realtime)")
     p.add_argument("--output", type=Path, help="run folder (default: under session.output_dir)")
     p.add_argument("--report", action="store_true", help="write the HTML report at the end")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -69,13 +71,14 @@ def _run(args: argparse.Namespace) -> int:
     try:
         if args.resume is not None:
             try:
-                result = resume_session(args.resume, realtime=args.realtime, on_progress=line)
+                result = resume_session(args.resume, realtime=args.realtime or args.ui,
+                                        on_progress=line, ui=args.ui)
             except ResumeError as exc:
                 raise CliError(str(exc), code=2) from None
         else:
             config = load_config(args.config)
-            result = run_session(config, realtime=args.realtime, run_dir=args.output,
-                                 on_progress=line)
+            result = run_session(config, realtime=args.realtime or args.ui,
+                                 run_dir=args.output, on_progress=line, ui=args.ui)
     finally:
         if line is not None:
             line.close()

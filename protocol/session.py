@@ -97,6 +97,7 @@ class _Session:
     feed_after: float = -np.inf  # the filter already holds the recorded EEG up to here
     decoder_hits: int = 0
     decoder_total: int = 0
+    gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
 
 
 def _software_version() -> str:
@@ -149,6 +150,11 @@ def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
             keep = chunk.timestamps >= s.feed_after
             s.signal.feed(chunk.data[keep], chunk.timestamps[keep])
             s.new_data.set()
+            if s.gui is not None:
+                s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
+                               amplifier.sampling_rate)
+                s.gui.set_health(amplifier.name, stream=amplifier.stream_state.value,
+                                 samples=s.recorder.n_samples, gap=bool(chunk.gap_before))
         if moving[0] or clock.now() - last_robot_t >= 1.0:
             robot = s.devices.manipulator.state()
             s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
@@ -228,6 +234,11 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
             s.decoder_total += 1
             s.decoder_hits += int(step.decision == step.is_error)
         _snapshot(s, "testing", None, p)
+        if s.gui is not None:
+            learner = p.target_learner
+            guessed = learner.guess if learner.g is not None and step.mode == "target" else None
+            s.gui.push_qmaps({t: p.route.q[k] for k, t in enumerate(p.targets)}, p.grid,
+                             guessed)
         if s.on_progress:
             acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
             s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
@@ -269,7 +280,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              on_progress: Callable[[Progress], None] | None,
              review: Callable[[CalibrationResult], bool] | None,
              control_hook: Callable[[SessionControl], None] | None,
-             resume: Recording | None) -> dict[str, Any]:
+             resume: Recording | None, ui: bool = False) -> dict[str, Any]:
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
     devices = DeviceSet.from_config(config.devices,
@@ -297,6 +308,13 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                        bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
                            (e.t, e.is_error)) if e.phase == "training" else None)]
         faults = FaultMonitor(config.faults, ctx)
+        if ui:
+            from errloop.sims.wiring import attach_camera
+            from errloop.ui.server import UiServer
+
+            attach_camera(devices.camera, devices.manipulator)
+            s.gui = UiServer.for_session(config, bus, control, clock, devices)
+            s.gui.start()
         sims = SimulationLink(amp, bus)
         training_state = testing_snap = None
         phase = "training"
@@ -315,6 +333,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 clock.join(acquisition, timeout=10.0)
             finally:
                 sims.close()
+                if s.gui is not None:
+                    s.gui.stop()
                 faults.close()
                 if ctx.tactile is not None:
                     ctx.tactile.close()
@@ -382,15 +402,19 @@ def run_session(
     on_progress: Callable[[Progress], None] | None = None,
     review: Callable[[CalibrationResult], bool] | None = None,
     control_hook: Callable[[SessionControl], None] | None = None,
+    ui: bool = False,
 ) -> RunResult:
-    """Run the session the config describes; everything lands in ``run_dir``."""
+    """Run the session the config describes; everything lands in ``run_dir``.
+
+    ``ui`` serves the GUI (person's and operator's views, see ``[gui]``) while it runs.
+    """
     run_dir = run_dir or make_run_dir(config)
     if (run_dir / RECORDING_NAME).exists():
         raise FileExistsError(f"{run_dir} already holds a recording; use resume to continue it")
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / "config.json", config.to_dict())
     summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
-                       review=review, control_hook=control_hook, resume=None)
+                       review=review, control_hook=control_hook, resume=None, ui=ui)
     return RunResult(run_dir=run_dir, summary=summary)
 
 
@@ -401,6 +425,7 @@ def resume_session(
     on_progress: Callable[[Progress], None] | None = None,
     review: Callable[[CalibrationResult], bool] | None = None,
     control_hook: Callable[[SessionControl], None] | None = None,
+    ui: bool = False,
 ) -> RunResult:
     """Continue an interrupted session from its last completed trial."""
     path = Path(run_dir) / RECORDING_NAME
@@ -411,7 +436,7 @@ def resume_session(
     rec = load_recording(path)
     config = parse_config_dict(rec.config, source=str(path))
     summary = _execute(config, Path(run_dir), realtime=realtime, on_progress=on_progress,
-                       review=review, control_hook=control_hook, resume=rec)
+                       review=review, control_hook=control_hook, resume=rec, ui=ui)
     return RunResult(run_dir=Path(run_dir), summary=summary)
 
 

@@ -5,8 +5,8 @@ import pytest
 
 from errloop.core.clock import VirtualClock
 from errloop.core.config import parse_config
-from errloop.core.recording import load_recording
 from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
+from errloop.core.recording import load_recording
 from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
 from errloop.protocol.session import run_session
