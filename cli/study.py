@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "batch: results depend on it, not on --jobs)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run the batches on this Dask scheduler (joblib's Dask backend)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -141,7 +143,8 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     out_dir = args.output or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-    bar = tqdm(desc="study", unit="batch", disable=args.quiet, file=sys.stderr)
+    bar = tqdm(desc="study", unit="iteration", unit_scale=True, disable=args.quiet,
+               file=sys.stderr)
 
     def progress(done: int, total: int) -> None:
         bar.total = total
@@ -150,13 +153,19 @@ def _run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         result = run_study(settings, conditions, args.seed, chunk=args.chunk, n_jobs=args.jobs,
-                           scheduler=args.scheduler, engine=args.engine, progress=progress)
+                           scheduler=args.scheduler, engine=args.engine, progress=progress,
+                           connect_timeout=args.connect_timeout)
     except OSError as exc:
+        if args.scheduler is None:
+            raise
         raise CliError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
     finally:
         bar.close()
     elapsed = time.perf_counter() - start
-    summaries, written = write_outputs(result, out_dir)
+    try:
+        summaries, written = write_outputs(result, out_dir)
+    except OSError as exc:
+        raise CliError(f"cannot write the results to {out_dir}: {exc}") from None
     print(comparison_table(summaries))
     capped = sum(s.capped for s in summaries)
     if capped:

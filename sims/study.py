@@ -17,6 +17,7 @@ so the numbers do not depend on how many workers ran them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ from errloop.core.route_learning import (
     RouteLearner,
     greedy_moves,
     greedy_optimal,
-    greedy_routes,
+    greedy_route_lengths,
 )
 from errloop.core.target_learning import TargetLearner
 
@@ -93,6 +94,9 @@ class StudySettings:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.target_iterations < 0:
             raise ValueError(f"target_iterations must be >= 0, got {self.target_iterations}")
+        if not self.learning.use_errp:
+            raise ValueError("use_errp is set per condition in a study: simple Q-learning is "
+                             "its own condition")
 
     def grid(self) -> Grid:
         return diamond_grid(self.radius)
@@ -150,7 +154,6 @@ class _Batch:
         self.target_cells = np.array([grid.index[t] for t in targets])
         self.n_targets = len(targets)
         self.dist = np.stack([grid.distances(t) for t in targets])
-        self.optimum = self.dist[:, grid.index[grid.start]]
         self.start = grid.index[grid.start]
         self.nbr = grid.neighbour_table
         self.valid = self.nbr >= 0
@@ -207,6 +210,40 @@ class _Batch:
             r = np.where(arrived, p.target_reward, r)
         self.rf[k] = r
 
+    def target_learn(self, qt: np.ndarray, rt: np.ndarray, i: np.ndarray, g: np.ndarray,
+                     pt: np.ndarray, s: np.ndarray, s2: np.ndarray, errp: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """One step of Algorithm 2 (the same rule as ``TargetLearner.update``) for rows ``i``
+        guessing ``g`` with the person's target ``pt``; updates ``qt``/``rt`` (per row) and the
+        route maps; returns the new guesses and which rows arrived at the person's target."""
+        p, all_t = self.p, np.arange(self.n_targets)
+        sign = 1.0 if p.switch_reward_sign == "text" else -1.0
+        # Switch rewards from the neighbour means m_t of every target's map.
+        others = self.valid[s] & (self.nbr[s] != s2[:, None])
+        count = others.sum(axis=1)
+        q_rows = self.q[i[:, None, None], all_t[None, :, None], s[:, None, None],
+                        self.nbr0[s][:, None, :]]
+        means = np.where(count[:, None] > 0,
+                         (q_rows * others[:, None, :]).sum(axis=2) / np.maximum(count, 1)[:, None],
+                         0.0)
+        moved = self.q[i[:, None], all_t[None, :], s[:, None], s2[:, None]]
+        is_g = all_t[None, :] == g[:, None]
+        delta = np.where(is_g, -(moved - means), sign * (means - moved)) * errp[:, None]
+        rt[i] += delta[:, None, :]
+        future = qt[i].max(axis=2)
+        row = (1.0 - p.target_alpha) * qt[i, g] + p.target_alpha * (
+            rt[i, g] + p.target_gamma * future)
+        qt[i, g] = row
+        keep = row[np.arange(len(i)), g] == row.max(axis=1)
+        new_g = np.where(keep, g, np.argmax(row, axis=1))
+        arrived = s2 == self.target_cells[pt]
+        kept = new_g == g
+        self.learn(i[kept], g[kept], s[kept], s2[kept], errp[kept], p.gamma_target_learning,
+                   arrived[kept] & (pt[kept] == g[kept]))
+        rest = arrived & ~(kept & (pt == g))
+        self.r[i[rest], pt[rest], s[rest], s2[rest]] = p.target_reward
+        return new_g, arrived
+
 
 def _route_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
     p, st, out = b.p, b.settings, b.out
@@ -238,8 +275,7 @@ def _route_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
             look = ~best[e, te]
             if look.any():
                 el, tl = e[look], te[look]
-                greedy = greedy_moves(b.q[el, tl], b.grid.adjacency, b.target_cells[tl],
-                                      b.first)
+                greedy = greedy_moves(b.q[el, tl], b.grid, b.target_cells[tl], b.first)
                 best[el, tl] = greedy_optimal(greedy, b.start, b.dist[tl])
             done_t[e, te] += 1
             overall[e] += 1
@@ -258,7 +294,7 @@ class _PendingRoutes:
     cheaper than one per ended iteration. (The schedule switch needs only the cheap
     :func:`greedy_optimal`, at once.)"""
 
-    LIMIT = 4096
+    LIMIT = 512
 
     def __init__(self, batch: _Batch) -> None:
         self.b = batch
@@ -278,8 +314,8 @@ class _PendingRoutes:
             return
         b = self.b
         e, t, k = (np.concatenate(parts) for parts in zip(*self.where, strict=True))
-        lengths, _ = greedy_routes(np.concatenate(self.q), b.grid.adjacency, b.start,
-                                   b.target_cells[t], b.dist[t], b.first)
+        greedy = greedy_moves(np.concatenate(self.q), b.grid, b.target_cells[t], b.first)
+        lengths = greedy_route_lengths(greedy, b.start, b.target_cells[t])
         b.out.route_best[e, t, k] = lengths
         self.q, self.where, self.size = [], [], 0
 
@@ -299,8 +335,6 @@ def _target_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
     steps = np.zeros(n, dtype=np.int64)
     correct = np.zeros(n, dtype=np.int64)
     done = np.zeros(n, dtype=np.int64)
-    sign = 1.0 if p.switch_reward_sign == "text" else -1.0
-    all_t = np.arange(nt)
 
     def restart(e: np.ndarray) -> None:
         qt[e] = 0.0
@@ -318,30 +352,7 @@ def _target_phase(b: _Batch, progress: Callable[[int], None] | None) -> None:
         s2 = b.choose(i, g, s, p.epsilon_target_learning)
         errp = b.errp(i, pt, s, s2)
         correct[i] += g == pt
-        # Switch rewards from the neighbour means m_t of every target's map.
-        others = b.valid[s] & (b.nbr[s] != s2[:, None])
-        count = others.sum(axis=1)
-        q_rows = b.q[i[:, None, None], all_t[None, :, None], s[:, None, None],
-                     b.nbr0[s][:, None, :]]
-        means = np.where(count[:, None] > 0,
-                         (q_rows * others[:, None, :]).sum(axis=2) / np.maximum(count, 1)[:, None],
-                         0.0)
-        moved = b.q[i[:, None], all_t[None, :], s[:, None], s2[:, None]]
-        is_g = all_t[None, :] == g[:, None]
-        delta = np.where(is_g, -(moved - means), sign * (means - moved)) * errp[:, None]
-        rt[i] += delta[:, None, :]
-        future = qt[i].max(axis=2)
-        row = (1.0 - p.target_alpha) * qt[i, g] + p.target_alpha * (
-            rt[i, g] + p.target_gamma * future)
-        qt[i, g] = row
-        keep = row[np.arange(len(i)), g] == row.max(axis=1)
-        new_g = np.where(keep, g, np.argmax(row, axis=1))
-        arrived = s2 == b.target_cells[pt]
-        kept = new_g == g
-        b.learn(i[kept], g[kept], s[kept], s2[kept], errp[kept], p.gamma_target_learning,
-                arrived[kept] & (pt[kept] == g[kept]))
-        rest = arrived & ~(kept & (pt == g))
-        b.r[i[rest], pt[rest], s[rest], s2[rest]] = p.target_reward
+        new_g, arrived = b.target_learn(qt, rt, i, g, pt, s, s2, errp)
         guess[i] = new_g
         pos[i] = s2
         steps[i] += 1
@@ -405,9 +416,9 @@ def simulate_scalar(
             out.route_steps[k, t, i] = steps
             length = routes.best_route_length(target)
             out.route_best[k, t, i] = np.nan if length is None else length
-        if out.capped[k] or not cond.use_errp:
             if progress is not None:
                 progress(1)
+        if out.capped[k] or not cond.use_errp:
             continue
         learner = TargetLearner(routes)
         for i in range(settings.target_iterations):
@@ -426,8 +437,8 @@ def simulate_scalar(
             out.target_steps[k, i] = steps
             out.target_correct[k, i] = correct
             out.target_person[k, i] = targets.index(person)
-        if progress is not None:
-            progress(1)
+            if progress is not None:
+                progress(1)
     return out
 
 
@@ -454,10 +465,20 @@ def _chunks(n_conditions: int, sims: int, chunk: int) -> list[tuple[np.ndarray, 
     return out
 
 
+def _iterations(conditions: list[Condition], condition: np.ndarray,
+                settings: StudySettings) -> int:
+    """Iterations a chunk runs (the unit of progress)."""
+    n_targets = len(settings.grid().targets(settings.targets))
+    with_errp = sum(conditions[c].use_errp for c in condition)
+    return (len(condition) * n_targets * settings.route_iterations
+            + with_errp * settings.target_iterations)
+
+
 def _run_chunk(conditions: list[Condition], condition: np.ndarray, settings: StudySettings,
-               seed: int, chunk: int, engine: str) -> SimResults:
+               seed: int, chunk: int, engine: str,
+               progress: Callable[[int], None] | None = None) -> SimResults:
     run = simulate if engine == "vectorised" else simulate_scalar
-    return run(conditions, condition, settings, np.random.default_rng([seed, chunk]))
+    return run(conditions, condition, settings, np.random.default_rng([seed, chunk]), progress)
 
 
 def run_study(
@@ -470,6 +491,7 @@ def run_study(
     scheduler: str | None = None,
     engine: str = "vectorised",
     progress: Callable[[int, int], None] | None = None,
+    connect_timeout: float = 30.0,
 ) -> StudyResult:
     """Run a whole study: every condition × ``settings.sims`` simulations.
 
@@ -477,8 +499,9 @@ def run_study(
     vectorised batch covers them all), each with its own seed ``[seed, chunk number]``:
     the result is the same for any ``n_jobs``, backend or scheduler. ``n_jobs > 1`` runs the
     chunks through joblib's process pool; ``scheduler`` (``tcp://HOST:PORT``) runs them on
-    that Dask cluster through joblib's Dask backend. ``progress(done, total)`` is called as
-    chunks finish.
+    that Dask cluster through joblib's Dask backend (an OSError when it cannot be reached
+    within ``connect_timeout`` seconds). ``progress(done, total)`` counts iterations: as they
+    end when running in this process, per finished chunk otherwise.
     """
     settings = settings or StudySettings()
     conditions = list(conditions) if conditions is not None else default_conditions()
@@ -491,13 +514,20 @@ def run_study(
     chunks = _chunks(len(conditions), settings.sims, chunk)
     parts: list[SimResults] = []
     if n_jobs == 1 and scheduler is None:
-        for number, (cond, _) in enumerate(chunks):
-            parts.append(_run_chunk(conditions, cond, settings, seed, number, engine))
+        total = sum(_iterations(conditions, cond, settings) for cond, _ in chunks)
+        done = 0
+
+        def tick(n: int) -> None:
+            nonlocal done
+            done += n
             if progress is not None:
-                progress(number + 1, len(chunks))
+                progress(done, total)
+
+        for number, (cond, _) in enumerate(chunks):
+            parts.append(_run_chunk(conditions, cond, settings, seed, number, engine, tick))
     else:
         parts = _run_parallel(conditions, chunks, settings, seed, engine, n_jobs, scheduler,
-                              progress)
+                              progress, connect_timeout)
     results = SimResults.concatenate(parts)
     sim = np.concatenate([numbers for _, numbers in chunks])
     order = np.lexsort((sim, results.condition))
@@ -508,26 +538,26 @@ def run_study(
 
 def _run_parallel(conditions: list[Condition], chunks: list[tuple[np.ndarray, np.ndarray]],
                   settings: StudySettings, seed: int, engine: str, n_jobs: int,
-                  scheduler: str | None, progress: Callable[[int, int], None] | None
-                  ) -> list[SimResults]:
-    import contextlib
-
+                  scheduler: str | None, progress: Callable[[int, int], None] | None,
+                  connect_timeout: float) -> list[SimResults]:
     import joblib
 
+    total = sum(_iterations(conditions, cond, settings) for cond, _ in chunks)
     with contextlib.ExitStack() as stack:
         if scheduler is not None:
             from dask.distributed import Client
 
-            stack.enter_context(Client(scheduler, timeout=30))
+            stack.enter_context(Client(scheduler, timeout=connect_timeout))
             stack.enter_context(joblib.parallel_config(backend="dask"))
             n_jobs = -1
         jobs = joblib.Parallel(n_jobs=n_jobs, return_as="generator")(
             joblib.delayed(_run_chunk)(conditions, cond, settings, seed, number, engine)
             for number, (cond, _) in enumerate(chunks)
         )
-        parts = []
-        for part in jobs:
+        parts, done = [], 0
+        for part, (cond, _) in zip(jobs, chunks, strict=True):
             parts.append(part)
+            done += _iterations(conditions, cond, settings)
             if progress is not None:
-                progress(len(parts), len(chunks))
+                progress(done, total)
     return parts
