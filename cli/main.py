@@ -28,6 +28,7 @@ SUBCOMMANDS = (
     "errloop.cli.cuffs",
     "errloop.cli.robot_server",
     "errloop.cli.overlay",
+    "errloop.cli.calibrate",
 )
 
 

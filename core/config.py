@@ -110,6 +110,8 @@ class CalibrationConfig:
                         help="Accept the calibration automatically or ask the operator")
     min_auc: float = param(0.0, min=0.0, max=1.0,
                            help="In auto review: re-run training once if the CV AUC is below this")
+    decoder: str = param("paper", choices=("paper", "xdawn", "best"),
+                         help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
 
 
 @dataclass

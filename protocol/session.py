@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from errloop.core.buffer import SampleRingBuffer
+from errloop.core.calibration import CalibrationResult
 from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
 from errloop.core.config import SessionConfig, parse_config
 from errloop.core.events import (
@@ -30,6 +32,9 @@ from errloop.core.events import (
     PhaseChanged,
     SessionResumed,
 )
+from errloop.core.model import ErrPModel
+from errloop.core.model_io import load_model, save_model
+from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.recording import (
     RECORDING_NAME,
     Recording,
@@ -41,7 +46,7 @@ from errloop.devices.base import DeviceContext, StreamState
 
 from .control import SessionControl
 from .devices import DeviceSet
-from .errp import CalibrationResult, ErrPModel, FilteredSignal, calibrate
+from .errp import FilteredSignal, calibrate_session
 from .faults import FaultMonitor
 from .simlink import SimulationLink
 from .steps import StepContext, reposition
@@ -53,6 +58,8 @@ __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "resume_sessi
            "run_session"]
 
 ACQUISITION_PERIOD_S = 0.1
+#: Raw EEG kept to start the online decoder's filter warm (its transients last ~2 s).
+RAW_TAIL_S = 20.0
 MODEL_NAME = "decoder.npz"
 #: Calibration re-runs of the training phase allowed in ``review = "auto"``.
 MAX_AUTO_RERUNS = 1
@@ -95,9 +102,12 @@ class _Session:
     review: Callable[[CalibrationResult], bool] | None
     training_moves: list[tuple[float, bool]] = field(default_factory=list)
     feed_after: float = -np.inf  # the filter already holds the recorded EEG up to here
+    #: The last seconds of raw EEG: the online decoder's filter starts warm on them.
+    raw_tail: SampleRingBuffer | None = None
     decoder_hits: int = 0
     decoder_total: int = 0
     gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
+    decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
 
 
 def _software_version() -> str:
@@ -148,7 +158,12 @@ def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
                 raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
             s.recorder.eeg(chunk.data, chunk.timestamps)
             keep = chunk.timestamps >= s.feed_after
-            s.signal.feed(chunk.data[keep], chunk.timestamps[keep])
+            if keep.any():
+                gap = chunk.gap_before and bool(keep[0])
+                s.signal.feed(chunk.data[keep], chunk.timestamps[keep], gap)
+                s.raw_tail.append(chunk.data[keep], chunk.timestamps[keep])
+                if s.decoder is not None:
+                    s.decoder.feed(chunk.data[keep], chunk.timestamps[keep], gap)
             s.new_data.set()
             if s.gui is not None:
                 s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
@@ -203,25 +218,34 @@ def _run_calibration(s: _Session) -> CalibrationResult | None:
     labels = np.array([e for _, e in s.training_moves])
     if labels.all() or not labels.any():
         raise RuntimeError("calibration needs both error and correct training moves")
-    result = calibrate(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
-                       s.devices.amplifier.channel_names, s.config.session.seed)
-    best = result.best
+    result = calibrate_session(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
+                               c.decoder, s.devices.amplifier.channel_names,
+                               s.config.session.seed)
+    best = {"delay": result.best_delay, "auc": result.auc, "c": result.c, "e": result.e}
     accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
     s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
                                       c=best["c"], e=best["e"], accepted=accepted))
+    table = [{"delay": float(d), "auc": float(a), "c": float(cc), "e": float(e)}
+             for d, a, cc, e in zip(result.delays, result.auc_per_delay, result.c_per_delay,
+                                    result.e_per_delay, strict=True)]
     write_json_atomic(s.run_dir / "calibration.json",
-                      {"table": result.table, "best": best, "n_trials": result.n_trials,
-                       "n_errors": result.n_errors, "accepted": accepted})
+                      {"table": table, "best": best, "n_trials": result.n_trials,
+                       "n_errors": result.n_errors, "accepted": accepted,
+                       "calibration": result.to_dict()})
     if not accepted:
         return None
-    result.model.save(s.run_dir / MODEL_NAME, {"table": result.table})
+    save_model(result.model, s.run_dir / MODEL_NAME)
     return result
 
 
 def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> TestingProtocol:
     cfg = s.config.testing
     seed = s.config.session.seed
-    protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model, s.signal, s.new_data,
+    amp = s.devices.amplifier
+    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate)
+    decoder.feed(*s.raw_tail.latest(len(s.raw_tail)))  # a warm filter from the first window
+    s.decoder = decoder
+    protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model,
                                rng=np.random.default_rng([seed, 2]),
                                learner_rng=np.random.default_rng([seed, 3]))
     if snap is not None:
@@ -245,7 +269,12 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                    s.clock.now(), acc))
 
     protocol.on_step = on_step
-    protocol.run()
+    try:
+        protocol.run()
+    finally:
+        s.decoder = None
+        decoder.close()
+        protocol.close()
     return protocol
 
 
@@ -269,7 +298,8 @@ def _phases(s: _Session, phase: str, training_state: TrainingState | None,
                 continue
             model = result.model
     else:
-        model = ErrPModel.load(s.run_dir / MODEL_NAME)
+        amp = s.devices.amplifier
+        model = load_model(s.run_dir / MODEL_NAME, amp.channel_names, amp.sampling_rate)
     return _run_testing(s, model, testing_snap)
 
 
@@ -304,6 +334,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
                      FilteredSignal(len(amp.channel_names), amp.sampling_rate), clock.new_event(),
                      rng, on_progress, review)
+        s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
+                                      len(amp.channel_names))
         unsubscribe = [bus.subscribe(Event, recorder.event),
                        bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
                            (e.t, e.is_error)) if e.phase == "training" else None)]
@@ -380,6 +412,7 @@ def _prepare_resume(
             from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
     keep = rec.eeg_t < from_t
     s.signal.feed(rec.eeg[keep], rec.eeg_t[keep])
+    s.raw_tail.append(rec.eeg[keep][-s.raw_tail.capacity:], rec.eeg_t[keep][-s.raw_tail.capacity:])
     s.feed_after = from_t
     s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
                             if e["type"] == "MoveCommanded" and e["phase"] == "training"

@@ -14,14 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.clock import ClockEvent
 from errloop.core.config import LearningConfig, TestingConfig
-from errloop.core.events import ErrPDecision, IterationEnded, PhaseChanged
+from errloop.core.events import ErrPDecision, ErrPWindowLost, IterationEnded, PhaseChanged
 from errloop.core.grids import Cell, diamond_grid
+from errloop.core.model import ErrPModel
 from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner
 
-from .errp import ErrPModel, FilteredSignal
 from .machine import StateMachine, Transition
 from .steps import StepContext, execute_move, reposition
 
@@ -34,8 +33,9 @@ TESTING_TRANSITIONS = (
     Transition("ready", "command", "moving", "cursor (and VT vibration) at command time"),
     Transition("moving", "arrived", "listening", "robot reached the commanded cell"),
     Transition("listening", "window_complete", "deciding", "EEG up to command + delay + window"),
-    Transition("listening", "window_missing", "learning", "stream gap: no decision, no ErrP"),
-    Transition("deciding", "decision", "learning", "ErrPDecision published"),
+    Transition("listening", "window_missing", "learning",
+               "ErrPWindowLost (or no EEG in time): no decision, no ErrP"),
+    Transition("deciding", "decision", "learning", "the online decoder's ErrPDecision"),
     Transition("learning", "updated", "waiting", "learner updated (Eq. 2 every step)"),
     Transition("waiting", "interval_elapsed", "ready", "2.5 s after the command: next step"),
     Transition("waiting", "target_reached", "returning", "iteration over: back to the start"),
@@ -97,15 +97,18 @@ class TestingProtocol:
         learning: LearningConfig,
         ctx: StepContext,
         model: ErrPModel,
-        signal: FilteredSignal,
-        new_data: ClockEvent,
         rng: np.random.Generator,
         learner_rng: np.random.Generator,
         state: TestingState | None = None,
         on_step: Callable[[TestingStep, TestingProtocol], None] | None = None,
     ) -> None:
-        self.config, self.ctx, self.model, self.signal = config, ctx, model, signal
-        self.new_data, self.rng, self.on_step = new_data, rng, on_step
+        self.config, self.ctx, self.model = config, ctx, model
+        self.rng, self.on_step = rng, on_step
+        # the online decoder answers every testing move with a decision or a lost window
+        self._outcomes: dict[int, ErrPDecision | ErrPWindowLost] = {}
+        self._outcome = ctx.clock.new_event()
+        self._unsubscribe = [ctx.bus.subscribe(ErrPDecision, self._on_outcome),
+                             ctx.bus.subscribe(ErrPWindowLost, self._on_outcome)]
         self.grid = diamond_grid(config.grid_radius)
         self.targets: tuple[Cell, Cell] = self.grid.targets(config.targets)
         self.route = RouteLearner(self.grid, self.targets, learning, learner_rng)
@@ -224,24 +227,27 @@ class TestingProtocol:
         if self.on_step is not None:
             self.on_step(record, self)
 
+    def _on_outcome(self, event: ErrPDecision | ErrPWindowLost) -> None:
+        self._outcomes[event.trial] = event
+        self._outcome.set()
+
     def _decide(self, trial: int, t: float) -> bool | None:
-        """Wait for the epoch's EEG, classify it, publish the decision (None when missing)."""
+        """Wait for the decoder's answer on this move's window (None when it was lost)."""
         clock, model = self.ctx.clock, self.model
-        start = t + model.delay
-        last_sample_t = start + (model.n_samples - 1) / model.sampling_rate
+        last_sample_t = t + (model.start_sample + model.window_samples - 1) / model.sampling_rate
         clock.sleep_until(last_sample_t)
         give_up = last_sample_t + self.EEG_GRACE_S
-        while self.signal.last_time < last_sample_t and clock.now() < give_up:
-            self.new_data.clear()
-            clock.wait(self.new_data, give_up - clock.now())
-        epoch = self.signal.window(start, model.n_samples)
-        if epoch is None:
+        while trial not in self._outcomes and clock.now() < give_up:
+            self._outcome.clear()
+            clock.wait(self._outcome, give_up - clock.now())
+        outcome = self._outcomes.pop(trial, None)
+        if not isinstance(outcome, ErrPDecision):
             self.machine.fire("window_missing")
             return None
         self.machine.fire("window_complete")
-        score = model.score(epoch)
-        now = clock.now()
-        self.ctx.bus.publish(ErrPDecision(t=now, trial=trial, is_error=score > 0, score=score,
-                                          delay=model.delay, latency=now - last_sample_t))
         self.machine.fire("decision")
-        return score > 0
+        return outcome.is_error
+
+    def close(self) -> None:
+        for unsubscribe in self._unsubscribe:
+            unsubscribe()
