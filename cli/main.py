@@ -29,6 +29,7 @@ SUBCOMMANDS = (
     "errloop.cli.robot_server",
     "errloop.cli.overlay",
     "errloop.cli.calibrate",
+    "errloop.cli.ur_sim",
 )
 
 

@@ -38,6 +38,7 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "lsl"): "errloop.devices.lsl_amplifier:LSLAmplifier",
     ("amplifier", "playback"): "errloop.devices.playback:PlaybackAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
+    ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
     ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
     ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
     ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",

@@ -43,6 +43,7 @@ from errloop.core.recording import (
     write_json_atomic,
 )
 from errloop.devices.base import DeviceContext, StreamState
+from errloop.devices.lsl_outlet import EventMarkerOutlet
 
 from .control import SessionControl
 from .devices import DeviceSet
@@ -340,6 +341,9 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                        bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
                            (e.t, e.is_error)) if e.phase == "training" else None)]
         faults = FaultMonitor(config.faults, ctx)
+        # on the wall clock event times are LSL times: any LSL recorder gets the markers
+        markers = (EventMarkerOutlet(bus, f"errloop-{config.session.name}-markers")
+                   if realtime else None)
         if ui:
             from errloop.sims.wiring import attach_camera
             from errloop.ui.server import UiServer
@@ -365,6 +369,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 clock.join(acquisition, timeout=10.0)
             finally:
                 sims.close()
+                if markers is not None:
+                    markers.close()
                 if s.gui is not None:
                     s.gui.stop()
                 faults.close()

@@ -50,7 +50,9 @@ class SimStreamer:
         self.bus = EventBus()
         generator = subject_eeg(settings.subject, settings.seed, sampling_rate=settings.rate)
         self.amplifier = SimAmplifier(DeviceContext(self.clock, self.bus), generator)
-        self.person = SimulatedPerson(self.bus, self.amplifier, person)
+        # a stream runs indefinitely: no attention drift unless asked for
+        self.person = SimulatedPerson(self.bus, self.amplifier,
+                                      person or PersonModel(lapse_end=None))
         self.eeg = EEGOutlet(settings.name, generator.channel_names, settings.rate,
                              source_id=f"{settings.name}-eeg")
         self.markers = (EventMarkerOutlet(self.bus, f"{settings.name}-markers",
@@ -71,7 +73,7 @@ class SimStreamer:
     def _guarded(self) -> None:
         try:
             self._run()
-        except BaseException as exc:  # re-raised by stop() / check()
+        except BaseException as exc:  # noqa: BLE001 - re-raised by stop() / check()
             self._error = exc
 
     def _run(self) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -18,9 +19,10 @@ from errloop.devices.base import DeviceContext, DeviceError, StreamState
 from errloop.devices.lsl_amplifier import LSLAmplifier, MontageMismatch
 from errloop.devices.lsl_outlet import EEGOutlet, EventMarkerOutlet
 from errloop.devices.registry import create_device
+from pylsl.util import LostError
 from errloop.sims.montage import PAPER_MONTAGE
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(120)
 FS = 256.0
 
 
@@ -204,7 +206,7 @@ def test_mne_lsl_reads_our_stream_and_markers_carry_event_times():
         inlet.open_stream(5.0)
         assert markers.wait_for_consumers(5.0)
         now = pylsl.local_clock()
-        data, stamps = _block(0, 256)
+        data, _ = _block(0, 256)
         outlet.push(data, now - 1.0 + np.arange(256) / FS)
         event = MoveCommanded(t=now - 0.5, phase="training", trial=1, from_cell=(0, 0),
                               to_cell=(1, 0), direction="right", target=(3, 0), is_error=False)
@@ -230,11 +232,11 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
     name = _name()
     proc = subprocess.Popen(
         [sys.executable, "-m", "errloop.cli", "stream", "--sim", "--name", name,
-         "--seconds", "6", "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
+         "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
     amp = LSLAmplifier(context, stream_name=name)
     inlet = None
     try:
-        amp.open(10.0)
+        amp.open(60.0)  # the process may take a while to start on a busy machine
         found = pylsl.resolve_bypred(f"name='{name}-markers'", 1, 5.0)
         inlet = pylsl.StreamInlet(found[0], recover=False)
         inlet.open_stream(5.0)
@@ -248,5 +250,156 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
     finally:
         del inlet
         amp.close()
-        _, err = proc.communicate(timeout=20)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
+    assert "pushed" in err
+
+
+def test_stalled_stream_is_reported_and_the_resumed_data_marked(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name, stall_s=0.3)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 64))
+        assert _read_until(amp, 64)
+        stalled = time.monotonic()
+        while amp.stream_state is StreamState.OK and time.monotonic() - stalled < 3:
+            amp.read(0.05)
+        assert time.monotonic() - stalled < 1.0
+        outlet.push(*_block(1000, 16))  # the source skipped samples 64..999
+        chunks = _read_until(amp, 16)
+        assert chunks[0].gap_before and amp.stream_state is StreamState.OK
+        assert [e.condition for e in log.of_type(DeviceCondition)] == ["stream_lost", "ok"]
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def test_a_reader_that_falls_behind_gets_a_marked_gap(ctx):
+    context, log = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name, buffer_s=1.0)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 600))
+        deadline = time.monotonic() + 5
+        while amp._buffer.total_written < 600 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        chunk = amp.read(1.0)
+        assert chunk.gap_before and len(chunk) == 256 and amp.lost_samples == 344
+        assert np.array_equal(chunk.data, _block(344, 256)[0])
+        assert "overflow" in [e.condition for e in log.of_type(DeviceCondition)]
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def _info(labels, unit="microvolts", fmt=pylsl.cf_float32, rate=FS):
+    info = pylsl.StreamInfo("x", "EEG", len(labels), rate, fmt, "x")
+    channels = info.desc().append_child("channels")
+    for label in labels:
+        ch = channels.append_child("channel")
+        ch.append_child_value("label", label)
+        ch.append_child_value("unit", unit)
+    return info
+
+
+def test_montage_check_units_and_formats(ctx):
+    context, _ = ctx
+    amp = LSLAmplifier(context, stream_name="x")
+    assert amp.check_montage(_info(PAPER_MONTAGE)) == 1.0
+    assert amp.check_montage(_info(PAPER_MONTAGE, unit="volts")) == 1e6
+    with pytest.raises(MontageMismatch, match="format int16"):
+        amp.check_montage(_info(PAPER_MONTAGE, fmt=pylsl.cf_int16))
+    with pytest.raises(MontageMismatch, match="channel units \\['furlongs'\\]"):
+        amp.check_montage(_info(PAPER_MONTAGE, unit="furlongs"))
+    relaxed = LSLAmplifier(context, stream_name="x", check_labels=False)
+    assert relaxed.check_montage(_info([f"ch{i}" for i in range(16)])) == 1.0
+
+
+def test_a_failing_pull_thread_surfaces_in_read(ctx, monkeypatch):
+    context, _ = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    amp = LSLAmplifier(context, stream_name=name)
+
+    def broken(data, stamps):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(amp, "_ingest", broken)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.push(*_block(0, 8))
+        with pytest.raises(DeviceError, match="pull thread failed.*disk on fire"):
+            for _ in range(50):
+                amp.read(0.1)
+    finally:
+        amp.close()
+        outlet.close()
+
+
+def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
+    import json
+
+    from errloop.core.config import parse_config
+    from errloop.core.recording import load_recording
+    from errloop.protocol.session import run_session
+
+    session = _name()
+    config = parse_config(f'[session]\nname = "{session}"\n[training]\ntrials = 3\n'
+                          "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n"
+                          "[testing]\ntrials = 0\n")
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(
+        run=run_session(config, realtime=True, run_dir=tmp_path / "run")), daemon=True)
+    thread.start()
+    found = pylsl.resolve_bypred(f"name='errloop-{session}-markers'", 1, 20.0)
+    assert found, "no marker stream"
+    inlet = pylsl.StreamInlet(found[0], recover=False)
+    markers = []
+    try:
+        inlet.open_stream(5.0)
+        deadline = time.monotonic() + 60
+        while thread.is_alive() and time.monotonic() < deadline:
+            try:
+                sample, t = inlet.pull_sample(timeout=0.1)
+            except LostError:  # the session ended and took its outlet with it
+                break
+            if sample is not None:
+                markers.append((json.loads(sample[0]), t))
+        thread.join(10)
+    finally:
+        del inlet
+    assert "run" in result
+    moves = [(m, t) for m, t in markers if m["type"] == "MoveCommanded"]
+    recorded = [e for e in load_recording(tmp_path / "run" / "session.xdf").events
+                if e["type"] == "MoveCommanded"]
+    # markers pushed before the inlet connected are not replayed by LSL
+    by_trial = {e["trial"]: e["t"] for e in recorded}
+    assert len(recorded) == 3 and len(moves) >= 2
+    assert all(t == pytest.approx(by_trial[m["trial"]], abs=1e-9) for m, t in moves)
+
+
+def test_open_close_many_times(ctx):
+    context, _ = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
+    try:
+        for k in range(5):
+            amp = LSLAmplifier(context, stream_name=name)
+            amp.open(5.0)
+            assert outlet.wait_for_consumers(5.0)
+            outlet.push(*_block(100 * k, 4))
+            assert sum(len(c) for c in _read_until(amp, 4)) == 4
+            amp.close()
+            amp.close()  # idempotent
+            assert amp._thread is None
+    finally:
+        outlet.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -92,7 +94,7 @@ def test_person_judges_against_their_target_and_locks_to_the_first_stimulus():
     assert [i.is_error for i in infos] == [True, False]
 
 
-def _session(model: PersonModel, n: int = 1500, interval: float = 2.0):
+def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training"):
     clock, bus, amp = _amp()
     log = EventLog(bus, StimulusPerceived)
     rng = np.random.default_rng(1)
@@ -102,7 +104,8 @@ def _session(model: PersonModel, n: int = 1500, interval: float = 2.0):
         for k in range(1, n + 1):
             t = k * interval
             error = bool(rng.random() < 0.5)
-            bus.publish(_move(k, t, (0, 0), (-1, 0) if error else (1, 0)))
+            move = _move(k, t, (0, 0), (-1, 0) if error else (1, 0))
+            bus.publish(dataclasses.replace(move, phase=phase))
             bus.publish(CursorShown(t=t, trial=k, cell=(0, 0)))
         for d in detach:
             d()
@@ -117,16 +120,37 @@ def test_fixed_detection_accuracy(accuracy):
     assert all(p.attended for p in perceived)  # no lapses on top of a fixed accuracy
 
 
-def test_attention_lapses_drift_over_the_session():
-    perceived = _session(PersonModel(lapse_start=0.1, lapse_end=0.6, drift_s=3000.0))
+def test_attention_lapses_drift_after_training():
+    model = PersonModel(lapse_start=0.1, lapse_end=0.6, drift_s=3000.0)
+    perceived = _session(model, phase="route_learning")
     errors = [p for p in perceived if p.is_error]
     early = np.mean([not p.attended for p in errors if p.t < 800])
     late = np.mean([not p.attended for p in errors if p.t > 2200])
     assert early == pytest.approx(0.15, abs=0.07) and late == pytest.approx(0.55, abs=0.07)
     assert all(p.attended for p in perceived if not p.is_error)
+    steady = [p for p in _session(model) if p.is_error]  # training: the preset's rate
+    assert np.mean([not p.attended for p in steady if p.t > 2200]) == pytest.approx(0.1, abs=0.05)
 
 
 def test_real_amplifiers_get_no_person():
     assert attach_simulations(object(), EventBus()) == []  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="accuracy"):
         PersonModel(accuracy=1.5)
+
+
+def test_sim_amplifier_in_real_time():
+    from errloop.core.clock import WallClock
+    from errloop.sims.presets import subject_eeg
+
+    clock = WallClock()
+    amp = SimAmplifier(DeviceContext(clock, EventBus()), subject_eeg("S01"))
+    amp.open()
+    total = len(amp.read(1.0))
+    clock.sleep(0.3)
+    chunk = amp.read(1.0)
+    now = clock.now()
+    total += len(chunk)
+    assert chunk.timestamps[-1] <= now < chunk.timestamps[-1] + 0.1
+    assert abs(total - ((chunk.timestamps[-1] - amp.t0) * 256 + 1)) < 1e-6
+    assert 0.3 * 256 <= total <= 0.6 * 256
+    amp.close()

@@ -42,7 +42,7 @@ from aiohttp import WSMsgType, web
 
 from errloop.core.clock import Clock
 from errloop.core.config import SessionConfig
-from errloop.core.events import CursorShown, Event, EventBus
+from errloop.core.events import ArrivalEvent, CursorShown, Event, EventBus, MovementOnset
 from errloop.core.grids import Cell, Grid
 from errloop.core.overlay import Homography, default_homography
 from errloop.devices.base import Camera, Frame
@@ -50,6 +50,7 @@ from errloop.protocol.control import ControlState, SessionControl
 from errloop.protocol.devices import DeviceSet
 
 from .dashboard import Dashboard
+from .overlay_check import OverlayCheck
 from .scene import PersonScene, SceneState, grid_layout
 
 __all__ = ["FRAME_HEADER", "UiServer", "is_loopback"]
@@ -92,8 +93,8 @@ class _PersonClient:
 class UiServer:
     """The GUI of one session; ``start()`` serves it, ``stop()`` shuts it down (idempotent).
 
-    ``clock`` must run in real time (a WallClock) while browsers are attached: display
-    times are mapped onto it. ``port=0`` picks a free port (see :attr:`url`).
+    ``clock`` must run in real time (a WallClock): display times are mapped onto it.
+    ``port=0`` picks a free port (see :attr:`url`).
     """
 
     def __init__(
@@ -112,8 +113,12 @@ class UiServer:
         jpeg_quality: int = 80,
         eeg_seconds: float = 5.0,
         average_channel: str = "FCz",
+        marker_colour: Sequence[int] | None = (230, 13, 13),
         announce: Callable[[str], None] | None = None,
     ) -> None:
+        if not clock.realtime:
+            raise ValueError("the GUI needs a real-time session clock (display times are "
+                             "mapped onto it): run the session with --realtime")
         self.bus, self.control, self.clock = bus, control, clock
         self.host, self.port = host, port
         self.token = token if token is not None else (
@@ -122,7 +127,12 @@ class UiServer:
         size = camera.resolution if camera is not None else (640, 480)
         self.homography = homography or default_homography(size, diamond_radius)
         self.jpeg_quality = jpeg_quality
+        #: Live overlay-vs-marker check on the video (None: no camera or no marker colour).
+        self.overlay_check = (OverlayCheck(self.homography, marker_colour)
+                              if camera is not None and marker_colour is not None else None)
+        self._check_pushed = 0.0
         self.scene = PersonScene(line_length, diamond_radius)
+        self._layout_sent = self.scene.state.grid.name  # new clients get it on connecting
         self.dashboard = Dashboard(eeg_seconds=eeg_seconds, average_channel=average_channel)
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -287,7 +297,7 @@ class UiServer:
     def show(self, grid: Grid | None = None, target: Cell | None = None,
              target_visible: bool | None = None) -> None:
         """Set the person's grid/target explicitly (otherwise they follow the events)."""
-        self._send_scene(self.scene.show(grid, target, target_visible), layout=True)
+        self._send_scene(self.scene.show(grid, target, target_visible))
 
     def wait_for_start(self, timeout: float) -> bool:
         """Block the session until the operator presses Start (True) or ``timeout`` (False)."""
@@ -302,9 +312,14 @@ class UiServer:
 
     def _on_event(self, event: Event) -> None:
         """Runs in the publisher's thread: update the models, hand sending to the loop."""
+        if self.overlay_check is not None:
+            if isinstance(event, ArrivalEvent):
+                self.overlay_check.arrived(event.cell, event.t)
+            elif isinstance(event, MovementOnset):
+                self.overlay_check.moving()
         new_scene = self.scene.apply(event)
         if new_scene is not None:
-            self._send_scene(new_scene, layout=True)
+            self._send_scene(new_scene)
         for name in self.dashboard.apply(event):
             self._send_operators(getattr(self.dashboard, f"{name}_message")())
 
@@ -316,19 +331,23 @@ class UiServer:
             except RuntimeError:  # the loop closed between the check and the call
                 pass
 
-    def _send_scene(self, state: SceneState, layout: bool) -> None:
+    def _send_scene(self, state: SceneState) -> None:
+        """The scene to every person's view, preceded by the layout when the grid changed."""
         msgs = []
-        if layout:
+        if state.grid.name != self._layout_sent:
+            self._layout_sent = state.grid.name
             msgs.append(grid_layout(state.grid, self.homography))
         msgs.append(state.to_message())
         for msg in msgs:
-            self._call(self._broadcast, list(self._persons), json.dumps(msg))
+            self._call(self._broadcast, "person", json.dumps(msg))
 
     def _send_operators(self, message: dict[str, Any] | None) -> None:
         if message is not None:
-            self._call(self._broadcast, list(self._operators), json.dumps(message))
+            self._call(self._broadcast, "operator", json.dumps(message))
 
-    def _broadcast(self, sockets: list[web.WebSocketResponse], text: str) -> None:
+    def _broadcast(self, role: str, text: str) -> None:
+        """Send to every client of ``role``; runs on the loop, which owns the client sets."""
+        sockets = list(self._persons) if role == "person" else list(self._operators)
         for ws in sockets:
             if not ws.closed:
                 asyncio.ensure_future(self._safe_send(ws, text))
@@ -349,7 +368,7 @@ class UiServer:
                 continue
             for msg in (self.dashboard.eeg_message(), self.dashboard.averages_message()):
                 if msg is not None:
-                    self._broadcast(list(self._operators), json.dumps(msg))
+                    self._broadcast("operator", json.dumps(msg))
 
     # ---------------------------------------------------------------------- video
 
@@ -366,6 +385,12 @@ class UiServer:
                 return
             self._frame = (_jpeg(frame.image, self.jpeg_quality), frame.t, frame.index)
             self._call(self._offer_frame)
+            check = self.overlay_check
+            if check is not None:
+                check.frame(frame)
+                if frame.t - self._check_pushed >= 1.0:
+                    self._check_pushed = frame.t
+                    self.set_health("overlay", **check.health())
 
     def _offer_frame(self) -> None:
         """Send the newest frame to every person client that drew its previous one."""
@@ -420,14 +445,14 @@ class UiServer:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         client = _PersonClient(ws)
-        state = self.scene.state
-        client.reported_seq = state.cursor_seq  # only changes after connecting are reported
+        # registered first: every change from now on is broadcast to it as well
+        client.reported_seq = self.scene.state.cursor_seq  # later changes are reported
         self._persons[ws] = client
         self._display_health()
         try:
             await ws.send_json(self._hello("person"))
-            await ws.send_json(grid_layout(state.grid, self.homography))
-            await ws.send_json(state.to_message())
+            await ws.send_json(grid_layout(self.scene.state.grid, self.homography))
+            await ws.send_json(self.scene.state.to_message())
             self._offer_frame()
             async for msg in ws:
                 if msg.type != WSMsgType.TEXT:
