@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from errloop.core.calibration import CalibrationResult
 from errloop.core.config import load_config
 from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
 
@@ -64,6 +65,21 @@ class ProgressLine:
             self.stream.flush()
 
 
+def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bool:
+    """Show the calibration table on the terminal; the operator accepts or re-runs training."""
+    stream.write("\ncalibration (10-fold CV per delay):\n  delay   AUC     C     E\n")
+    for d, a, c, e in zip(result.delays, result.auc_per_delay, result.c_per_delay,
+                          result.e_per_delay, strict=True):
+        mark = "  <- best" if d == result.best_delay else ""
+        stream.write(f"  {d:4.1f}  {a:5.2f} {c:5.2f} {e:5.2f}{mark}\n")
+    while True:
+        answer = read("accept this decoder [a] or re-run the training [r]? ").strip().lower()
+        if answer in ("a", "accept", ""):
+            return True
+        if answer in ("r", "rerun", "re-run"):
+            return False
+
+
 def _run(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.resume is None):
         raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
@@ -72,13 +88,14 @@ def _run(args: argparse.Namespace) -> int:
         if args.resume is not None:
             try:
                 result = resume_session(args.resume, realtime=args.realtime or args.ui,
-                                        on_progress=line, ui=args.ui)
+                                        on_progress=line, ui=args.ui, review=ask_operator)
             except ResumeError as exc:
                 raise CliError(str(exc), code=2) from None
         else:
             config = load_config(args.config)
             result = run_session(config, realtime=args.realtime or args.ui,
-                                 run_dir=args.output, on_progress=line, ui=args.ui)
+                                 run_dir=args.output, on_progress=line, ui=args.ui,
+                                 review=ask_operator)
     finally:
         if line is not None:
             line.close()

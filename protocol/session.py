@@ -312,6 +312,12 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              review: Callable[[CalibrationResult], bool] | None,
              control_hook: Callable[[SessionControl], None] | None,
              resume: Recording | None, ui: bool = False) -> dict[str, Any]:
+    if config.calibration.review == "operator":
+        if review is None:
+            raise ValueError("calibration.review = 'operator' needs a review callback "
+                             "(errloop run asks on the terminal)")
+    else:
+        review = None
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
     devices = DeviceSet.from_config(config.devices,
