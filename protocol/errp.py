@@ -49,10 +49,6 @@ class FilteredSignal:
         self._gap[self.n] = gap_before
         self.n = need
 
-    @property
-    def last_time(self) -> float:
-        return float(self._t[self.n - 1]) if self.n else -np.inf
-
 
 def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequence[bool],
                       delays: Sequence[float], window_s: float, folds: int, decoder: str,

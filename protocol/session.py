@@ -97,7 +97,6 @@ class _Session:
     ctx: StepContext
     recorder: SessionRecorder
     signal: FilteredSignal
-    new_data: ClockEvent
     rng: np.random.Generator
     on_progress: Callable[[Progress], None] | None
     review: Callable[[CalibrationResult], bool] | None
@@ -165,7 +164,6 @@ def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
                 s.raw_tail.append(chunk.data[keep], chunk.timestamps[keep])
                 if s.decoder is not None:
                     s.decoder.feed(chunk.data[keep], chunk.timestamps[keep], gap)
-            s.new_data.set()
             if s.gui is not None:
                 s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
                                amplifier.sampling_rate)
@@ -339,8 +337,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
                                    clock.now(), header, units=amp.units, resume=resume is not None)
         s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
-                     FilteredSignal(len(amp.channel_names), amp.sampling_rate), clock.new_event(),
-                     rng, on_progress, review)
+                     FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
+                     on_progress, review)
         s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
                                       len(amp.channel_names))
         unsubscribe = [bus.subscribe(Event, recorder.event),
