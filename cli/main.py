@@ -22,13 +22,14 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 SUBCOMMANDS = (
     "errloop.cli.run",
     "errloop.cli.devices",
-    "errloop.cli.cuffs",
+    "errloop.cli.report",
     "errloop.cli.study",
+    "errloop.cli.stream",
+    "errloop.cli.cuffs",
     "errloop.cli.robot_server",
-    "errloop.cli.ur_sim",
     "errloop.cli.overlay",
     "errloop.cli.calibrate",
-    "errloop.cli.stream",
+    "errloop.cli.ur_sim",
 )
 
 

@@ -25,6 +25,7 @@ __all__ = [
     "CalibrationConfig",
     "ConfigError",
     "DevicesConfig",
+    "FaultsConfig",
     "FeedbackConfig",
     "GuiConfig",
     "LearningConfig",
@@ -105,13 +106,18 @@ class CalibrationConfig:
     )
     window_s: float = param(0.8, min=0.1, max=3.0, help="Epoch length")
     folds: int = param(10, min=2, help="Stratified cross-validation folds")
+    review: str = param("auto", choices=("auto", "operator"),
+                        help="Accept the calibration automatically or ask the operator")
+    min_auc: float = param(0.0, min=0.0, max=1.0,
+                           help="In auto review: re-run training once if the CV AUC is below this")
     decoder: str = param("paper", choices=("paper", "xdawn", "best"),
                          help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
 
 
 @dataclass
 class TestingConfig:
-    trials: int = param(600, min=1, help="Robot steps in the testing phase")
+    trials: int = param(600, min=0,
+                        help="Robot steps in the testing phase; 0 = training only (no decoder)")
     route_trials: int = param(500, min=0, help="Of those, route learning with the target known")
     grid_radius: int = param(3, min=1, help="Diamond |x| + |y| <= radius")
     targets: str = param(
@@ -159,6 +165,15 @@ class FeedbackConfig:
         help="VT session whose cuffs' link is lost: pause until it returns, or go on with "
         "visual feedback only (marked in the recording)",
     )
+
+
+@dataclass
+class FaultsConfig:
+    policy: str = param("pause", choices=("pause", "abort"),
+                        help="On a device fault: stop the robot and pause, or abort the session")
+    recovery: str = param("auto", choices=("auto", "operator"),
+                          help="After a fault clears: resume by itself, or wait for the operator")
+    max_pause_s: float = param(600.0, min=1.0, help="Abort when paused by a fault longer than this")
 
 
 @dataclass
@@ -223,6 +238,7 @@ class SessionConfig:
     testing: TestingConfig = field(default_factory=TestingConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     gui: GuiConfig = field(default_factory=GuiConfig)
     #: Where the config came from (not a TOML key).
@@ -400,7 +416,7 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             )
     if not config.training.orientations:
         problems.append(f"{where(('training', 'orientations'))}training.orientations: is empty")
-    if config.testing.route_trials > config.testing.trials:
+    if 0 < config.testing.trials < config.testing.route_trials:
         problems.append(
             f"{where(('testing', 'route_trials'))}testing.route_trials: "
             f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"

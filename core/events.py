@@ -27,6 +27,8 @@ __all__ = [
     "MoveCommanded",
     "MovementOnset",
     "PhaseChanged",
+    "SessionResumed",
+    "CalibrationFinished",
     "StimulusPerceived",
     "TrialStarted",
     "VibrationStarted",
@@ -139,11 +141,21 @@ class DeviceCondition(Event):
 
 
 @dataclass(frozen=True, kw_only=True)
-class FeedbackModeChanged(Event):
-    """The feedback given from now on changed (e.g. cuffs lost: visual only)."""
+class SessionResumed(Event):
+    """A session continues from a checkpoint; recorded events from ``from_t`` on are superseded."""
 
-    mode: str  # "visual" | "visuotactile"
-    reason: str = ""
+    from_t: float
+    phase: str
+    trial: int  # trials of ``phase`` already completed
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrationFinished(Event):
+    delay: float
+    auc: float
+    c: float
+    e: float
+    accepted: bool
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -154,6 +166,14 @@ class StimulusPerceived(Event):
     is_error: bool  # the truth for the person's target
     judged_error: bool  # what the brain signals (an ErrP follows it when attended)
     attended: bool  # False: an attention lapse, no ErrP
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeedbackModeChanged(Event):
+    """The feedback given from now on changed (e.g. cuffs lost: visual only)."""
+
+    mode: str  # "visual" | "visuotactile"
+    reason: str = ""
 
 
 _EVENT_TYPES: dict[str, type[Event]] = {}

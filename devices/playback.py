@@ -3,7 +3,7 @@
 ``playback:///path?speed=1&loop=false&timestamps=original&start_s=0`` replays, on the
 session clock (virtual or real time), one of:
 
-* a run folder of :mod:`errloop.core.recording` (``eeg.json`` + raw samples),
+* a run folder of a session (its ``session.xdf``, see :mod:`errloop.core.recording`),
 * an ``.xdf`` file (its first EEG stream, read with pyxdf),
 * an ``.npz`` with ``data`` (n, channels) µV, ``channel_names``, ``sampling_rate`` and
   optionally ``timestamps`` (loaded with ``allow_pickle=False``),
@@ -27,7 +27,7 @@ from typing import Self
 import numpy as np
 
 from errloop.core.events import DeviceCondition
-from errloop.core.recording import read_eeg
+from errloop.core.recording import RECORDING_NAME
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -100,11 +100,9 @@ def load_recording(path: str | Path) -> Recording:
     if not path.exists():
         raise FileNotFoundError(f"recording {path} does not exist")
     if path.is_dir():
-        if not (path / "eeg.json").exists():
-            raise ValueError(f"{path}: a run folder needs eeg.json (and eeg.f32, eeg_t.f64)")
-        data, stamps, meta = read_eeg(path)
-        return Recording(data.astype(float), stamps, tuple(meta["channels"]),
-                         float(meta["sampling_rate"]))
+        if not (path / RECORDING_NAME).exists():
+            raise ValueError(f"{path}: a run folder needs its {RECORDING_NAME}")
+        return _from_xdf(path / RECORDING_NAME)
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return _from_npz(path)

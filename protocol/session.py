@@ -1,39 +1,120 @@
-"""Session runner: config -> devices -> protocol phases -> recording in a run folder.
+"""Session runner: config -> devices -> training -> calibration -> testing -> one XDF file.
 
 The same code runs against simulators on the virtual clock (as fast as the CPU allows)
-or against hardware on the wall clock (``realtime=True``).
+or against hardware on the wall clock (``realtime=True``). After every trial the protocol
+state and the learners are snapshotted into the recording, so :func:`resume_session`
+continues an interrupted run from its last completed trial, appending to the same file.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from errloop.core.clock import Clock, VirtualClock, WallClock
-from errloop.core.config import SessionConfig
-from errloop.core.events import Event, EventBus
-from errloop.core.recording import RunRecorder, write_json_atomic
-from errloop.devices.base import DeviceContext
+from errloop.core.buffer import SampleRingBuffer
+from errloop.core.calibration import CalibrationResult
+from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
+from errloop.core.config import SessionConfig, parse_config
+from errloop.core.events import (
+    CalibrationFinished,
+    DeviceCondition,
+    Event,
+    EventBus,
+    MoveCommanded,
+    MovementOnset,
+    PhaseChanged,
+    SessionResumed,
+)
+from errloop.core.model import ErrPModel
+from errloop.core.model_io import load_model, save_model
+from errloop.core.online_decoder import OnlineDecoder
+from errloop.core.recording import (
+    RECORDING_NAME,
+    Recording,
+    SessionRecorder,
+    load_recording,
+    write_json_atomic,
+)
+from errloop.devices.base import DeviceContext, StreamState
 from errloop.devices.lsl_outlet import EventMarkerOutlet
-from errloop.sims.wiring import attach_simulations
 
+from .control import SessionControl
 from .devices import DeviceSet
-from .training import TrainingProtocol, TrainingTrial
+from .errp import FilteredSignal, calibrate_session
+from .faults import FaultMonitor
+from .simlink import SimulationLink
+from .steps import StepContext, reposition
+from .tactile import TactileFeedback
+from .testing import TestingProtocol, TestingStep
+from .training import TrainingProtocol, TrainingState, TrainingTrial
 
-__all__ = ["RunResult", "make_run_dir", "run_session"]
+__all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "resume_session",
+           "run_session"]
 
 ACQUISITION_PERIOD_S = 0.1
+#: Raw EEG kept to start the online decoder's filter warm (its transients last ~2 s).
+RAW_TAIL_S = 20.0
+MODEL_NAME = "decoder.npz"
+#: Calibration re-runs of the training phase allowed in ``review = "auto"``.
+MAX_AUTO_RERUNS = 1
+
+
+class ResumeError(RuntimeError):
+    """The run folder cannot be resumed (finished, or not a session recording)."""
 
 
 @dataclass(frozen=True)
 class RunResult:
     run_dir: Path
     summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the progress line shows; ``accuracy`` is the decoder's so far (testing only)."""
+
+    phase: str
+    done: int
+    total: int
+    session_t: float
+    accuracy: float | None = None
+
+
+@dataclass
+class _Session:
+    config: SessionConfig
+    run_dir: Path
+    clock: Clock
+    bus: EventBus
+    devices: DeviceSet
+    ctx: StepContext
+    recorder: SessionRecorder
+    signal: FilteredSignal
+    rng: np.random.Generator
+    on_progress: Callable[[Progress], None] | None
+    review: Callable[[CalibrationResult], bool] | None
+    training_moves: list[tuple[float, bool]] = field(default_factory=list)
+    feed_after: float = -np.inf  # the filter already holds the recorded EEG up to here
+    #: The last seconds of raw EEG: the online decoder's filter starts warm on them.
+    raw_tail: SampleRingBuffer | None = None
+    decoder_hits: int = 0
+    decoder_total: int = 0
+    gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
+    decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
+
+
+def _software_version() -> str:
+    try:
+        return version("errloop")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def make_run_dir(config: SessionConfig) -> Path:
@@ -46,18 +127,314 @@ def make_run_dir(config: SessionConfig) -> Path:
     return run_dir
 
 
-def _acquire(devices: DeviceSet, recorder: RunRecorder, clock: Clock, stop: Any) -> None:
-    """Move EEG from the amplifier into the recording until ``stop`` is set."""
-    amplifier = devices.amplifier
+# ----------------------------------------------------------------------------- acquisition
+
+
+def _acquire(s: _Session, stop: ClockEvent) -> None:
+    """Move EEG into the recording and the filter; sample the robot; watch the stream.
+
+    The robot is sampled every period while it moves (from its onset event until a sample
+    shows it still) and once a second otherwise: its state is costly to read on a simulated
+    arm and does not change at rest.
+    """
+    amplifier, clock = s.devices.amplifier, s.clock
+    state = StreamState.OK
+    moving = [True]
+    unsubscribe = s.bus.subscribe(MovementOnset, lambda e: moving.__setitem__(0, True))
+    last_robot_t = -np.inf
+    try:
+        _acquire_loop(s, stop, amplifier, clock, state, moving, last_robot_t)
+    finally:
+        unsubscribe()
+
+
+def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
+                  state: StreamState, moving: list[bool], last_robot_t: float) -> None:
     while True:
         stopped = clock.wait(stop, ACQUISITION_PERIOD_S)
         chunk = amplifier.read(timeout=0.0)
         if len(chunk):
             if not np.all(np.isfinite(chunk.data)):
                 raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
-            recorder.samples(chunk.data, chunk.timestamps)
+            s.recorder.eeg(chunk.data, chunk.timestamps)
+            keep = chunk.timestamps >= s.feed_after
+            if keep.any():
+                gap = chunk.gap_before and bool(keep[0])
+                s.signal.feed(chunk.data[keep], chunk.timestamps[keep], gap)
+                s.raw_tail.append(chunk.data[keep], chunk.timestamps[keep])
+                if s.decoder is not None:
+                    s.decoder.feed(chunk.data[keep], chunk.timestamps[keep], gap)
+            if s.gui is not None:
+                s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
+                               amplifier.sampling_rate)
+                s.gui.set_health(amplifier.name, stream=amplifier.stream_state.value,
+                                 samples=s.recorder.n_samples, gap=bool(chunk.gap_before))
+        if moving[0] or clock.now() - last_robot_t >= 1.0:
+            robot = s.devices.manipulator.state()
+            s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
+                             robot.safety.value)
+            moving[0], last_robot_t = robot.moving, robot.t
+        s.recorder.flush_due(clock.now())
+        if amplifier.stream_state is not state:
+            state = amplifier.stream_state
+            s.bus.publish(DeviceCondition(t=clock.now(), device=amplifier.name,
+                                          condition=state.value))
         if stopped:
             return
+
+
+# ---------------------------------------------------------------------------------- phases
+
+
+def _snapshot(s: _Session, phase: str, training: TrainingState | None,
+              testing: TestingProtocol | None) -> None:
+    data = {"phase": phase, "rng": s.rng.bit_generator.state,
+            "training": training.to_dict() if training else None,
+            "testing": testing.snapshot() if testing else None}
+    s.recorder.snapshot(s.clock.now(), data)
+
+
+def _run_training(s: _Session, state: TrainingState | None) -> list[TrainingTrial]:
+    cfg = s.config.training
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="training"))
+
+    def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
+        _snapshot(s, "training", st, None)
+        if s.on_progress:
+            s.on_progress(Progress("training", st.trials_done, cfg.trials, s.clock.now()))
+
+    protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
+    return protocol.run()
+
+
+def _run_calibration(s: _Session) -> CalibrationResult | None:
+    """Train the decoder on the training moves; None when the review asks for a re-run."""
+    c = s.config.calibration
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="calibration", previous="training"))
+    # the last epoch must be complete before calibrating
+    s.clock.sleep(c.window_s + max(c.delays_s) + 2 * ACQUISITION_PERIOD_S)
+    onsets = np.array([t for t, _ in s.training_moves])
+    labels = np.array([e for _, e in s.training_moves])
+    if labels.all() or not labels.any():
+        raise RuntimeError("calibration needs both error and correct training moves")
+    result = calibrate_session(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
+                               c.decoder, s.devices.amplifier.channel_names,
+                               s.config.session.seed)
+    best = {"delay": result.best_delay, "auc": result.auc, "c": result.c, "e": result.e}
+    accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
+    s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
+                                      c=best["c"], e=best["e"], accepted=accepted))
+    table = [{"delay": float(d), "auc": float(a), "c": float(cc), "e": float(e)}
+             for d, a, cc, e in zip(result.delays, result.auc_per_delay, result.c_per_delay,
+                                    result.e_per_delay, strict=True)]
+    write_json_atomic(s.run_dir / "calibration.json",
+                      {"table": table, "best": best, "n_trials": result.n_trials,
+                       "n_errors": result.n_errors, "accepted": accepted,
+                       "calibration": result.to_dict()})
+    if not accepted:
+        return None
+    save_model(result.model, s.run_dir / MODEL_NAME)
+    return result
+
+
+def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> TestingProtocol:
+    cfg = s.config.testing
+    seed = s.config.session.seed
+    amp = s.devices.amplifier
+    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate)
+    decoder.feed(*s.raw_tail.latest(len(s.raw_tail)))  # a warm filter from the first window
+    s.decoder = decoder
+    protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model,
+                               rng=np.random.default_rng([seed, 2]),
+                               learner_rng=np.random.default_rng([seed, 3]))
+    if snap is not None:
+        protocol.restore(snap)
+    else:
+        _snapshot(s, "testing", None, protocol)
+
+    def on_step(step: TestingStep, p: TestingProtocol) -> None:
+        if step.decision is not None:
+            s.decoder_total += 1
+            s.decoder_hits += int(step.decision == step.is_error)
+        _snapshot(s, "testing", None, p)
+        if s.gui is not None:
+            learner = p.target_learner
+            guessed = learner.guess if learner.g is not None and step.mode == "target" else None
+            s.gui.push_qmaps({t: p.route.q[k] for k, t in enumerate(p.targets)}, p.grid,
+                             guessed)
+        if s.on_progress:
+            acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
+            s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
+                                   s.clock.now(), acc))
+
+    protocol.on_step = on_step
+    try:
+        protocol.run()
+    finally:
+        s.decoder = None
+        decoder.close()
+        protocol.close()
+    return protocol
+
+
+def _phases(s: _Session, phase: str, training_state: TrainingState | None,
+            testing_snap: dict[str, Any] | None) -> TestingProtocol | None:
+    """Training (re-run while the calibration review rejects), calibration, testing."""
+    model: ErrPModel | None = None
+    reruns = 0
+    if phase == "training":
+        while model is None:
+            _run_training(s, training_state)
+            if not s.config.testing.trials:
+                return None  # a training-only session: calibration data for later
+            result = _run_calibration(s)
+            if result is None:
+                reruns += 1
+                if s.review is None and reruns > MAX_AUTO_RERUNS:
+                    raise RuntimeError("calibration rejected after a re-run of training")
+                s.training_moves.clear()
+                training_state = None
+                continue
+            model = result.model
+    else:
+        amp = s.devices.amplifier
+        model = load_model(s.run_dir / MODEL_NAME, amp.channel_names, amp.sampling_rate)
+    return _run_testing(s, model, testing_snap)
+
+
+# ---------------------------------------------------------------------------------- runner
+
+
+def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
+             on_progress: Callable[[Progress], None] | None,
+             review: Callable[[CalibrationResult], bool] | None,
+             control_hook: Callable[[SessionControl], None] | None,
+             resume: Recording | None, ui: bool = False) -> dict[str, Any]:
+    if config.calibration.review == "operator":
+        if review is None:
+            raise ValueError("calibration.review = 'operator' needs a review callback "
+                             "(errloop run asks on the terminal)")
+    else:
+        review = None
+    clock: Clock = WallClock() if realtime else VirtualClock()
+    bus = EventBus()
+    devices = DeviceSet.from_config(config.devices,
+                                    DeviceContext(clock=clock, bus=bus, config=config))
+    control = SessionControl(clock, bus)
+    if control_hook is not None:
+        control_hook(control)
+    ctx = StepContext(devices, clock, bus, control, config.feedback, config.session.condition)
+    if config.session.condition == "VT" and devices.vibrotactile is not None:
+        ctx.tactile = TactileFeedback(devices.vibrotactile, config.feedback, clock, bus, control)
+    rng = np.random.default_rng(config.session.seed)
+    snap = resume.snapshots[-1] if resume is not None and resume.snapshots else None
+    with clock.participant():
+        devices.open()
+        amp = devices.amplifier
+        header = {"software": f"errloop {_software_version()}", "created": dt.datetime.now(
+            dt.UTC).isoformat(), "subject": config.session.subject,
+            "condition": config.session.condition, "config": json.dumps(config.to_dict())}
+        recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
+                                   clock.now(), header, units=amp.units, resume=resume is not None)
+        s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
+                     FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
+                     on_progress, review)
+        s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
+                                      len(amp.channel_names))
+        unsubscribe = [bus.subscribe(Event, recorder.event),
+                       bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
+                           (e.t, e.is_error)) if e.phase == "training" else None)]
+        faults = FaultMonitor(config.faults, ctx)
+        # on the wall clock event times are LSL times: any LSL recorder gets the markers
+        markers = (EventMarkerOutlet(bus, f"errloop-{config.session.name}-markers")
+                   if realtime else None)
+        if ui:
+            from errloop.sims.wiring import attach_camera
+            from errloop.ui.server import UiServer
+
+            attach_camera(devices.camera, devices.manipulator)
+            s.gui = UiServer.for_session(config, bus, control, clock, devices)
+            s.gui.start()
+        sims = SimulationLink(amp, bus)
+        training_state = testing_snap = None
+        phase = "training"
+        if resume is not None:
+            phase, training_state, testing_snap = _prepare_resume(s, resume, snap, sims)
+        recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
+        stop = clock.new_event()
+        acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
+        try:
+            testing = _phases(s, phase, training_state, testing_snap)
+            clock.sleep(2 * ACQUISITION_PERIOD_S)
+            bus.publish(PhaseChanged(t=clock.now(), phase="done"))
+        finally:
+            stop.set()
+            try:
+                clock.join(acquisition, timeout=10.0)
+            finally:
+                sims.close()
+                if markers is not None:
+                    markers.close()
+                if s.gui is not None:
+                    s.gui.stop()
+                faults.close()
+                if ctx.tactile is not None:
+                    ctx.tactile.close()
+                for u in unsubscribe:
+                    u()
+                recorder.close()
+                devices.close()
+    steps = testing.steps if testing is not None else []
+    decided = [st for st in steps if st.decision is not None]
+    calibration = run_dir / "calibration.json"
+    summary = {
+        "run_dir": str(run_dir),
+        "session_seconds": clock.now(),
+        "training_trials": len(s.training_moves),
+        "training_errors": int(sum(e for _, e in s.training_moves)),
+        "testing_trials": testing.state.trials_done if testing is not None else 0,
+        "calibration": (json.loads(calibration.read_text())["best"] if calibration.exists()
+                        else None),
+        "decoder_accuracy": (float(np.mean([st.decision == st.is_error for st in decided]))
+                             if decided else None),
+        "route_iterations": list(testing.route.iterations) if testing is not None else [],
+        "eeg_samples": recorder.n_samples,
+        "final_learner": testing.snapshot() if testing is not None else None,
+    }
+    write_json_atomic(run_dir / "summary.json", summary)
+    return summary
+
+
+def _prepare_resume(
+    s: _Session, rec: Recording, snap: dict[str, Any] | None, sims: SimulationLink
+) -> tuple[str, TrainingState | None, dict[str, Any] | None]:
+    """Restore counters, random state and EEG history; put the robot where it was."""
+    if snap is None:
+        phase, training, testing, from_t, cell = "training", None, None, 0.0, (0, 0)
+    else:
+        s.rng.bit_generator.state = snap["rng"]
+        phase = snap["phase"]
+        training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
+        testing = snap["testing"]
+        if training is not None:
+            from_t, cell = training.next_t, training.cell
+        else:
+            from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
+    keep = rec.eeg_t < from_t
+    s.signal.feed(rec.eeg[keep], rec.eeg_t[keep])
+    s.raw_tail.append(rec.eeg[keep][-s.raw_tail.capacity:], rec.eeg_t[keep][-s.raw_tail.capacity:])
+    s.feed_after = from_t
+    s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
+                            if e["type"] == "MoveCommanded" and e["phase"] == "training"
+                            and e["t"] < from_t)
+    reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)
+    # simulations re-live the recorded stimuli, so they continue as the interrupted run would
+    sims.replay(e for e in rec.events if e["t"] < from_t)
+    s.clock.sleep_until(from_t)
+    trial = (training.trials_done if training is not None
+             else testing["state"]["trials_done"] if testing else 0)
+    s.bus.publish(SessionResumed(t=s.clock.now(), from_t=from_t, phase=phase, trial=trial))
+    return phase, training, testing
 
 
 def run_session(
@@ -65,50 +442,56 @@ def run_session(
     *,
     realtime: bool = False,
     run_dir: Path | None = None,
-    on_trial: Callable[[TrainingTrial], None] | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+    review: Callable[[CalibrationResult], bool] | None = None,
+    control_hook: Callable[[SessionControl], None] | None = None,
+    ui: bool = False,
 ) -> RunResult:
-    """Run the session the config describes; everything lands in ``run_dir``."""
-    clock: Clock = WallClock() if realtime else VirtualClock()
-    bus = EventBus()
+    """Run the session the config describes; everything lands in ``run_dir``.
+
+    ``ui`` serves the GUI (person's and operator's views, see ``[gui]``) while it runs.
+    """
     run_dir = run_dir or make_run_dir(config)
-    context = DeviceContext(clock=clock, bus=bus, config=config)
-    devices = DeviceSet.from_config(config.devices, context)
-    rng = np.random.default_rng(config.session.seed)
-    # On the wall clock event times are LSL times: any LSL recorder gets the markers.
-    markers = EventMarkerOutlet(bus, f"errloop-{config.session.name}-markers") if realtime else None
-    with clock.participant():
-        devices.open()
-        recorder = RunRecorder(run_dir, devices.amplifier.channel_names,
-                               devices.amplifier.sampling_rate)
-        unsubscribe = bus.subscribe(Event, recorder.event)
-        detach = attach_simulations(devices.amplifier, bus)
-        write_json_atomic(run_dir / "config.json", config.to_dict())
-        stop = clock.new_event()
-        acquisition = clock.spawn(lambda: _acquire(devices, recorder, clock, stop), "acquisition")
-        try:
-            training = TrainingProtocol(config.training, config.feedback,
-                                        config.session.condition, devices, clock, bus, rng,
-                                        on_trial=on_trial)
-            trials = training.run()
-            clock.sleep(config.calibration.window_s + max(config.calibration.delays_s))
-        finally:
-            stop.set()
-            try:
-                clock.join(acquisition, timeout=10.0)
-            finally:
-                for d in detach:
-                    d()
-                unsubscribe()
-                if markers is not None:
-                    markers.close()
-                recorder.close()
-                devices.close()
-    summary = {
-        "run_dir": str(run_dir),
-        "session_seconds": clock.now(),
-        "training_trials": len(trials),
-        "training_errors": sum(t.is_error for t in trials),
-        "eeg_samples": recorder.n_samples,
-    }
-    write_json_atomic(run_dir / "summary.json", summary)
+    if (run_dir / RECORDING_NAME).exists():
+        raise FileExistsError(f"{run_dir} already holds a recording; use resume to continue it")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run_dir / "config.json", config.to_dict())
+    summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
+                       review=review, control_hook=control_hook, resume=None, ui=ui)
     return RunResult(run_dir=run_dir, summary=summary)
+
+
+def resume_session(
+    run_dir: Path,
+    *,
+    realtime: bool = False,
+    on_progress: Callable[[Progress], None] | None = None,
+    review: Callable[[CalibrationResult], bool] | None = None,
+    control_hook: Callable[[SessionControl], None] | None = None,
+    ui: bool = False,
+) -> RunResult:
+    """Continue an interrupted session from its last completed trial."""
+    path = Path(run_dir) / RECORDING_NAME
+    if not path.exists():
+        raise ResumeError(f"{run_dir}: no {RECORDING_NAME} to resume")
+    if (Path(run_dir) / "summary.json").exists():
+        raise ResumeError(f"{run_dir}: the session finished; nothing to resume")
+    rec = load_recording(path)
+    config = parse_config_dict(rec.config, source=str(path))
+    summary = _execute(config, Path(run_dir), realtime=realtime, on_progress=on_progress,
+                       review=review, control_hook=control_hook, resume=rec, ui=ui)
+    return RunResult(run_dir=Path(run_dir), summary=summary)
+
+
+def config_toml(data: dict[str, Any]) -> str:
+    """A config dict as TOML (JSON scalars and arrays are valid TOML values)."""
+    lines = []
+    for section, values in data.items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {json.dumps(value)}" for key, value in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def parse_config_dict(data: dict[str, Any], source: str) -> SessionConfig:
+    """The config stored in a recording, validated like a TOML file."""
+    return parse_config(config_toml(data), source)

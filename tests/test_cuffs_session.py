@@ -6,7 +6,7 @@ import pytest
 
 from errloop.core.clock import WallClock
 from errloop.core.config import parse_config
-from errloop.core.recording import read_events
+from errloop.core.recording import load_recording
 from errloop.protocol.session import run_session
 from errloop.sims.cuff_controller import CuffController
 from errloop.sims.cuff_emulator import PtyCuffEmulator
@@ -28,12 +28,11 @@ inter_move_s = 0.3
 [feedback]
 vibration_s = 0.1
 move_duration_s = 0.1
-[calibration]
-delays_s = [0.0]
-window_s = 0.1
+[testing]
+trials = 0
 """)
         result = run_session(config, realtime=True, run_dir=tmp_path / "run")
-    events = read_events(result.run_dir)
+    events = load_recording(result.run_dir / "session.xdf").events
     moves = {e["trial"]: e for e in events if e["type"] == "MoveCommanded"}
     vibrations = [e for e in events if e["type"] == "VibrationStarted"]
     assert len(vibrations) == 6 == len(moves)

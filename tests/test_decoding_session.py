@@ -12,8 +12,7 @@ from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.preprocessing import StreamingPreprocessor
 from errloop.devices.base import DeviceContext
 from errloop.sims.amplifier import SimAmplifier
-from errloop.sims.eeg import ResponseModel, SyntheticEEG
-from errloop.sims.person import PersonModel
+from errloop.sims.eeg import SyntheticEEG
 from errloop.sims.wiring import attach_simulations
 from sklearn.metrics import roc_auc_score
 
@@ -25,6 +24,7 @@ def _moves(clock, bus, first_trial, n, rng, labels):
         is_error = bool(rng.random() < 0.25) or k == 0
         labels.append(int(is_error))
         t, trial = clock.now(), first_trial + k
+        # the simulated person judges the move by its cells: left is away from (3, 0)
         to_cell, direction = ((-1, 0), "left") if is_error else ((1, 0), "right")
         bus.publish(MoveCommanded(t=t, phase="p", trial=trial, from_cell=(0, 0),
                                   to_cell=to_cell, direction=direction, target=(3, 0),
@@ -36,8 +36,8 @@ def _moves(clock, bus, first_trial, n, rng, labels):
 @pytest.mark.timeout(240)
 def test_calibrate_then_decode_online_in_virtual_time():
     clock, bus = VirtualClock(), EventBus()
-    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3, response=ResponseModel(errp_uv=25.0, lapse_rate=0.0)))
-    detach = attach_simulations(amp, bus, PersonModel(lapse_end=None))  # no attention drift
+    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3))
+    detach = attach_simulations(amp, bus)
     rng = np.random.default_rng(0)
     onsets = EventLog(bus, MoveCommanded)
     decisions = EventLog(bus, ErrPDecision)

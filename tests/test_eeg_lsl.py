@@ -349,12 +349,13 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
     import json
 
     from errloop.core.config import parse_config
-    from errloop.core.recording import read_events
+    from errloop.core.recording import load_recording
     from errloop.protocol.session import run_session
 
     session = _name()
     config = parse_config(f'[session]\nname = "{session}"\n[training]\ntrials = 3\n'
-                          "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n")
+                          "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n"
+                          "[testing]\ntrials = 0\n")
     result: dict = {}
     thread = threading.Thread(target=lambda: result.update(
         run=run_session(config, realtime=True, run_dir=tmp_path / "run")), daemon=True)
@@ -378,7 +379,8 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
         del inlet
     assert "run" in result
     moves = [(m, t) for m, t in markers if m["type"] == "MoveCommanded"]
-    recorded = [e for e in read_events(tmp_path / "run") if e["type"] == "MoveCommanded"]
+    recorded = [e for e in load_recording(tmp_path / "run" / "session.xdf").events
+                if e["type"] == "MoveCommanded"]
     # markers pushed before the inlet connected are not replayed by LSL
     by_trial = {e["trial"]: e["t"] for e in recorded}
     assert len(recorded) == 3 and len(moves) >= 2

@@ -9,7 +9,8 @@ import pytest
 
 from errloop.core.clock import VirtualClock
 from errloop.core.events import EventBus
-from errloop.core.recording import RunRecorder, read_eeg
+from errloop.core.recording import SessionRecorder
+from errloop.core.recording import load_recording as load_session
 from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.playback import PlaybackAmplifier, Recording, load_recording
 from errloop.devices.registry import create_device
@@ -25,14 +26,15 @@ def run_dir(tmp_path):
     """A run folder recorded from the simulated amplifier (20 s)."""
     clock, bus = VirtualClock(start=100.0), EventBus()
     amp = SimAmplifier(DeviceContext(clock, bus), subject_eeg("S01"))
-    recorder = RunRecorder(tmp_path / "run", amp.channel_names, amp.sampling_rate)
+    recorder = SessionRecorder(tmp_path / "run" / "session.xdf", amp.channel_names,
+                               amp.sampling_rate, clock.now())
     with clock.participant():
         amp.open()
         amp.add_response(101.0, True)
         while clock.now() < 120:
             clock.sleep(0.25)
             chunk = amp.read(0.0)
-            recorder.samples(chunk.data, chunk.timestamps)
+            recorder.eeg(chunk.data, chunk.timestamps)
     recorder.close()
     return tmp_path / "run"
 
@@ -53,12 +55,14 @@ def _play(url: str, seconds: float, period: float = 0.1):
 
 
 def test_playback_of_a_run_folder_reproduces_the_samples_exactly(run_dir):
-    recorded, stamps, meta = read_eeg(run_dir)
+    rec = load_session(run_dir / "session.xdf")
+    recorded, stamps = rec.eeg, rec.eeg_t
     amp, chunks = _play(f"playback://{run_dir}", seconds=25)
     data = np.concatenate([c.data for c in chunks])
     assert np.array_equal(data, recorded)
-    assert np.array_equal(np.concatenate([c.timestamps for c in chunks]), stamps)
-    assert amp.channel_names == tuple(meta["channels"]) and amp.sampling_rate == FS
+    # the XDF path of playback reads with pyxdf's dejittering: equal to well below a sample
+    assert np.allclose(np.concatenate([c.timestamps for c in chunks]), stamps, rtol=0, atol=1e-6)
+    assert amp.channel_names == tuple(rec.channel_names) and amp.sampling_rate == FS
     assert not any(c.gap_before for c in chunks) and amp.ended
 
 

@@ -5,8 +5,8 @@ import pytest
 
 from errloop.core.clock import VirtualClock, WallClock
 from errloop.core.config import parse_config
-from errloop.core.recording import read_events
 from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
+from errloop.core.recording import load_recording
 from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
 from errloop.protocol.session import run_session
@@ -105,10 +105,11 @@ def test_bad_url_parameters():
 
 
 def test_session_on_the_mujoco_arm_is_deterministic(tmp_path):
-    config = parse_config("[session]\nseed = 2\n[training]\ntrials = 30\n")
+    config = parse_config("[session]\nseed = 2\n[training]\ntrials = 30\n[testing]\ntrials = 0\n")
     a = run_session(config, run_dir=tmp_path / "a")
     b = run_session(config, run_dir=tmp_path / "b")
-    ea, eb = read_events(a.run_dir), read_events(b.run_dir)
+    ea = load_recording(a.run_dir / "session.xdf").events
+    eb = load_recording(b.run_dir / "session.xdf").events
     assert ea == eb
     onsets = [e for e in ea if e["type"] == "MovementOnset"]
     assert len(onsets) >= 30

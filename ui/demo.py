@@ -23,6 +23,8 @@ from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext
 from errloop.protocol.control import SessionAborted, SessionControl
 from errloop.protocol.devices import DeviceSet
+from errloop.protocol.steps import StepContext
+from errloop.protocol.tactile import TactileFeedback
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
 from errloop.sims.wiring import attach_camera, attach_simulations
 
@@ -93,10 +95,13 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
             ready.set()
         if wait_start and not ui.wait_for_start(timeout=3600.0):
             raise SessionAborted("nobody pressed Start within an hour")
-        protocol = TrainingProtocol(config.training, config.feedback, config.session.condition,
-                                    devices, clock, bus,
-                                    np.random.default_rng(config.session.seed),
-                                    on_trial=lambda trial: control.checkpoint())
+        ctx = StepContext(devices, clock, bus, control, config.feedback,
+                          config.session.condition)
+        if config.session.condition == "VT" and devices.vibrotactile is not None:
+            ctx.tactile = TactileFeedback(devices.vibrotactile, config.feedback, clock, bus,
+                                          control)
+        protocol = TrainingProtocol(config.training, ctx,
+                                    np.random.default_rng(config.session.seed))
         trials = protocol.run()
     except SessionAborted as exc:
         print(f"stopped: {exc}", file=sys.stderr)

@@ -1,0 +1,67 @@
+"""The session's filtered EEG, kept for calibration: the continuous stream through the same
+streaming pre-processing the online decoder uses (:class:`StreamingPreprocessor`), so the
+training epochs are exactly what the decoder sees live.
+
+A 40-minute session at 256 Hz × 16 channels is ~80 MB as float32 (every training epoch at
+every delay is needed at once).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from errloop.core.calibration import CalibrationResult, calibrate
+from errloop.core.epochs import extract_epochs
+from errloop.core.features import window_length, window_start
+from errloop.core.preprocessing import StreamingPreprocessor
+
+__all__ = ["FilteredSignal", "calibrate_session"]
+
+
+class FilteredSignal:
+    """CAR + causal band-pass with carried state; grows as fed."""
+
+    def __init__(self, n_channels: int, sampling_rate: float) -> None:
+        self.rate = float(sampling_rate)
+        self._pre = StreamingPreprocessor(self.rate, n_channels)
+        self._data = np.empty((1 << 16, n_channels), dtype=np.float32)
+        self._t = np.empty(1 << 16)
+        self._gap = np.zeros(1 << 16, dtype=bool)
+        self.n = 0
+
+    def feed(self, data: np.ndarray, timestamps: np.ndarray, gap_before: bool = False) -> None:
+        if not len(data):
+            return
+        if gap_before:
+            self._pre.reset()  # the carried state belongs to samples before the gap
+        out = self._pre.process(data)
+        need = self.n + len(out)
+        if need > len(self._t):
+            size = max(need, 2 * len(self._t))
+            self._data = np.resize(self._data, (size, self._data.shape[1]))
+            self._t = np.resize(self._t, size)
+            self._gap = np.resize(self._gap, size)
+        self._data[self.n : need] = out
+        self._t[self.n : need] = timestamps
+        self._gap[self.n : need] = False
+        self._gap[self.n] = gap_before
+        self.n = need
+
+
+def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequence[bool],
+                      delays: Sequence[float], window_s: float, folds: int, decoder: str,
+                      channel_names: Sequence[str], seed: int) -> CalibrationResult:
+    """Epochs of the training moves (reported, never padded, when incomplete) -> calibration."""
+    labels = np.asarray(labels, dtype=int)
+    minority = int(min(labels.sum(), len(labels) - labels.sum()))
+    if minority < 2:
+        raise ValueError(f"calibration needs at least 2 error and 2 correct trials, got "
+                         f"{int(labels.sum())} errors in {len(labels)} trials")
+    n = window_start(max(delays), sig.rate) + window_length(window_s, sig.rate)
+    cut = extract_epochs(sig._data[: sig.n], sig._t[: sig.n], onsets, sig.rate, n_samples=n,
+                         labels=labels, gap_before=sig._gap[: sig.n])
+    return calibrate(cut.epochs, cut.labels, sig.rate, delays, window_s,
+                     min(folds, minority), decoder, seed, channel_names=channel_names,
+                     n_jobs=-1)
