@@ -11,6 +11,7 @@ import functools
 import time
 
 import numpy as np
+
 from errloop.core.calibration import calibrate
 from errloop.core.clock import VirtualClock
 from errloop.core.epochs import extract_epochs
@@ -29,7 +30,7 @@ def _session(n_trials: int, errp_uv: float, seed: int):
     labels = (rng.random(n_trials) < 0.25).astype(int)
     eeg = SyntheticEEG(PAPER_MONTAGE, FS, seed=seed, errp_uv=errp_uv)
     onsets = (1.0 + np.arange(n_trials) * 2.5) * FS
-    for onset, err in zip(onsets, labels):
+    for onset, err in zip(onsets, labels, strict=True):
         eeg.add_response(float(onset), bool(err))
     n = int(onsets[-1] + 3 * FS)
     data = eeg.samples(0, n)

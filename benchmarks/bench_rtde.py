@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext

@@ -28,13 +28,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from errloop.core.decoding import DECODERS, ErrPDecoder, decoder_settings, make_decoder
-from errloop.core.features import window_length, window_start
-from errloop.core.model import ErrPModel
 from joblib import Parallel, delayed
 from sklearn.base import clone
 from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
+
+from errloop.core.decoding import DECODERS, ErrPDecoder, decoder_settings, make_decoder
+from errloop.core.features import window_length, window_start
+from errloop.core.model import ErrPModel
 
 __all__ = ["DEFAULT_DELAYS", "CalibrationResult", "DelayScores", "balanced_indices", "calibrate"]
 
@@ -84,7 +85,9 @@ class DelayScores:
                     "c": float(c),
                     "e": float(e),
                 }
-                for d, a, s, c, e in zip(self.delays, self.auc, self.auc_std, self.c, self.e)
+                for d, a, s, c, e in zip(
+                    self.delays, self.auc, self.auc_std, self.c, self.e, strict=True
+                )
             ],
         }
 

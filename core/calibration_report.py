@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from errloop.core.calibration import CalibrationResult
 from errloop.core.recording import write_json_atomic
 

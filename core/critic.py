@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+
 from errloop.core.grids import Cell, Grid
 
 __all__ = ["ErrPCritic", "SimulatedCritic", "errp_bits"]

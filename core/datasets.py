@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from errloop.core.epochs import RejectedEvent, extract_epochs
 from errloop.core.preprocessing import CommonAverageReference, EpochBandPass, preprocess_offline
 

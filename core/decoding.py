@@ -24,10 +24,11 @@ from abc import ABCMeta, abstractmethod
 from typing import Any, ClassVar
 
 import numpy as np
-from errloop.core.features import errp_features
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
+
+from errloop.core.features import errp_features
 
 __all__ = [
     "DECODERS",

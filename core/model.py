@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from errloop.core.decoding import ErrPDecoder
 from errloop.core.features import window_length, window_start
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from errloop.core.decoding import DECODERS, decoder_settings, make_decoder
 from errloop.core.model import ErrPModel
 

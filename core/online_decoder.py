@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from errloop.core.buffer import SampleRingBuffer
 from errloop.core.clock import Clock
 from errloop.core.epochs import find_window

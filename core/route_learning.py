@@ -27,6 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
 from errloop.core.config import LearningConfig, SessionConfig
 from errloop.core.grids import DIRECTIONS, Cell, Grid, diamond_grid, manhattan
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
 from errloop.core.grids import Cell
 from errloop.core.route_learning import RouteLearner
 

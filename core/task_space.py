@@ -173,16 +173,17 @@ class TaskSpace:
             try:
                 self.joints_for_cell(cell)
             except TaskSpaceError as exc:
-                bad.append(f"{tuple(cell)} at {_fmt(self.cell_position(cell))} m: {str(exc).split(': ', 1)[1]}")
+                reason = str(exc).split(": ", 1)[1]
+                bad.append(f"{tuple(cell)} at {_fmt(self.cell_position(cell))} m: {reason}")
         if bad:
-            raise TaskSpaceError(
-                f"{len(bad)} unreachable cell(s): " + " | ".join(bad)
-            )
+            raise TaskSpaceError(f"{len(bad)} unreachable cell(s): " + " | ".join(bad))
 
     def move_duration(self, q0: np.ndarray, q1: np.ndarray, requested: float) -> float:
         """``requested`` or longer, so that the quintic stays within the joint limits."""
-        return max(requested, min_duration(np.asarray(q1) - np.asarray(q0), self.max_speed,
-                                           self.max_acceleration))
+        return max(
+            requested,
+            min_duration(np.asarray(q1) - np.asarray(q0), self.max_speed, self.max_acceleration),
+        )
 
 
 def session_cells(config: Any) -> list[Cell]:

@@ -25,7 +25,9 @@ def min_duration(delta: np.ndarray, max_speed: float, max_acceleration: float) -
     span = float(np.max(np.abs(delta))) if np.size(delta) else 0.0
     if span == 0.0:
         return 0.0
-    return max(PEAK_VELOCITY * span / max_speed, np.sqrt(PEAK_ACCELERATION * span / max_acceleration))
+    return max(
+        PEAK_VELOCITY * span / max_speed, np.sqrt(PEAK_ACCELERATION * span / max_acceleration)
+    )
 
 
 @dataclass(frozen=True)

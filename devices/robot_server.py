@@ -150,7 +150,9 @@ class RobotServer:
             sock.bind(self._bind)
         except OSError as exc:
             sock.close()
-            raise OSError(f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: {exc}") from exc
+            raise OSError(
+                f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: {exc}"
+            ) from exc
         self._sock = sock
         self._t0 = self.clock.now() - self.backend.now()
         self._thread = threading.Thread(target=self._run, name="errloop-robot-server", daemon=True)
@@ -233,8 +235,9 @@ class RobotServer:
             self.watchdog_log.append((peer.last_heard, now))
             self.backend.stop()
             self._cancel_move()
-            log.warning("control side silent for %.0f ms: arm stopped",
-                        1e3 * (now - peer.last_heard))
+            log.warning(
+                "control side silent for %.0f ms: arm stopped", 1e3 * (now - peer.last_heard)
+            )
         if peer.addr is not None:
             self._send(self._state_datagram(peer), peer.addr)
 
@@ -244,8 +247,14 @@ class RobotServer:
         self.rejected[reason] += 1
         count = self.rejected[reason]
         if count <= _LOG_FIRST or count % 1000 == 0:
-            log.warning("rejected datagram from %s:%d: %s %s (%d so far)", addr[0], addr[1],
-                        reason, detail, count)
+            log.warning(
+                "rejected datagram from %s:%d: %s %s (%d so far)",
+                addr[0],
+                addr[1],
+                reason,
+                detail,
+                count,
+            )
 
     def handle(self, data: bytes, addr: tuple[str, int]) -> None:
         """Process one received datagram (public for tests that feed it directly)."""
@@ -292,8 +301,7 @@ class RobotServer:
             if status == ACK_OK:
                 peer.last_seq = max(peer.last_seq, dg.seq)
                 self.executed.append(ExecutedCommand(now, dg.sender, dg.seq, dg.type, dg.fields))
-            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned, now),
-                               reason)
+            ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned, now), reason)
             peer.acks[dg.seq] = ack
             while len(peer.acks) > ACK_CACHE:
                 peer.acks.popitem(last=False)
@@ -350,8 +358,9 @@ class RobotServer:
 
     def _encode(self, msg_type: MsgType, fields: tuple, reason: str = "") -> bytes:
         self._seq += 1
-        return encode(self._key, msg_type, self._sender, self._seq, self.clock.now(), fields,
-                      reason)
+        return encode(
+            self._key, msg_type, self._sender, self._seq, self.clock.now(), fields, reason
+        )
 
     def _state_datagram(self, peer: _Peer) -> bytes:
         b = self.backend
@@ -360,9 +369,18 @@ class RobotServer:
             safety = SafetyState.LINK_LOST.value
         feedback_ok = not getattr(b, "feedback_lost", False)
         fields = state_fields(
-            self._t0 + b.now(), b.joint_positions(), b.joint_velocities(), b.tool_pose(),
-            safety, b.is_moving() or self._was_moving, feedback_ok, self.link_lost, self._cell,
-            peer.last_seq, self._arrived_seq, self._arrived_time,
+            self._t0 + b.now(),
+            b.joint_positions(),
+            b.joint_velocities(),
+            b.tool_pose(),
+            safety,
+            b.is_moving() or self._was_moving,
+            feedback_ok,
+            self.link_lost,
+            self._cell,
+            peer.last_seq,
+            self._arrived_seq,
+            self._arrived_time,
         )
         return self._encode(MsgType.STATE, fields)
 

@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, Self
 
 import numpy as np
+
 from errloop.core.clock import Clock, WallClock
 from errloop.core.events import ArrivalEvent, DeviceCondition, MovementOnset
 from errloop.core.task_space import TaskSpace, TaskSpaceError

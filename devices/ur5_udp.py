@@ -13,8 +13,9 @@ watchdog quiet. The server streams STATE reports; from them the driver
   :class:`DeviceCondition` when the link is lost or restored or the arm stops for safety.
 
 URL parameters: ``key`` (shared secret, required; ``hex:...`` or a passphrase),
-``move_s`` (the session's ``feedback.move_duration_s``), ``rto_ms`` (20), ``ack_timeout_s`` (1.0), ``heartbeat_ms`` (50),
-``link_timeout_s`` (0.5), ``noise_m`` (position noise for the onset filter, 1e-5).
+``move_s`` (the session's ``feedback.move_duration_s``), ``rto_ms`` (20), ``ack_timeout_s``
+(1.0), ``heartbeat_ms`` (50), ``link_timeout_s`` (0.5), ``noise_m`` (position noise for the
+onset filter, 1e-5).
 """
 
 from __future__ import annotations
@@ -120,16 +121,26 @@ class UR5UDPManipulator(Manipulator):
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        url.check_params({"key", "move_s", "rto_ms", "ack_timeout_s", "heartbeat_ms",
-                          "link_timeout_s", "noise_m"})
+        url.check_params(
+            {
+                "key",
+                "move_s",
+                "rto_ms",
+                "ack_timeout_s",
+                "heartbeat_ms",
+                "link_timeout_s",
+                "noise_m",
+            }
+        )
         host, port = url.require_host(DEFAULT_PORT)
         try:
             key = key_from_text(url.param("key", str))
         except ValueError as exc:
             raise url.error(f"parameter 'key': {exc}") from None
         config = context.config
-        move = url.param("move_s", float,
-                         config.feedback.move_duration_s if config is not None else 1.0)
+        move = url.param(
+            "move_s", float, config.feedback.move_duration_s if config is not None else 1.0
+        )
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         rto = url.param("rto_ms", float, 20.0) / 1e3
@@ -137,8 +148,14 @@ class UR5UDPManipulator(Manipulator):
         if not 0.001 <= rto <= 1 or not 0.005 <= heartbeat <= 1:
             raise url.error("parameters 'rto_ms' (1-1000) and 'heartbeat_ms' (5-1000) out of range")
         return cls(
-            context, host, port, key, move_duration=move, rto_s=rto,
-            ack_timeout_s=url.param("ack_timeout_s", float, 1.0), heartbeat_s=heartbeat,
+            context,
+            host,
+            port,
+            key,
+            move_duration=move,
+            rto_s=rto,
+            ack_timeout_s=url.param("ack_timeout_s", float, 1.0),
+            heartbeat_s=heartbeat,
             link_timeout_s=url.param("link_timeout_s", float, 0.5),
             noise_m=url.param("noise_m", float, 1e-5),
         )
@@ -247,8 +264,9 @@ class UR5UDPManipulator(Manipulator):
                     self._acks.pop(seq, None)
             ack = box[0]
             if ack.fields[2] != ACK_OK:
-                raise DeviceError(f"{self.name}: robot server rejected {msg_type.name}: "
-                                  f"{ack.reason}")
+                raise DeviceError(
+                    f"{self.name}: robot server rejected {msg_type.name}: {ack.reason}"
+                )
             return ack
 
     # -- receiving ----------------------------------------------------------------------
@@ -332,21 +350,33 @@ class UR5UDPManipulator(Manipulator):
         self._first_state.set()
         if not self._link_ok:
             self._link_ok = True
-            bus.publish(DeviceCondition(t=t_recv, device=self.name, condition="ok",
-                                        detail="robot link restored"))
+            bus.publish(
+                DeviceCondition(
+                    t=t_recv, device=self.name, condition="ok", detail="robot link restored"
+                )
+            )
         if state.safety != self._safety:
             previous, self._safety = self._safety, state.safety
             if state.safety in ("protective_stop", "emergency_stop"):
                 self._abort_move()
-            bus.publish(DeviceCondition(t=self._session(state.time), device=self.name,
-                                        condition="ok" if state.safety == "normal"
-                                        else state.safety, detail=f"was {previous}"))
+            bus.publish(
+                DeviceCondition(
+                    t=self._session(state.time),
+                    device=self.name,
+                    condition="ok" if state.safety == "normal" else state.safety,
+                    detail=f"was {previous}",
+                )
+            )
         if state.feedback_ok != self._feedback_ok:
             self._feedback_ok = state.feedback_ok
-            bus.publish(DeviceCondition(
-                t=self._session(state.time), device=self.name,
-                condition="ok" if state.feedback_ok else "feedback_lost",
-                detail="" if state.feedback_ok else "joint and tool readings are frozen"))
+            bus.publish(
+                DeviceCondition(
+                    t=self._session(state.time),
+                    device=self.name,
+                    condition="ok" if state.feedback_ok else "feedback_lost",
+                    detail="" if state.feedback_ok else "joint and tool readings are frozen",
+                )
+            )
         t = self._session(state.time)
         with self._det_lock:
             onset = self.detector.update(t, np.array(state.tool))
@@ -359,15 +389,21 @@ class UR5UDPManipulator(Manipulator):
         if not state.moving and state.arrived_seq >= move.seq:
             if not move.onset_published and move.cell is not None and move.executed_at:
                 # too small a move to see: the server's start time is the best estimate
-                bus.publish(MovementOnset(t=self._session(move.executed_at), trial=move.trial,
-                                          cell=move.cell))
+                bus.publish(
+                    MovementOnset(
+                        t=self._session(move.executed_at), trial=move.trial, cell=move.cell
+                    )
+                )
             with self._det_lock:
                 self.detector.disarm()
             self._move = None
             self._cell = state.cell
             if move.cell is not None:
-                bus.publish(ArrivalEvent(t=self._session(state.arrived_time), trial=move.trial,
-                                         cell=move.cell))
+                bus.publish(
+                    ArrivalEvent(
+                        t=self._session(state.arrived_time), trial=move.trial, cell=move.cell
+                    )
+                )
             self._arrived.set()
 
     def _abort_move(self) -> None:
@@ -378,17 +414,27 @@ class UR5UDPManipulator(Manipulator):
         self._arrived.set()
 
     def _watch_link(self, now: float) -> None:
-        if self._link_ok and self._first_state.is_set() and now - self._state_t > self.link_timeout_s:
+        if (
+            self._link_ok
+            and self._first_state.is_set()
+            and now - self._state_t > self.link_timeout_s
+        ):
             self._link_ok = False
             self._abort_move()  # the robot side's watchdog stops the arm
-            self.context.bus.publish(DeviceCondition(
-                t=now, device=self.name, condition="link_lost",
-                detail=f"no STATE for {now - self._state_t:.3f} s"))
+            self.context.bus.publish(
+                DeviceCondition(
+                    t=now,
+                    device=self.name,
+                    condition="link_lost",
+                    detail=f"no STATE for {now - self._state_t:.3f} s",
+                )
+            )
 
     # -- Manipulator API ----------------------------------------------------------------
 
-    def _start_move(self, msg_type: MsgType, fields: tuple[Any, ...], trial: int,
-                    cell: Cell | None) -> None:
+    def _start_move(
+        self, msg_type: MsgType, fields: tuple[Any, ...], trial: int, cell: Cell | None
+    ) -> None:
         self._check()
         if self._move is not None:
             raise DeviceError(f"{self.name}: move to {cell} commanded while still moving")
@@ -408,8 +454,9 @@ class UR5UDPManipulator(Manipulator):
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         cell = (int(cell[0]), int(cell[1]))
-        self._start_move(MsgType.MOVE_CELL, (cell[0], cell[1], trial, self.move_duration),
-                         trial, cell)
+        self._start_move(
+            MsgType.MOVE_CELL, (cell[0], cell[1], trial, self.move_duration), trial, cell
+        )
 
     def move_to_pose(self, position: tuple[float, float, float], trial: int = 0) -> None:
         x, y, z = (float(v) for v in position)
@@ -430,8 +477,12 @@ class UR5UDPManipulator(Manipulator):
         assert s is not None  # open() waited for the first STATE
         safety = SafetyState(s.safety) if self._link_ok else SafetyState.LINK_LOST
         return ManipulatorState(
-            t=self._session(s.time), joint_positions=s.q, tool_position=s.tool,
-            moving=s.moving or self._move is not None, safety=safety, cell=self._cell,
+            t=self._session(s.time),
+            joint_positions=s.q,
+            tool_position=s.tool,
+            moving=s.moving or self._move is not None,
+            safety=safety,
+            cell=self._cell,
         )
 
     def tool_velocity(self) -> np.ndarray:

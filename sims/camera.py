@@ -112,9 +112,15 @@ class SimCamera(Camera):
         fps = url.param("fps", float, 15.0)
         queue = url.param("queue", int, 4)
         try:
-            return cls(context, (width, height), fps, url.param("camera", str, "scene"),
-                       shadows=url.param("shadows", bool, False),
-                       antialias=url.param("antialias", bool, False), queue=queue)
+            return cls(
+                context,
+                (width, height),
+                fps,
+                url.param("camera", str, "scene"),
+                shadows=url.param("shadows", bool, False),
+                antialias=url.param("antialias", bool, False),
+                queue=queue,
+            )
         except ValueError as exc:
             raise url.error(str(exc)) from None
 
@@ -122,8 +128,9 @@ class SimCamera(Camera):
         """This camera's copy of the scene: software-rendering budget and a visible marker.
 
         Multisampling, an oversized offscreen buffer and finely tessellated capsules cost
-        most of the frame time on a CPU renderer; the lights are dimmed so the table is not burnt out; the marker
-        moves from the flange to a point below it on the tool axis, so the scene camera sees it as the one distinguishable point.
+        most of the frame time on a CPU renderer; the lights are dimmed so the table is not
+        burnt out; the marker moves from the flange to a point below it on the tool axis, so
+        the scene camera sees it as the one distinguishable point.
         """
         vis = self.model.vis
         vis.quality.offsamples = 4 if antialias else 0
@@ -159,12 +166,15 @@ class SimCamera(Camera):
             self._ik_cache = (key, self.space.joints_for_position(state.tool_position))
         return self._ik_cache[1]
 
-    def cell_positions(self, manipulator: Manipulator | None, cells: Iterable[Cell]
-                       ) -> dict[Cell, np.ndarray]:
+    def cell_positions(
+        self, manipulator: Manipulator | None, cells: Iterable[Cell]
+    ) -> dict[Cell, np.ndarray]:
         """Where the tool is at each cell: the manipulator's own map, else the task space."""
         own = getattr(manipulator, "cell_position", None)
-        return {c: np.asarray(own(c) if own else self.space.cell_position(c), dtype=float)
-                for c in cells}
+        return {
+            c: np.asarray(own(c) if own else self.space.cell_position(c), dtype=float)
+            for c in cells
+        }
 
     # ------------------------------------------------------------------ projection
 
@@ -194,8 +204,9 @@ class SimCamera(Camera):
         u, v = self.project(data, data.geom_xpos[self._marker][None, :])[0]
         return float(u), float(v)
 
-    def overlay_homography(self, manipulator: Manipulator | None = None,
-                           cells: Iterable[Cell] | None = None) -> Homography:
+    def overlay_homography(
+        self, manipulator: Manipulator | None = None, cells: Iterable[Cell] | None = None
+    ) -> Homography:
         """Cell -> pixel map from the marker's projected position at each known cell."""
         cells = list(cells if cells is not None else self.cells)
         positions = self.cell_positions(manipulator, cells)
@@ -249,7 +260,8 @@ class SimCamera(Camera):
             raise DeviceError(
                 f"{self.name}: offscreen rendering unavailable with MUJOCO_GL="
                 f"{os.environ.get('MUJOCO_GL', '(unset)')} ({exc}); set MUJOCO_GL=egl or osmesa "
-                "before mujoco is first imported and install libegl1 / libosmesa6") from exc
+                "before mujoco is first imported and install libegl1 / libosmesa6"
+            ) from exc
         data = mujoco.MjData(self.model)
         option = mujoco.MjvOption()
         period, t0, k, index = 1.0 / self.fps, clock.now(), 0, 0
@@ -272,8 +284,9 @@ class SimCamera(Camera):
                     for flag in _EXPENSIVE_FLAGS:
                         renderer.scene.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
                 image = renderer.render().copy()
-                frame = Frame(image=image, t=t_exposure, index=index,
-                              meta={"camera": self.camera_name})
+                frame = Frame(
+                    image=image, t=t_exposure, index=index, meta={"camera": self.camera_name}
+                )
                 with self._lock:
                     if len(self._frames) == self._frames.maxlen:
                         self.dropped += 1
@@ -298,5 +311,9 @@ class SimCamera(Camera):
             frame = self._frames.popleft()
             if not self._frames:
                 self._available.clear()
-        return Frame(frame.image, frame.t, frame.index,
-                     {**frame.meta, "dropped": self.dropped, "skipped": self.skipped})
+        return Frame(
+            frame.image,
+            frame.t,
+            frame.index,
+            {**frame.meta, "dropped": self.dropped, "skipped": self.skipped},
+        )

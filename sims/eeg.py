@@ -123,7 +123,9 @@ class ResponseInfo:
     gain: float  # amplitude factor of this trial
 
 
-def _bumps(t: np.ndarray, components: Sequence[tuple[float, float, float]], shift: float) -> np.ndarray:
+def _bumps(
+    t: np.ndarray, components: Sequence[tuple[float, float, float]], shift: float
+) -> np.ndarray:
     out = np.zeros_like(t)
     for latency, width, gain in components:
         out += gain * np.exp(-0.5 * ((t - latency - shift) / width) ** 2)
@@ -220,9 +222,9 @@ class SyntheticEEG:
         self._muscle_side = np.sign(x)
         self._errp_topo = _topography(self._positions, (0.0, 0.25), 0.32)
         self._evoked_topo = _topography(self._positions, (0.0, -0.05), 0.5)
-        self._theta_sos = butter(4, [5.0, 10.0], btype="bandpass", fs=fs, output="sos") if (
-            fs > 25
-        ) else None
+        self._theta_sos = (
+            butter(4, [5.0, 10.0], btype="bandpass", fs=fs, output="sos") if (fs > 25) else None
+        )
         self._state = _BackgroundState(n, 2, int(np.ceil(1.2 * fs)))
         self._cache: dict[int, np.ndarray] = {}
         self._onsets: list[float] = []
@@ -251,14 +253,17 @@ class SyntheticEEG:
         white = rng.standard_normal((n, c))
         pink, st.pink = lfilter(_PINK_B, _PINK_A, white, axis=0, zi=st.pink)
         out = (pink @ self._mix.T) * self._pink_gain
-        alpha, st.alpha = lfilter(self._alpha_b, self._alpha_a, rng.standard_normal((n, 2)),
-                                  axis=0, zi=st.alpha)
-        env, st.envelope = lfilter(self._env_b, self._env_a, rng.standard_normal((n, 2)),
-                                   axis=0, zi=st.envelope)
+        alpha, st.alpha = lfilter(
+            self._alpha_b, self._alpha_a, rng.standard_normal((n, 2)), axis=0, zi=st.alpha
+        )
+        env, st.envelope = lfilter(
+            self._env_b, self._env_a, rng.standard_normal((n, 2)), axis=0, zi=st.envelope
+        )
         alpha *= np.clip(1.0 + env * self._env_gain, 0.0, None)
         out += (alpha * self._alpha_gain) @ self._alpha_topo
-        drift, st.drift = lfilter(self._drift_b, self._drift_a, rng.standard_normal((n, c)),
-                                  axis=0, zi=st.drift)
+        drift, st.drift = lfilter(
+            self._drift_b, self._drift_a, rng.standard_normal((n, c)), axis=0, zi=st.drift
+        )
         out += drift * self._drift_gain
         out += rng.standard_normal((n, c)) * m.sensor_uv
         if 0 < m.line_hz < fs / 2:
@@ -342,8 +347,12 @@ class SyntheticEEG:
         if attended is None:
             attended = not (is_error and lapse_draw < m.lapse_rate)
         info = ResponseInfo(
-            index=len(self._responses), onset=float(onset_index), is_error=bool(is_error),
-            attended=bool(attended), latency_s=m.shift_s + jitter, gain=gain,
+            index=len(self._responses),
+            onset=float(onset_index),
+            is_error=bool(is_error),
+            attended=bool(attended),
+            latency_s=m.shift_s + jitter,
+            gain=gain,
         )
         at = bisect.bisect_right(self._onsets, info.onset)
         self._onsets.insert(at, info.onset)
@@ -358,9 +367,12 @@ class SyntheticEEG:
     def _theta_reference(self) -> np.ndarray:
         """5-10 Hz RMS of the background per channel (what the +30 % refers to)."""
         if self._theta_rms is None:
-            ref = SyntheticEEG(self.channel_names, self.sampling_rate, self.seed + 104729,
-                               dataclasses.replace(self.background, blink_rate_hz=0.0,
-                                                   muscle_rate_hz=0.0))
+            ref = SyntheticEEG(
+                self.channel_names,
+                self.sampling_rate,
+                self.seed + 104729,
+                dataclasses.replace(self.background, blink_rate_hz=0.0, muscle_rate_hz=0.0),
+            )
             x = ref.background_samples(0, int(30 * self.sampling_rate))
             assert self._theta_sos is not None
             self._theta_rms = np.sqrt((sosfiltfilt(self._theta_sos, x, axis=0) ** 2).mean(0))

@@ -19,9 +19,10 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
+
 from errloop.core.critic import errp_bits
 from errloop.core.grids import DIRECTIONS, Cell, Grid, diamond_grid
-from gymnasium import spaces
 
 __all__ = ["ENV_ID", "GridReachEnv"]
 

@@ -10,8 +10,9 @@ carry the simulator's ground-truth times: the tick the arm started moving and th
 arrived at the cell.
 
 URL: ``sim://?move_s=1.0&latency_s=0.05&physics=false&lag_joint=-1&lag_factor=0.05``
-(``move_s`` defaults to the session's ``feedback.move_duration_s``; ``latency_s``: command-to-motion delay of the robot side; ``lag_joint``: index of a joint
-with a weak servo, a simulated fault that needs ``physics``, which it turns on).
+(``move_s`` defaults to the session's ``feedback.move_duration_s``; ``latency_s``:
+command-to-motion delay of the robot side; ``lag_joint``: index of a joint with a
+weak servo, a simulated fault that needs ``physics``, which it turns on).
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ class SimManipulator(Manipulator):
         self.cells: frozenset[Cell] = frozenset(session_cells(config))
         # kinematic by default (a session of 1200 moves must take seconds); with physics,
         # 4 ms steps under the 125 Hz servo are as accurate as 2 ms here at half the cost
-        self.backend = MujocoUR5Backend(self.space, cells=self.cells, physics_dt=0.004,
-                                        physics=physics)
+        self.backend = MujocoUR5Backend(
+            self.space, cells=self.cells, physics_dt=0.004, physics=physics
+        )
         if lag_joint >= 0:
             self.backend.lag_joint(lag_joint, lag_factor)
         self._t_base = 0.0
@@ -93,8 +95,14 @@ class SimManipulator(Manipulator):
         lag_factor = url.param("lag_factor", float, 0.05)
         if not 0 < lag_factor <= 1:
             raise url.error(f"parameter 'lag_factor'={lag_factor}: expected 0 < factor <= 1")
-        return cls(context, move, latency, lag_joint=lag_joint, lag_factor=lag_factor,
-                   physics=url.param("physics", bool, False))
+        return cls(
+            context,
+            move,
+            latency,
+            lag_joint=lag_joint,
+            lag_factor=lag_factor,
+            physics=url.param("physics", bool, False),
+        )
 
     def _open(self, timeout: float) -> None:
         self._t_base = self.context.clock.now()
@@ -164,8 +172,14 @@ class SimManipulator(Manipulator):
                 self.backend.move_joints(q, duration)
             except BackendError as exc:
                 self._finish(generation)
-                bus.publish(DeviceCondition(t=clock.now(), device=self.name,
-                                            condition="command_rejected", detail=str(exc)))
+                bus.publish(
+                    DeviceCondition(
+                        t=clock.now(),
+                        device=self.name,
+                        condition="command_rejected",
+                        detail=str(exc),
+                    )
+                )
                 return
             if cell is not None and len(self.backend.motion_starts) > n_starts:
                 t_onset = self._session_time(self.backend.motion_starts[-1])
@@ -212,8 +226,14 @@ class SimManipulator(Manipulator):
         self.backend.protective_stop(reason)
         if self._busy:
             self._abort()
-        self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
-                                                 condition="protective_stop", detail=reason))
+        self.context.bus.publish(
+            DeviceCondition(
+                t=self.context.clock.now(),
+                device=self.name,
+                condition="protective_stop",
+                detail=reason,
+            )
+        )
 
     def rearm(self) -> None:
         self._sync()
@@ -221,8 +241,9 @@ class SimManipulator(Manipulator):
         self.backend.rearm()
         if was is not SafetyState.NORMAL:
             self.context.bus.publish(
-                DeviceCondition(t=self.context.clock.now(), device=self.name, condition="ok",
-                                detail="re-armed")
+                DeviceCondition(
+                    t=self.context.clock.now(), device=self.name, condition="ok", detail="re-armed"
+                )
             )
 
     def state(self) -> ManipulatorState:

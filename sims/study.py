@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from errloop.core.config import LearningConfig
 from errloop.core.critic import SimulatedCritic, errp_bits
 from errloop.core.grids import Grid, diamond_grid

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from errloop.sims.study import Condition, StudyResult
 
 __all__ = [

@@ -127,12 +127,16 @@ def build_mjcf(
         f'<mujoco model="errloop-{kinematics.name}">',
         '<compiler angle="radian" autolimits="true"/>',
         # nothing in the scene collides (the safety box keeps the tool off the table)
-        (f'<option timestep="{timestep:g}" integrator="implicitfast">'
-        '<flag contact="disable"/></option>'),
+        (
+            f'<option timestep="{timestep:g}" integrator="implicitfast">'
+            '<flag contact="disable"/></option>'
+        ),
         '<visual><global offwidth="1920" offheight="1080"/></visual>',
         "<asset>",
-        ('<texture name="floor" type="2d" builtin="checker" rgb1="0.5 0.5 0.5" '
-        'rgb2="0.45 0.45 0.45" width="256" height="256"/>'),
+        (
+            '<texture name="floor" type="2d" builtin="checker" rgb1="0.5 0.5 0.5" '
+            'rgb2="0.45 0.45 0.45" width="256" height="256"/>'
+        ),
         '<material name="floor" texture="floor" texrepeat="8 8"/>',
         "</asset>",
         "<default>",
@@ -141,22 +145,32 @@ def build_mjcf(
         "</default>",
         "<worldbody>",
         '<light name="key" pos="1 -1 2.5" dir="-0.3 0.3 -1" directional="true"/>',
-        ('<light name="fill" pos="-1 1 2" dir="0.3 -0.2 -1" directional="true" '
-        'diffuse="0.4 0.4 0.4"/>'),
+        (
+            '<light name="fill" pos="-1 1 2" dir="0.3 -0.2 -1" directional="true" '
+            'diffuse="0.4 0.4 0.4"/>'
+        ),
         '<geom name="floor" type="plane" pos="0 0 -0.74" size="3 3 0.1" material="floor"/>',
-        (f'<geom name="table" type="box" pos="{centre[0]:.4g} {centre[1]:.4g} -0.02" '
-        'size="0.6 0.8 0.02" rgba="0.85 0.82 0.75 1"/>'),
+        (
+            f'<geom name="table" type="box" pos="{centre[0]:.4g} {centre[1]:.4g} -0.02" '
+            'size="0.6 0.8 0.02" rgba="0.85 0.82 0.75 1"/>'
+        ),
         *_grid_geoms(space, cells),
-        (f'<camera name="scene" pos="{_v(scene_pos)}" xyaxes="{_look_at(scene_pos, centre)}" '
-        'fovy="50"/>'),
-        (f'<camera name="top" pos="{centre[0]:.4g} {centre[1]:.4g} 1.6" xyaxes="0 1 0 -1 0 0" '
-        'fovy="45"/>'),
+        (
+            f'<camera name="scene" pos="{_v(scene_pos)}" xyaxes="{_look_at(scene_pos, centre)}" '
+            'fovy="50"/>'
+        ),
+        (
+            f'<camera name="top" pos="{centre[0]:.4g} {centre[1]:.4g} 1.6" xyaxes="0 1 0 -1 0 0" '
+            'fovy="45"/>'
+        ),
     ]
     if not arm:
         return "\n".join([*lines, "</worldbody>", "</mujoco>"])
     lines.append('<body name="base" pos="0 0 0">')
-    lines.append('<geom name="base_geom" type="cylinder" size="0.075 0.04" pos="0 0 0.04" '
-                 'rgba="0.3 0.3 0.35 1"/>')
+    lines.append(
+        '<geom name="base_geom" type="cylinder" size="0.075 0.04" pos="0 0 0.04" '
+        'rgba="0.3 0.3 0.35 1"/>'
+    )
     closers = ["</body>"]
     pos, quat = np.zeros(3), (1.0, 0.0, 0.0, 0.0)
     for i, name in enumerate(JOINT_NAMES):
@@ -174,9 +188,8 @@ def build_mjcf(
         if abs(d) > 1e-9:
             lines.append(f'<geom type="capsule" size="{r * 0.8:.3g}" fromto="0 0 0 0 0 {d:.6g}"/>')
         if abs(a) > 1e-9:
-            lines.append(
-                f'<geom type="capsule" size="{r * 0.8:.3g}" fromto="0 0 {d:.6g} {a:.6g} 0 {d:.6g}"/>'
-            )
+            size, fromto = f"{r * 0.8:.3g}", f"0 0 {d:.6g} {a:.6g} 0 {d:.6g}"
+            lines.append(f'<geom type="capsule" size="{size}" fromto="{fromto}"/>')
         closers.append("</body>")
         pos, quat = np.array([a, 0.0, d]), _quat_x(kinematics.alpha[i])
     lines.append(f'<body name="tool0" pos="{_v(pos)}" quat="{_v(quat)}">')
@@ -192,7 +205,7 @@ def build_mjcf(
     lines.append("<actuator>")
     for i, name in enumerate(JOINT_NAMES):
         lines.append(
-            f"<position name={quoteattr(name)} joint={quoteattr(name)} kp=\"{_KP[i]:g}\" "
+            f'<position name={quoteattr(name)} joint={quoteattr(name)} kp="{_KP[i]:g}" '
             f'kv="{_KV[i]:g}"/>'
         )
     lines.append("</actuator>")
@@ -249,9 +262,9 @@ def load_menagerie_model(
     checked on random configurations, so the task space's inverse kinematics drive it;
     a model that does not fit the DH table within 1 cm raises :class:`MenagerieError`.
     """
+
     def compile_with(base_yaw: float, flange: np.ndarray | None) -> mujoco.MjModel:
-        scene = mujoco.MjSpec.from_string(build_mjcf(kinematics, space, cells, timestep,
-                                                     arm=False))
+        scene = mujoco.MjSpec.from_string(build_mjcf(kinematics, space, cells, timestep, arm=False))
         robot = mujoco.MjSpec.from_file(str(xml))
         frame = scene.worldbody.add_frame()
         frame.quat = [np.cos(base_yaw / 2), 0.0, 0.0, np.sin(base_yaw / 2)]
@@ -264,8 +277,11 @@ def load_menagerie_model(
             site.name, site.pos, site.quat = "tool", flange[:3, 3], quat
             marker = wrist.add_geom()
             marker.name, marker.type = "ee_marker", mujoco.mjtGeom.mjGEOM_SPHERE
-            marker.size, marker.pos, marker.rgba = [0.018, 0, 0], flange[:3, 3], [0.9, 0.05,
-                                                                                0.05, 1]
+            marker.size, marker.pos, marker.rgba = (
+                [0.018, 0, 0],
+                flange[:3, 3],
+                [0.9, 0.05, 0.05, 1],
+            )
             marker.contype = marker.conaffinity = 0
         try:
             return scene.compile()
@@ -285,13 +301,17 @@ def load_menagerie_model(
             mujoco.mj_kinematics(model, data)
             poses.append(_body_pose(model, data, body))
         F = np.linalg.inv(kinematics.fk(samples[0])) @ poses[0]  # DH flange -> wrist body
-        err = max(float(np.max(np.abs(kinematics.fk(q) @ F - T)))
-                  for q, T in zip(samples, poses, strict=True))
+        err = max(
+            float(np.max(np.abs(kinematics.fk(q) @ F - T)))
+            for q, T in zip(samples, poses, strict=True)
+        )
         return err, F
 
     first = compile_with(0.0, None)
-    best = min((fit(compile_with(yaw, None) if yaw else first)[0], yaw)
-               for yaw in np.radians([0.0, 90.0, 180.0, 270.0]))
+    best = min(
+        (fit(compile_with(yaw, None) if yaw else first)[0], yaw)
+        for yaw in np.radians([0.0, 90.0, 180.0, 270.0])
+    )
     err, yaw = best
     if err > MENAGERIE_TOLERANCE:
         raise MenagerieError(

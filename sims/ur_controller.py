@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Self
 
 import numpy as np
+
 from errloop.core.buffer import SampleRingBuffer
 from errloop.core.clock import Clock, WallClock
 from errloop.core.task_space import TaskSpace

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from errloop.core.preprocessing import preprocess_offline
 from scipy import signal
+
+from errloop.core.preprocessing import preprocess_offline
 
 MONTAGE = (
     "Fz", "FC3", "FC1", "FCz", "FC2", "FC4", "C3", "C1",
@@ -74,7 +75,7 @@ def make_stream(
     onsets = t0 + 1.0 + np.arange(n_trials) * spacing_s + rng.uniform(0, 0.01, n_trials)
     topo = np.exp(-0.5 * ((np.arange(n_ch) - 3) / 3.0) ** 2)
     topo -= topo.mean()
-    for t, is_error in zip(onsets, labels):
+    for t, is_error in zip(onsets, labels, strict=True):
         if is_error:
             rel = timestamps - t
             sel = (rel >= latency) & (rel < latency + 0.8)

@@ -7,6 +7,7 @@ import os
 from typing import Any
 
 import numpy as np
+
 from errloop.core.task_space import TaskSpace
 from errloop.sims.ur_controller import SimURController, mujoco_controller
 

@@ -9,9 +9,9 @@ import pytest
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext, DeviceError
+from errloop.devices.camera_opencv import OpenCVCamera
 from errloop.devices.registry import create_device
 from errloop.devices.url import DeviceURL, DeviceURLError
-from errloop.devices.camera_opencv import OpenCVCamera
 
 N_FRAMES, FPS, W, H = 30, 30.0, 160, 120
 

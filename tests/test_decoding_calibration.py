@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from errloop.core.calibration import DEFAULT_DELAYS, balanced_indices, calibrate
 from errp_synth import FS, MONTAGE, make_epochs
+
+from errloop.core.calibration import DEFAULT_DELAYS, balanced_indices, calibrate
 
 
 @pytest.mark.parametrize("latency", [0.3, 0.6])

@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from errp_synth import FS, make_epochs
+from sklearn.model_selection import cross_val_score
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.svm import LinearSVC
+
 from errloop.core.features import (
     PAPER_45_WINDOW_S,
     ErrPFeatures,
@@ -13,11 +19,6 @@ from errloop.core.features import (
     window_length,
     window_start,
 )
-from errp_synth import FS, make_epochs
-from sklearn.model_selection import cross_val_score
-from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
-from sklearn.svm import LinearSVC
 
 
 def test_paper_feature_counts():
@@ -53,8 +54,9 @@ def test_transformers_compose_with_sklearn():
 
 
 def test_decoders_tune_with_grid_search():
-    from errloop.core.decoding import FeatureDecoder
     from sklearn.model_selection import GridSearchCV
+
+    from errloop.core.decoding import FeatureDecoder
 
     X, y = make_epochs(120, latency=0.4, amplitude=2.0, seed=6)
     pipe = make_pipeline(WindowSelector(FS, 0.4), ErrPFeatures(FS), FeatureDecoder(FS))

@@ -9,13 +9,14 @@ import sys
 import mne
 import numpy as np
 import pytest
+from errp_synth import FS, MONTAGE, make_epochs, make_stream
+
 from errloop.core.calibration import calibrate
 from errloop.core.calibration_report import table_row, write_calibration_report
 from errloop.core.datasets import DatasetError, from_arrays, from_mne_epochs, from_mne_raw, load_npz
 from errloop.core.epochs import extract_epochs
 from errloop.core.model_io import load_model
 from errloop.core.preprocessing import preprocess_offline
-from errp_synth import FS, MONTAGE, make_epochs, make_stream
 
 
 def _raw_and_events(n_trials=60, seed=4):

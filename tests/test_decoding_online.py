@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from errp_synth import FS, MONTAGE, make_stream
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from errloop.core.calibration import calibrate
 from errloop.core.clock import VirtualClock
 from errloop.core.epochs import extract_epochs
@@ -19,9 +23,6 @@ from errloop.core.model import MontageMismatchError
 from errloop.core.model_io import ModelFileError, load_model, save_model
 from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.preprocessing import preprocess_offline
-from errp_synth import FS, MONTAGE, make_stream
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 
 @pytest.fixture(scope="module")
@@ -188,7 +189,7 @@ def test_every_event_is_either_epoched_cleanly_or_reported(gaps, onsets):
     out = extract_epochs(data, stamps, onsets, FS, n_samples=128)
     assert sorted([*out.kept.tolist(), *(r.index for r in out.rejected)]) == list(
         range(len(onsets)))
-    for k, epoch in zip(out.kept, out.epochs):
+    for k, epoch in zip(out.kept, out.epochs, strict=True):
         idx = epoch[0].astype(int)
         assert np.all(np.diff(stamps[idx]) < 1.5 / FS)
         assert 0 <= stamps[idx[0]] - onsets[k] < 1.5 / FS

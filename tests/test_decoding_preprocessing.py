@@ -5,14 +5,15 @@ from __future__ import annotations
 import mne
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from errloop.core.preprocessing import (
     CommonAverageReference,
     EpochBandPass,
     StreamingPreprocessor,
     preprocess_offline,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 FS = 256.0
 SIGNAL = np.random.default_rng(0).standard_normal((2000, 16)) * 20 + 5

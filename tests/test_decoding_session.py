@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sklearn.metrics import roc_auc_score
+
 from errloop.core.calibration import calibrate
 from errloop.core.clock import VirtualClock
 from errloop.core.epochs import extract_epochs
@@ -14,7 +16,6 @@ from errloop.devices.base import DeviceContext
 from errloop.sims.amplifier import SimAmplifier
 from errloop.sims.eeg import SyntheticEEG
 from errloop.sims.wiring import attach_simulations
-from sklearn.metrics import roc_auc_score
 
 
 def _moves(clock, bus, first_trial, n, rng, labels):
@@ -76,7 +77,7 @@ def test_calibrate_then_decode_online_in_virtual_time():
     assert not decoder.lost
     model = result.model
     last_sample = (model.start_sample + model.window_samples - 1) / amp.sampling_rate
-    for d, onset in zip(made, onsets.of_type(MoveCommanded)[120:]):
+    for d, onset in zip(made, onsets.of_type(MoveCommanded)[120:], strict=True):
         assert d.t >= onset.t + last_sample - 1e-9
         assert 0 <= d.latency <= 0.25 + 1e-9  # at most one read timeout after the window
     assert roc_auc_score(online_labels, [d.score for d in made]) > 0.7

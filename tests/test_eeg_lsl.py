@@ -12,6 +12,7 @@ import uuid
 import numpy as np
 import pylsl
 import pytest
+from pylsl.util import LostError
 
 from errloop.core.clock import VirtualClock, WallClock
 from errloop.core.events import DeviceCondition, EventBus, EventLog, MoveCommanded
@@ -19,7 +20,6 @@ from errloop.devices.base import DeviceContext, DeviceError, StreamState
 from errloop.devices.lsl_amplifier import LSLAmplifier, MontageMismatch
 from errloop.devices.lsl_outlet import EEGOutlet, EventMarkerOutlet
 from errloop.devices.registry import create_device
-from pylsl.util import LostError
 from errloop.sims.montage import PAPER_MONTAGE
 
 pytestmark = pytest.mark.timeout(120)
@@ -82,15 +82,33 @@ def test_round_trip_loses_and_duplicates_nothing_and_keeps_timestamps(ctx):
 def test_wrong_montage_is_a_clear_error(ctx):
     context, _ = ctx
     name = _name()
-    wrong = ("Fz", "FC3", "FC1", "FCz", "FC2", "FC4", "C3", "C1",
-             "Cz", "C2", "C4", "CP3", "CP1", "Pz", "CP2", "CP4")
+    wrong = (
+        "Fz",
+        "FC3",
+        "FC1",
+        "FCz",
+        "FC2",
+        "FC4",
+        "C3",
+        "C1",
+        "Cz",
+        "C2",
+        "C4",
+        "CP3",
+        "CP1",
+        "Pz",
+        "CP2",
+        "CP4",
+    )
     outlet = EEGOutlet(name, wrong, 512.0)
     try:
         amp = LSLAmplifier(context, stream_name=name)
         with pytest.raises(MontageMismatch) as info:
             amp.open(5.0)
         message = str(info.value)
-        assert "#14 'Pz' (expected 'CPz')" in message and "rate 512 Hz, configured 256 Hz" in message
+        assert (
+            "#14 'Pz' (expected 'CPz')" in message and "rate 512 Hz, configured 256 Hz" in message
+        )
         assert not amp.is_open
         amp8 = LSLAmplifier(context, stream_name=name, channels=PAPER_MONTAGE[:8], rate=512.0)
         with pytest.raises(MontageMismatch, match="16 channels, configured 8"):
@@ -108,7 +126,9 @@ def test_missing_stream_and_virtual_clock_are_refused():
         LSLAmplifier(DeviceContext(VirtualClock(), bus), stream_name="x").open(0.5)
 
 
-def _pusher(outlet: EEGOutlet, start: int, stop: threading.Event, step: int = 8) -> threading.Thread:
+def _pusher(
+    outlet: EEGOutlet, start: int, stop: threading.Event, step: int = 8
+) -> threading.Thread:
     """Push in real time (step samples every step/FS s) until ``stop``."""
 
     def run():
@@ -208,8 +228,16 @@ def test_mne_lsl_reads_our_stream_and_markers_carry_event_times():
         now = pylsl.local_clock()
         data, _ = _block(0, 256)
         outlet.push(data, now - 1.0 + np.arange(256) / FS)
-        event = MoveCommanded(t=now - 0.5, phase="training", trial=1, from_cell=(0, 0),
-                              to_cell=(1, 0), direction="right", target=(3, 0), is_error=False)
+        event = MoveCommanded(
+            t=now - 0.5,
+            phase="training",
+            trial=1,
+            from_cell=(0, 0),
+            to_cell=(1, 0),
+            direction="right",
+            target=(3, 0),
+            is_error=False,
+        )
         bus.publish(event)
         sample, t = inlet.pull_sample(timeout=5.0)
         assert '"MoveCommanded"' in sample[0]
@@ -231,8 +259,20 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
     context, _ = ctx
     name = _name()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "errloop.cli", "stream", "--sim", "--name", name,
-         "--interval", "0.5"], stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "errloop.cli",
+            "stream",
+            "--sim",
+            "--name",
+            name,
+            "--interval",
+            "0.5",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     amp = LSLAmplifier(context, stream_name=name)
     inlet = None
     try:
@@ -353,12 +393,18 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
     from errloop.protocol.session import run_session
 
     session = _name()
-    config = parse_config(f'[session]\nname = "{session}"\n[training]\ntrials = 3\n'
-                          "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n"
-                          "[testing]\ntrials = 0\n")
+    config = parse_config(
+        f'[session]\nname = "{session}"\n[training]\ntrials = 3\n'
+        "inter_move_s = 1.0\n[feedback]\nmove_duration_s = 0.3\n"
+        "[testing]\ntrials = 0\n"
+    )
     result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(
-        run=run_session(config, realtime=True, run_dir=tmp_path / "run")), daemon=True)
+    thread = threading.Thread(
+        target=lambda: result.update(
+            run=run_session(config, realtime=True, run_dir=tmp_path / "run")
+        ),
+        daemon=True,
+    )
     thread.start()
     found = pylsl.resolve_bypred(f"name='errloop-{session}-markers'", 1, 20.0)
     assert found, "no marker stream"
@@ -379,8 +425,11 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
         del inlet
     assert "run" in result
     moves = [(m, t) for m, t in markers if m["type"] == "MoveCommanded"]
-    recorded = [e for e in load_recording(tmp_path / "run" / "session.xdf").events
-                if e["type"] == "MoveCommanded"]
+    recorded = [
+        e
+        for e in load_recording(tmp_path / "run" / "session.xdf").events
+        if e["type"] == "MoveCommanded"
+    ]
     # markers pushed before the inlet connected are not replayed by LSL
     by_trial = {e["trial"]: e["t"] for e in recorded}
     assert len(recorded) == 3 and len(moves) >= 2

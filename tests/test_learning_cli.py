@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+
 from errloop.cli.study import parse_accuracies
 
 

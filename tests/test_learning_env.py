@@ -5,9 +5,10 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
 from errloop.core.grids import line_grid
 from errloop.sims.grid_env import ENV_ID, GridReachEnv
-from gymnasium.utils.env_checker import check_env
 
 RIGHT, LEFT, UP, DOWN = range(4)
 

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
-from errloop.core.grids import diamond_grid, line_grid, manhattan
 from hypothesis import given
 from hypothesis import strategies as st
+
+from errloop.core.grids import diamond_grid, line_grid, manhattan
 
 
 def test_paper_diamond_numbering_neighbours_and_targets():

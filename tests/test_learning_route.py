@@ -6,12 +6,13 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from errloop.core.config import LearningConfig, parse_config
 from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid, line_grid
 from errloop.core.route_learning import RouteLearner, greedy_routes
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 UP, DOWN = (0, 3), (0, -3)
 

@@ -5,10 +5,11 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy import stats
+
 from errloop.core.config import LearningConfig
 from errloop.sims.study import Condition, StudySettings, run_study
 from errloop.sims.study_report import comparison_rows, comparison_table, summarise
-from scipy import stats
 
 
 @pytest.fixture(scope="module")

@@ -4,13 +4,14 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from errloop.core.config import LearningConfig
 from errloop.core.critic import SimulatedCritic
 from errloop.core.grids import diamond_grid
 from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner, neighbour_means
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 UP, DOWN = (0, 3), (0, -3)
 C, R, L, U, D = (0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)

@@ -41,9 +41,11 @@ def test_ik_round_trip_for_every_cell_of_the_session():
         q = space.joints_for_cell(cell)
         pose = UR5.fk_pose(q)
         assert np.allclose(pose[:3], space.cell_position(cell), atol=1e-9)
-        assert np.allclose(pose_to_matrix(pose)[:3, :3],
-                           pose_to_matrix(space.pose(space.cell_position(cell)))[:3, :3],
-                           atol=1e-9)
+        assert np.allclose(
+            pose_to_matrix(pose)[:3, :3],
+            pose_to_matrix(space.pose(space.cell_position(cell)))[:3, :3],
+            atol=1e-9,
+        )
         assert UR5.within_limits(q)
         # same arm posture everywhere (elbow up, wrist down): no joint flips between cells
         if previous is not None:
@@ -53,10 +55,8 @@ def test_ik_round_trip_for_every_cell_of_the_session():
 
 def test_cells_are_spaced_on_the_plane():
     space = TaskSpace(spacing=0.05)
-    assert np.allclose(space.cell_position((1, 0)) - space.cell_position((0, 0)),
-                       [0.0, 0.05, 0.0])
-    assert np.allclose(space.cell_position((0, 1)) - space.cell_position((0, 0)),
-                       [-0.05, 0.0, 0.0])
+    assert np.allclose(space.cell_position((1, 0)) - space.cell_position((0, 0)), [0.0, 0.05, 0.0])
+    assert np.allclose(space.cell_position((0, 1)) - space.cell_position((0, 0)), [-0.05, 0.0, 0.0])
     assert np.allclose(space.normal, [0, 0, 1])
 
 
@@ -66,8 +66,10 @@ def test_pose_matrix_round_trip():
 
 
 def test_unreachable_cells_are_named_at_config_load():
-    text = ("[robot]\norigin = [0.55, 0.0, 0.1]\nspacing = 0.15\nbox_min = [-2, -2, -2]\n"
-            "box_max = [2, 2, 2]\n")
+    text = (
+        "[robot]\norigin = [0.55, 0.0, 0.1]\nspacing = 0.15\nbox_min = [-2, -2, -2]\n"
+        "box_max = [2, 2, 2]\n"
+    )
     with pytest.raises(ConfigError) as info:
         parse_config(text, source="lab.toml")
     message = str(info.value)
@@ -79,8 +81,11 @@ def test_unreachable_cells_are_named_at_config_load():
 
 
 def test_cells_outside_the_safety_box_are_named():
-    with pytest.raises(ConfigError, match=r"\(3, 0\) at \[0.45, 0.18, 0.1\] m: outside the "
-                                          r"safety box"):
+    with pytest.raises(
+        ConfigError,
+        match=r"\(3, 0\) at \[0.45, 0.18, 0.1\] m: outside the "
+        r"safety box",
+    ):
         parse_config("[robot]\nbox_max = [0.75, 0.15, 0.6]\n")
 
 
@@ -116,7 +121,8 @@ def test_quintic_is_smooth_and_respects_min_duration():
     assert np.max(np.abs(vs)) <= vmax + 1e-6 and np.max(np.abs(accs)) <= amax + 1e-6
     # one of the two limits is reached (the duration is the shortest allowed)
     assert np.isclose(np.max(np.abs(vs)), vmax, rtol=1e-3) or np.isclose(
-        np.max(np.abs(accs)), amax, rtol=1e-3)
+        np.max(np.abs(accs)), amax, rtol=1e-3
+    )
     # numerical derivative matches the analytic velocity
     assert np.allclose(np.gradient(qs[:, 0], ts), vs[:, 0], atol=1e-3)
 
@@ -160,18 +166,25 @@ def test_scene_has_what_the_camera_needs():
     assert model.geom("ee_marker").rgba[0] > 0.8
     assert model.geom("table").id >= 0
     assert model.geom("cell_0_3").id >= 0 and model.geom("cell_-3_0").id >= 0
-    tiles = [model.geom(i).name for i in range(model.ngeom) if model.geom(i).name.startswith("cell_")]
+    tiles = [
+        model.geom(i).name for i in range(model.ngeom) if model.geom(i).name.startswith("cell_")
+    ]
     assert len(tiles) == 25
-    edges = [model.geom(i).name for i in range(model.ngeom) if model.geom(i).name.startswith("edge_")]
+    edges = [
+        model.geom(i).name for i in range(model.ngeom) if model.geom(i).name.startswith("edge_")
+    ]
     assert len(edges) == 36  # the diamond's 36 links
-    assert "<camera name=\"scene\"" in build_mjcf()
+    assert '<camera name="scene"' in build_mjcf()
 
 
 def test_menagerie_root_unset_or_bad(monkeypatch, tmp_path):
     monkeypatch.delenv("MENAGERIE_ROOT", raising=False)
     assert menagerie_ur5e_xml() is None
-    with pytest.raises(MenagerieError, match=r"MENAGERIE_ROOT=.*expected the UR5e model at .*"
-                                             r"universal_robots_ur5e/ur5e.xml"):
+    with pytest.raises(
+        MenagerieError,
+        match=r"MENAGERIE_ROOT=.*expected the UR5e model at .*"
+        r"universal_robots_ur5e/ur5e.xml",
+    ):
         menagerie_ur5e_xml(str(tmp_path))
 
 
@@ -179,8 +192,10 @@ def test_cli_names_unreachable_cells(tmp_path, capsys):
     from errloop.cli.main import main
 
     config = tmp_path / "far.toml"
-    config.write_text(f"[session]\noutput_dir = '{tmp_path}'\n"
-                      "[robot]\norigin = [0.8, 0.0, 0.1]\nbox_max = [2, 2, 2]\n")
+    config.write_text(
+        f"[session]\noutput_dir = '{tmp_path}'\n"
+        "[robot]\norigin = [0.8, 0.0, 0.1]\nbox_max = [2, 2, 2]\n"
+    )
     assert main(["run", str(config)]) == 2
     err = capsys.readouterr().err
     assert "invalid config" in err and "far.toml:3: robot: 4 unreachable cell(s)" in err
@@ -192,8 +207,9 @@ def _fake_menagerie(root):
     from errloop.core.ur5_kinematics import UR5E
     from errloop.sims.ur5_model import JOINT_NAMES
 
-    text = build_mjcf(UR5E).replace('<body name="base" pos="0 0 0">',
-                                    '<body name="base" pos="0 0 0" quat="0 0 0 1">')
+    text = build_mjcf(UR5E).replace(
+        '<body name="base" pos="0 0 0">', '<body name="base" pos="0 0 0" quat="0 0 0 1">'
+    )
     for name in JOINT_NAMES:
         text = text.replace(f'<joint name="{name}"', f'<joint name="{name}_joint"')
         text = text.replace(f'joint="{name}"', f'joint="{name}_joint"')

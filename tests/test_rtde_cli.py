@@ -6,8 +6,9 @@ import subprocess
 import sys
 
 import pytest
-from errloop.devices.rtde import RTDEClient
 from rtde_support import loopback_host
+
+from errloop.devices.rtde import RTDEClient
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -14,12 +14,13 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from rtde_support import controller, loopback_host
+
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext
 from errloop.devices.rtde import RTDEClient
 from errloop.devices.ur5_rtde import UR5RTDE
-from rtde_support import controller, loopback_host
 
 pytestmark = pytest.mark.timeout(120)
 

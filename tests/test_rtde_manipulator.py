@@ -8,6 +8,8 @@ import socket
 
 import numpy as np
 import pytest
+from rtde_support import controller, loopback_host
+
 from errloop.core.clock import WallClock
 from errloop.core.events import ArrivalEvent, DeviceCondition, EventBus, EventLog, MovementOnset
 from errloop.core.grids import diamond_grid
@@ -16,7 +18,6 @@ from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
 from errloop.devices.ur5_rtde import UR5RTDE, RTDERobotBackend
 from errloop.sims.ur_controller import SimURController
-from rtde_support import controller, loopback_host
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -10,11 +10,12 @@ import threading
 
 import numpy as np
 import pytest
+from rtde_support import controller
+
 from errloop.devices import rtde_protocol as rp
 from errloop.devices import ur5_program as prog
 from errloop.devices.rtde import RTDEClient, RTDEError
 from errloop.devices.rtde_protocol import FrameReader, Recipe, RTDEProtocolError
-from rtde_support import controller
 
 pytestmark = pytest.mark.timeout(120)
 
