@@ -53,7 +53,10 @@ class SimAmplifier(Amplifier):
         rate = url.param("rate", float, 256.0)
         if not 32 <= rate <= 4096:
             raise url.error(f"parameter 'rate'={rate}: expected 32-4096 Hz")
-        subject = url.param("subject", str, "S01").upper()
+        # Unset in the URL, subject and condition follow the session config: the simulated
+        # brain then responds to the feedback the session really gives.
+        session = getattr(context.config, "session", None)
+        subject = url.param("subject", str, session.subject if session else "S01").upper()
         if subject not in PRESETS:
             raise url.error(f"parameter 'subject'={subject!r}: presets are {sorted(PRESETS)}")
         changes: dict[str, object] = {}
@@ -72,6 +75,8 @@ class SimAmplifier(Amplifier):
             if condition not in ("V", "VT"):
                 raise url.error(f"parameter 'condition'={condition!r}: expected V or VT")
             changes["condition"] = condition
+        elif session is not None:
+            changes["condition"] = session.condition
         channels = PAPER_MONTAGE
         if "channels" in url.params:
             channels = tuple(c.strip() for c in url.param("channels", str).split(",") if c.strip())

@@ -177,3 +177,18 @@ def test_simulated_training_labels_and_onsets():
     assert rec.data.shape[1] == 16 and len(rec.onsets) == len(rec.labels) == 40
     assert 0 < rec.labels.sum() < 40
     assert np.all(np.diff(rec.onsets) == int(2.5 * FS))
+
+
+def test_sim_amplifier_follows_the_session_config_unless_the_url_says_otherwise():
+    from errloop.core.clock import VirtualClock
+    from errloop.core.config import parse_config
+    from errloop.core.events import EventBus
+    from errloop.devices.base import DeviceContext
+    from errloop.devices.registry import create_device
+
+    config = parse_config('[session]\nsubject = "S05"\ncondition = "VT"\n')
+    context = DeviceContext(clock=VirtualClock(), bus=EventBus(), config=config)
+    amp = create_device("amplifier", "sim://", context)
+    assert amp.generator.subject == "S05" and amp.generator.response.condition == "VT"
+    amp = create_device("amplifier", "sim://?subject=S02&condition=V", context)
+    assert amp.generator.subject == "S02" and amp.generator.response.condition == "V"
