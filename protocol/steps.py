@@ -7,6 +7,7 @@ in the VT condition, the cuffs vibrate the direction, at that instant; then the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 from errloop.core.clock import Clock
 from errloop.core.config import FeedbackConfig
@@ -16,9 +17,10 @@ from errloop.devices.base import DeviceError
 
 from .control import ControlState, SessionControl
 from .devices import DeviceSet
+from .machine import StateMachine
 from .tactile import TactileFeedback
 
-__all__ = ["StepContext", "execute_move", "reposition"]
+__all__ = ["PhaseProgress", "StepContext", "execute_move", "reposition", "return_to_start"]
 
 
 @dataclass
@@ -72,3 +74,25 @@ def execute_move(ctx: StepContext, phase: str, trial: int, iteration: int, grid:
 def reposition(ctx: StepContext, cell: Cell, timeout: float) -> None:
     """Move without a trial (back to the start, or to the resume position)."""
     _move_and_wait(ctx, cell, 0, timeout)
+
+
+class PhaseProgress(Protocol):
+    """The part of a phase's saved state that the return move updates."""
+
+    cell: Cell
+    next_t: float
+    returning: bool
+
+
+def return_to_start(
+    ctx: StepContext, machine: StateMachine, state: PhaseProgress, start: Cell,
+    interval_s: float, timeout: float,
+) -> None:
+    """The move back to the start between iterations (not a trial), then the usual interval."""
+    machine.fire("return" if machine.state == "ready" else "target_reached")
+    ctx.control.checkpoint()
+    reposition(ctx, start, timeout)
+    state.returning, state.cell = False, start
+    state.next_t += interval_s
+    machine.fire("at_start")
+    ctx.clock.sleep_until(state.next_t)

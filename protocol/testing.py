@@ -22,7 +22,7 @@ from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner
 
 from .machine import StateMachine, Transition
-from .steps import StepContext, execute_move, reposition
+from .steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TESTING_TRANSITIONS", "TestingProtocol", "TestingState", "TestingStep"]
 
@@ -158,13 +158,8 @@ class TestingProtocol:
         while st.trials_done < self.config.trials:
             clock.sleep_until(st.next_t)
             if st.returning:
-                self.machine.fire("return" if self.machine.state == "ready" else "target_reached")
-                self.ctx.control.checkpoint()
-                reposition(self.ctx, self.grid.start, timeout)
-                st.returning, st.cell = False, self.grid.start
-                st.next_t += self.config.inter_move_s
-                self.machine.fire("at_start")
-                clock.sleep_until(st.next_t)
+                return_to_start(self.ctx, self.machine, st, self.grid.start,
+                                self.config.inter_move_s, timeout)
             elif self.machine.state == "waiting":
                 self.machine.fire("interval_elapsed")
             previous_mode = st.mode(self.config) if st.trials_done else None

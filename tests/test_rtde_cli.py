@@ -40,6 +40,6 @@ def test_ur_sim_serves_rtde_until_its_time_is_up():
 
 
 def test_ur_sim_rejects_a_non_loopback_host():
-    proc = _ur_sim("--host", "192.168.1.10")
+    proc = _ur_sim("--host", "203.0.113.10")
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 2 and "loopback" in err

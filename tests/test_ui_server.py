@@ -101,7 +101,7 @@ def test_qmaps_are_checked_and_summarised():
 
 def test_loopback_detection():
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
-    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5")
+    assert not is_loopback("0.0.0.0") and not is_loopback("203.0.113.5")
 
 
 async def _exchange(url, messages, n_replies):
