@@ -29,21 +29,12 @@ from errloop.core.clock import WallClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext
 from errloop.devices.rtde import RTDEClient
-from errloop.devices.ur5_rtde import UR5RTDE
+from errloop.devices.ur5_rtde import STATE_OUTPUTS, UR5RTDE
 
 HOST = "127.0.0.77"  # ur-rtde always dials port 30004, so the controller gets its own address
 DASHBOARD = 29977
 PERIOD = 0.002
-VARIABLES = [
-    "timestamp",
-    "actual_q",
-    "actual_qd",
-    "actual_TCP_pose",
-    "robot_mode",
-    "safety_mode",
-    "safety_status_bits",
-    "runtime_state",
-]
+VARIABLES = list(STATE_OUTPUTS)
 
 UR_RTDE_READER = r"""
 import json, sys, time

@@ -29,7 +29,7 @@ from typing import Any, Self
 import numpy as np
 
 from .base import Camera, DeviceContext, DeviceError, Frame
-from .frame_queue import FrameQueue
+from .frame_queue import FrameQueue, start_grabber, stop_grabber
 from .url import DeviceURL
 
 __all__ = ["DeviceClockMap", "GenICamCamera", "to_rgb"]
@@ -227,11 +227,8 @@ class GenICamCamera(Camera):
             harvester.reset()
             raise
         self._harvester, self._acquirer = harvester, acquirer
-        self._queue.reset()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._fetch_loop, name=f"{self.name}-fetch",
-                                        daemon=True)
-        self._thread.start()
+        self._thread = start_grabber(self._fetch_loop, f"{self.name}-fetch", self._stop,
+                                     self._queue)
         try:
             self._queue.wait_first(timeout)
         except DeviceError:
@@ -239,13 +236,8 @@ class GenICamCamera(Camera):
             raise
 
     def _close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-            alive = self._thread.is_alive()
-            self._thread = None
-            if alive:
-                raise DeviceError(f"{self.name}: fetch thread did not stop within 5 s")
+        thread, self._thread = self._thread, None
+        stop_grabber(thread, self._stop)
         if self._acquirer is not None:
             self._acquirer.stop()
             self._acquirer.destroy()

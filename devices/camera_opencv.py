@@ -27,7 +27,7 @@ from typing import Any, Self
 import numpy as np
 
 from .base import Camera, DeviceContext, DeviceError, Frame
-from .frame_queue import FrameQueue
+from .frame_queue import FrameQueue, start_grabber, stop_grabber
 from .url import DeviceURL
 
 __all__ = ["OpenCVCamera"]
@@ -131,12 +131,9 @@ class OpenCVCamera(Camera):
         self._rate = float(self.fps or cap.get(cv2.CAP_PROP_FPS) or 30.0)
         self._resolution = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
                             int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-        self._stop.clear()
-        self._queue.reset()
         self._index = 0
-        self._thread = threading.Thread(target=self._grab_loop, name=f"{self.name}-grab",
-                                        daemon=True)
-        self._thread.start()
+        self._thread = start_grabber(self._grab_loop, f"{self.name}-grab", self._stop,
+                                     self._queue)
         try:
             self._queue.wait_first(timeout)
         except DeviceError:
@@ -144,12 +141,8 @@ class OpenCVCamera(Camera):
             raise
 
     def _shutdown(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-            if self._thread.is_alive():
-                raise DeviceError(f"{self.name}: grabber thread did not stop within 5 s")
-            self._thread = None
+        stop_grabber(self._thread, self._stop)
+        self._thread = None
         if self._cap is not None:
             self._cap.release()
             self._cap = None

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
 
 from .base import DeviceError, Frame
 
-__all__ = ["FrameQueue"]
+__all__ = ["FrameQueue", "start_grabber", "stop_grabber"]
 
 
 class FrameQueue:
@@ -75,3 +76,26 @@ class FrameQueue:
             frame = self._frames.popleft()
             self.delivered += 1
         return Frame(frame.image, frame.t, frame.index, {**frame.meta, "dropped": self.dropped})
+
+
+def start_grabber(
+    target: Callable[[], None], name: str, stop: threading.Event, queue: FrameQueue
+) -> threading.Thread:
+    """Start a camera's grabber thread on a fresh queue (``stop`` cleared)."""
+    stop.clear()
+    queue.reset()
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    thread.start()
+    return thread
+
+
+def stop_grabber(
+    thread: threading.Thread | None, stop: threading.Event, timeout: float = 5.0
+) -> None:
+    """Ask the grabber to stop and join it; a thread that will not stop is an error."""
+    stop.set()
+    if thread is None:
+        return
+    thread.join(timeout)
+    if thread.is_alive():
+        raise DeviceError(f"{thread.name} did not stop within {timeout} s")

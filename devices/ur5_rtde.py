@@ -32,7 +32,8 @@ __all__ = ["UR5RTDE", "RTDERobotBackend", "URProgramLink", "safety_from_bits"]
 Cell = tuple[int, int]
 log = logging.getLogger(__name__)
 
-OUTPUTS = (
+#: The robot-state part of the output recipe (what any RTDE client of the arm reads).
+STATE_OUTPUTS = (
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -41,6 +42,9 @@ OUTPUTS = (
     "safety_mode",
     "safety_status_bits",
     "runtime_state",
+)
+OUTPUTS = (
+    *STATE_OUTPUTS,
     prog.OUT_ACK,
     prog.OUT_DONE,
     prog.OUT_STATUS,
