@@ -83,7 +83,7 @@ class Progress:
     phase: str
     done: int
     total: int
-    session_t: float
+    session_t: float  # seconds of session time since this run started
     accuracy: float | None = None
 
 
@@ -108,6 +108,7 @@ class _Session:
     decoder_total: int = 0
     gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
     decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
+    started: float = 0.0  # session-clock time this run started (LSL time on the wall clock)
 
 
 def _software_version() -> str:
@@ -201,7 +202,8 @@ def _run_training(s: _Session, state: TrainingState | None) -> list[TrainingTria
     def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
         _snapshot(s, "training", st, None)
         if s.on_progress:
-            s.on_progress(Progress("training", st.trials_done, cfg.trials, s.clock.now()))
+            s.on_progress(Progress("training", st.trials_done, cfg.trials,
+                                   s.clock.now() - s.started))
 
     protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
     return protocol.run()
@@ -265,7 +267,7 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
         if s.on_progress:
             acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
             s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
-                                   s.clock.now(), acc))
+                                   s.clock.now() - s.started, acc))
 
     protocol.on_step = on_step
     try:
@@ -338,7 +340,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                                    clock.now(), header, units=amp.units, resume=resume is not None)
         s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
                      FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
-                     on_progress, review)
+                     on_progress, review, started=clock.now())
         s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
                                       len(amp.channel_names))
         unsubscribe = [bus.subscribe(Event, recorder.event),
