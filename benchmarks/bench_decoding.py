@@ -1,8 +1,9 @@
 """ErrP decoding speed: online decision latency vs an MNE + scikit-learn path, calibration time,
 and the xDAWN decoder's gain over the paper's pipeline on synthetic subjects.
 
-Data: the synthetic EEG of :mod:`errloop.sims.eeg` (16 channels, 256 Hz), 600 trials 2.5 s
-apart with 25 % errors, pre-processed exactly as in a session.
+Data: the synthetic subject presets of :mod:`errloop.sims.presets` (16 channels, 256 Hz,
+modelled on the paper's Tables I/II), 600 trials 2.5 s apart with 25 % errors, pre-processed
+exactly as in a session.
 """
 
 from __future__ import annotations
@@ -19,16 +20,17 @@ from errloop.core.events import EventBus
 from errloop.core.features import errp_features
 from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.preprocessing import preprocess_offline
-from errloop.sims.eeg import PAPER_MONTAGE, SyntheticEEG
+from errloop.sims.eeg import PAPER_MONTAGE
+from errloop.sims.presets import PRESETS, subject_eeg
 
 FS = 256.0
 CHUNK = 8  # samples per amplifier chunk (31 ms)
 
 
-def _session(n_trials: int, errp_uv: float, seed: int):
+def _session(n_trials: int, subject: str, seed: int):
     rng = np.random.default_rng(seed)
     labels = (rng.random(n_trials) < 0.25).astype(int)
-    eeg = SyntheticEEG(PAPER_MONTAGE, FS, seed=seed, errp_uv=errp_uv)
+    eeg = subject_eeg(subject, seed, PAPER_MONTAGE, FS)
     onsets = (1.0 + np.arange(n_trials) * 2.5) * FS
     for onset, err in zip(onsets, labels, strict=True):
         eeg.add_response(float(onset), bool(err))
@@ -102,7 +104,7 @@ def _timed(fn):
 def main() -> None:
     import os
 
-    data, stamps, onsets, labels = _session(600, errp_uv=3.0, seed=1)
+    data, stamps, onsets, labels = _session(600, "S02", seed=1)
     epochs, prep_wall, prep_cpu = _timed(
         lambda: extract_epochs(preprocess_offline(data, FS), stamps, onsets, FS, labels=labels)
     )
@@ -135,16 +137,15 @@ def main() -> None:
     for (decoder, n_jobs), (_, wall, cpu) in runs.items():
         print(f"| calibration, {decoder} | {n_jobs} | {wall:.2f} | {cpu:.2f} |")
 
-    print("\n| synthetic subject (ErrP µV, seed) | paper AUC @ delay | xDAWN AUC @ delay | gain |")
+    print("\n| synthetic subject (preset, seed 2) | paper AUC @ delay | xDAWN AUC @ delay | gain |")
     print("|---|---|---|---|")
     gains = []
-    for errp_uv in (1.5, 3.0):
-        for seed in (1, 2):
-            d, s, o, y = _session(600, errp_uv, seed)
-            ep = extract_epochs(preprocess_offline(d, FS), s, o, FS, labels=y)
-            r = calibrate(ep.epochs, ep.labels, FS, decoder="best", n_jobs=2)
-            p, x = r.scores["paper"], r.scores["xdawn"]
-            gains.append(x.best_auc - p.best_auc)
-            print(f"| {errp_uv:.1f} µV, seed {seed} | {p.best_auc:.3f} @ {p.best_delay:.1f} s | "
-                  f"{x.best_auc:.3f} @ {x.best_delay:.1f} s | {x.best_auc - p.best_auc:+.3f} |")
+    for subject in sorted(PRESETS):
+        d, s, o, y = _session(600, subject, seed=2)
+        ep = extract_epochs(preprocess_offline(d, FS), s, o, FS, labels=y)
+        r = calibrate(ep.epochs, ep.labels, FS, decoder="best", n_jobs=2)
+        p, x = r.scores["paper"], r.scores["xdawn"]
+        gains.append(x.best_auc - p.best_auc)
+        print(f"| {subject} | {p.best_auc:.3f} @ {p.best_delay:.1f} s | "
+              f"{x.best_auc:.3f} @ {x.best_delay:.1f} s | {x.best_auc - p.best_auc:+.3f} |")
     print(f"\nmean AUC gain of xDAWN over the paper's pipeline: {np.mean(gains):+.3f}")
