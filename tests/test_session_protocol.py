@@ -89,3 +89,47 @@ def test_fault_policy_abort(tmp_path):
 def test_protocol_docs_are_generated_from_the_tables():
     docs = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
     assert docs.read_text(encoding="utf-8") == render()
+
+
+def _conditions(*timeline):
+    hooks = [_inject(t, condition, device="sim-cuffs") for t, condition in timeline]
+
+    def hook(control):
+        for h in hooks:
+            h(control)
+
+    return hook
+
+
+@pytest.mark.timeout(120)
+def test_lost_cuffs_pause_the_session_until_they_return(tmp_path):
+    result = run_session(config(n=30, m=5, r=3), run_dir=tmp_path / "p",
+                         control_hook=_conditions((30.0, "link_lost"), (50.0, "ok")))
+    events = load_recording(result.run_dir / "session.xdf").events
+    phases = [e["phase"] for e in events if e["type"] == "PhaseChanged"
+              and e["phase"].startswith("control.")]
+    assert phases == ["control.paused", "control.running"]
+    commands = [e["t"] for e in events if e["type"] == "MoveCommanded"]
+    assert not [t for t in commands if 30.0 < t < 50.0]
+    vibrations = {e["trial"] for e in events if e["type"] == "VibrationStarted"}
+    moves = [e["trial"] for e in events if e["type"] == "MoveCommanded"]
+    assert len(vibrations) == len(set(moves))  # every trial had its vibration
+    assert result.summary["testing_trials"] == 5
+
+
+@pytest.mark.timeout(120)
+def test_lost_cuffs_visual_only_goes_on_and_marks_the_recording(tmp_path):
+    extra = "[feedback]\non_cuffs_lost = \"visual_only\"\n"
+    result = run_session(config(n=30, m=5, r=3, extra=extra), run_dir=tmp_path / "v",
+                         control_hook=_conditions((30.0, "link_lost"), (50.0, "ok")))
+    events = load_recording(result.run_dir / "session.xdf").events
+    assert not [e for e in events if e["type"] == "PhaseChanged"
+                and e["phase"] == "control.paused"]
+    modes = [(e["t"], e["mode"]) for e in events if e["type"] == "FeedbackModeChanged"]
+    assert [m for _, m in modes] == ["visual", "visuotactile"]
+    assert modes[0][0] == pytest.approx(30.0) and modes[1][0] == pytest.approx(50.0)
+    commands = [e["t"] for e in events if e["type"] == "MoveCommanded"]
+    assert [t for t in commands if 30.0 < t < 50.0]  # the session went on
+    vibrated = [e["sent_t"] for e in events if e["type"] == "VibrationStarted"]
+    assert not [t for t in vibrated if 30.0 < t < 50.0]
+    assert [t for t in vibrated if t > 50.0]  # and vibrates again once the cuffs are back
