@@ -34,6 +34,7 @@ from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
 
 from errloop.core.decoding import DECODERS, ErrPDecoder, decoder_settings, make_decoder
+from errloop.core.epochs import check_labelled_epochs
 from errloop.core.features import window_length, window_start
 from errloop.core.model import ErrPModel
 
@@ -178,15 +179,7 @@ def _check_inputs(
     folds: int,
     channel_names: Sequence[str] | None,
 ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    epochs = np.asarray(epochs, dtype=float)
-    labels = np.asarray(labels)
-    if epochs.ndim != 3:
-        raise ValueError(f"epochs must be (n_trials, n_channels, n_samples), got {epochs.shape}")
-    if labels.shape != (len(epochs),):
-        raise ValueError(f"{len(epochs)} epochs but labels of shape {labels.shape}")
-    if not np.isin(labels, (0, 1)).all():
-        raise ValueError("labels must be 1 (error) or 0 (correct)")
-    labels = labels.astype(int)
+    epochs, labels, names = check_labelled_epochs(epochs, labels, channel_names)
     if not np.isfinite(epochs).all():
         raise ValueError("epochs contain NaN or infinite values")
     if sampling_rate <= 0:
@@ -205,13 +198,6 @@ def _check_inputs(
             f"{folds}-fold CV needs >= {folds} trials of each class; got "
             f"{int(labels.sum())} error and {int(len(labels) - labels.sum())} correct"
         )
-    names = (
-        tuple(str(c) for c in channel_names)
-        if channel_names is not None
-        else tuple(f"ch{i + 1}" for i in range(epochs.shape[1]))
-    )
-    if len(names) != epochs.shape[1]:
-        raise ValueError(f"{len(names)} channel names for {epochs.shape[1]} channels")
     return epochs, labels, names
 
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.epochs import RejectedEvent, extract_epochs
+from errloop.core.epochs import RejectedEvent, check_labelled_epochs, extract_epochs
 from errloop.core.preprocessing import CommonAverageReference, EpochBandPass, preprocess_offline
 
 __all__ = [
@@ -61,28 +61,17 @@ def from_arrays(
     preprocess: bool = False,
     source: str = "arrays",
 ) -> ErrPDataset:
-    epochs = np.asarray(epochs, dtype=float)
-    labels = np.asarray(labels)
-    if epochs.ndim != 3:
-        raise DatasetError(f"epochs must be (n_trials, n_channels, n_samples), got {epochs.shape}")
-    if labels.shape != (len(epochs),):
-        raise DatasetError(f"{len(epochs)} epochs but labels of shape {labels.shape}")
-    if not np.isin(labels, (0, 1)).all():
-        raise DatasetError("labels must be 1 (error) or 0 (correct)")
+    try:
+        epochs, labels, names = check_labelled_epochs(epochs, labels, channel_names)
+    except ValueError as exc:
+        raise DatasetError(str(exc)) from None
     if not sampling_rate > 0:
         raise DatasetError(f"sampling rate must be > 0, got {sampling_rate}")
-    names = (
-        tuple(str(c) for c in channel_names)
-        if channel_names is not None
-        else tuple(f"ch{i + 1}" for i in range(epochs.shape[1]))
-    )
-    if len(names) != epochs.shape[1]:
-        raise DatasetError(f"{len(names)} channel names for {epochs.shape[1]} channels")
     if preprocess:
         epochs = EpochBandPass(float(sampling_rate)).transform(
             CommonAverageReference().transform(epochs)
         )
-    return ErrPDataset(epochs, labels.astype(int), float(sampling_rate), names, source)
+    return ErrPDataset(epochs, labels, float(sampling_rate), names, source)
 
 
 def load_npz(path: str | os.PathLike[str], preprocess: bool = False) -> ErrPDataset:

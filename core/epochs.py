@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["EpochSet", "RejectedEvent", "extract_epochs", "find_window"]
+__all__ = ["EpochSet", "RejectedEvent", "check_labelled_epochs", "extract_epochs", "find_window"]
 
 #: A step between consecutive timestamps above this many sample periods is a gap.
 GAP_TOLERANCE = 1.5
@@ -118,3 +118,30 @@ def extract_epochs(
         labels=np.asarray(labels, dtype=int)[kept_arr] if labels is not None else None,
         rejected=rejected,
     )
+
+
+def check_labelled_epochs(
+    epochs: object, labels: object, channel_names: Sequence[str] | None = None
+) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """``(n_trials, n_channels, n_samples)`` floats, one 0/1 label each (1 = error) and a name
+    per channel (``ch1``, ``ch2``... when none are given).
+
+    The one check of labelled epochs handed in from outside (calibration, imported data);
+    raises ValueError saying what is wrong.
+    """
+    epochs = np.asarray(epochs, dtype=float)
+    labels = np.asarray(labels)
+    if epochs.ndim != 3:
+        raise ValueError(f"epochs must be (n_trials, n_channels, n_samples), got {epochs.shape}")
+    if labels.shape != (len(epochs),):
+        raise ValueError(f"{len(epochs)} epochs but labels of shape {labels.shape}")
+    if not np.isin(labels, (0, 1)).all():
+        raise ValueError("labels must be 1 (error) or 0 (correct)")
+    names = (
+        tuple(str(c) for c in channel_names)
+        if channel_names is not None
+        else tuple(f"ch{i + 1}" for i in range(epochs.shape[1]))
+    )
+    if len(names) != epochs.shape[1]:
+        raise ValueError(f"{len(names)} channel names for {epochs.shape[1]} channels")
+    return epochs, labels.astype(int), names

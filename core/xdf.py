@@ -346,10 +346,7 @@ def _between(xml: str, tag: str) -> str:
 def scan_chunks(path: Path) -> list[tuple[int, int | None, bytes]]:
     """Every complete chunk as (tag, stream id or None, content after the id)."""
     out: list[tuple[int, int | None, bytes]] = []
-    with open(path, "rb") as f:
-        data = f.read()
-    if data[:4] != MAGIC:
-        raise XdfError(f"{path}: not an XDF file (no 'XDF:' magic)")
+    data = _read_xdf(path)
     pos = 4
     while (end := _chunk_end(data, pos)) is not None:
         tag = struct.unpack_from("<H", data, end[0])[0]
@@ -360,6 +357,14 @@ def scan_chunks(path: Path) -> list[tuple[int, int | None, bytes]]:
             out.append((tag, None, body))
         pos = end[1]
     return out
+
+
+def _read_xdf(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        data = f.read()
+    if data[:4] != MAGIC:
+        raise XdfError(f"{path}: not an XDF file (no 'XDF:' magic)")
+    return data
 
 
 def _chunk_end(data: bytes, pos: int) -> tuple[int, int] | None:
@@ -380,10 +385,7 @@ def _chunk_end(data: bytes, pos: int) -> tuple[int, int] | None:
 
 def valid_length(path: Path) -> int:
     """Length of the file up to the end of its last complete chunk."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if data[:4] != MAGIC:
-        raise XdfError(f"{path}: not an XDF file (no 'XDF:' magic)")
+    data = _read_xdf(path)
     pos = 4
     while (end := _chunk_end(data, pos)) is not None:
         pos = end[1]
