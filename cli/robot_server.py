@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="what executes the motion: the MuJoCo UR5 built from its DH table, the "
                    "UR5e of a local MuJoCo Menagerie at $MENAGERIE_ROOT, or a real UR over RTDE "
                    "(errloop_rtde.urscript playing on it) (default: %(default)s)")
+    p.add_argument("--kinematic", action="store_true",
+                   help="MuJoCo backends: follow the planned trajectory exactly, no dynamics "
+                        "(fast; for rehearsals and tests)")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="stop the arm after S s of silence (default: [robot] watchdog_s)")
     p.add_argument("--run-for", type=float, metavar="S", help="exit after S seconds")
@@ -111,7 +114,8 @@ def _run(args: argparse.Namespace) -> int:
         except TaskSpaceError as exc:
             raise CliError(f"[robot]: {exc}", EXIT_USAGE) from None
         try:
-            backend = MujocoUR5Backend(space, cells=cells, menagerie=menagerie)
+            backend = MujocoUR5Backend(space, cells=cells, menagerie=menagerie,
+                                       physics=not args.kinematic)
         except MenagerieError as exc:
             raise CliError(str(exc), EXIT_USAGE) from None
     elif args.backend.startswith("rtde://"):
@@ -159,7 +163,8 @@ def _run(args: argparse.Namespace) -> int:
         server.close()
         if hasattr(backend, "close"):
             backend.close()
+    accepted = ", ".join(f"{k} {v}" for k, v in sorted(server.accepted.items())) or "none"
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(server.rejected.items())) or "none"
     print(f"executed {len(server.executed)} commands; watchdog stops {server.watchdog_stops}; "
-          f"rejected: {rejected}", flush=True)
+          f"accepted: {accepted}; rejected: {rejected}", flush=True)
     return 0

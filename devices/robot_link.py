@@ -1,4 +1,4 @@
-"""The UDP robot link (version 1): datagram format, HMAC-SHA256 authentication, replay window.
+"""The UDP robot link (version 2): datagram format, HMAC-SHA256 authentication, replay window.
 
 Both ends use this module: the control-side driver (:mod:`.ur5_udp`) and the robot-side
 server (:mod:`.robot_server`). The wire format is specified in ``docs/udp-protocol.md``;
@@ -7,18 +7,19 @@ in short, every datagram is::
     header (32 bytes, big-endian) | payload | HMAC-SHA256 tag (32 bytes)
     header = magic "ELRL", version u8, type u8, sender u64, seq u64, time f64, length u16
 
-The tag covers header and payload; the control side signs with a per-server-run key
-(:func:`session_key`). :func:`decode` checks, in this order, size, magic, tag
-(constant time), version, type and payload layout; every failure raises
-:class:`LinkRejected` with a short ``reason`` the receiver counts. :class:`ReplayWindow`
-then tells new datagrams from duplicates and replays (a 1024-wide sliding window per
-sender, as in IPsec).
+The tag covers header and payload. Only the HELLO/WELCOME handshake uses the shared key;
+everything else, both ways, is signed with a key bound to one run of the server
+(:func:`session_key`), so nothing recorded before a server restart is valid after it.
+:func:`check_header` rejects by the header alone (size, magic, version, type, length)
+before any HMAC work, so a flood of junk costs little; :func:`decode` then checks the tag
+(constant time) and the payload layout; every failure raises :class:`LinkRejected` with a
+short ``reason`` the receiver counts. :class:`ReplayWindow` then tells new datagrams from
+duplicates and replays (a 1024-wide sliding window per session, as in IPsec).
 """
 
 from __future__ import annotations
 
 import enum
-import hashlib
 import hmac
 import math
 import struct
@@ -36,14 +37,15 @@ __all__ = [
     "MsgType",
     "ReplayWindow",
     "State",
+    "check_header",
     "decode",
+    "header_problem",
     "encode",
     "key_from_text",
-    "peek_type",
     "session_key",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 DEFAULT_PORT = 30010
 MAGIC = b"ELRL"
 HEADER = struct.Struct("!4sBBQQdH")
@@ -61,9 +63,11 @@ class MsgType(enum.IntEnum):
     REARM = 0x04
     HEARTBEAT = 0x10
     QUERY_STATE = 0x11
+    HELLO = 0x12  # the only control-side message signed with the shared key
     # robot side -> control side
     ACK = 0x81
     STATE = 0x82
+    WELCOME = 0x83  # the only robot-side message signed with the shared key
 
 
 #: Commands that change the arm; each is acknowledged and executed exactly once.
@@ -76,6 +80,8 @@ _PAYLOADS: dict[MsgType, struct.Struct] = {
     MsgType.REARM: struct.Struct(""),
     MsgType.HEARTBEAT: struct.Struct(""),
     MsgType.QUERY_STATE: struct.Struct(""),
+    MsgType.HELLO: struct.Struct("!Q"),  # the client's fresh random nonce
+    MsgType.WELCOME: struct.Struct("!QQ"),  # echoed nonce, the session id assigned
     # acked seq, echoed command time, status (0 ok, 1 rejected), planned move duration (s,
     # 0 for other commands), server time the command was received; then a UTF-8 reason
     MsgType.ACK: struct.Struct("!QdBfd"),
@@ -84,7 +90,11 @@ _PAYLOADS: dict[MsgType, struct.Struct] = {
     MsgType.STATE: struct.Struct("!d6d6d3dBBiiQQd"),
 }
 
+#: Signed with the shared key: the handshake that learns the server run and a session.
+HANDSHAKE = frozenset({MsgType.HELLO, MsgType.WELCOME})
+
 ACK_OK, ACK_REJECTED = 0, 1
+_TYPE_CODES = {int(t): t for t in MsgType}
 
 #: Bits of the STATE flags byte.
 FLAG_MOVING, FLAG_FEEDBACK_OK, FLAG_HAS_CELL, FLAG_LINK_LOST = 1, 2, 4, 8
@@ -101,19 +111,55 @@ class LinkRejected(ValueError):
 
 
 def session_key(key: bytes, server_id: int) -> bytes:
-    """The key of the control side's datagrams for one run of one robot server.
+    """The key of every non-handshake datagram, both ways, for one run of one robot server.
 
-    Everything sent to the server except QUERY_STATE is authenticated with this key,
-    derived from the shared key and the server's random id (the ``sender`` of its STATE
-    reports), so datagrams recorded before a server restart are not valid after it.
+    Derived from the shared key and the server's random id (the ``sender`` of its
+    WELCOME), so datagrams recorded before a server restart are not valid after it.
     """
-    return hmac.new(key, b"errloop-link-v1" + server_id.to_bytes(8, "big"),
-                    hashlib.sha256).digest()
+    return hmac.digest(key, b"errloop-link-v2" + server_id.to_bytes(8, "big"), "sha256")
 
 
-def peek_type(data: bytes) -> int | None:
-    """The (unauthenticated) type byte, to choose the key to verify with."""
-    return data[5] if len(data) > 5 else None
+def header_problem(data: bytes) -> str | None:
+    """The reject reason the header alone gives (None: plausible), without raising.
+
+    The cheapest check there is, run on every datagram of a flood before anything else.
+    """
+    n = len(data)
+    if n < HEADER.size + TAG_SIZE:
+        return "too_short"
+    if n > MAX_DATAGRAM:
+        return "too_long"
+    if data[:4] != MAGIC:
+        return "bad_magic"
+    if data[4] != PROTOCOL_VERSION:
+        return "bad_version"
+    if data[5] not in _TYPE_CODES:
+        return "unknown_type"
+    if int.from_bytes(data[30:32], "big") != n - HEADER.size - TAG_SIZE:
+        return "bad_length"
+    return None
+
+
+def check_header(data: bytes) -> tuple[MsgType, int]:
+    """Type and sender from the header alone, before any HMAC work; raises LinkRejected."""
+    if header_problem(data) is None:
+        return _TYPE_CODES[data[5]], int.from_bytes(data[6:14], "big")
+    n = len(data)
+    if n < HEADER.size + TAG_SIZE:
+        raise LinkRejected("too_short", f"{n} bytes")
+    if n > MAX_DATAGRAM:
+        raise LinkRejected("too_long", f"{n} bytes")
+    magic, version, type_code, sender, _seq, _time, length = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise LinkRejected("bad_magic")
+    if version != PROTOCOL_VERSION:
+        raise LinkRejected("bad_version", f"version {version}, expected {PROTOCOL_VERSION}")
+    if type_code not in _TYPE_CODES:
+        raise LinkRejected("unknown_type", f"type 0x{type_code:02x}")
+    if length != n - HEADER.size - TAG_SIZE:
+        raise LinkRejected("bad_length", f"header says {length}, payload has "
+                                         f"{n - HEADER.size - TAG_SIZE}")
+    return _TYPE_CODES[type_code], sender
 
 
 def key_from_text(text: str) -> bytes:
@@ -220,31 +266,17 @@ def encode(
         payload += reason.encode("utf-8")[:_MAX_REASON]
     header = HEADER.pack(MAGIC, PROTOCOL_VERSION, int(msg_type), sender, seq, time, len(payload))
     body = header + payload
-    return body + hmac.new(key, body, hashlib.sha256).digest()
+    return body + hmac.digest(key, body, "sha256")
 
 
 def decode(key: bytes, data: bytes) -> Datagram:
     """Parse and authenticate one datagram; raises :class:`LinkRejected`."""
-    n = len(data)
-    if n < HEADER.size + TAG_SIZE:
-        raise LinkRejected("too_short", f"{n} bytes")
-    if n > MAX_DATAGRAM:
-        raise LinkRejected("too_long", f"{n} bytes")
-    if data[:4] != MAGIC:
-        raise LinkRejected("bad_magic")
+    msg_type, sender = check_header(data)
     body, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
-    if not hmac.compare_digest(hmac.new(key, body, hashlib.sha256).digest(), tag):
+    if not hmac.compare_digest(hmac.digest(key, body, "sha256"), tag):
         raise LinkRejected("bad_hmac")
-    _, version, type_code, sender, seq, time, length = HEADER.unpack_from(body)
-    if version != PROTOCOL_VERSION:
-        raise LinkRejected("bad_version", f"version {version}, expected {PROTOCOL_VERSION}")
-    try:
-        msg_type = MsgType(type_code)
-    except ValueError:
-        raise LinkRejected("unknown_type", f"type 0x{type_code:02x}") from None
+    seq, time = HEADER.unpack_from(body)[4:6]
     payload = body[HEADER.size:]
-    if length != len(payload):
-        raise LinkRejected("bad_length", f"header says {length}, payload has {len(payload)}")
     layout = _PAYLOADS[msg_type]
     if msg_type is MsgType.ACK:
         if len(payload) < layout.size:

@@ -9,19 +9,36 @@ and enforces safety:
 * a protective stop rejects moves until an explicit REARM;
 * if the control side is silent for longer than the watchdog timeout, the arm is stopped.
 
-Every rejected datagram (malformed, unauthenticated, replayed, out of range) is counted in
-:attr:`RobotServer.rejected` by reason and logged (rate-limited); nothing a sender does
-can raise out of the receive loop. Duplicates of a command are answered with the cached
-ACK and never executed twice.
+Every rejected datagram (malformed, unauthenticated, replayed, stale, out of range) is
+counted in :attr:`RobotServer.rejected` by reason and logged (rate-limited); nothing a
+sender does can raise out of the receive loop. Duplicates of a command are answered with
+the cached ACK and never executed twice.
+
+Replay protection survives any number of senders with bounded memory: the server hands
+out session ids in order (HELLO -> WELCOME) and keeps at most :data:`MAX_PEERS` sessions;
+when a new one would exceed that, the *oldest* is dropped and every id at or below it is
+refused from then on (one integer, :attr:`RobotServer.session_floor`), so no window is
+ever reset while its captures could still be replayed. Only fresh traffic (newer than the
+watchdog timeout, relative to the sender's smallest observed one-way delay) feeds the
+watchdog. A flood cannot starve a session: each session gets its own socket on the
+server's port, connected to the session's address, so the kernel queues its datagrams
+apart from everything else and the loop serves them first; the shared socket is drained
+in batches, junk refused by its header before any HMAC work, and the control tick keeps
+its pace.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
+import select
 import socket
+import struct
+import sys
 import threading
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Self
@@ -44,9 +61,10 @@ from .robot_link import (
     LinkRejected,
     MsgType,
     ReplayWindow,
+    check_header,
     decode,
     encode,
-    peek_type,
+    header_problem,
     session_key,
     state_fields,
 )
@@ -59,6 +77,28 @@ MAX_PEERS = 16
 ACK_CACHE = 1024
 MAX_MOVE_S = 30.0
 _LOG_FIRST = 20
+_BATCH = 256  # datagrams read from the shared socket per wake-up
+#: HMAC checks per second for datagrams that claim a session from elsewhere than its
+#: address (a roaming client, or a forger), and for sessions not yet opened
+_STRANGER_HMAC_RATE = 200.0
+#: Kernel receive timestamps (Linux's value where Python does not name it).
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform == "linux" else None)
+_TIMEVAL = struct.Struct("@qq")
+
+
+class _Budget:
+    """A token bucket: ``rate`` per second, bursts of as many."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate, self.tokens, self.t = rate, rate, -math.inf
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.rate, self.tokens + (now - self.t) * self.rate)
+        self.t = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
 
 
 @dataclass(frozen=True)
@@ -77,6 +117,39 @@ class _Peer:
     last_heard: float = 0.0
     addr: tuple[str, int] | None = None
     last_seq: int = 0
+    #: smallest (receive time - send time) seen: the one-way delay plus the clock offset
+    min_delay: float = math.inf
+    #: the session's own socket on the server port, connected to ``addr``
+    sock: socket.socket | None = None
+
+    def connect(self, addr: tuple[str, int], bind: tuple[str, int]) -> None:
+        """(Re)connect the session's socket to ``addr``: its traffic is queued apart."""
+        if self.sock is not None and addr == self.addr:
+            return
+        self.close()
+        sock = _reusable_socket()
+        try:
+            sock.bind(bind)
+            sock.connect(addr)
+        except OSError:
+            sock.close()
+            raise
+        sock.setblocking(False)
+        if _SO_TIMESTAMP is not None:
+            with contextlib.suppress(OSError):  # without them a stall counts as silence
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+        self.sock = sock
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
+def _reusable_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    return sock
 
 
 class RobotServer:
@@ -111,7 +184,11 @@ class RobotServer:
         #: (last heard, stopped at) on the server clock, one per watchdog stop.
         self.watchdog_log: list[tuple[float, float]] = []
         self.link_lost = False
-        self._peers: collections.OrderedDict[int, _Peer] = collections.OrderedDict()
+        self._peers: dict[int, _Peer] = {}
+        self._next_session = 1
+        self._strangers = _Budget(_STRANGER_HMAC_RATE)
+        #: Session ids below this were dropped (or never used): refused before any HMAC.
+        self.session_floor = 1
         self._controller: _Peer | None = None
         self._cell: Cell | None = None
         self._move_cell: Cell | None = None
@@ -128,8 +205,8 @@ class RobotServer:
         self._planned = 0.0  # duration of the move the last command started
         self._seq = 0
         self._sender = int.from_bytes(np.random.default_rng().bytes(8), "big")
-        #: What commands must be signed with: bound to this run (see ``session_key``).
-        self._command_key = session_key(key, self._sender)
+        #: What everything but the handshake is signed with: bound to this run.
+        self._run_key = session_key(key, self._sender)
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -145,16 +222,23 @@ class RobotServer:
         return self._sock.getsockname()[:2]
 
     def start(self) -> None:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.bind(self._bind)
+            if self._bind[1]:  # a busy port must fail, even though we bind it shared
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                    probe.bind(self._bind)
+            sock = _reusable_socket()
+            try:
+                sock.bind(self._bind)
+            except OSError:
+                sock.close()
+                raise
         except OSError as exc:
-            sock.close()
             raise OSError(
                 f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: {exc}"
             ) from exc
         self._sock = sock
-        self._t0 = self.clock.now() - self.backend.now()
+        self._advanced = self.backend.now()  # a restarted server goes on from where it is
+        self._t0 = self.clock.now() - self._advanced
         self._thread = threading.Thread(target=self._run, name="errloop-robot-server", daemon=True)
         self._thread.start()
         log.info("robot server listening on %s:%d", *self.address)
@@ -171,6 +255,8 @@ class RobotServer:
             if self._thread.is_alive():
                 raise TimeoutError(f"robot server thread did not stop within {timeout} s")
             self._thread = None
+        for peer in self._peers.values():
+            peer.close()
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -188,19 +274,19 @@ class RobotServer:
     def _run(self) -> None:
         assert self._sock is not None
         sock = self._sock
+        sock.setblocking(False)
         next_tick = self.clock.now()
         try:
             while not self._stopping.is_set():
                 now = self.clock.now()
-                sock.settimeout(max(0.0005, min(next_tick - now, 0.05)))
-                try:
-                    data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
-                except TimeoutError:
-                    pass
-                except ConnectionRefusedError:  # ICMP from a peer that went away
-                    self.rejected["peer_unreachable"] += 1
-                else:
-                    self.handle(data, addr)
+                sessions = [p.sock for p in self._peers.values() if p.sock is not None]
+                ready = select.select([sock, *sessions], [], [],
+                                      max(0.0, min(next_tick - now, 0.05)))[0]
+                for session in ready:  # sessions first: a flood waits, they do not
+                    if session is not sock:
+                        self._drain_session(session)
+                if sock in ready:
+                    self._drain(sock)
                 now = self.clock.now()
                 if now >= next_tick:
                     self._tick(now)
@@ -211,6 +297,42 @@ class RobotServer:
             self._error = exc
             log.exception("robot server loop failed")
             self.backend.stop()
+
+    def _drain(self, sock: socket.socket) -> None:
+        """Handle what is queued, at most one batch: a flood never starves the tick."""
+        for _ in range(_BATCH):
+            try:
+                data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
+            except BlockingIOError:
+                return
+            except ConnectionRefusedError:  # ICMP from a peer that went away
+                self.rejected["peer_unreachable"] += 1
+            except OSError:  # a session socket closed while its datagrams were queued
+                return
+            else:
+                self.handle(data, addr)
+
+    def _drain_session(self, sock: socket.socket) -> None:
+        """A session's datagrams, each with how long it waited in the kernel's queue.
+
+        The watchdog asks whether the control side was silent, not whether this thread
+        was scheduled: a datagram that arrived in time counts from its arrival.
+        """
+        for _ in range(_BATCH):
+            try:
+                data, ancillary, _flags, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+            except BlockingIOError:
+                return
+            except OSError:  # refused (ICMP) or closed while queued
+                self.rejected["peer_unreachable"] += 1
+                return
+            queued = 0.0
+            for level, kind, stamp in ancillary:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP:
+                    sec, usec = _TIMEVAL.unpack_from(stamp)
+                    # the kernel stamps on the real-time clock; only the difference is used
+                    queued = max(0.0, time.time() - (sec + usec * 1e-6))
+            self.handle(data, addr, queued)
 
     def _tick(self, now: float) -> None:
         dt = max(0.0, now - self._t0 - self._advanced)
@@ -239,7 +361,7 @@ class RobotServer:
                 "control side silent for %.0f ms: arm stopped", 1e3 * (now - peer.last_heard)
             )
         if peer.addr is not None:
-            self._send(self._state_datagram(peer), peer.addr)
+            self._send(self._state_datagram(peer), peer.addr, peer)
 
     # -- datagrams ----------------------------------------------------------------------
 
@@ -256,37 +378,54 @@ class RobotServer:
                 count,
             )
 
-    def handle(self, data: bytes, addr: tuple[str, int]) -> None:
-        """Process one received datagram (public for tests that feed it directly)."""
+    def handle(self, data: bytes, addr: tuple[str, int], queued_s: float = 0.0) -> None:
+        """Process one datagram that arrived ``queued_s`` ago (public for tests)."""
+        junk = header_problem(data)
+        if junk is not None:  # the flood's fast path: no exception, no formatting
+            self._reject(junk, addr)
+            return
         try:
-            self._handle(data, addr)
+            self._handle(data, addr, queued_s)
         except LinkRejected as exc:
             self._reject(exc.reason, addr, str(exc))
         except Exception as exc:  # a bug must not take the arm's server down
             self._reject("internal_error", addr, repr(exc))
             log.exception("error while handling a datagram")
 
-    def _handle(self, data: bytes, addr: tuple[str, int]) -> None:
-        # only a state query may use the bare shared key (the client learns our id from the
-        # answer); anything that moves the arm or feeds the watchdog is bound to this run
-        key = self._key if peek_type(data) == MsgType.QUERY_STATE else self._command_key
-        dg = decode(key, data)
-        if dg.type in (MsgType.ACK, MsgType.STATE):
-            raise LinkRejected("unexpected_type", f"{dg.type.name} is sent by the robot side")
-        peer = self._peers.get(dg.sender)
+    def _handle(self, data: bytes, addr: tuple[str, int], queued_s: float) -> None:
+        msg_type, sender = check_header(data)  # no HMAC work for junk
+        if msg_type is MsgType.HELLO:
+            self._welcome(decode(self._key, data), addr)
+            return
+        if msg_type in (MsgType.ACK, MsgType.STATE, MsgType.WELCOME):
+            raise LinkRejected("unexpected_type", f"{msg_type.name} is sent by the robot side")
+        peer = self._peers.get(sender)
         if peer is None:
-            peer = _Peer()
-            self._peers[dg.sender] = peer
-            while len(self._peers) > MAX_PEERS:
-                self._peers.popitem(last=False)
+            if sender < self.session_floor:
+                raise LinkRejected("expired_session", f"session {sender} was dropped")
+            if sender >= self._next_session:
+                raise LinkRejected("unknown_session", f"session {sender} was never issued")
+        if (peer is None or addr != peer.addr) and not self._strangers.take(self.clock.now()):
+            # a session's own traffic comes from its address (its own socket): the rest
+            # gets a bounded amount of HMAC work, so forged headers cannot buy CPU time
+            raise LinkRejected("rate_limited", f"session {sender} from {addr[0]}:{addr[1]}")
+        dg = decode(self._run_key, data)
+        if peer is None:
+            peer = self._open_session(sender)
         if peer.window.check(dg.seq) == "duplicate":
             cached = peer.acks.get(dg.seq)
             self.accepted["duplicate"] += 1
             if cached is not None:
-                self._send(cached, addr)
+                self._send(cached, addr, peer)
             return
+        now = self.clock.now() - queued_s  # when it arrived
+        age = now - dg.time
+        peer.min_delay = min(peer.min_delay, age)
+        if age - peer.min_delay > self.watchdog_s:  # held back or replayed late: not fresh
+            raise LinkRejected("stale", f"{age - peer.min_delay:.3f} s late")
         peer.window.mark(dg.seq)
-        now = self.clock.now()
+        if self._sock is not None:
+            peer.connect(addr, self.address)
         peer.last_heard, peer.addr = now, addr
         self._controller = peer
         if self.link_lost:
@@ -294,7 +433,7 @@ class RobotServer:
             log.info("control side heard again")
         self.accepted[dg.type.name] += 1
         if dg.type is MsgType.QUERY_STATE:
-            self._send(self._state_datagram(peer), addr)
+            self._send(self._state_datagram(peer), addr, peer)
         elif dg.type in RELIABLE:
             self._planned = 0.0
             status, reason = self._execute(dg)
@@ -305,7 +444,24 @@ class RobotServer:
             peer.acks[dg.seq] = ack
             while len(peer.acks) > ACK_CACHE:
                 peer.acks.popitem(last=False)
-            self._send(ack, addr)
+            self._send(ack, addr, peer)
+
+    def _welcome(self, hello: Datagram, addr: tuple[str, int]) -> None:
+        """Issue the next session id; nothing else changes (a replayed HELLO is harmless)."""
+        session = self._next_session
+        self._next_session += 1
+        self.accepted["HELLO"] += 1
+        self._send(self._encode(MsgType.WELCOME, (hello.fields[0], session)), addr)
+
+    def _open_session(self, session: int) -> _Peer:
+        """A session's first authenticated datagram; drops the oldest beyond MAX_PEERS."""
+        peer = self._peers[session] = _Peer()
+        while len(self._peers) > MAX_PEERS:
+            oldest = min(self._peers)
+            self._peers.pop(oldest).close()
+            self.session_floor = max(self.session_floor, oldest + 1)
+            log.info("session %d dropped (more than %d sessions)", oldest, MAX_PEERS)
+        return peer
 
     def _execute(self, dg: Datagram) -> tuple[int, str]:
         try:
@@ -358,9 +514,8 @@ class RobotServer:
 
     def _encode(self, msg_type: MsgType, fields: tuple, reason: str = "") -> bytes:
         self._seq += 1
-        return encode(
-            self._key, msg_type, self._sender, self._seq, self.clock.now(), fields, reason
-        )
+        key = self._key if msg_type is MsgType.WELCOME else self._run_key
+        return encode(key, msg_type, self._sender, self._seq, self.clock.now(), fields, reason)
 
     def _state_datagram(self, peer: _Peer) -> bytes:
         b = self.backend
@@ -384,11 +539,14 @@ class RobotServer:
         )
         return self._encode(MsgType.STATE, fields)
 
-    def _send(self, data: bytes, addr: tuple[str, int]) -> None:
+    def _send(self, data: bytes, addr: tuple[str, int], peer: _Peer | None = None) -> None:
         if self._sock is None:
             return
         try:
-            self._sock.sendto(data, addr)
+            if peer is not None and peer.sock is not None and addr == peer.addr:
+                peer.sock.send(data)  # from the session's own socket: the same port
+            else:
+                self._sock.sendto(data, addr)
         except OSError as exc:  # an unreachable peer must not stop the arm's server
             self.rejected["send_failed"] += 1
             log.debug("send to %s failed: %s", addr, exc)

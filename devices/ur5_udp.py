@@ -1,16 +1,21 @@
 """Control-side driver of the UDP robot link: ``ur5+udp://HOST:PORT?key=...``.
 
-Commands (move to a cell or pose, stop, re-arm) are sent with a fresh sequence number and
-retransmitted every ``rto_ms`` until the robot server acknowledges them (it executes each
-once, however many copies arrive). A heartbeat every ``heartbeat_ms`` keeps the server's
-watchdog quiet. The server streams STATE reports; from them the driver
+The driver first learns the server's run and a session id (HELLO -> WELCOME, signed with
+the shared key); everything else is signed with that run's key. Commands (move to a cell
+or pose, stop, re-arm) are sent with a fresh sequence number and retransmitted every
+``rto_ms`` until the robot server acknowledges them (it executes each once, however many
+copies arrive). A heartbeat every ``heartbeat_ms`` keeps the server's watchdog quiet; while
+the link is lost, or the server reports it does not hear us, a HELLO goes with it, so a
+restarted server (or a dropped session) is found again by itself. The server streams STATE
+reports; from them the driver
 
 * estimates the robot side's clock offset (minimum round trip of the acknowledgements), so
   every event is on the session clock;
 * runs an :class:`~errloop.core.onset.OnsetDetector` (Kalman filter) on the tool position
   and publishes :class:`MovementOnset` at the time the arm really started moving;
 * publishes :class:`ArrivalEvent` at the server's settle time, and a
-  :class:`DeviceCondition` when the link is lost or restored or the arm stops for safety.
+  :class:`DeviceCondition` when the link is lost or restored or the arm stops for safety
+  (including the server's watchdog stop: the move is over and the next one is accepted).
 
 URL parameters: ``key`` (shared secret, required; ``hex:...`` or a passphrase),
 ``move_s`` (the session's ``feedback.move_duration_s``), ``rto_ms`` (20), ``ack_timeout_s``
@@ -43,6 +48,7 @@ from .robot_link import (
     MsgType,
     ReplayWindow,
     State,
+    check_header,
     decode,
     encode,
     key_from_text,
@@ -89,8 +95,13 @@ class UR5UDPManipulator(Manipulator):
         self.heartbeat_s = heartbeat_s
         self.link_timeout_s = link_timeout_s
         self.detector = OnsetDetector(noise_m=noise_m)
-        self.sender = int.from_bytes(np.random.default_rng().bytes(8), "big")
+        self._rng = np.random.default_rng()
+        #: The session id the server assigned (the ``sender`` of our datagrams); 0: none yet.
+        self.sender = 0
+        self._nonces: collections.deque[int] = collections.deque(maxlen=8)
         self.rejected: collections.Counter[str] = collections.Counter()
+        #: datagrams sent, by message type (retransmissions included)
+        self.sent: collections.Counter[str] = collections.Counter()
         self.retransmissions = 0
         self.clock_offset = 0.0  # server time - session time
         self._best_rtt = float("inf")
@@ -100,9 +111,11 @@ class UR5UDPManipulator(Manipulator):
         self._cmd_lock = threading.Lock()
         self._det_lock = threading.Lock()
         self._acks: dict[int, tuple[threading.Event, list[Datagram]]] = {}
-        self._windows: dict[int, ReplayWindow] = {}
+        self._window = ReplayWindow()
         self._server_id: int | None = None
-        self._command_key: bytes | None = None
+        self._run_key: bytes | None = None
+        #: session time of the first STATE saying the server does not hear us (None: it does)
+        self._unheard_since: float | None = None
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -175,7 +188,7 @@ class UR5UDPManipulator(Manipulator):
         self._stopping.clear()
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-link", daemon=True)
         self._thread.start()
-        self._send(MsgType.QUERY_STATE)
+        self._hello()
         deadline = self.context.clock.now() + timeout
         while not self._first_state.wait(min(0.1, max(0.0, deadline - self.context.clock.now()))):
             if self.context.clock.now() >= deadline:
@@ -185,7 +198,10 @@ class UR5UDPManipulator(Manipulator):
                     f"{self.server[1]} within {timeout} s (is `errloop robot-server` running, "
                     "with the same key?)"
                 )
-            self._send(MsgType.QUERY_STATE)
+            if self._run_key is None:
+                self._hello()
+            else:
+                self._send(MsgType.QUERY_STATE)
 
     def _close(self) -> None:
         try:
@@ -217,18 +233,24 @@ class UR5UDPManipulator(Manipulator):
             self._seq += 1
             return self._seq
 
-    def _key_for(self, msg_type: MsgType) -> bytes | None:
-        """QUERY_STATE goes with the shared key, the rest with the server run's key."""
-        return self._key if msg_type is MsgType.QUERY_STATE else self._command_key
+    def _hello(self) -> None:
+        """Ask the server for its run and a session (answered by WELCOME)."""
+        nonce = int.from_bytes(self._rng.bytes(8), "big")
+        self._nonces.append(nonce)
+        data = encode(self._key, MsgType.HELLO, 0, self._next_seq(), self.context.clock.now(),
+                      (nonce,))
+        if self._sock is not None:
+            self._sock.sendto(data, self.server)
 
     def _send(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> int:
-        key = self._key_for(msg_type)
-        if key is None:  # the server's id is not known yet
+        key = self._run_key
+        if key is None:  # no session yet
             return 0
         seq = self._next_seq() if seq is None else seq
         data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
         if self._sock is not None:
             self._sock.sendto(data, self.server)
+            self.sent[msg_type.name] += 1
         return seq
 
     def _request(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> Datagram:
@@ -238,10 +260,9 @@ class UR5UDPManipulator(Manipulator):
             event, box = threading.Event(), []
             with self._lock:
                 self._acks[seq] = (event, box)
-            key = self._key_for(msg_type)
+            key, session = self._run_key, self.sender
             if key is None:
-                raise DeviceError(f"{self.name}: no STATE from the robot server yet")
-            data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
+                raise DeviceError(f"{self.name}: no session with the robot server")
             clock = self.context.clock
             deadline = clock.now() + self.ack_timeout_s
             try:
@@ -249,7 +270,13 @@ class UR5UDPManipulator(Manipulator):
                 while True:
                     if self._sock is None:
                         raise DeviceError(f"{self.name} is closed")
-                    self._sock.sendto(data, self.server)
+                    if self.sender != session:  # never re-sent in another session (or run)
+                        raise DeviceError(f"{self.name}: robot link lost during "
+                                          f"{msg_type.name} (seq {seq})")
+                    # same seq, fresh send time: the server drops datagrams that are not fresh
+                    self._sock.sendto(encode(key, msg_type, session, seq, clock.now(), fields),
+                                      self.server)
+                    self.sent[msg_type.name] += 1
                     sends += 1
                     if event.wait(min(self.rto_s, max(0.0, deadline - clock.now()))):
                         break
@@ -280,8 +307,8 @@ class UR5UDPManipulator(Manipulator):
                 now = self.context.clock.now()
                 if now >= next_heartbeat:
                     self._send(MsgType.HEARTBEAT)
-                    if not self._link_ok:  # maybe the server restarted: ask who it is now
-                        self._send(MsgType.QUERY_STATE)
+                    if self._needs_session():  # restarted server or dropped session
+                        self._hello()
                     next_heartbeat = now + self.heartbeat_s
                 self._watch_link(now)
                 sock.settimeout(max(0.001, next_heartbeat - now))
@@ -299,29 +326,54 @@ class UR5UDPManipulator(Manipulator):
             log.exception("%s: link thread failed", self.name)
             self._arrived.set()
 
+    def _needs_session(self) -> bool:
+        """No session, no STATE for a while, or the server has not heard us for a while.
+
+        A short silence (the server's watchdog) is not a reason: it hears us again on the
+        same session; a long one means the server dropped our session.
+        """
+        unheard = self._unheard_since
+        return (self._run_key is None or not self._link_ok
+                or (unheard is not None and self._state_t - unheard > self.link_timeout_s))
+
     def _receive(self, data: bytes) -> None:
         try:
-            dg = decode(self._key, data)
-            if dg.type not in (MsgType.ACK, MsgType.STATE):
-                raise LinkRejected("unexpected_type", dg.type.name)
-            window = self._windows.setdefault(dg.sender, ReplayWindow())
-            if window.check(dg.seq) == "duplicate":
+            msg_type, sender = check_header(data)
+            if msg_type is MsgType.WELCOME:
+                self._on_welcome(decode(self._key, data))
+                return
+            if msg_type not in (MsgType.ACK, MsgType.STATE):
+                raise LinkRejected("unexpected_type", msg_type.name)
+            if self._run_key is None or sender != self._server_id:
+                raise LinkRejected("unknown_server", f"server id {sender:#x}")
+            dg = decode(self._run_key, data)
+            if self._window.check(dg.seq) == "duplicate":
                 raise LinkRejected("duplicate")
-            window.mark(dg.seq)
+            self._window.mark(dg.seq)
         except LinkRejected as exc:
             self.rejected[exc.reason] += 1
             log.debug("%s: dropped datagram: %s", self.name, exc)
             return
         t_recv = self.context.clock.now()
-        if dg.type is MsgType.STATE and dg.sender != self._server_id:
-            if self._server_id is not None:
-                log.warning("%s: robot server restarted (new id)", self.name)
-            self._server_id = dg.sender
-            self._command_key = session_key(self._key, dg.sender)
         if dg.type is MsgType.ACK:
             self._on_ack(dg, t_recv)
         else:
             self._on_state(State.from_fields(dg.time, dg.fields), t_recv)
+
+    def _on_welcome(self, dg: Datagram) -> None:
+        nonce, session = dg.fields
+        if nonce not in self._nonces:  # a late answer, or a replay
+            raise LinkRejected("unknown_nonce", "WELCOME for no HELLO outstanding")
+        self._nonces.clear()
+        if not self._needs_session():
+            return  # an answer to an earlier HELLO; the session we have works
+        if self._server_id is not None and dg.sender != self._server_id:
+            log.warning("%s: robot server restarted (new id)", self.name)
+        self._server_id, self._run_key = dg.sender, session_key(self._key, dg.sender)
+        self._window = ReplayWindow()
+        self._unheard_since = None
+        self.sender = session
+        self._send(MsgType.QUERY_STATE)
 
     def _on_ack(self, dg: Datagram, t_recv: float) -> None:
         seq, sent, status, planned, received = dg.fields
@@ -347,6 +399,10 @@ class UR5UDPManipulator(Manipulator):
     def _on_state(self, state: State, t_recv: float) -> None:
         bus = self.context.bus
         self._state, self._state_t = state, t_recv
+        if not state.link_lost:
+            self._unheard_since = None
+        elif self._unheard_since is None:
+            self._unheard_since = t_recv
         self._first_state.set()
         if not self._link_ok:
             self._link_ok = True
@@ -357,14 +413,16 @@ class UR5UDPManipulator(Manipulator):
             )
         if state.safety != self._safety:
             previous, self._safety = self._safety, state.safety
-            if state.safety in ("protective_stop", "emergency_stop"):
+            if state.safety != "normal":  # the server stopped the arm: that move is over
                 self._abort_move()
+            detail = ("the robot server's watchdog stopped the arm"
+                      if state.safety == "link_lost" else f"was {previous}")
             bus.publish(
                 DeviceCondition(
                     t=self._session(state.time),
                     device=self.name,
                     condition="ok" if state.safety == "normal" else state.safety,
-                    detail=f"was {previous}",
+                    detail=detail,
                 )
             )
         if state.feedback_ok != self._feedback_ok:

@@ -3,7 +3,9 @@
 ``LossyUDPProxy(target)`` listens on ``127.0.0.1:<port>``; datagrams from a client go to
 ``target`` and the answers back to that client. Each datagram, either way, is dropped with
 probability ``loss`` and otherwise delayed by a uniform random ``0..max_delay_s``, so
-later datagrams overtake earlier ones. Seeded, with counters for the tests.
+later datagrams overtake earlier ones. Seeded, with counters for the tests. ``blackhole``
+cuts both ways, ``blackhole_upstream`` only client -> target; ``captured`` keeps every
+datagram the client sent (what an eavesdropper records for a replay).
 """
 
 from __future__ import annotations
@@ -48,6 +50,10 @@ class LossyUDPProxy:
         self._error: BaseException | None = None
         #: Set to True to drop everything (a cut cable).
         self.blackhole = False
+        #: Set to True to drop only what the client sends (the target still answers).
+        self.blackhole_upstream = False
+        #: Every datagram the client sent, in arrival order.
+        self.captured: list[bytes] = []
 
     @property
     def address(self) -> tuple[str, int]:
@@ -92,6 +98,10 @@ class LossyUDPProxy:
                 else:
                     self._client = addr
                     dest = self.target
+                    self.captured.append(data)
+                    if self.blackhole_upstream:
+                        self.dropped += 1
+                        continue
                 if dest is None or self.blackhole or self._rng.random() < self.loss:
                     self.dropped += 1
                     continue

@@ -66,6 +66,23 @@ def raw_socket():
     return sock
 
 
+def open_session(sock, addr, nonce=7):
+    """HELLO -> WELCOME on a raw socket: (session id, run key)."""
+    sock.sendto(encode(KEY, MsgType.HELLO, 0, 1, WallClock().now(), (nonce,)), addr)
+    while True:
+        data = sock.recvfrom(2048)[0]
+        if data[5] == MsgType.WELCOME:
+            dg = decode(KEY, data)
+            assert dg.fields[0] == nonce
+            return dg.fields[1], session_key(KEY, dg.sender)
+
+
+def handshake(server):
+    """Issue a session through ``handle`` (no socket): (session id, run key)."""
+    server.handle(encode(KEY, MsgType.HELLO, 0, 1, WallClock().now(), (1,)), ("127.0.0.1", 9))
+    return server._next_session - 1, session_key(KEY, server.server_id)
+
+
 def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(server, backend):
     with LossyUDPProxy(server.address, loss=0.2, max_delay_s=0.01, seed=1) as proxy:
         # heartbeats every 20 ms: 12 in a row must be lost to trip the 250 ms watchdog
@@ -119,29 +136,30 @@ def test_onset_and_arrival_match_the_simulator(server, backend):
 def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
     sock = raw_socket()
     addr = server.address
-    sender = 42
-    run_key = session_key(KEY, server.server_id)
+    now = WallClock().now
     try:
+        sender, run_key = open_session(sock, addr)
         # a valid command is executed once; its replays are answered, never re-executed
-        move = encode(run_key, MsgType.MOVE_CELL, sender, 10, 0.0, (1, 0, 1, 0.5))
+        move = encode(run_key, MsgType.MOVE_CELL, sender, 10, now(), (1, 0, 1, 0.5))
         for _ in range(20):
             sock.sendto(move, addr)
-        ack = decode(KEY, sock.recvfrom(2048)[0])
+        ack = decode(run_key, sock.recvfrom(2048)[0])
         assert ack.type is MsgType.ACK and ack.fields[0] == 10 and ack.fields[2] == 0
         # forged: the wrong key, a flipped bit
-        sock.sendto(encode(b"not-the-key", MsgType.MOVE_CELL, sender, 11, 0.0, (2, 0, 1, 0.5)),
+        sock.sendto(encode(b"not-the-key", MsgType.MOVE_CELL, sender, 11, now(), (2, 0, 1, 0.5)),
                     addr)
-        flipped = bytearray(encode(run_key, MsgType.MOVE_CELL, sender, 12, 0.0, (2, 0, 1, 0.5)))
+        flipped = bytearray(encode(run_key, MsgType.MOVE_CELL, sender, 12, now(),
+                                   (2, 0, 1, 0.5)))
         flipped[40] ^= 0x01
         sock.sendto(bytes(flipped), addr)
         # replayed from far behind the window
-        sock.sendto(encode(run_key, MsgType.HEARTBEAT, sender, 5000, 0.0), addr)
-        sock.sendto(encode(run_key, MsgType.STOP, sender, 11, 0.0), addr)
+        sock.sendto(encode(run_key, MsgType.HEARTBEAT, sender, 5000, now()), addr)
+        sock.sendto(encode(run_key, MsgType.STOP, sender, 11, now()), addr)
         assert wait_for(lambda: server.rejected["replayed"] == 1)
         assert server.rejected["bad_hmac"] == 2
         # fuzz: random bytes and mutated valid datagrams
         rng = np.random.default_rng(7)
-        valid = encode(run_key, MsgType.MOVE_CELL, sender, 6000, 0.0, (0, 1, 1, 0.5))
+        valid = encode(run_key, MsgType.MOVE_CELL, sender, 6000, now(), (0, 1, 1, 0.5))
         before = sum(server.rejected.values())
         assert wait_for(lambda: sum(server.rejected.values()) - before >= 0)
         for i in range(3000):
@@ -156,7 +174,7 @@ def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
             if i % 100 == 99:  # pace the burst: a full socket buffer would drop, not reject
                 assert wait_for(lambda n=i: sum(server.rejected.values()) - before >= n + 1)
         # the server is alive and answers
-        sock.sendto(encode(KEY, MsgType.QUERY_STATE, sender, 6001, 0.0), addr)
+        sock.sendto(encode(run_key, MsgType.QUERY_STATE, sender, 6001, now()), addr)
         assert wait_for(lambda: server.accepted["QUERY_STATE"] >= 1)
     finally:
         sock.close()
@@ -165,20 +183,23 @@ def test_forged_replayed_and_fuzzed_datagrams_over_the_socket(server, backend):
     assert [(c.type, c.seq) for c in moves] == [(MsgType.MOVE_CELL, 10)]
     assert server.accepted["duplicate"] >= 19
     assert server.rejected["replayed"] == 1
-    assert server.rejected["bad_hmac"] >= 2 + 1000  # most mutations break the tag
+    # most mutations break the tag; those of the header are refused before any HMAC work
+    assert server.rejected["bad_hmac"] >= 2 + 500
+    assert server.rejected["bad_version"] + server.rejected["unknown_session"] > 0
     assert sum(server.rejected.values()) == before + 3000  # every fuzzed datagram counted
 
 
 def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
     srv = RobotServer(backend, backend.space, session_cells(SessionConfig()), KEY, port=0)
     rng = np.random.default_rng(11)
-    run_key = session_key(KEY, srv.server_id)
+    session, run_key = handshake(srv)
     templates = [
-        encode(run_key, MsgType.MOVE_CELL, 1, 1, 0.0, (1, 0, 1, 0.5)),
-        encode(run_key, MsgType.MOVE_POSE, 1, 2, 0.0, (0.4, 0.0, 0.1, 1, 0.5)),
-        encode(run_key, MsgType.STOP, 1, 3, 0.0),
-        encode(run_key, MsgType.HEARTBEAT, 1, 4, 0.0),
-        encode(KEY, MsgType.QUERY_STATE, 1, 5, 0.0),
+        encode(run_key, MsgType.MOVE_CELL, session, 1, 0.0, (1, 0, 1, 0.5)),
+        encode(run_key, MsgType.MOVE_POSE, session, 2, 0.0, (0.4, 0.0, 0.1, 1, 0.5)),
+        encode(run_key, MsgType.STOP, session, 3, 0.0),
+        encode(run_key, MsgType.HEARTBEAT, session, 4, 0.0),
+        encode(run_key, MsgType.QUERY_STATE, session, 5, 0.0),
+        encode(KEY, MsgType.HELLO, 0, 6, 0.0, (9,)),
     ]
     for i in range(100_000):
         kind = i % 4
@@ -186,8 +207,9 @@ def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
             data = rng.bytes(int(rng.integers(0, 300)))
         elif kind == 1:  # mutated valid datagram
             data = bytearray(templates[i % len(templates)])
-            for _ in range(int(rng.integers(1, 5))):
-                data[int(rng.integers(len(data)))] ^= int(rng.integers(1, 256))
+            while data == templates[i % len(templates)]:  # two flips may cancel out
+                for _ in range(int(rng.integers(1, 5))):
+                    data[int(rng.integers(len(data)))] ^= int(rng.integers(1, 256))
             data = bytes(data)
         elif kind == 2:  # truncated or extended
             t = templates[i % len(templates)]
@@ -200,24 +222,29 @@ def test_parser_and_server_reject_100k_fuzzed_datagrams(backend):
     assert srv.executed == []
     assert sum(srv.rejected.values()) == 100_000
     assert srv.rejected["internal_error"] == 0
-    assert {"too_short", "bad_hmac", "bad_magic"} <= set(srv.rejected)
+    assert srv.accepted == {"HELLO": 1}  # the handshake above, nothing fuzzed
+    assert {"too_short", "bad_hmac", "bad_magic", "unknown_session"} <= set(srv.rejected)
 
 
 def test_datagrams_recorded_before_a_server_restart_are_rejected(backend):
     cells = session_cells(SessionConfig())
     first = RobotServer(backend, backend.space, cells, KEY, port=0)
     second = RobotServer(backend, backend.space, cells, KEY, port=0)  # the same arm, restarted
-    recorded = encode(session_key(KEY, first.server_id), MsgType.MOVE_CELL, 5, 1, 0.0,
-                      (1, 0, 1, 0.5))
-    first.handle(recorded, ("127.0.0.1", 9))
+    session, run_key = handshake(first)
+    assert handshake(second)[0] == session  # the same session id, another run
+    now = WallClock().now()
+    recorded = [encode(run_key, MsgType.MOVE_CELL, session, 1, now, (1, 0, 1, 0.5)),
+                encode(run_key, MsgType.QUERY_STATE, session, 2, now),
+                encode(run_key, MsgType.HEARTBEAT, session, 3, now)]
+    for data in recorded:
+        first.handle(data, ("127.0.0.1", 9))
     assert [c.seq for c in first.executed] == [1]
-    second.handle(recorded, ("127.0.0.1", 9))
-    assert second.executed == [] and second.rejected["bad_hmac"] == 1
-    # a state query with the shared key is answered by any run (it cannot move the arm)
-    second.handle(encode(KEY, MsgType.QUERY_STATE, 5, 2, 0.0), ("127.0.0.1", 9))
-    assert second.accepted["QUERY_STATE"] == 1
-    second.handle(encode(KEY, MsgType.STOP, 5, 3, 0.0), ("127.0.0.1", 9))
-    assert second.rejected["bad_hmac"] == 2  # commands need the run's key
+    for data in recorded:
+        second.handle(data, ("127.0.0.1", 9))
+    assert second.executed == [] and second.rejected["bad_hmac"] == 3
+    assert second.accepted == {"HELLO": 1}  # nothing answered, nothing fed the watchdog
+    second.handle(encode(KEY, MsgType.QUERY_STATE, session, 4, now), ("127.0.0.1", 9))
+    assert second.rejected["bad_hmac"] == 4  # the shared key signs the handshake only
 
 
 def test_driver_reconnects_to_a_restarted_server(backend):
@@ -264,7 +291,8 @@ def test_out_of_range_commands_are_rejected_with_a_reason(server):
     assert server.rejected["out_of_range"] == 2
     sock = raw_socket()
     try:
-        sock.sendto(encode(session_key(KEY, server.server_id), MsgType.MOVE_CELL, 77, 1, 0.0,
+        session, run_key = open_session(sock, server.address)
+        sock.sendto(encode(run_key, MsgType.MOVE_CELL, session, 1, WallClock().now(),
                            (1, 0, 1, float("nan"))), server.address)
         assert wait_for(lambda: server.rejected["not_finite"] == 1)
     finally:

@@ -1,0 +1,143 @@
+"""UDP robot link under an unauthenticated flood: the server's reject rate (in-process and over
+a loopback socket, beside a bare receive loop), and watchdog stops with and without a flood
+at the default 250 ms watchdog, side by side in one run."""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from errloop.core.clock import WallClock
+from errloop.core.config import SessionConfig
+from errloop.core.events import EventBus
+from errloop.core.task_space import session_cells
+from errloop.devices.base import DeviceContext
+from errloop.devices.robot_link import MsgType, encode
+from errloop.devices.robot_server import RobotServer
+from errloop.devices.ur5_udp import UR5UDPManipulator
+from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.udp_flood import flood_datagrams
+
+KEY = b"benchmark-secret"
+ROOT = Path(__file__).resolve().parent.parent
+RUNS = 3
+FLOOD_S = 4.0
+
+
+def _flood(address: tuple[str, int], seconds: float, session: int, rate: float = 0):
+    return subprocess.Popen(
+        [sys.executable, "-m", "errloop.sims.udp_flood", address[0], str(address[1]),
+         str(seconds), str(session), str(rate)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+
+
+def _server() -> RobotServer:
+    backend = MujocoUR5Backend(physics=False)
+    return RobotServer(backend, backend.space, session_cells(SessionConfig()), KEY, port=0)
+
+
+def _in_process_rate() -> float:
+    srv = _server()
+    srv.handle(encode(KEY, MsgType.HELLO, 0, 1, 0.0, (1,)), ("127.0.0.1", 9))  # session 1
+    junk = flood_datagrams(1) * 400
+    start = time.perf_counter()
+    for data in junk:
+        srv.handle(data, ("127.0.0.1", 9))
+    return len(junk) / (time.perf_counter() - start)
+
+
+def _socket_rate() -> tuple[float, float]:
+    """Rejections/s of a running server, then of a bare recvfrom loop, under the same flood."""
+    srv = _server()
+    srv.start()
+    try:
+        flood = _flood(srv.address, 3.0, 1)
+        time.sleep(0.5)
+        n0, t0 = sum(srv.rejected.values()), time.perf_counter()
+        time.sleep(2.0)
+        server_rate = (sum(srv.rejected.values()) - n0) / (time.perf_counter() - t0)
+        flood.communicate(timeout=30)
+    finally:
+        srv.close()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    flood = _flood(sock.getsockname(), 3.0, 1)
+    time.sleep(0.5)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < 2.0:
+        if select.select([sock], [], [], 0.05)[0]:
+            try:
+                while True:
+                    sock.recvfrom(2048)
+                    n += 1
+            except BlockingIOError:
+                pass
+    bare = n / (time.perf_counter() - t0)
+    flood.communicate(timeout=30)
+    sock.close()
+    return server_rate, bare
+
+
+def _session_run(key_file: Path, rate: float | None, seed: int) -> tuple[int, int]:
+    """(watchdog stops, moves that did not arrive) over 10 moves against a server process."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
+         "--key-file", str(key_file), "--kinematic"], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        port = int(proc.stdout.readline().split()[4].rsplit(":", 1)[1])
+        driver = UR5UDPManipulator(DeviceContext(WallClock(), EventBus()), "127.0.0.1", port,
+                                   KEY, move_duration=0.3)
+        driver.open(10.0)
+        flood = _flood(("127.0.0.1", port), FLOOD_S, driver.sender, rate) if rate is not None \
+            else None
+        cells = sorted(session_cells(SessionConfig()))
+        rng = np.random.default_rng(seed)
+        missed = 0
+        try:
+            for trial in range(1, 11):
+                try:
+                    driver.move_to_cell(cells[int(rng.integers(len(cells)))], trial)
+                    missed += not driver.wait_until_arrived(5.0)
+                except Exception:  # noqa: BLE001 - counted, the run goes on
+                    missed += 1
+        finally:
+            driver.close()
+            if flood is not None:
+                flood.communicate(timeout=30)
+        proc.terminate()
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    stops = int(out.split("watchdog stops ")[1].split(";")[0])
+    return stops, missed
+
+
+def main() -> None:
+    logging.disable(logging.WARNING)
+    print(f"reject rate, in-process handle(): {_in_process_rate():,.0f} datagrams/s")
+    server_rate, bare = _socket_rate()
+    print(f"reject rate over loopback (server thread): {server_rate:,.0f} datagrams/s; "
+          f"bare recvfrom loop under the same flood: {bare:,.0f}/s "
+          f"(ratio {server_rate / bare:.2f})")
+    with tempfile.TemporaryDirectory() as tmp:
+        key_file = Path(tmp) / "key"
+        key_file.write_text(KEY.decode())
+        print(f"\nwatchdog 250 ms, {RUNS} runs x 10 moves each:")
+        print("| flood | watchdog stops | moves not arrived |")
+        print("|---|---|---|")
+        for label, rate in (("none", None), ("60k/s", 60_000.0), ("max", 0.0)):
+            results = [_session_run(key_file, rate, seed) for seed in range(RUNS)]
+            print(f"| {label} | {sum(s for s, _ in results)} "
+                  f"({sum(s > 0 for s, _ in results)}/{RUNS} runs) | "
+                  f"{sum(m for _, m in results)} |", flush=True)
