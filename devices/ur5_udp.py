@@ -413,10 +413,9 @@ class UR5UDPManipulator(Manipulator):
             )
         if state.safety != self._safety:
             previous, self._safety = self._safety, state.safety
-            if state.safety != "normal":  # the server stopped the arm: that move is over
-                self._abort_move()
             detail = ("the robot server's watchdog stopped the arm"
                       if state.safety == "link_lost" else f"was {previous}")
+            # published first: whoever waits for the arrival finds the session paused
             bus.publish(
                 DeviceCondition(
                     t=self._session(state.time),
@@ -425,6 +424,8 @@ class UR5UDPManipulator(Manipulator):
                     detail=detail,
                 )
             )
+            if state.safety != "normal":  # the server stopped the arm: that move is over
+                self._abort_move()
         if state.feedback_ok != self._feedback_ok:
             self._feedback_ok = state.feedback_ok
             bus.publish(
@@ -478,8 +479,7 @@ class UR5UDPManipulator(Manipulator):
             and now - self._state_t > self.link_timeout_s
         ):
             self._link_ok = False
-            self._abort_move()  # the robot side's watchdog stops the arm
-            self.context.bus.publish(
+            self.context.bus.publish(  # first: whoever waits for the arrival sees it
                 DeviceCondition(
                     t=now,
                     device=self.name,
@@ -487,6 +487,7 @@ class UR5UDPManipulator(Manipulator):
                     detail=f"no STATE for {now - self._state_t:.3f} s",
                 )
             )
+            self._abort_move()  # the robot side's watchdog stops the arm
 
     # -- Manipulator API ----------------------------------------------------------------
 

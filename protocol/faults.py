@@ -7,16 +7,31 @@ handled by :class:`~errloop.protocol.tactile.TactileFeedback` (``feedback.on_cuf
 pause, or continue visual-only). When every faulted device reports ``ok`` again, the
 session resumes by itself (``recovery = "auto"``) or waits for the operator; a fault that
 lasts longer than ``max_pause_s`` aborts.
+
+On the wall clock a condition usually comes from a driver's own I/O thread, and the safe
+state needs that very thread (``stop()`` waits for an acknowledgement it reads): so the
+protocol is paused at once, from any thread, and the rest — stopping the devices, resuming —
+runs in order on the session's ``faults`` task. In virtual time every publisher is a
+participant of the clock and the handling stays inline, deterministic per seed.
 """
 
 from __future__ import annotations
 
+import collections
+import logging
+import threading
+
 from errloop.core.config import FaultsConfig
 from errloop.core.events import DeviceCondition
+from errloop.devices.base import DeviceError
 
 from .steps import StepContext
 
 __all__ = ["FaultMonitor"]
+
+log = logging.getLogger("errloop.faults")
+
+_IDLE_WAIT_S = 1.0  # how long the faults task waits for work before looking again
 
 
 class FaultMonitor:
@@ -24,6 +39,11 @@ class FaultMonitor:
         self.config, self.ctx = config, ctx
         self.faulted: dict[str, str] = {}
         self.history: list[DeviceCondition] = []
+        self._pending: collections.deque[DeviceCondition] = collections.deque()
+        self._lock = threading.Lock()
+        self._wake = ctx.clock.new_event()
+        self._closing = False
+        self._task = ctx.clock.spawn(self._work, "faults") if ctx.clock.realtime else None
         self._unsubscribe = ctx.bus.subscribe(DeviceCondition, self._on_condition)
 
     def _is_cuffs(self, device: str) -> bool:
@@ -32,9 +52,40 @@ class FaultMonitor:
 
     def _on_condition(self, event: DeviceCondition) -> None:
         self.history.append(event)
-        ctx = self.ctx
         if self._is_cuffs(event.device):
             return  # the tactile feedback's lost-cuffs policy decides
+        if self._task is None:
+            self._handle(event)
+            return
+        if self._task.done:
+            self._task.join(0.0)  # the faults task failed: say so here, not never
+        if event.condition != "ok" and self.config.policy != "abort":
+            self.ctx.control.pause(self._reason(event))  # no new command starts meanwhile
+        with self._lock:
+            self._pending.append(event)
+        self._wake.set()
+
+    def _work(self) -> None:
+        """The faults task: handle queued conditions in order, never on a driver's thread."""
+        while True:
+            self.ctx.clock.wait(self._wake, _IDLE_WAIT_S)
+            self._wake.clear()
+            while True:
+                with self._lock:
+                    if not self._pending:
+                        break
+                    event = self._pending.popleft()
+                self._handle(event)
+            if self._closing:
+                return
+
+    @staticmethod
+    def _reason(event: DeviceCondition) -> str:
+        detail = f" ({event.detail})" if event.detail else ""
+        return f"{event.device}: {event.condition}{detail}"
+
+    def _handle(self, event: DeviceCondition) -> None:
+        ctx = self.ctx
         if event.condition == "ok":
             if self.faulted.pop(event.device, None) is None:
                 return
@@ -43,8 +94,7 @@ class FaultMonitor:
             return
         self.faulted[event.device] = event.condition
         self._safe_state()
-        detail = f" ({event.detail})" if event.detail else ""
-        reason = f"{event.device}: {event.condition}{detail}"
+        reason = self._reason(event)
         if self.config.policy == "abort":
             ctx.control.abort(reason)
             return
@@ -62,9 +112,24 @@ class FaultMonitor:
         devices = self.ctx.devices
         try:
             devices.manipulator.stop()
+        except DeviceError as exc:
+            if self._task is None:
+                raise
+            # the link to the arm is down: its own side stops it (the robot server's
+            # watchdog); the session stays paused until the arm reports back
+            log.warning("safe state: %s", exc)
         finally:
             if devices.vibrotactile is not None and devices.vibrotactile.is_open:
                 devices.vibrotactile.stop_all()
 
     def close(self) -> None:
+        """Stop listening and end the faults task (its failure is logged: the session's
+        other clean-up — recording, devices — must still run)."""
         self._unsubscribe()
+        if self._task is not None:
+            self._closing = True
+            self._wake.set()
+            try:
+                self.ctx.clock.join(self._task, timeout=10.0)
+            except Exception:
+                log.exception("the faults task failed")
