@@ -7,13 +7,14 @@ cut the right window from the live stream and refuse a stream that does not matc
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from errloop.core.decoding import ErrPDecoder
+from errloop.core.decoding import ErrPDecoder, FeatureDecoder, XdawnTangentDecoder, make_decoder
 from errloop.core.features import window_length, window_start
 
 __all__ = ["ErrPModel", "MontageMismatchError"]
@@ -21,6 +22,22 @@ __all__ = ["ErrPModel", "MontageMismatchError"]
 
 class MontageMismatchError(ValueError):
     """The live stream's channels or sampling rate differ from the model's."""
+
+
+def _finite_number(value: Any, what: str, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{what} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or (positive and value <= 0):
+        raise ValueError(f"{what} must be a {'positive ' if positive else ''}finite number, "
+                         f"got {value}")
+    return value
+
+
+def _expect_shape(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:
+    if array.shape != shape:
+        raise ValueError(f"{name} has shape {array.shape}, the decoder needs {shape} for this "
+                         "montage and window")
 
 
 @dataclass
@@ -33,6 +50,76 @@ class ErrPModel:
     channel_names: tuple[str, ...]
     #: cross-validation scores and data summary from the calibration (JSON-ready)
     cv: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_parts(cls, decoder_name: str, meta: Mapping[str, Any],
+                   arrays: Mapping[str, np.ndarray]) -> ErrPModel:
+        """Build and :meth:`validate` a model from a file's metadata and decoder arrays.
+
+        Raises ValueError naming the first thing that is wrong.
+        """
+        rate = _finite_number(meta.get("sampling_rate"), "sampling rate", positive=True)
+        settings = meta.get("decoder_settings")
+        if not isinstance(settings, dict) or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in settings.values()):
+            raise ValueError(f"decoder settings must map names to finite numbers, "
+                             f"got {settings!r}")
+        channels = meta.get("channel_names")
+        if (not isinstance(channels, list) or not channels
+                or not all(isinstance(c, str) for c in channels)
+                or len(set(channels)) != len(channels)):
+            raise ValueError(f"channel names must be distinct strings, got {channels!r}")
+        cv = meta.get("cv", {})
+        if not isinstance(cv, dict):
+            raise ValueError("cv must be a JSON object")
+        try:
+            decoder = make_decoder(decoder_name, rate, **settings)
+        except TypeError as exc:
+            raise ValueError(f"decoder settings {settings!r}: {exc}") from None
+        for name, array in arrays.items():
+            if array.dtype.kind not in "biuf":
+                raise ValueError(f"{name} must hold numbers, not {array.dtype}")
+            if not np.all(np.isfinite(array)):
+                raise ValueError(f"{name} is not finite (NaN or infinity)")
+        decoder.set_arrays(dict(arrays))
+        model = cls(decoder_name=decoder_name, decoder=decoder,
+                    delay=_finite_number(meta.get("delay"), "delay"),
+                    window_s=_finite_number(meta.get("window_s"), "window", positive=True),
+                    sampling_rate=rate, channel_names=tuple(channels), cv=cv)
+        model.validate()
+        return model
+
+    def validate(self) -> None:
+        """Check every decoder array against the decoder kind, the montage and the window,
+        then score a probe batch: a model that passes gives finite scores."""
+        n_channels, n_samples = len(self.channel_names), self.window_samples
+        d = self.decoder
+        if isinstance(d, FeatureDecoder):
+            n_features = d.prepare(np.zeros((1, n_channels, n_samples))).shape[1]
+            for name in ("mean_", "scale_", "coef_"):
+                _expect_shape(name, getattr(d, name), (n_features,))
+            if np.any(d.scale_ <= 0):
+                raise ValueError("scale_ must be positive")
+        elif isinstance(d, XdawnTangentDecoder):
+            if d.filters_.ndim != 2 or d.filters_.shape[1] != n_channels:
+                raise ValueError(f"filters_ has shape {d.filters_.shape}, the decoder needs "
+                                 f"(filters, {n_channels}) for this montage")
+            if d.prototypes_.ndim != 2 or d.prototypes_.shape[1] != n_samples:
+                raise ValueError(f"prototypes_ has shape {d.prototypes_.shape}, the decoder "
+                                 f"needs (n, {n_samples}) for this window")
+            k = d.filters_.shape[0] + d.prototypes_.shape[0]
+            _expect_shape("reference_", d.reference_, (k, k))
+            if not np.allclose(d.reference_, d.reference_.T, rtol=1e-8, atol=1e-12) or np.any(
+                    np.linalg.eigvalsh(d.reference_) <= 0):
+                raise ValueError("reference_ must be a symmetric positive-definite matrix")
+            _expect_shape("coef_", d.coef_, (k * (k + 1) // 2,))
+        _expect_shape("intercept_", d.intercept_, (1,))
+        probe = np.random.default_rng(0).standard_normal((4, n_channels, n_samples))
+        with np.errstate(all="ignore"):
+            scores = self.score_windows(probe)
+        if scores.shape != (4,) or not np.all(np.isfinite(scores)):
+            raise ValueError("the decoder does not give finite scores")
 
     @property
     def window_samples(self) -> int:
