@@ -7,8 +7,10 @@ mapped to the session clock with ``time_correction()`` (offsets refreshed and ke
 :attr:`LSLAmplifier.clock_offsets`). A stream that stalls or vanishes is reported within
 ``stall_s`` as a ``stream_lost`` :class:`DeviceCondition` and :attr:`stream_state` LOST;
 the driver keeps looking for it, reconnects when it is back (``ok``) and marks the gap
-(``SampleChunk.gap_before``). Non-finite samples are delivered as NaN and reported as a
-``bad_samples`` condition, never silently.
+(``SampleChunk.gap_before``). A stream found but refused (another montage under the same
+name) is asked again only every ``retry_s`` (URL parameter, default 2 s), so the refusal —
+a ``montage_mismatch`` condition — comes at most once per period. Non-finite samples are
+delivered as NaN and reported as a ``bad_samples`` condition, never silently.
 """
 
 from __future__ import annotations
@@ -86,6 +88,7 @@ class LSLAmplifier(Amplifier):
         stall_s: float = 0.5,
         buffer_s: float = 30.0,
         name: str = "",
+        retry_s: float = 2.0,
     ) -> None:
         super().__init__(context, name or f"lsl:{stream_name or source_id or stream_type}")
         if not (stream_name or stream_type or source_id):
@@ -96,6 +99,8 @@ class LSLAmplifier(Amplifier):
         self.check_labels = check_labels
         self.stall_s = stall_s
         self.buffer_s = buffer_s
+        self.retry_s = retry_s
+        self._retry_at = 0.0  # monotonic time before which a refused stream is not re-asked
         self._buffer = SampleRingBuffer(max(1, int(buffer_s * rate)), len(self._channels))
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -117,7 +122,7 @@ class LSLAmplifier(Amplifier):
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
         url.check_params({"name", "type", "source_id", "channels", "rate", "check_labels",
-                          "stall_s", "buffer_s"})
+                          "stall_s", "buffer_s", "retry_s"})
         stream_name = url.param("name", str, "")
         stream_type = url.param("type", str, "EEG" if not stream_name else "")
         source_id = url.param("source_id", str, "")
@@ -137,8 +142,11 @@ class LSLAmplifier(Amplifier):
             raise url.error(f"parameter 'stall_s'={stall}: expected 0.05-10 s")
         if not 1 <= buffer_s <= 3600:
             raise url.error(f"parameter 'buffer_s'={buffer_s}: expected 1-3600 s")
+        retry = url.param("retry_s", float, 2.0)
+        if not 0.05 <= retry <= 600:
+            raise url.error(f"parameter 'retry_s'={retry}: expected 0.05-600 s")
         return cls(context, stream_name, stream_type, source_id, channels, rate,
-                   url.param("check_labels", bool, True), stall, buffer_s)
+                   url.param("check_labels", bool, True), stall, buffer_s, retry_s=retry)
 
     # ------------------------------------------------------------------ properties
 
@@ -271,10 +279,13 @@ class LSLAmplifier(Amplifier):
         while not self._stop.is_set():
             now = time.monotonic()
             if self._inlet is None or (self._state is StreamState.LOST and now >= next_search):
-                next_search = now + 0.25
-                if self._search(allow_same=self._inlet is None):
-                    last_data = time.monotonic()
-                if self._inlet is None:
+                if now >= next_search:
+                    next_search = now + 0.25
+                    if self._search(allow_same=self._inlet is None):
+                        last_data = time.monotonic()
+                    next_search = max(next_search, self._retry_at)
+                if self._inlet is None:  # nothing to pull: wait for the next search
+                    self._stop.wait(max(0.0, min(next_search - time.monotonic(), 0.05)))
                     continue
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=max_chunk,
@@ -309,6 +320,7 @@ class LSLAmplifier(Amplifier):
             self._inlet = None
             self._connect(fresh[0], timeout=1.0)
         except MontageMismatch as exc:
+            self._retry_at = time.monotonic() + self.retry_s  # not again before
             self._condition("montage_mismatch", str(exc))
             return False
         except (LSLTimeoutError, LostError):

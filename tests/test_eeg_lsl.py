@@ -452,3 +452,47 @@ def test_open_close_many_times(ctx):
             assert amp._thread is None
     finally:
         outlet.close()
+
+
+def test_a_rejected_stream_is_retried_once_per_period_not_in_a_busy_loop(ctx):
+    context, log = ctx
+    name = _name()
+    period = 0.4
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
+    amp = create_device("amplifier", f"lsl://?name={name}&source_id={name}&stall_s=0.3"
+                                     f"&retry_s={period}", context)
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        outlet.close()
+        del outlet
+        while amp.stream_state is StreamState.OK:
+            amp.read(0.05)
+        # the same name, the wrong montage: refused, and asked again only once per period
+        wrong = EEGOutlet(name, PAPER_MONTAGE[:8], FS, source_id=name)
+        seen = threading.Event()
+        log_mismatches = lambda: [e for e in log.of_type(DeviceCondition)  # noqa: E731
+                                  if e.condition == "montage_mismatch"]
+        assert wait_until(lambda: log_mismatches(), seen, 5.0)
+        first = log_mismatches()[0].t
+        seen.wait(4 * period)  # watch four periods go by
+        mismatches = log_mismatches()
+        span = mismatches[-1].t - first
+        assert 2 <= len(mismatches) <= 1 + 4 + 1, len(mismatches)
+        assert all(b.t - a.t >= 0.9 * period for a, b in zip(mismatches, mismatches[1:],
+                                                              strict=False))
+        assert span <= 5 * period
+        wrong.close()
+    finally:
+        amp.close()
+    with pytest.raises(ValueError, match="retry_s"):
+        create_device("amplifier", f"lsl://?name={name}&retry_s=0", context)
+
+
+def wait_until(condition, event: threading.Event, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        event.wait(0.01)
+    return True
