@@ -19,11 +19,12 @@ from errloop.core.clock import WallClock
 from errloop.core.config import SessionConfig
 from errloop.core.events import EventBus
 from errloop.core.task_space import session_cells
-from errloop.devices.base import DeviceContext
+from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.robot_link import MsgType, encode
 from errloop.devices.robot_server import RobotServer
 from errloop.devices.ur5_udp import UR5UDPManipulator
 from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.robot_server_process import closing_counts, robot_server_process
 from errloop.sims.udp_flood import flood_datagrams
 
 KEY = b"benchmark-secret"
@@ -88,17 +89,12 @@ def _socket_rate() -> tuple[float, float]:
 
 def _session_run(key_file: Path, rate: float | None, seed: int) -> tuple[int, int]:
     """(watchdog stops, moves that did not arrive) over 10 moves against a server process."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
-         "--key-file", str(key_file), "--kinematic"], cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True)
-    try:
-        port = int(proc.stdout.readline().split()[4].rsplit(":", 1)[1])
+    with robot_server_process(key_file) as (proc, port):
         driver = UR5UDPManipulator(DeviceContext(WallClock(), EventBus()), "127.0.0.1", port,
                                    KEY, move_duration=0.3)
         driver.open(10.0)
-        flood = _flood(("127.0.0.1", port), FLOOD_S, driver.sender, rate) if rate is not None \
-            else None
+        flood = (_flood(("127.0.0.1", port), FLOOD_S, driver.sender, rate)
+                 if rate is not None else None)
         cells = sorted(session_cells(SessionConfig()))
         rng = np.random.default_rng(seed)
         missed = 0
@@ -107,20 +103,13 @@ def _session_run(key_file: Path, rate: float | None, seed: int) -> tuple[int, in
                 try:
                     driver.move_to_cell(cells[int(rng.integers(len(cells)))], trial)
                     missed += not driver.wait_until_arrived(5.0)
-                except Exception:  # noqa: BLE001 - counted, the run goes on
+                except DeviceError:  # counted, the run goes on
                     missed += 1
         finally:
             driver.close()
             if flood is not None:
                 flood.communicate(timeout=30)
-        proc.terminate()
-        out, _ = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=30)
-    stops = int(out.split("watchdog stops ")[1].split(";")[0])
-    return stops, missed
+        return closing_counts(proc).watchdog_stops, missed
 
 
 def main() -> None:

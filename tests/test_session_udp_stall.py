@@ -9,11 +9,12 @@ import signal
 import threading
 
 import pytest
-from test_udp_attacks import KEY, final_counts, robot_server_process
+from test_udp_attacks import KEY, robot_server
 
 from errloop.core.config import parse_config
 from errloop.core.recording import load_recording
 from errloop.protocol.session import run_session
+from errloop.sims.robot_server_process import closing_counts
 
 STALL_S = 0.8
 TRIALS = 8
@@ -31,7 +32,7 @@ def stall(pid: int, done: threading.Event) -> None:
 
 @pytest.mark.timeout(180)
 def test_a_robot_server_stall_pauses_the_session_which_recovers_and_finishes(tmp_path):
-    with robot_server_process(tmp_path) as (server, port):
+    with robot_server(tmp_path) as (server, port):
         config = parse_config(f"""
 [session]
 condition = "V"
@@ -57,8 +58,7 @@ trials = 0
                              on_progress=on_progress)
         assert stalled.is_set()
         started[0].join(5.0)
-        server.terminate()
-        executed, watchdog_stops, _accepted, _rejected = final_counts(server)
+        counts = closing_counts(server)
     assert result.summary["training_trials"] == TRIALS
     events = load_recording(result.run_dir / "session.xdf").events
     conditions = [(e["device"], e["condition"]) for e in events
@@ -72,4 +72,4 @@ trials = 0
     assert phases[-1] == "done"
     arrivals = [e for e in events if e["type"] == "ArrivalEvent"]
     assert len({e["trial"] for e in arrivals}) >= TRIALS
-    assert executed >= TRIALS
+    assert counts.executed >= TRIALS

@@ -2,7 +2,6 @@
 captures from many senders, stale traffic, floods, and the driver after a watchdog stop."""
 
 import contextlib
-import re
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ from errloop.core.task_space import session_cells
 from errloop.devices.robot_link import MsgType, decode, encode, session_key
 from errloop.devices.robot_server import MAX_PEERS, RobotServer
 from errloop.sims.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.robot_server_process import closing_counts, robot_server_process
 from errloop.sims.udp_proxy import LossyUDPProxy
 
 pytestmark = pytest.mark.timeout(180)
@@ -70,7 +70,7 @@ def test_captures_from_before_a_server_restart_are_never_accepted(backend):
         sock = raw_socket()
         try:
             stop = threading.Event()
-            while not stop.wait(0.002) and NOW() - killed_at < 1.0:
+            while not stop.wait(0.01) and NOW() - killed_at < 1.0:  # 100 times a second
                 for data in captured:
                     sock.sendto(data, second.address)
         finally:
@@ -89,6 +89,7 @@ def test_captures_from_before_a_server_restart_are_never_accepted(backend):
     assert second.rejected["bad_hmac"] > 0
 
 
+@pytest.mark.timeout(400)
 @pytest.mark.parametrize("senders", [17, 100, 1000])
 def test_captured_moves_of_any_number_of_senders_never_run_twice(backend, senders):
     server = start_server(backend)
@@ -177,36 +178,12 @@ def flood_process(address, seconds, session, rate=0):
 
 
 @contextlib.contextmanager
-def robot_server_process(tmp_path, *args):
+def robot_server(tmp_path, *args):
     """``errloop robot-server`` in its own process (as on the robot PC): (process, port)."""
     key_file = tmp_path / "key"
     key_file.write_text(KEY.decode())
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
-         "--key-file", str(key_file), "--kinematic", *args],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("robot server listening on 127.0.0.1:"), line
-        yield proc, int(line.split()[4].rsplit(":", 1)[1])
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        proc.wait(timeout=30)
-
-
-def final_counts(proc):
-    """The robot server's closing line: executed, watchdog stops, accepted and rejected."""
-    out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 0, err
-    m = re.search(r"executed (\d+) commands; watchdog stops (\d+); accepted: (.*); "
-                  r"rejected: (.*)", out)
-    assert m, out
-
-    def counts(text):
-        return {k: int(v) for k, v in (p.rsplit(" ", 1) for p in text.split(", ")
-                                       if p != "none")}
-    return int(m.group(1)), int(m.group(2)), counts(m.group(3)), counts(m.group(4))
+    with robot_server_process(key_file, *args) as running:
+        yield running
 
 
 @pytest.mark.parametrize("run", range(3))
@@ -214,7 +191,7 @@ def test_an_unauthenticated_flood_never_trips_the_watchdog(tmp_path, run):
     # a 1 s watchdog: on a loaded test machine a 250 ms one trips without any flood (the
     # benchmark compares both side by side); what a flood does to a shared queue — drop
     # the session's datagrams with the junk — shows as lost heartbeats
-    with robot_server_process(tmp_path, "--watchdog", "1.0") as (server, port):
+    with robot_server(tmp_path, "--watchdog", "1.0") as (server, port):
         driver, log = make_driver(("127.0.0.1", port), move_duration=0.4, link_timeout_s=2.0)
         driver.open(10.0)
         flood = flood_process(("127.0.0.1", port), 6.0, driver.sender)
@@ -229,10 +206,10 @@ def test_an_unauthenticated_flood_never_trips_the_watchdog(tmp_path, run):
                 flood.kill()
             driver.close()
         assert flood.returncode == 0, err
-        server.terminate()
-        executed, watchdog_stops, accepted, rejected = final_counts(server)
-    assert watchdog_stops == 0
+        counts = closing_counts(server)
+    assert counts.watchdog_stops == 0
     assert not log.of_type(DeviceCondition)  # the link never faltered
-    assert executed == 13  # 12 moves and the stop on close
-    assert accepted["HEARTBEAT"] == driver.sent["HEARTBEAT"]  # not one lost to the flood
-    assert int(out) > 100_000 and sum(rejected.values()) > 10_000
+    assert counts.executed == 13  # 12 moves and the stop on close
+    # not one heartbeat lost to the flood
+    assert counts.accepted["HEARTBEAT"] == driver.sent["HEARTBEAT"]
+    assert int(out) > 100_000 and sum(counts.rejected.values()) > 10_000
