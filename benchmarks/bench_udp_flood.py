@@ -26,6 +26,7 @@ from errloop.devices.ur5_udp import UR5UDPManipulator
 from errloop.sims.mujoco_ur5 import MujocoUR5Backend
 from errloop.sims.robot_server_process import closing_counts, robot_server_process
 from errloop.sims.udp_flood import flood_datagrams
+from errloop.sims.udp_proxy import LossyUDPProxy
 
 KEY = b"benchmark-secret"
 ROOT = Path(__file__).resolve().parent.parent
@@ -112,8 +113,45 @@ def _session_run(key_file: Path, rate: float | None, seed: int) -> tuple[int, in
         return closing_counts(proc).watchdog_stops, missed
 
 
+def _replays() -> tuple[int, int, int]:
+    """Datagrams captured on loopback from a whole driver session, replayed 50 times at a
+    restarted server: (replayed, accepted other than the handshake, executed)."""
+    backend = MujocoUR5Backend(physics=False)
+    cells = sorted(session_cells(SessionConfig()))
+    first = RobotServer(backend, backend.space, cells, KEY, port=0)
+    first.start()
+    port = first.address[1]
+    with LossyUDPProxy(first.address, loss=0.0, max_delay_s=0.0) as proxy:
+        driver = UR5UDPManipulator(DeviceContext(WallClock(), EventBus()), *proxy.address, KEY,
+                                   move_duration=0.2)
+        driver.open(5.0)
+        for trial, cell in enumerate(cells[:5], 1):
+            driver.move_to_cell(cell, trial)
+            driver.wait_until_arrived(5.0)
+        driver.rearm()
+        driver.close()
+    first.close()
+    second = RobotServer(backend, backend.space, cells, KEY, port=port)
+    second.start()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(50):
+            for data in proxy.captured:
+                sock.sendto(data, second.address)
+            time.sleep(0.01)  # paced: a full socket buffer would drop, not reject
+        time.sleep(0.2)
+    finally:
+        sock.close()
+        second.close()
+    accepted = sum(v for k, v in second.accepted.items() if k != "HELLO")
+    return 50 * len(proxy.captured), accepted, len(second.executed)
+
+
 def main() -> None:
     logging.disable(logging.WARNING)
+    replayed, accepted, executed = _replays()
+    print(f"captures replayed after a server restart: {accepted} of {replayed} accepted, "
+          f"{executed} executed")
     print(f"reject rate, in-process handle(): {_in_process_rate():,.0f} datagrams/s")
     server_rate, bare = _socket_rate()
     print(f"reject rate over loopback (server thread): {server_rate:,.0f} datagrams/s; "
