@@ -28,7 +28,9 @@ stops the robot and the cuffs and pauses (`[faults] policy = "pause"`) or aborts
 faulted device reports `ok` the session resumes by itself (`recovery = "auto"`) or waits for
 the operator; a fault longer than `max_pause_s` aborts. A move cut short by a pause is
 re-issued after the resume; a testing step whose EEG window overlaps a gap gets no decision
-(`window_missing`) and the learner sees no ErrP for it."""
+(`window_missing`) and the learner sees no ErrP for it. On the wall clock a fault pauses at
+once and is handled (devices stopped, resume) on the session's own `faults` task, never on
+the reporting driver's I/O thread, which the robot's stop may need."""
 
 
 def _mermaid(transitions: tuple[Transition, ...]) -> str:
