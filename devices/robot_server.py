@@ -79,7 +79,7 @@ MAX_MOVE_S = 30.0
 _LOG_FIRST = 20
 _BATCH = 256  # datagrams read from the shared socket per wake-up
 #: HMAC checks per second for datagrams that claim a session from elsewhere than its
-#: address (a roaming client, or a forger), and for sessions not yet opened
+#: address (a roaming client, or a forger)
 _STRANGER_HMAC_RATE = 200.0
 #: Kernel receive timestamps (Linux's value where Python does not name it).
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform == "linux" else None)
@@ -405,7 +405,7 @@ class RobotServer:
                 raise LinkRejected("expired_session", f"session {sender} was dropped")
             if sender >= self._next_session:
                 raise LinkRejected("unknown_session", f"session {sender} was never issued")
-        if (peer is None or addr != peer.addr) and not self._strangers.take(self.clock.now()):
+        if peer is not None and addr != peer.addr and not self._strangers.take(self.clock.now()):
             # a session's own traffic comes from its address (its own socket): the rest
             # gets a bounded amount of HMAC work, so forged headers cannot buy CPU time
             raise LinkRejected("rate_limited", f"session {sender} from {addr[0]}:{addr[1]}")

@@ -2,7 +2,8 @@
 benchmarks and rehearsals that need a real server they can stall, kill or flood.
 
 :func:`robot_server_process` starts it on a free loopback port and yields the process and
-the port; :func:`closing_counts` stops it and parses its closing line (commands executed,
+the port (its log goes to ``robot-server.log`` beside the key file); :func:`closing_counts`
+stops it and parses its closing line (commands executed,
 watchdog stops, datagrams accepted and rejected by reason).
 """
 
@@ -35,10 +36,12 @@ class ServerCounts:
 def robot_server_process(key_file: Path, *args: str,
                          timeout: float = 30.0) -> Iterator[tuple[subprocess.Popen, int]]:
     """A kinematic robot server on ``127.0.0.1:0`` with the key in ``key_file``."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
-         "--key-file", str(key_file), "--kinematic", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log_path = key_file.with_name("robot-server.log")
+    with log_path.open("w") as log:  # a file, not a pipe nobody drains: logging never blocks
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "errloop.cli", "robot-server", "--bind", "127.0.0.1:0",
+             "--key-file", str(key_file), "--kinematic", *args],
+            stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         line = proc.stdout.readline() if proc.stdout is not None else ""
         if not line.startswith(_LISTENING):
@@ -53,9 +56,9 @@ def robot_server_process(key_file: Path, *args: str,
 def closing_counts(proc: subprocess.Popen, timeout: float = 30.0) -> ServerCounts:
     """Stop the server (SIGTERM) and read what it did from its closing line."""
     proc.terminate()
-    out, err = proc.communicate(timeout=timeout)
+    out, _ = proc.communicate(timeout=timeout)
     if proc.returncode != 0:
-        raise RuntimeError(f"robot server exited with {proc.returncode}: {err.strip()}")
+        raise RuntimeError(f"robot server exited with {proc.returncode} (see robot-server.log)")
     match = _CLOSING.search(out)
     if match is None:
         raise RuntimeError(f"no closing line from the robot server: {out!r}")
