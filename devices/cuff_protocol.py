@@ -8,15 +8,21 @@ On a serial line a message travels in a frame::
 
 with CRC-16/CCITT-FALSE over ``LEN..PAYLOAD``. On CAN it is the frame
 ``id = base + node``, ``data = CMD | SEQ | PAYLOAD``. Both ends (the driver and the
-emulator) use this module, so they cannot disagree about the format.
+emulator) use this module, so they cannot disagree about the format. The numbers, the
+frame layout and the resynchronising parser are the firmware's own
+(:mod:`errloop.firmware.cuff_core`, which runs on the board); the host only swaps in
+``binascii.crc_hqx`` for the CRC, the same function in C.
 """
 
 from __future__ import annotations
 
+import binascii
 import enum
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from errloop.firmware import cuff_core as core
 
 __all__ = [
     "ACK_DATA_LEN",
@@ -38,8 +44,6 @@ __all__ = [
     "crc16",
     "decode_ack",
     "decode_vibrate",
-    "encode_ack",
-    "encode_error",
     "encode_frame",
     "encode_vibrate",
     "mask_to_sites",
@@ -48,9 +52,9 @@ __all__ = [
     "unwrap_u32",
 ]
 
-START = 0xA5
-MAX_PAYLOAD = 6
-ACK_FLAG = 0x80
+START = core.START
+MAX_PAYLOAD = core.MAX_PAYLOAD
+ACK_FLAG = core.ACK_FLAG
 #: CAN identifiers: commands go to ``CAN_COMMAND_BASE + node``, replies come from
 #: ``CAN_REPLY_BASE + node`` (11-bit standard ids, node 0-127).
 CAN_COMMAND_BASE = 0x300
@@ -63,20 +67,20 @@ class ProtocolError(ValueError):
 
 
 class Command(enum.IntEnum):
-    VIBRATE = 0x01  # payload: site mask u8, intensity u8 (0-255), duration ms u16
-    STOP_ALL = 0x02  # payload: none
-    PING = 0x03  # payload: none
-    STATUS = 0x04  # payload: none
-    VERSION = 0x05  # payload: none
-    ERROR = 0x7F  # reply only: controller time u32, failed command u8, ErrorCode u8
+    VIBRATE = core.VIBRATE  # payload: site mask u8, intensity u8 (0-255), duration ms u16
+    STOP_ALL = core.STOP_ALL  # payload: none
+    PING = core.PING  # payload: none
+    STATUS = core.STATUS  # payload: none
+    VERSION = core.VERSION  # payload: none
+    ERROR = core.ERROR  # reply only: controller time u32, failed command u8, ErrorCode u8
 
 
 class ErrorCode(enum.IntEnum):
-    UNKNOWN_COMMAND = 1
-    BAD_LENGTH = 2
-    BAD_SITE = 3
-    BAD_ARGUMENT = 4
-    MOTOR_FAULT = 5  # none of the requested motors could start
+    UNKNOWN_COMMAND = core.UNKNOWN_COMMAND
+    BAD_LENGTH = core.BAD_LENGTH
+    BAD_SITE = core.BAD_SITE
+    BAD_ARGUMENT = core.BAD_ARGUMENT
+    MOTOR_FAULT = core.MOTOR_FAULT  # none of the requested motors could start
 
 
 @dataclass(frozen=True)
@@ -140,21 +144,11 @@ class Ack:
     data: bytes
 
 
-def encode_ack(controller_us: int, data: bytes = b"") -> bytes:
-    if len(data) > MAX_PAYLOAD - 4:
-        raise ProtocolError(f"ack data of {len(data)} bytes exceeds {MAX_PAYLOAD - 4}")
-    return struct.pack("<I", controller_us % U32) + data
-
-
 def decode_ack(payload: bytes, data_len: int) -> Ack:
     if len(payload) != 4 + data_len:
         raise ProtocolError(f"reply payload has {len(payload)} bytes, expected {4 + data_len}")
     (controller_us,) = struct.unpack_from("<I", payload)
     return Ack(controller_us, payload[4:])
-
-
-def encode_error(controller_us: int, command: int, code: ErrorCode) -> bytes:
-    return encode_ack(controller_us, bytes((command & 0xFF, int(code))))
 
 
 @dataclass(frozen=True)
@@ -197,91 +191,35 @@ def unwrap_u32(raw: int, reference: int) -> int:
 # ------------------------------------------------------------------------ serial framing
 
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16(data: bytes | bytearray | memoryview) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF); ``crc16(b"123456789") == 0x29B1``."""
-    crc = 0xFFFF
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[(crc >> 8) ^ byte]
-    return crc
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF); ``crc16(b"123456789") == 0x29B1``.
+
+    ``binascii.crc_hqx`` with initial value 0xFFFF is exactly this CRC, in C; the board
+    computes it with :func:`errloop.firmware.cuff_core.crc16` (tested to agree).
+    """
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def encode_frame(message: Message) -> bytes:
-    body = bytes((len(message.payload), message.seq, message.command)) + message.payload
-    return bytes((START,)) + body + crc16(body).to_bytes(2, "little")
+    return core.encode_frame(message.seq, message.command, message.payload, crc16)
 
 
-@dataclass
-class DecoderStats:
-    frames: int = 0
-    crc_errors: int = 0
-    bad_lengths: int = 0
-    discarded_bytes: int = 0  # bytes skipped while looking for a valid frame
+#: What a :class:`FrameDecoder` saw (frames, crc_errors, bad_lengths, discarded_bytes).
+DecoderStats = core.FrameStats
 
 
-@dataclass
-class FrameDecoder:
-    """Incremental frame parser that resynchronises after garbage or a corrupted frame.
+class FrameDecoder(core.FrameParser):
+    """The firmware's resynchronising frame parser, with the host's CRC, giving Messages.
 
     Bytes before a start byte are skipped; a frame with an impossible length or a wrong
-    CRC costs only its start byte, and scanning resumes at the next byte, so a valid frame
-    right after garbage is never lost. The buffer never holds more than one frame.
+    CRC costs only its start byte, so a valid frame right after garbage is never lost.
     """
 
-    stats: DecoderStats = field(default_factory=DecoderStats)
-    _buffer: bytearray = field(default_factory=bytearray)
+    def __init__(self) -> None:
+        super().__init__(crc16)
 
-    def feed(self, data: bytes | bytearray) -> list[Message]:
-        buf = self._buffer
-        buf.extend(data)
-        out: list[Message] = []
-        while buf:
-            start = buf.find(START)
-            if start < 0:
-                self.stats.discarded_bytes += len(buf)
-                buf.clear()
-                break
-            if start:
-                self.stats.discarded_bytes += start
-                del buf[:start]
-            if len(buf) < 2:
-                break
-            length = buf[1]
-            if length > MAX_PAYLOAD:
-                self.stats.bad_lengths += 1
-                self._skip_start()
-                continue
-            total = 6 + length
-            if len(buf) < total:
-                break
-            body = bytes(buf[1 : 4 + length])
-            if crc16(body) != int.from_bytes(buf[4 + length : total], "little"):
-                self.stats.crc_errors += 1
-                self._skip_start()
-                continue
-            out.append(Message(seq=body[1], command=body[2], payload=body[3:]))
-            self.stats.frames += 1
-            del buf[:total]
-        return out
-
-    def _skip_start(self) -> None:
-        self.stats.discarded_bytes += 1
-        del self._buffer[:1]
-
-    def reset(self) -> None:
-        self._buffer.clear()
+    def feed(self, data: bytes | bytearray) -> list[Message]:  # type: ignore[override]
+        return [Message(seq, command, payload) for seq, command, payload in super().feed(data)]
 
 
 # ---------------------------------------------------------------------------- CAN mapping

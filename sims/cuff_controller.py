@@ -1,42 +1,31 @@
-"""The cuff controller board's firmware logic, in Python, for the emulators to run.
+"""The cuff controller board on the host: the firmware's own logic, on simulated motors.
 
-:class:`CuffController` turns a request :class:`~errloop.devices.cuff_protocol.Message`
-into its reply exactly as ``docs/cuff-protocol.md`` specifies: it runs the motors (into a
-:class:`~errloop.sims.cuffs.FeltLog`), stamps replies with its own microsecond clock
-(which has its own offset and drift against the session clock, like a real board), and
-answers a repeated sequence number with the cached reply instead of acting twice.
-:class:`Faults` says what to break: dropped acks, corrupted replies, stuck motors (stalled,
-or stuck on: they ignore STOP_ALL).
+:class:`CuffController` runs :class:`errloop.firmware.cuff_core.Controller` — the code
+the board runs — with the board's parts stood in for: its µs ticks (MicroPython's 2**30
+wrap) derived from the session clock with the board's own offset and drift, and motors
+(:class:`FeltMotors`) that write what a person would feel into a
+:class:`~errloop.sims.cuffs.FeltLog`. :class:`Faults` says what to break: dropped acks and
+corrupted replies (the emulator's transport applies those), stalled motors, motor driver
+stages stuck on (they ignore every off).
 """
 
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from errloop.core.clock import Clock
 from errloop.devices.base import DEFAULT_SITES
-from errloop.devices.cuff_protocol import (
-    ACK_FLAG,
-    Command,
-    ErrorCode,
-    Message,
-    ProtocolError,
-    decode_vibrate,
-    encode_ack,
-    encode_error,
-    mask_to_sites,
-    sites_to_mask,
-)
+from errloop.devices.cuff_protocol import Message
+from errloop.firmware import cuff_core
 
 from .cuffs import FeltLog
+from .firmware_host import TICKS_PERIOD, ticks_diff
 
-__all__ = ["FIRMWARE_VERSION", "ControllerStats", "CuffController", "Faults"]
+__all__ = ["FIRMWARE_VERSION", "CuffController", "Faults", "FeltMotors"]
 
-FIRMWARE_VERSION = (1, 0)
-_DUPLICATE_WINDOW = 16  # recent sequence numbers whose replies are kept for retries
+FIRMWARE_VERSION = cuff_core.FIRMWARE_VERSION
 
 
 @dataclass
@@ -59,16 +48,36 @@ class Faults:
             return False
 
 
-@dataclass
-class ControllerStats:
-    commands: int = 0  # executed (duplicates not counted)
-    duplicates: int = 0  # retries answered from the cache
-    errors: int = 0  # error replies sent
-    vibrations: int = 0
+class FeltMotors:
+    """The firmware's motors interface, felt instead of turning (on the session clock)."""
+
+    def __init__(self, controller: CuffController) -> None:
+        self._ctl = controller
+        self.count = len(controller.sites)
+
+    def on(self, index: int, intensity: int, duration_ms: int) -> bool:
+        ctl = self._ctl
+        site = ctl.sites[index]
+        if site in ctl.faults.stuck:
+            return False
+        start = ctl.handling_t + ctl.start_latency_s
+        ctl.felt.start(site, start, duration_ms / 1000, intensity / 255)
+        return True
+
+    def off(self, index: int) -> None:
+        ctl = self._ctl
+        site = ctl.sites[index]
+        if site not in ctl.faults.stuck_on:
+            ctl.felt.stop_all(ctl.handling_t, keep=set(ctl.sites) - {site})
+
+    def running(self, index: int) -> bool:
+        ctl = self._ctl
+        return ctl.sites[index] in ctl.felt.active(ctl.handling_t)
 
 
 class CuffController:
-    """Stateful controller logic; ``handle`` is called by a transport front-end."""
+    """The board's firmware logic on the host; ``handle`` and ``poll`` are called by a
+    transport front-end (:mod:`errloop.sims.cuff_emulator`)."""
 
     def __init__(
         self,
@@ -78,89 +87,53 @@ class CuffController:
         drift_ppm: float = 0.0,
         start_latency_s: float = 0.0,
         felt: FeltLog | None = None,
+        link_timeout_s: float = cuff_core.LINK_TIMEOUT_MS / 1000,
     ) -> None:
         self.clock, self.sites = clock, tuple(sites)
         self.clock_offset_s, self.drift_ppm = clock_offset_s, drift_ppm
         self.start_latency_s = start_latency_s
         self.felt = felt if felt is not None else FeltLog()
         self.faults = Faults()
-        self.stats = ControllerStats()
-        self._boot = clock.now()
-        self._recent: OrderedDict[int, tuple[Message, Message]] = OrderedDict()
+        self._boot = self.handling_t = clock.now()  # session time of the request in hand
         self._lock = threading.Lock()
+        self.firmware = cuff_core.Controller(
+            FeltMotors(self), self._board_clock(), round(start_latency_s * 1e6),
+            round(link_timeout_s * 1000))
+
+    @property
+    def stats(self) -> cuff_core.ControllerStats:
+        return self.firmware.stats
 
     def controller_us(self, session_t: float) -> int:
         """The board's clock (µs since its epoch, not wrapped) at session time ``session_t``."""
         elapsed = (session_t - self._boot) * (1.0 + self.drift_ppm * 1e-6)
         return round((self.clock_offset_s + elapsed) * 1e6)
 
+    def _ticks_us(self) -> int:
+        return self.controller_us(self.clock.now()) % TICKS_PERIOD
+
+    def _board_clock(self) -> cuff_core.Clock32:
+        return cuff_core.Clock32(self._ticks_us, ticks_diff,
+                                 self.controller_us(self.clock.now()))
+
     def reboot(self, clock_offset_s: float = 0.0) -> None:
         """Power cycle: motors stop, the clock restarts, the retry cache is empty."""
-        now = self.clock.now()
-        self.felt.stop_all(now)
         with self._lock:
-            self._recent.clear()
-        self._boot, self.clock_offset_s = now, clock_offset_s
+            now = self.handling_t = self.clock.now()
+            self.felt.stop_all(now)
+            self._boot, self.clock_offset_s = now, clock_offset_s
+            self.firmware.clock = self._board_clock()
+            self.firmware.reset()
 
     def handle(self, request: Message) -> Message | None:
         """The reply to ``request`` (None for messages that are themselves replies)."""
-        if request.is_reply:
-            return None
         with self._lock:
-            cached = self._recent.get(request.seq)
-            if cached is not None and cached[0] == request:
-                self.stats.duplicates += 1
-                return cached[1]
-            now = self.clock.now()
-            reply = self._execute(request, now)
-            self._recent[request.seq] = (request, reply)
-            self._recent.move_to_end(request.seq)
-            while len(self._recent) > _DUPLICATE_WINDOW:
-                self._recent.popitem(last=False)
-        return reply
+            self.handling_t = self.clock.now()
+            reply = self.firmware.handle(request.seq, request.command, request.payload)
+        return None if reply is None else Message(request.seq, *reply)
 
-    def _execute(self, request: Message, now: float) -> Message:
-        self.stats.commands += 1
-        try:
-            command = Command(request.command)
-        except ValueError:
-            return self._error(request, now, ErrorCode.UNKNOWN_COMMAND)
-        if command is Command.ERROR:
-            return self._error(request, now, ErrorCode.UNKNOWN_COMMAND)
-        if command is not Command.VIBRATE and request.payload:
-            return self._error(request, now, ErrorCode.BAD_LENGTH)
-        data = b""
-        stamp = now
-        if command is Command.VIBRATE:
-            try:
-                vib = decode_vibrate(request.payload)
-            except ProtocolError:
-                return self._error(request, now, ErrorCode.BAD_LENGTH)
-            if vib.mask == 0 or vib.mask >> len(self.sites):
-                return self._error(request, now, ErrorCode.BAD_SITE)
-            if vib.duration_ms == 0:
-                return self._error(request, now, ErrorCode.BAD_ARGUMENT)
-            wanted = mask_to_sites(vib.mask, self.sites)
-            started = [s for s in wanted if s not in self.faults.stuck]
-            if not started:
-                return self._error(request, now, ErrorCode.MOTOR_FAULT)
-            stamp = now + self.start_latency_s
-            for site in started:
-                self.felt.start(site, stamp, vib.duration_ms / 1000, vib.intensity / 255)
-            self.stats.vibrations += 1
-            data = bytes((sites_to_mask(started, self.sites),))
-        elif command is Command.STOP_ALL:
-            self.felt.stop_all(now, keep=set(self.faults.stuck_on))
-        elif command is Command.STATUS:
-            active = sites_to_mask(self.felt.active(now), self.sites)
-            stuck = sites_to_mask(sorted(self.faults.stuck & set(self.sites)), self.sites)
-            data = bytes((active, stuck))
-        elif command is Command.VERSION:
-            data = bytes(FIRMWARE_VERSION)
-        payload = encode_ack(self.controller_us(stamp), data)
-        return Message(request.seq, request.command | ACK_FLAG, payload)
-
-    def _error(self, request: Message, now: float, code: ErrorCode) -> Message:
-        self.stats.errors += 1
-        payload = encode_error(self.controller_us(now), request.command, code)
-        return Message(request.seq, Command.ERROR, payload)
+    def poll(self) -> None:
+        """Let the firmware end vibrations whose time is up and notice a quiet host."""
+        with self._lock:
+            self.handling_t = self.clock.now()
+            self.firmware.poll()

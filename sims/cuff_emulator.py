@@ -5,8 +5,10 @@ of a pseudo-terminal and publishes the slave under a stable symlink (as udev's
 ``/dev/serial/by-id`` does), so a :meth:`~PtyCuffEmulator.disconnect` makes the port
 vanish like an unplugged USB adapter and :meth:`~PtyCuffEmulator.reconnect` brings it back
 under the same name. :class:`CanCuffEmulator` is a node on a CAN bus. Both run the
-:class:`~errloop.sims.cuff_controller.CuffController` logic in their own thread, which
-does every I/O on its transport; its failure is re-raised by :meth:`check` and ``close``.
+:class:`~errloop.sims.cuff_controller.CuffController` logic (the firmware's own; the pty
+side also frames with the firmware's parser and CRC) in their own thread, which does
+every I/O on its transport and lets the firmware check its timers between reads; its
+failure is re-raised by :meth:`check` and ``close``.
 """
 
 from __future__ import annotations
@@ -28,13 +30,12 @@ import numpy as np
 from errloop.devices.cuff_protocol import (
     CAN_COMMAND_BASE,
     CAN_REPLY_BASE,
-    FrameDecoder,
     Message,
     ProtocolError,
     can_data,
-    encode_frame,
     message_from_can,
 )
+from errloop.firmware import cuff_core
 
 from .cuff_controller import CuffController
 
@@ -129,6 +130,7 @@ class CuffEmulator(ABC):
                         break
                     fn()
                     done.set()
+                self.controller.poll()
                 if not self.connected:
                     self._idle()
                     continue
@@ -170,7 +172,7 @@ class PtyCuffEmulator(CuffEmulator):
     ) -> None:
         super().__init__(controller, seed)
         self.port = str(Path(link_dir) / link_name)
-        self.decoder = FrameDecoder()
+        self.decoder = cuff_core.FrameParser()
         self._master: int | None = None
         self._slave: int | None = None
         self._wake_r, self._wake_w = os.pipe()
@@ -225,10 +227,10 @@ class PtyCuffEmulator(CuffEmulator):
             self._drain_wake()
         if self._master not in readable:
             return []
-        return self.decoder.feed(os.read(self._master, 4096))
+        return [Message(*m) for m in self.decoder.feed(os.read(self._master, 4096))]
 
     def _send(self, reply: Message, corrupt: bool) -> None:
-        data = bytearray(encode_frame(reply))
+        data = bytearray(cuff_core.encode_frame(reply.seq, reply.command, reply.payload))
         if corrupt:
             i = int(self.rng.integers(1, len(data)))
             data[i] ^= 1 << int(self.rng.integers(8))

@@ -114,7 +114,7 @@ def test_fuzz_decoder_100k_random_strings():
         pos += n
         decoded += len(out)
         assert all(len(m.payload) <= MAX_PAYLOAD for m in out)
-        assert len(decoder._buffer) < 6 + MAX_PAYLOAD
+        assert len(decoder.pending) < 6 + MAX_PAYLOAD
     assert decoder.stats.bad_lengths + decoder.stats.crc_errors > 10_000
     assert decoder.feed(encode_frame(Message(9, Command.PING)) * 2)[-1] == Message(9, Command.PING)
 
