@@ -52,7 +52,7 @@ def _latencies(with_video: bool) -> np.ndarray:
         with UiServer(bus, control, clock, port=0, camera=cam, announce=lambda s: None) as ui, \
                 browser_context() as browser:
             page = browser.new_page()
-            page.goto(ui.url + "/")
+            page.goto(ui.person_url())
             page.wait_for_function("document.body.dataset.connection === 'open'", timeout=20_000)
             page.wait_for_timeout(500)  # clock-sync burst
             bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))

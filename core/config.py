@@ -220,7 +220,11 @@ class RobotConfig:
 class GuiConfig:
     """The session's web GUI (person's and operator's views)."""
 
-    host: str = param("127.0.0.1", help="Address to serve on; off loopback a token is required")
+    host: str = param("127.0.0.1", help="Address to serve on")
+    allowed_hosts: list[str] = param(
+        default_factory=list, help="Host names (besides loopback's) browsers may use to reach "
+        "the GUI, e.g. the PC's LAN name; requests naming any other host are refused",
+    )
     port: int = param(8765, min=0, max=65535, help="TCP port (0: any free port)")
     overlay: str = param(
         "", help="Grid-to-image homography (JSON from 'errloop calibrate-overlay'); empty: "

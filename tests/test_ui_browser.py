@@ -79,7 +79,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
     page = browser.new_page()
     errors = []
     page.on("pageerror", errors.append)
-    page.goto(ui.url + "/")
+    page.goto(ui.person_url())
     page.wait_for_function("document.body.dataset.cursor === '0,0'", timeout=10_000)
     bus.publish(PhaseChanged(t=clock.now(), phase="training.ready"))
     reports = []
@@ -131,7 +131,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
 def test_person_view_is_read_only(session, browser):
     _, _, log, control, ui = session
     page = browser.new_page()
-    page.goto(ui.url + "/")
+    page.goto(ui.person_url())
     page.wait_for_function("document.body.dataset.connection === 'open'", timeout=10_000)
     replies = page.evaluate("""() => new Promise((resolve) => {
         const ws = new WebSocket("ws://" + location.host + "/ws/person");
@@ -156,7 +156,7 @@ def test_operator_view_panels_and_confirmed_controls(session, browser):
     page = browser.new_page()
     errors = []
     page.on("pageerror", errors.append)
-    page.goto(ui.url + "/operator")
+    page.goto(ui.operator_url())
     page.wait_for_function("document.body.dataset.control === 'running'", timeout=10_000)
     # data for every panel: EEG + averages, decisions, Q-maps, learning curve, health
     rate, names = 256.0, ("Fz", "FCz", "Cz")
@@ -227,7 +227,7 @@ def test_pause_button_pauses_the_running_protocol(browser):
     ui = servers[0]
     moves = EventLog(ui.bus, MoveCommanded)
     page = browser.new_page()
-    page.goto(ui.url + "/operator")
+    page.goto(ui.operator_url())
     page.wait_for_function("Number(document.getElementById('trial').textContent) >= 2",
                            timeout=20_000)
     page.click("#btn-pause")
@@ -245,11 +245,10 @@ def test_pause_button_pauses_the_running_protocol(browser):
     page.close()
 
 
-def test_token_required_off_loopback_and_checked_on_loopback(browser):
+def test_operator_token_is_required_and_given_in_the_printed_url(browser):
     clock, bus = WallClock(), EventBus()
     control = SessionControl(clock, bus)
     lines = []
-    # an explicit token on loopback exercises the same check as a non-loopback bind
     with UiServer(bus, control, clock, port=0, token="s3cret", announce=lines.append) as ui:
         assert any("token=s3cret" in line for line in lines)
         with pytest.raises(urllib.error.HTTPError) as err:
@@ -285,7 +284,7 @@ def test_overlay_over_the_simulated_video_matches_the_end_effector(browser):
                             homography=cam.overlay_homography(arm),
                             announce=lambda line: None) as ui:
         page = browser.new_page()
-        page.goto(ui.url + "/")
+        page.goto(ui.person_url())
         page.wait_for_function("Number(document.body.dataset.frames) > 2", timeout=20_000)
         bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))
         errors = []

@@ -121,7 +121,7 @@ def test_operator_socket_only_controls_the_session():
     clock, bus = WallClock(), EventBus()
     control = SessionControl(clock, bus)
     with UiServer(bus, control, clock, port=0, announce=lambda s: None) as ui:
-        url = ui.url.replace("http", "ws") + "/ws/operator"
+        url = ui.url.replace("http", "ws") + f"/ws/operator?token={ui.token}"
         replies = asyncio.run(_exchange(url, [
             {"type": "move", "cell": [1, 0]},
             {"type": "control", "action": "move_to_cell", "confirmed": True},
@@ -141,7 +141,7 @@ def test_draw_reports_are_checked_before_they_are_recorded():
     log = EventLog(bus, CursorShown)
     with UiServer(bus, SessionControl(clock, bus), clock, port=0,
                   announce=lambda s: None) as ui:
-        url = ui.url.replace("http", "ws") + "/ws/person"
+        url = ui.url.replace("http", "ws") + f"/ws/person?token={ui.display_token}"
 
         async def run():
             async with aiohttp.ClientSession() as session, session.ws_connect(url) as ws:

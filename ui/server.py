@@ -14,9 +14,14 @@ dashboard follow the events) and takes pushed data the bus does not carry: EEG c
   :class:`~errloop.protocol.control.SessionControl`), health, EEG, averages, decoder outputs,
   Q-maps, learning curves.
 
-On loopback nothing needs a token. Bound to any other address, the operator's page, its
-WebSocket and every control require the token printed at start-up. The server holds no
-reference to the manipulator: nothing in the UI can move the robot.
+Every request must name the server by a loopback name (``localhost``, ``127.x.x.x``,
+``[::1]``), its bind address or one of ``allowed_hosts`` in its ``Host`` header, and any
+``Origin`` must be the server itself: a page from elsewhere in the operator's browser
+(cross-origin WebSocket) and a DNS-rebound name get 403. The operator's page, its
+WebSocket and every control need the operator token, on loopback too; a person's view
+records display times only with the display token. Both tokens are in the URLs printed at
+start-up. The server holds no reference to the manipulator: nothing in the UI can move
+the robot.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Self
+from urllib.parse import urlsplit
 
 import numpy as np
 from aiohttp import WSMsgType, web
@@ -62,6 +68,8 @@ FRAME_HEADER = struct.Struct("<dI")
 #: Operator push period for EEG and averages (seconds).
 EEG_PUSH_PERIOD_S = 0.2
 CONTROL_ACTIONS = ("start", "pause", "resume", "abort")
+_STATIC_TYPES = {".js": "application/javascript", ".css": "text/css"}
+_PAGE_HEADERS = {"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"}
 
 
 def is_loopback(host: str) -> bool:
@@ -71,6 +79,14 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def _hostname(netloc: str) -> str | None:
+    """The host name of a ``Host`` header or URL authority (``[::1]:80`` -> ``::1``)."""
+    try:
+        return urlsplit(f"//{netloc}").hostname
+    except ValueError:
+        return None
 
 
 def _jpeg(image: np.ndarray, quality: int) -> bytes:
@@ -86,7 +102,8 @@ class _PersonClient:
     ws: web.WebSocketResponse
     wants_frame: bool = True
     last_frame: int = -1
-    reported_seq: int = 0
+    display: bool = False  # holds the display token: may report draw times
+    since_seq: int = 0  # the cursor change on screen when it connected (not its to report)
     visible: bool = True
 
 
@@ -106,6 +123,8 @@ class UiServer:
         port: int = 8765,
         *,
         token: str | None = None,
+        display_token: str | None = None,
+        allowed_hosts: Sequence[str] = (),
         camera: Camera | None = None,
         homography: Homography | None = None,
         line_length: int = 7,
@@ -121,8 +140,19 @@ class UiServer:
                              "mapped onto it): run the session with --realtime")
         self.bus, self.control, self.clock = bus, control, clock
         self.host, self.port = host, port
-        self.token = token if token is not None else (
-            None if is_loopback(host) else secrets.token_urlsafe(18))
+        #: Needed by the operator's page, its WebSocket and every control.
+        self.token = token or secrets.token_urlsafe(18)
+        #: Lets a person's view record display times (the URL the person's screen opens).
+        self.display_token = display_token or secrets.token_urlsafe(18)
+        if self.display_token == self.token:
+            raise ValueError("the display token must differ from the operator's token")
+        #: Host names besides loopback's under which browsers may reach the server.
+        self.allowed_hosts = frozenset(h.strip("[]").lower() for h in allowed_hosts)
+        if host not in ("", "0.0.0.0", "::"):
+            self.allowed_hosts |= {host.lower()}
+        self._static_names = frozenset(
+            p.name for p in resources.files("errloop.ui").joinpath("static").iterdir()
+            if p.name[p.name.rfind("."):] in _STATIC_TYPES)
         self.camera = camera
         size = camera.resolution if camera is not None else (640, 480)
         self.homography = homography or default_homography(size, diamond_radius)
@@ -142,6 +172,7 @@ class UiServer:
         self._stop_requested = False
         self._start_error: BaseException | None = None
         self._persons: dict[web.WebSocketResponse, _PersonClient] = {}
+        self._reported_seq = 0  # the last cursor change whose display time was recorded
         self._operators: weakref.WeakSet[web.WebSocketResponse] = weakref.WeakSet()
         self._unsubscribe: Callable[[], None] | None = None
         self._frame: tuple[bytes, float, int] | None = None
@@ -167,6 +198,7 @@ class UiServer:
             "eeg_seconds": config.gui.eeg_seconds,
         }
         options.update(kwargs)
+        options.setdefault("allowed_hosts", config.gui.allowed_hosts)
         host = options.pop("host", config.gui.host)
         port = options.pop("port", config.gui.port)
         return cls(bus, control, clock, host, port, **options)
@@ -179,7 +211,11 @@ class UiServer:
         return f"http://{host}:{self.port}"
 
     def operator_url(self) -> str:
-        return f"{self.url}/operator" + (f"?token={self.token}" if self.token else "")
+        return f"{self.url}/operator?token={self.token}"
+
+    def person_url(self) -> str:
+        """The person's view that records display times (open it on the person's screen)."""
+        return f"{self.url}/?token={self.display_token}"
 
     def start(self, timeout: float = 10.0) -> None:
         if self._thread is not None:
@@ -198,7 +234,7 @@ class UiServer:
             self._frame_thread = threading.Thread(target=self._pump_frames, name="ui-frames",
                                                   daemon=True)
             self._frame_thread.start()
-        self._announce(f"person's view:   {self.url}/")
+        self._announce(f"person's view:   {self.person_url()}")
         self._announce(f"operator's view: {self.operator_url()}")
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -253,7 +289,7 @@ class UiServer:
             loop.close()
 
     async def _setup(self) -> None:
-        app = web.Application()
+        app = web.Application(middlewares=[self._check_host_and_origin])
         app.add_routes([
             web.get("/", self._page("person.html", operator=False)),
             web.get("/operator", self._page("operator.html", operator=True)),
@@ -406,11 +442,31 @@ class UiServer:
 
     # ---------------------------------------------------------------------- HTTP
 
-    def _authorised(self, request: web.Request) -> bool:
-        if self.token is None:
-            return True
+    def _host_allowed(self, name: str | None) -> bool:
+        return name is not None and (is_loopback(name) or name.lower() in self.allowed_hosts)
+
+    @web.middleware
+    async def _check_host_and_origin(self, request: web.Request, handler: Any) -> Any:
+        """DNS rebinding and cross-origin pages: refused before any handler runs."""
+        host = request.headers.get("Host", "")
+        if not self._host_allowed(_hostname(host)):
+            raise web.HTTPForbidden(text=f"Host {host[:100]!r} is not a name of this GUI "
+                                         "(loopback, or [gui] allowed_hosts)")
+        origin = request.headers.get("Origin")
+        if origin is not None:
+            parts = urlsplit(origin) if origin.isascii() else None
+            if (parts is None or parts.scheme not in ("http", "https")
+                    or parts.netloc.lower() != host.lower()):
+                raise web.HTTPForbidden(text=f"cross-origin request from {origin[:100]!r}")
+        return await handler(request)
+
+    @staticmethod
+    def _holds(request: web.Request, token: str) -> bool:
         given = request.query.get("token") or request.headers.get("X-Errloop-Token", "")
-        return hmac.compare_digest(given.encode(), self.token.encode())
+        return hmac.compare_digest(given.encode(), token.encode())
+
+    def _authorised(self, request: web.Request) -> bool:
+        return self._holds(request, self.token)
 
     def _page(self, name: str, operator: bool) -> Callable[[web.Request], Any]:
         async def handler(request: web.Request) -> web.StreamResponse:
@@ -418,22 +474,17 @@ class UiServer:
                 raise web.HTTPUnauthorized(text="operator's view: add ?token=<the token "
                                                 "printed when the session started>")
             return web.Response(text=_read_static(name), content_type="text/html",
-                                headers={"Cache-Control": "no-store"})
+                                headers=_PAGE_HEADERS)
 
         return handler
 
     async def _static(self, request: web.Request) -> web.StreamResponse:
         name = request.match_info["name"]
-        types = {".js": "application/javascript", ".css": "text/css"}
-        suffix = name[name.rfind("."):] if "." in name else ""
-        if "/" in name or suffix not in types:
+        if name not in self._static_names:  # only the shipped files: no path is ever built
             raise web.HTTPNotFound()
-        try:
-            text = _read_static(name)
-        except FileNotFoundError:
-            raise web.HTTPNotFound() from None
-        return web.Response(text=text, content_type=types[suffix],
-                            headers={"Cache-Control": "no-store"})
+        return web.Response(text=_read_static(name),
+                            content_type=_STATIC_TYPES[name[name.rfind("."):]],
+                            headers=_PAGE_HEADERS)
 
     # ---------------------------------------------------------------- WebSockets
 
@@ -444,9 +495,9 @@ class UiServer:
     async def _ws_person(self, request: web.Request) -> web.StreamResponse:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
-        client = _PersonClient(ws)
+        client = _PersonClient(ws, display=self._holds(request, self.display_token),
+                               since_seq=self.scene.state.cursor_seq)
         # registered first: every change from now on is broadcast to it as well
-        client.reported_seq = self.scene.state.cursor_seq  # later changes are reported
         self._persons[ws] = client
         self._display_health()
         try:
@@ -466,12 +517,13 @@ class UiServer:
         return ws
 
     def _display_health(self) -> None:
-        """The operator sees whether a person's view is connected and on screen."""
-        clients = list(self._persons.values())
+        """The operator sees whether a person's view (the display) is connected and on screen;
+        ``viewers``: other connections, which see the scene but record nothing."""
+        clients = [c for c in self._persons.values() if c.display]
         visible = sum(c.visible for c in clients)
         link = "ok" if visible else ("hidden" if clients else "disconnected")
         self.set_health("person's view", condition=link, connected=len(clients),
-                        visible=visible)
+                        visible=visible, viewers=len(self._persons) - len(clients))
 
     def _person_message(self, client: _PersonClient, text: str) -> dict[str, Any] | None:
         """The person's page may only sync clocks, ask for frames and report draw times."""
@@ -487,6 +539,9 @@ class UiServer:
             client.wants_frame = True
             self._offer_frame()
             return None
+        if kind in ("drawn", "visibility") and not client.display:
+            return {"type": "error", "error": f"{kind!r} needs the display token (open the "
+                                              "person's view from the URL printed at start)"}
         if kind == "drawn":
             return self._drawn(client, msg)
         if kind == "visibility":
@@ -496,18 +551,20 @@ class UiServer:
         return {"type": "error", "error": f"the person's view is read-only; {kind!r} refused"}
 
     def _drawn(self, client: _PersonClient, msg: dict[str, Any]) -> dict[str, Any] | None:
-        """Record the display time of the cursor change the server last sent (once)."""
+        """Record the display time of the cursor change the server last sent: once, from
+        the first display that drew it."""
         state = self.scene.state
         try:
             seq, t = int(msg["seq"]), float(msg["t"])
         except (KeyError, TypeError, ValueError):
             return {"type": "error", "error": "'drawn' needs 'seq' and 't'"}
         now = self.clock.now()
-        if seq != state.cursor_seq or seq <= client.reported_seq or state.cursor is None:
-            return None  # stale: the cursor moved again before this frame was drawn
+        if (seq != state.cursor_seq or seq <= max(self._reported_seq, client.since_seq)
+                or state.cursor is None):
+            return None  # stale (the cursor moved again since), or recorded already
         if not np.isfinite(t) or t > now + 0.05 or t < now - 10.0:
             return {"type": "error", "error": f"draw time {t} is not within the last 10 s"}
-        client.reported_seq = seq
+        self._reported_seq = seq
         event = CursorShown(t=t, trial=state.trial, cell=state.cursor, source="display")
         try:
             self.bus.publish(event)
