@@ -13,6 +13,9 @@ MicroPython has and CPython lacks are stood in for here, with MicroPython's sema
   unbuffered byte streams MicroPython's USB serial is. End of input (the pty's other side
   closed) ends the process: the cable is gone.
 
+Line faults for tests, applied to what the firmware writes: ``--drop-replies N`` loses
+every N-th reply, ``--noise P`` puts 1-20 random bytes before a reply with probability P.
+
 The ticks semantics are also what :mod:`errloop.sims.cuff_controller` feeds the firmware's
 clock with.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import runpy
 import sys
 import threading
@@ -128,17 +132,31 @@ class _RawIn:
 
 
 class _RawOut:
-    def __init__(self, fd: int) -> None:
+    """MicroPython's ``sys.stdout``; each ``buffer.write`` is one reply frame, so line
+    faults are injected per reply."""
+
+    def __init__(self, fd: int, drop_every: int = 0, noise: float = 0.0, seed: int = 0) -> None:
         self.fd, self.buffer = fd, self
+        self.drop_every, self.noise = drop_every, noise
+        self.rng = random.Random(seed)
+        self.writes = 0
 
     def write(self, data: bytes) -> int:
+        self.writes += 1
+        if self.drop_every and self.writes % self.drop_every == 0:
+            return len(data)
+        if self.noise and self.rng.random() < self.noise:
+            self._write_all(self.rng.randbytes(self.rng.randint(1, 20)))
+        self._write_all(data)
+        return len(data)
+
+    def _write_all(self, data: bytes) -> None:
         view = memoryview(data)
         while view:
             view = view[os.write(self.fd, view):]
-        return len(data)
 
 
-def _install(ticks: _Ticks, log: _PinLog) -> None:
+def _install(ticks: _Ticks, log: _PinLog, out: _RawOut) -> None:
     time.ticks_us = ticks.us  # type: ignore[attr-defined]
     time.ticks_ms = lambda: ticks.us() // 1000  # type: ignore[attr-defined]
     time.ticks_diff = ticks_diff  # type: ignore[attr-defined]
@@ -147,7 +165,7 @@ def _install(ticks: _Ticks, log: _PinLog) -> None:
     micropython = types.ModuleType("micropython")
     micropython.kbd_intr = lambda char: None  # type: ignore[attr-defined]
     sys.modules["micropython"] = micropython
-    sys.stdin, sys.stdout = _RawIn(0), _RawOut(1)  # type: ignore[assignment]
+    sys.stdin, sys.stdout = _RawIn(0), out  # type: ignore[assignment]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,11 +175,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pin-log", required=True, help="file for the PWM duty changes")
     parser.add_argument("--ticks-start", type=int, default=0,
                         help="ticks_us at start (put the 2**30 wrap a moment ahead)")
+    parser.add_argument("--drop-replies", type=int, default=0, metavar="N",
+                        help="lose every N-th reply (0: none)")
+    parser.add_argument("--noise", type=float, default=0.0, metavar="P",
+                        help="probability of random bytes before a reply")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the noise")
     args = parser.parse_args(argv)
     firmware = resources.files("errloop.firmware")
     ticks = _Ticks(args.ticks_start)
     with open(args.pin_log, "a", encoding="ascii") as stream:
-        _install(ticks, _PinLog(stream, ticks))
+        out = _RawOut(1, args.drop_replies, args.noise, args.seed)
+        _install(ticks, _PinLog(stream, ticks), out)
         sys.path.insert(0, str(firmware))
         runpy.run_path(str(firmware / "main.py"), run_name="__main__")
     return 0

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import binascii
+import contextlib
 import os
 import select
 import subprocess
@@ -27,7 +28,7 @@ from hypothesis import strategies as st
 
 from errloop.core.clock import WallClock
 from errloop.core.events import EventBus, EventLog, VibrationStarted
-from errloop.devices.base import DeviceContext
+from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.cuff_protocol import (
     Command,
     ErrorCode,
@@ -178,25 +179,36 @@ class Board:
 
 
 @contextmanager
-def board_on_pty(ticks_start: int = 0) -> Iterator[Board]:
+def board_on_pty(ticks_start: int = 0, line_faults: tuple[str, ...] = (),
+                 link: Path | None = None, wait_ready: bool = True) -> Iterator[Board]:
     """``firmware/main.py`` under CPython on the master side of a pty; the driver opens
-    the slave. Returns once the firmware answered a PING."""
+    the slave (or ``link``, a stable symlink to it, as udev's by-id names are). Returns once
+    the firmware answered a PING (``wait_ready``). Leaving unplugs the board."""
     master, slave = os.openpty()
     tty.setraw(slave)
     log_r, log_w = os.pipe()
     process = subprocess.Popen(
         [sys.executable, "-m", "errloop.sims.firmware_host", "--pin-log", f"/dev/fd/{log_w}",
-         "--ticks-start", str(ticks_start)],
+         "--ticks-start", str(ticks_start), *line_faults],
         stdin=master, stdout=master, stderr=subprocess.PIPE, pass_fds=(log_w,))
     os.close(master)
     os.close(log_w)
-    board = Board(os.ttyname(slave), PinLog(log_r), process)
+    port = os.ttyname(slave)
+    if link is not None:
+        tmp = link.with_name(link.name + ".tmp")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(port)
+        tmp.replace(link)
+    board = Board(str(link or port), PinLog(log_r), process)
     try:
-        with serial.Serial(board.port, 115200, timeout=30.0) as line:
-            reply = exchange(line, Message(250, Command.PING))
-            assert reply.command == Command.PING | 0x80
+        if wait_ready:
+            with serial.Serial(board.port, 115200, timeout=30.0) as line:
+                reply = exchange(line, Message(250, Command.PING))
+                assert reply.command == Command.PING | 0x80
         yield board
     finally:
+        if link is not None:
+            link.unlink(missing_ok=True)
         died = process.poll()
         process.kill()
         _, err = process.communicate(timeout=10)
@@ -333,3 +345,63 @@ def test_framing_errors_and_fuzz_at_the_board():
         assert decode_ack(status.payload, 2).data == b"\x00\x00"
         board.pins.read(0.0)
         assert all(duty == 0 for _, _, duty in board.pins.entries)
+
+
+def _on_count(pins: PinLog, pin: int) -> int:
+    """How many times ``pin`` was switched from off to on."""
+    duties = [d for _, p, d in pins.entries if p == pin]
+    return sum(1 for a, b in pairwise(duties) if a == 0 and b > 0)
+
+
+def test_lost_and_noisy_replies_never_vibrate_twice():
+    """A line that loses every 4th reply and puts garbage before a third of them: the
+    driver retries, the board answers retries from its cache, every vibration is driven
+    exactly once."""
+    faults = ("--drop-replies", "4", "--noise", "0.3", "--seed", "7")
+    with board_on_pty(line_faults=faults) as board:
+        clock, bus = WallClock(), EventBus()
+        log = EventLog(bus, VibrationStarted)
+        cuffs = create_device("vibrotactile", f"serial://{board.port}?timeout_s=0.3&retries=6"
+                              "&keepalive_s=0.2", DeviceContext(clock, bus))
+        pins = board.pins
+        with cuffs:
+            for trial in range(1, 41):
+                site = trial % 2
+                cuffs.vibrate([cuffs.sites[site]], 0.01, trial=trial)
+                n = len(pins.entries)
+                pins.wait_for(lambda p, n=n, s=site: len(p.entries) > n
+                              and p.duty(MOTOR_PINS[s]) == 0)
+            assert cuffs.stats.retries >= 10
+            assert cuffs.serial_transport.decoder.stats.discarded_bytes > 0
+        assert [e.trial for e in log.of_type(VibrationStarted)] == list(range(1, 41))
+        assert _on_count(pins, MOTOR_PINS[0]) == _on_count(pins, MOTOR_PINS[1]) == 20
+
+
+def test_board_unplugged_and_plugged_in_again(tmp_path):
+    """The board vanishes (process and pty gone) and comes back rebooted under the same
+    name: the driver reports the loss, reconnects, remaps the new clock and vibrates."""
+    from cuffs_harness import Conditions
+
+    link = tmp_path / "ttyACM-cuffs"
+    clock, bus = WallClock(), EventBus()
+    conditions, log = Conditions(bus), EventLog(bus, VibrationStarted)
+    cuffs = create_device("vibrotactile", f"serial://{link}?{PARAMS}", DeviceContext(clock, bus))
+    with board_on_pty(ticks_start=TICKS_PERIOD // 2, link=link):
+        cuffs.open(timeout=10.0)
+        conditions.wait_for("ok")
+        cuffs.vibrate(["left_wrist"], 0.05, trial=1)
+    try:
+        conditions.wait_for("link_lost", timeout=10.0)
+        with board_on_pty(link=link, wait_ready=False) as board:
+            conditions.wait_for("ok", timeout=20.0)
+            cuffs.vibrate(["right_ankle"], 0.05, trial=2)
+            board.pins.wait_for(lambda p: p.duty(MOTOR_PINS[3]) == 65535)
+            (_, second) = log.of_type(VibrationStarted)
+            assert second.trial == 2 and 0 <= second.t - second.sent_t < 1.0
+            cuffs.close()  # while the board is there: its stop-all is acknowledged
+    finally:
+        if cuffs.is_open:  # after a failure above the board may be gone: nothing to stop
+            with contextlib.suppress(DeviceError):
+                cuffs.close()
+    # a board still booting when the port reappears may cost another loss before it answers
+    assert cuffs.stats.link_losses >= 1 and cuffs.stats.reconnects >= 1
