@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", type=Path, help="session config (TOML), e.g. configs/sim.toml")
     p.add_argument("--host", help="address to serve on (default: [gui] host, loopback); "
-                   "other addresses need the printed token")
+                   "open both views from the printed URLs (they carry the tokens)")
     p.add_argument("--port", type=int, help="TCP port (default: [gui] port; 0 = any free port)")
     p.add_argument("--camera", help="camera URL overriding the config, e.g. sim://")
     p.add_argument("--wait-start", action="store_true",
