@@ -106,7 +106,8 @@ def _machine(log: _PinLog) -> types.ModuleType:
         def _watch(self) -> None:
             while self._fed.wait(self.timeout_s):
                 self._fed.clear()
-            os._exit(3)  # not fed in time: the board resets
+            os.write(2, f"watchdog: not fed for {self.timeout_s} s; the board resets\n".encode())
+            os._exit(3)
 
     machine.Pin, machine.PWM, machine.WDT = Pin, PWM, WDT
     return machine
