@@ -27,7 +27,9 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
+from sklearn.utils.validation import check_is_fitted
 
+from errloop.core.estimator_tags import EpochsInput
 from errloop.core.features import errp_features
 
 __all__ = [
@@ -42,7 +44,10 @@ __all__ = [
 
 
 class ErrPDecoder(ClassifierMixin, BaseEstimator, metaclass=ABCMeta):
-    """Common interface: ``prepare`` + fit/decision on prepared data + array state."""
+    """Common interface: ``prepare`` + fit/decision on prepared data + array state.
+
+    Scoring before ``fit`` (or ``set_arrays``) raises sklearn's ``NotFittedError``.
+    """
 
     name: ClassVar[str] = ""
     _array_names: ClassVar[tuple[str, ...]] = ()
@@ -65,6 +70,9 @@ class ErrPDecoder(ClassifierMixin, BaseEstimator, metaclass=ABCMeta):
     def predict(self, X: np.ndarray) -> np.ndarray:
         return (self.decision_function(X) > 0).astype(int)
 
+    def _check_fitted(self) -> None:
+        check_is_fitted(self, self._array_names)
+
     def decision_windows(self, windows: np.ndarray) -> np.ndarray:
         """Scores (> 0 = error) of raw windows (n, ch, t)."""
         return self.decision_function(self.prepare(windows))
@@ -82,7 +90,11 @@ class ErrPDecoder(ClassifierMixin, BaseEstimator, metaclass=ABCMeta):
 
 
 class FeatureDecoder(ErrPDecoder):
-    """The paper's decoder: time + band-power features, standardised, linear SVM."""
+    """The paper's decoder: time + band-power features, standardised, linear SVM.
+
+    ``fit``/``decision_function`` take the prepared 2-D features (``prepare`` makes them
+    from windows), so its sklearn input tags are the default 2-D ones.
+    """
 
     _array_names = ("mean_", "scale_", "coef_", "intercept_")
 
@@ -119,6 +131,7 @@ class FeatureDecoder(ErrPDecoder):
         return self
 
     def decision_function(self, X: np.ndarray) -> np.ndarray:
+        self._check_fitted()
         X = np.asarray(X, dtype=float)
         return ((X - self.mean_) / self.scale_) @ self.coef_ + self.intercept_[0]
 
@@ -141,7 +154,7 @@ def oas_covariances(X: np.ndarray) -> np.ndarray:
     return (1.0 - shrink)[:, None, None] * emp + (shrink * mu)[:, None, None] * eye
 
 
-class XdawnTangentDecoder(ErrPDecoder):
+class XdawnTangentDecoder(EpochsInput, ErrPDecoder):
     """xDAWN spatial filtering + Riemannian tangent space + logistic regression.
 
     xDAWN (pyriemann) finds ``nfilter`` spatial filters per class that maximise the
@@ -184,6 +197,7 @@ class XdawnTangentDecoder(ErrPDecoder):
     def tangent_features(self, X: np.ndarray) -> np.ndarray:
         from pyriemann.geometry.tangentspace import tangent_space
 
+        self._check_fitted()
         return tangent_space(self._covariances(X), self.reference_, metric="riemann")
 
     def decision_function(self, X: np.ndarray) -> np.ndarray:

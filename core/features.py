@@ -20,6 +20,8 @@ import math
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 
+from errloop.core.estimator_tags import EpochsInput, Stateless
+
 __all__ = [
     "ErrPFeatures",
     "WindowSelector",
@@ -120,7 +122,7 @@ def errp_features(
     )
 
 
-class WindowSelector(TransformerMixin, BaseEstimator):
+class WindowSelector(EpochsInput, Stateless, TransformerMixin, BaseEstimator):
     """Cut the window at ``delay`` out of onset-locked epochs (n, ch, t) -> (n, ch, window)."""
 
     def __init__(self, sampling_rate: float = 256.0, delay: float = 0.5, window_s: float = 0.8):
@@ -143,7 +145,7 @@ class WindowSelector(TransformerMixin, BaseEstimator):
         return X[:, :, start:stop]
 
 
-class ErrPFeatures(TransformerMixin, BaseEstimator):
+class ErrPFeatures(EpochsInput, Stateless, TransformerMixin, BaseEstimator):
     """scikit-learn wrapper of :func:`errp_features` on windows (n, ch, t)."""
 
     def __init__(

@@ -19,6 +19,8 @@ import numpy as np
 from scipy import signal
 from sklearn.base import BaseEstimator, TransformerMixin
 
+from errloop.core.estimator_tags import EpochsInput, Stateless
+
 __all__ = [
     "CommonAverageReference",
     "EpochBandPass",
@@ -110,7 +112,7 @@ def preprocess_offline(
     return signal.sosfilt(sos, car, axis=0)
 
 
-class CommonAverageReference(TransformerMixin, BaseEstimator):
+class CommonAverageReference(EpochsInput, Stateless, TransformerMixin, BaseEstimator):
     """CAR over the channel axis of epochs ``(n_trials, n_channels, n_samples)``."""
 
     def fit(self, X: np.ndarray, y: np.ndarray | None = None) -> CommonAverageReference:
@@ -120,7 +122,7 @@ class CommonAverageReference(TransformerMixin, BaseEstimator):
         return common_average_reference(_check_epochs(X), axis=1)
 
 
-class EpochBandPass(TransformerMixin, BaseEstimator):
+class EpochBandPass(EpochsInput, Stateless, TransformerMixin, BaseEstimator):
     """Band-pass each epoch (for data that was epoched before filtering).
 
     Prefer filtering the continuous signal: a per-epoch causal filter starts from zero

@@ -10,7 +10,7 @@ feedback is the simulated person's ErrP after each move (reward ``errp_reward``,
   effector where it is and counts as an error move for the critic;
 - info: ``cell``, ``target``, ``error`` (the move was wrong), ``errp`` (the critic's bit).
 
-Registered as ``errloop/GridReach-v0``.
+Registered as ``errloop/GridReach-v0`` by ``import errloop`` (errloop/__init__.py).
 """
 
 from __future__ import annotations
@@ -117,7 +117,3 @@ class GridReachEnv(gym.Env[np.int64, np.int64]):
 
     def _obs(self) -> np.int64:
         return np.int64(self.grid.index[self.cell])
-
-
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="errloop.sims.grid_env:GridReachEnv")

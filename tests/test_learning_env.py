@@ -83,3 +83,18 @@ def test_ansi_render_shows_robot_and_target():
     lines = text.splitlines()
     assert len(lines) == 7 and "R" in lines[3] and "T" in lines[6]
     assert np.sum([line.count(".") for line in lines]) == 23
+
+
+def test_gym_make_works_after_import_errloop_alone():
+    import subprocess
+    import sys
+
+    code = ("import errloop, gymnasium as gym\n"
+            "env = gym.make('errloop/GridReach-v0')\n"
+            "obs, info = env.reset(seed=0)\n"
+            "print(type(env.unwrapped).__name__, info['target'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd="/")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("GridReachEnv")
+    assert ENV_ID in __import__("errloop").GYM_ENVS
