@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin
 
+import tomli_w
+
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
@@ -34,9 +36,11 @@ __all__ = [
     "SessionSection",
     "TestingConfig",
     "TrainingConfig",
+    "config_fields",
     "load_config",
     "param",
     "parse_config",
+    "to_toml",
 ]
 
 T = TypeVar("T")
@@ -251,6 +255,19 @@ class SessionConfig:
             for f in dataclasses.fields(self)
             if not f.metadata.get("internal")
         }
+
+
+def config_fields() -> list[tuple[str, list[dataclasses.Field[Any]]]]:
+    """Every ``(section name, its fields)`` of a config (the TOML tables), in order."""
+    hints = typing.get_type_hints(SessionConfig)
+    return [(f.name, list(dataclasses.fields(hints[f.name])))
+            for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")]
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Config data (:meth:`SessionConfig.to_dict`) as TOML that :func:`parse_config` reads
+    back to the same values (``inf`` and ``nan`` included)."""
+    return tomli_w.dumps(data)
 
 
 # ---------------------------------------------------------------------------- validation

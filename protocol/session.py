@@ -21,7 +21,7 @@ import numpy as np
 from errloop.core.buffer import SampleRingBuffer
 from errloop.core.calibration import CalibrationResult
 from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
-from errloop.core.config import SessionConfig, parse_config
+from errloop.core.config import SessionConfig, parse_config, to_toml
 from errloop.core.events import (
     CalibrationFinished,
     DeviceCondition,
@@ -485,15 +485,6 @@ def resume_session(
     return RunResult(run_dir=Path(run_dir), summary=summary)
 
 
-def config_toml(data: dict[str, Any]) -> str:
-    """A config dict as TOML (JSON scalars and arrays are valid TOML values)."""
-    lines = []
-    for section, values in data.items():
-        lines.append(f"[{section}]")
-        lines += [f"{key} = {json.dumps(value)}" for key, value in values.items()]
-    return "\n".join(lines) + "\n"
-
-
 def parse_config_dict(data: dict[str, Any], source: str) -> SessionConfig:
     """The config stored in a recording, validated like a TOML file."""
-    return parse_config(config_toml(data), source)
+    return parse_config(to_toml(data), source)
