@@ -1,9 +1,11 @@
-"""``errloop calibrate``: calibrate an ErrP decoder from a dataset file; write report + model.
+"""``errloop calibrate``: calibrate an ErrP decoder from recorded data; write report + model.
 
-Input: a ``.npz`` (``epochs`` (n, channels, samples) in µV from the onset, ``labels`` 1 =
-error, ``sampling_rate``, optional ``channel_names``) or an MNE epochs ``.fif``
-(``--error-event`` names the error events). Output folder: ``report.json``,
-``summary.md``, ``auc_per_delay.png``, ``grand_average.png`` and ``model.npz``.
+Input: a session's run folder or its ``session.xdf`` (its training moves, filtered as the
+session filters them), a ``.npz`` (``epochs`` (n, channels, samples) in µV from the onset,
+``labels`` 1 = error, ``sampling_rate``, optional ``channel_names``) or an MNE epochs
+``.fif`` (``--error-event`` names the error events). Output folder: ``report.json``,
+``summary.md``, ``auc_per_delay.png``, ``grand_average.png`` and ``model.npz``, which a
+session config uses with ``[calibration] model = "OUT/model.npz"``.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ __all__ = ["register"]
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "calibrate",
-        help="calibrate an ErrP decoder from a dataset file (.npz or MNE .fif)",
+        help="calibrate an ErrP decoder from a run folder, session.xdf, .npz or MNE .fif",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("input", type=Path, help="dataset file (.npz or MNE epochs -epo.fif)")
+    p.add_argument("input", type=Path,
+                   help="run folder, session.xdf, .npz or MNE epochs -epo.fif")
     p.add_argument("-o", "--output", type=Path, required=True, help="report folder to write")
     p.add_argument("--decoder", default="best", choices=[*DECODERS, "best"],
                    help="decoder to cross-validate; 'best' compares paper and xdawn "
@@ -48,13 +51,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(default: %(default)s)")
     p.add_argument("--subject", default=None, help="subject label (default: file name)")
     p.add_argument("--preprocess", action="store_true",
-                   help="apply CAR + 1-10 Hz band-pass to each epoch (data not yet filtered)")
+                   help="apply CAR + 1-10 Hz band-pass to each epoch of a .npz/.fif (data not "
+                        "yet filtered; a recording is always filtered like the session)")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     try:
-        ds = load_dataset(args.input, args.error_event, args.preprocess)
+        ds = load_dataset(args.input, args.error_event, args.preprocess,
+                          epoch_s=max(args.delays) + args.window)
         result = calibrate(
             ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
             folds=args.folds, decoder=args.decoder, seed=args.seed,
@@ -65,6 +70,8 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(str(exc), EXIT_USAGE) from None
     except ValueError as exc:
         raise CliError(f"{args.input}: {exc}", EXIT_USAGE) from None
+    if ds.rejected:
+        print(f"{len(ds.rejected)} trial(s) left out (window incomplete or across a gap)")
     subject = args.subject or args.input.name.split(".")[0]
     out = write_calibration_report(result, ds.epochs, ds.labels, args.output, subject=subject,
                                    extra={"input": str(args.input), "source": ds.source})

@@ -9,6 +9,8 @@ from pathlib import Path
 
 from errloop.core.calibration import CalibrationResult
 from errloop.core.config import load_config
+from errloop.core.model import MontageMismatchError
+from errloop.core.model_io import ModelFileError
 from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
 
 from .main import CliError
@@ -93,9 +95,12 @@ def _run(args: argparse.Namespace) -> int:
                 raise CliError(str(exc), code=2) from None
         else:
             config = load_config(args.config)
-            result = run_session(config, realtime=args.realtime or args.ui,
-                                 run_dir=args.output, on_progress=line, ui=args.ui,
-                                 review=ask_operator)
+            try:
+                result = run_session(config, realtime=args.realtime or args.ui,
+                                     run_dir=args.output, on_progress=line, ui=args.ui,
+                                     review=ask_operator)
+            except (MontageMismatchError, ModelFileError) as exc:  # [calibration] model
+                raise CliError(f"calibration.model: {exc}", code=2) from None
     finally:
         if line is not None:
             line.close()

@@ -116,6 +116,10 @@ class CalibrationConfig:
                            help="In auto review: re-run training once if the CV AUC is below this")
     decoder: str = param("paper", choices=("paper", "xdawn", "best"),
                          help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
+    model: str = param(
+        "", help="A calibrated model (a run's decoder.npz, or model.npz from 'errloop "
+        "calibrate'): the session skips training and calibration and tests with it; it must "
+        "match the amplifier's channels and rate. Empty: calibrate in the session")
 
 
 @dataclass
@@ -438,6 +442,9 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             f"{where(('testing', 'route_trials'))}testing.route_trials: "
             f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"
         )
+    if config.calibration.model and not config.testing.trials:
+        problems.append(f"{where(('calibration', 'model'))}calibration.model: a session with a "
+                        "model only tests, but testing.trials = 0")
     if not config.calibration.delays_s:
         problems.append(f"{where(('calibration', 'delays_s'))}calibration.delays_s: is empty")
     if config.feedback.move_duration_s >= config.training.inter_move_s:

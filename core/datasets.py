@@ -7,7 +7,10 @@
   into MNE); samples from time 0 (the onset) on are used, so ``tmin`` must be <= 0;
 * :func:`from_mne_raw` — an MNE ``Raw`` plus an events array: the continuous signal is
   pre-processed with the online filter, then epoched by timestamp, so the result matches
-  what the online decoder will see. Epochs that do not fit are listed in ``rejected``.
+  what the online decoder will see. Epochs that do not fit are listed in ``rejected``;
+* :func:`load_session_recording` — a recorded errloop session (its run folder or its
+  ``session.xdf``): the training moves, epoched the same way; a session that ran only
+  its training phase (``testing.trials = 0``) is recorded for exactly this.
 
 Data are in microvolts. Arrays and ``Epochs`` are taken as already pre-processed unless
 ``preprocess=True`` (CAR + causal band-pass per epoch: filtering the continuous signal,
@@ -36,6 +39,7 @@ __all__ = [
     "load_dataset",
     "load_fif",
     "load_npz",
+    "load_session_recording",
 ]
 
 
@@ -154,6 +158,45 @@ def from_mne_raw(
     return ds
 
 
+def _filtered_segments(data: np.ndarray, timestamps: np.ndarray,
+                       fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """The online filter over each run of samples without a gap (it restarts after one, as
+    the session's does); returns the filtered data and the gap flag of every sample."""
+    gap_before = np.zeros(len(timestamps), dtype=bool)
+    gap_before[1:] = np.diff(timestamps) > 1.5 / fs
+    starts = np.flatnonzero(gap_before)
+    out = np.empty(data.shape)
+    for lo, hi in zip([0, *starts], [*starts, len(data)], strict=True):
+        out[lo:hi] = preprocess_offline(data[lo:hi], fs)
+    return out, gap_before
+
+
+def load_session_recording(path: str | os.PathLike[str], epoch_s: float = 1.8) -> ErrPDataset:
+    """The training moves of a recorded session (run folder or ``session.xdf``), epoched
+    from each command over ``epoch_s`` (the largest delay plus the window)."""
+    from errloop.core.recording import RECORDING_NAME, load_recording
+
+    path = Path(path)
+    xdf = path / RECORDING_NAME if path.is_dir() else path
+    if not xdf.is_file():
+        raise DatasetError(f"{path}: no {RECORDING_NAME} in this folder")
+    try:
+        rec = load_recording(xdf)
+    except (OSError, ValueError, KeyError, IndexError, EOFError) as exc:
+        raise DatasetError(f"{xdf}: not a readable errloop session recording ({exc})") from None
+    moves = [e for e in rec.events if e["type"] == "MoveCommanded" and e["phase"] == "training"]
+    if not moves:
+        raise DatasetError(f"{xdf}: the recording has no training moves to calibrate on")
+    fs = rec.sampling_rate
+    data, gap_before = _filtered_segments(rec.eeg, rec.eeg_t, fs)
+    labels = [int(e["is_error"]) for e in moves]
+    cut = extract_epochs(data, rec.eeg_t, [e["t"] for e in moves], fs,
+                         n_samples=round(epoch_s * fs), labels=labels, gap_before=gap_before)
+    ds = from_arrays(cut.epochs, cut.labels, fs, rec.channel_names, source=str(xdf))
+    ds.rejected = cut.rejected
+    return ds
+
+
 def load_fif(
     path: str | os.PathLike[str], error_events: Sequence[str | int], preprocess: bool = False
 ) -> ErrPDataset:
@@ -176,15 +219,23 @@ def load_dataset(
     path: str | os.PathLike[str],
     error_events: Sequence[str | int] = (),
     preprocess: bool = False,
+    epoch_s: float = 1.8,
 ) -> ErrPDataset:
-    """Load ``.npz`` or MNE ``-epo.fif`` by extension."""
+    """Load ``.npz``, MNE ``-epo.fif`` or a session recording (folder or ``.xdf``);
+    ``epoch_s`` is the epoch length cut from a recording."""
     path = Path(path)
     if not path.exists():
-        raise DatasetError(f"{path}: no such file")
+        raise DatasetError(f"{path}: no such file or folder")
+    if path.is_dir() or path.suffix == ".xdf":
+        if preprocess:
+            raise DatasetError(f"{path}: a recording is filtered as the session filters it; "
+                               "pre-processing is for epochs that were not")
+        return load_session_recording(path, epoch_s)
     if path.suffix == ".npz":
         return load_npz(path, preprocess)
     if path.suffix in (".fif", ".gz") or path.name.endswith(".fif.gz"):
         if not error_events:
             raise DatasetError(f"{path}: say which events are errors (--error-event)")
         return load_fif(path, error_events, preprocess)
-    raise DatasetError(f"{path}: unsupported file type (use .npz or MNE epochs .fif)")
+    raise DatasetError(
+        f"{path}: unsupported file type (use .npz, MNE epochs .fif, a run folder or .xdf)")

@@ -49,6 +49,7 @@ from .control import SessionControl
 from .devices import DeviceSet
 from .errp import FilteredSignal, calibrate_session
 from .faults import FaultMonitor
+from .model_reuse import GivenModel, install_given_model, load_given_model
 from .simlink import SimulationLink
 from .steps import StepContext, reposition
 from .tactile import TactileFeedback
@@ -109,6 +110,7 @@ class _Session:
     gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
     decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
     started: float = 0.0  # session-clock time this run started (LSL time on the wall clock)
+    given_model: GivenModel | None = None  # [calibration] model: test with it, no training
 
 
 def _software_version() -> str:
@@ -284,7 +286,10 @@ def _phases(s: _Session, phase: str, training_state: TrainingState | None,
     """Training (re-run while the calibration review rejects), calibration, testing."""
     model: ErrPModel | None = None
     reruns = 0
-    if phase == "training":
+    if phase == "training" and s.given_model is not None:
+        install_given_model(s.given_model, s.run_dir, MODEL_NAME)
+        model = s.given_model.model
+    elif phase == "training":
         while model is None:
             _run_training(s, training_state)
             if not s.config.testing.trials:
@@ -333,14 +338,21 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
     with clock.participant():
         devices.open()
         amp = devices.amplifier
+        try:  # a model that does not fit the amplifier is refused before anything is recorded
+            given = load_given_model(config, amp, run_dir / MODEL_NAME if resume else None)
+        except BaseException:
+            devices.close()
+            raise
         header = {"software": f"errloop {_software_version()}", "created": dt.datetime.now(
             dt.UTC).isoformat(), "subject": config.session.subject,
             "condition": config.session.condition, "config": json.dumps(config.to_dict())}
+        if given is not None:
+            header["model"] = json.dumps(given.provenance)
         recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
                                    clock.now(), header, units=amp.units, resume=resume is not None)
         s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
                      FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
-                     on_progress, review, started=clock.now())
+                     on_progress, review, started=clock.now(), given_model=given)
         s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
                                       len(amp.channel_names))
         unsubscribe = [bus.subscribe(Event, recorder.event),

@@ -97,6 +97,7 @@ def _config_data():
 @given(_config_data())
 def test_every_accepted_config_round_trips_through_toml(data):
     assume(data["feedback"]["move_duration_s"] < data["training"]["inter_move_s"])
+    assume(data["testing"]["trials"] or not data["calibration"]["model"])
     assume(data["testing"]["trials"] == 0
            or data["testing"]["route_trials"] <= data["testing"]["trials"])
     assert parse_config(to_toml(data)).to_dict() == data
