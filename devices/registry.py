@@ -37,6 +37,7 @@ BUILTIN_DEVICES: dict[tuple[str, str], str] = {
     ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
     ("amplifier", "lsl"): "errloop.devices.lsl_amplifier:LSLAmplifier",
     ("amplifier", "playback"): "errloop.devices.playback:PlaybackAmplifier",
+    ("amplifier", "brainflow"): "errloop.devices.brainflow_amplifier:BrainFlowAmplifier",
     ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
     ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
     ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
