@@ -113,8 +113,7 @@ class BrainFlowAmplifier(Amplifier):
         self.stall_s = stall_s
         self.buffer_s = buffer_s
         self.clock_map = DeviceClockMap()
-        self._queue = SampleQueue(self.name, int(buffer_s * self._rate), len(self._rows),
-                                  on_overflow=self._overflowed)
+        self._queue = self._new_queue()
         self._shim: Any = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -195,6 +194,8 @@ class BrainFlowAmplifier(Amplifier):
         self._shim = shim
         self._sync()
         self._stop.clear()
+        if self._queue.failed:
+            self._queue = self._new_queue()
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-poll", daemon=True)
         self._thread.start()
 
@@ -225,8 +226,11 @@ class BrainFlowAmplifier(Amplifier):
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition=condition, detail=detail))
 
-    def _overflowed(self, lost: int) -> None:
-        self._condition("overflow", f"{lost} samples overwritten before they were read")
+    def _new_queue(self) -> SampleQueue:
+        return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._rows),
+                           on_overflow=lambda lost: self._condition(
+                               "overflow", f"{lost} samples overwritten before they were read"),
+                           thread="poll")
 
     def _run(self) -> None:
         try:

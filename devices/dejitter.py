@@ -6,9 +6,11 @@ fixed rate. As liblsl's dejitter post-processing does, the time of sample ``k`` 
 ``t0 + k * period`` fitted to the arrival times by least squares with exponential
 forgetting (``half_time_s``), so the fit follows a slow drift of the board's crystal
 against the host clock (its slope is fitted from ``drift_after_s`` of samples on; before,
-only the offset). Like liblsl's, the times carry the link's mean latency. Where the fit
-moves, the times follow it by at most a tenth of a period per call, so a moving estimate
-never looks like a gap or a repeated sample. Sample indices skip with lost packets, so
+only the offset). Like liblsl's, the times carry the link's latency, but the line is
+lowered where a sample arrived before it (it was taken before it arrived), so the times
+sit near the earliest arrivals rather than the mean. The times follow the line by at most
+a tenth of a period per call, so a moving estimate never looks like a gap or a repeated
+sample. Sample indices skip with lost packets, so
 timestamps stay right across a short loss; after a stall the fit starts again
 (:meth:`reset`).
 """
@@ -55,6 +57,7 @@ class Dejitter:
         slope = (w * skr - sk * sr) / var if w >= self.min_weight_for_slope else 0.0
         intercept = (sr - slope * sk) / w
         fitted = self._origin + k * self.period + intercept + slope * k
+        fitted -= max(0.0, float((fitted - t).max()))  # never after a sample's arrival
         if self._last_k is not None:  # slew-limit: spacing off by at most SLEW of a period
             expected = self._last + (k[0] - self._last_k) * self.period
             fitted += np.clip(fitted[0], expected - SLEW * self.period,

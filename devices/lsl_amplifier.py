@@ -24,9 +24,9 @@ import pylsl
 from pylsl.util import LostError
 from pylsl.util import TimeoutError as LSLTimeoutError
 
-from errloop.core.buffer import SampleRingBuffer
 from errloop.core.events import DeviceCondition
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
+from errloop.devices.sample_queue import SampleQueue
 from errloop.devices.url import DeviceURL
 from errloop.sims.montage import PAPER_MONTAGE
 
@@ -96,21 +96,16 @@ class LSLAmplifier(Amplifier):
         self.check_labels = check_labels
         self.stall_s = stall_s
         self.buffer_s = buffer_s
-        self._buffer = SampleRingBuffer(max(1, int(buffer_s * rate)), len(self._channels))
-        self._cond = threading.Condition()
+        self._queue = self._new_queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
         self._inlet: pylsl.StreamInlet | None = None
         self._uid = ""
         self._scale = 1.0
         self._state = StreamState.OK
-        self._read_total = 0
-        self._gaps: list[int] = []  # absolute sample positions preceded by a gap
         self._last_stamp: float | None = None
         self._in_bad_run = False
         self.bad_samples = 0
-        self.lost_samples = 0  # overwritten in the ring buffer before they were read
         self.clock_offsets: list[ClockOffset] = []
         self.stream_info: pylsl.StreamInfo | None = None
 
@@ -155,6 +150,17 @@ class LSLAmplifier(Amplifier):
         return self._state
 
     @property
+    def lost_samples(self) -> int:
+        """Samples overwritten in the buffer before they were read."""
+        return self._queue.lost_samples
+
+    def _new_queue(self) -> SampleQueue:
+        return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._channels),
+                           on_overflow=lambda lost: self._condition(
+                               "overflow", f"{lost} samples overwritten before they were read"),
+                           thread="pull")
+
+    @property
     def predicate(self) -> str:
         """The XPath predicate the stream is resolved by."""
         parts = [f"{key}='{value}'" for key, value in (
@@ -173,7 +179,8 @@ class LSLAmplifier(Amplifier):
                               f"within {timeout} s")
         self._connect(found[0], timeout)
         self._stop.clear()
-        self._error = None
+        if self._queue.failed:
+            self._queue = self._new_queue()
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-pull", daemon=True)
         self._thread.start()
 
@@ -258,9 +265,7 @@ class LSLAmplifier(Amplifier):
         try:
             self._pull_loop()
         except BaseException as exc:  # noqa: BLE001 - surfaced to the reader by read()
-            with self._cond:
-                self._error = exc
-                self._cond.notify_all()
+            self._queue.fail(exc)
 
     def _pull_loop(self) -> None:
         n_ch = len(self._channels)
@@ -313,8 +318,7 @@ class LSLAmplifier(Amplifier):
             return False
         except (LSLTimeoutError, LostError):
             return False
-        with self._cond:
-            self._gaps.append(self._buffer.total_written)
+        self._queue.mark_gap()
         self._last_stamp = None
         self._state = StreamState.OK
         self._condition(StreamState.OK.value, f"reconnected to {self.predicate}")
@@ -337,50 +341,16 @@ class LSLAmplifier(Amplifier):
         elif self._in_bad_run:
             self._in_bad_run = False
             self._condition("ok", "finite samples again")
-        with self._cond:
-            if self._last_stamp is not None and stamps[0] - self._last_stamp > 2.5 / self._rate:
-                self._gaps.append(self._buffer.total_written)  # the source skipped samples
-            self._last_stamp = float(stamps[-1])
-            if self._state is StreamState.LOST:
-                self._state = StreamState.OK
-                self.context.bus.publish(DeviceCondition(
-                    t=self.context.clock.now(), device=self.name, condition="ok",
-                    detail="samples flow again"))
-            self._buffer.append(data, stamps)
-            self._cond.notify_all()
+        skipped = (self._last_stamp is not None
+                   and stamps[0] - self._last_stamp > 2.5 / self._rate)  # the source skipped
+        self._last_stamp = float(stamps[-1])
+        if self._state is StreamState.LOST:
+            self._state = StreamState.OK
+            self._condition("ok", "samples flow again")
+        self._queue.put(data, stamps, gap_before=skipped)
 
     # ------------------------------------------------------------------------- read
 
     def read(self, timeout: float) -> SampleChunk:
         self._require_open()
-        deadline = time.monotonic() + max(0.0, timeout)
-        with self._cond:
-            while True:
-                if self._error is not None:
-                    raise DeviceError(f"{self.name}: the pull thread failed: "
-                                      f"{self._error!r}") from self._error
-                if self._buffer.total_written > self._read_total:
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return SampleChunk(np.empty((0, len(self._channels))), np.empty(0))
-                self._cond.wait(remaining)
-            total = self._buffer.total_written
-            new = total - self._read_total
-            gap = False
-            if new > self._buffer.capacity:  # the reader fell behind: oldest samples are gone
-                self.lost_samples += new - self._buffer.capacity
-                self._read_total = total - self._buffer.capacity
-                new, gap = self._buffer.capacity, True
-                self._condition("overflow", f"{self.lost_samples} samples overwritten "
-                                "before they were read")
-            self._gaps = [g for g in self._gaps if g >= self._read_total]
-            if self._gaps and self._gaps[0] == self._read_total:
-                gap = True
-                self._gaps.pop(0)
-            if self._gaps:
-                new = min(new, self._gaps[0] - self._read_total)
-            data, stamps = self._buffer.latest(total - self._read_total)
-            data, stamps = data[:new], stamps[:new]
-            self._read_total += new
-        return SampleChunk(data=data, timestamps=stamps, gap_before=gap)
+        return self._queue.read(timeout)

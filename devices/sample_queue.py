@@ -24,8 +24,9 @@ __all__ = ["SampleQueue"]
 
 class SampleQueue:
     def __init__(self, name: str, capacity: int, n_channels: int,
-                 on_overflow: Callable[[int], None] | None = None) -> None:
+                 on_overflow: Callable[[int], None] | None = None, thread: str = "reader") -> None:
         self.name = name
+        self.thread = thread  # what the producer thread is called in errors
         self._buffer = SampleRingBuffer(max(1, capacity), n_channels)
         self._cond = threading.Condition()
         self._gaps: list[int] = []  # absolute sample positions preceded by a gap
@@ -38,6 +39,16 @@ class SampleQueue:
     def n_channels(self) -> int:
         return self._buffer.n_channels
 
+    @property
+    def total_written(self) -> int:
+        """Samples ever handed over."""
+        return self._buffer.total_written
+
+    def mark_gap(self) -> None:
+        """Samples are missing before the next ones handed over (e.g. after a reconnect)."""
+        with self._cond:
+            self._gaps.append(self._buffer.total_written)
+
     def put(self, data: np.ndarray, timestamps: np.ndarray, gap_before: bool = False) -> None:
         """Hand over samples (reader thread); ``gap_before``: samples are missing before them."""
         if not len(timestamps):
@@ -47,6 +58,10 @@ class SampleQueue:
                 self._gaps.append(self._buffer.total_written)
             self._buffer.append(data, timestamps)
             self._cond.notify_all()
+
+    @property
+    def failed(self) -> bool:
+        return self._error is not None
 
     def fail(self, error: BaseException) -> None:
         """The reader thread died: every later ``read()`` raises it."""
@@ -60,7 +75,7 @@ class SampleQueue:
         with self._cond:
             while True:
                 if self._error is not None:
-                    raise DeviceError(f"{self.name}: the reader thread failed: "
+                    raise DeviceError(f"{self.name}: the {self.thread} thread failed: "
                                       f"{self._error!r}") from self._error
                 if self._buffer.total_written > self._read_total:
                     break

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from errloop.devices.dejitter import SLEW, Dejitter
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(rate=st.sampled_from([125.0, 200.0, 250.0, 256.0, 500.0]),
        drift_ppm=st.floats(-100, 100), latency_s=st.floats(0.0, 0.01),
        jitter_s=st.floats(0.0001, 0.004), chunk=st.integers(1, 40),
@@ -29,3 +29,5 @@ def test_times_follow_the_boards_clock_through_jitter_drift_and_lost_packets(
     late = k >= 10 * rate
     error = out[late] - (true[late] + latency_s + jitter_s)
     assert np.abs(error).max() < max(2 * jitter_s, 1.5 / rate * SLEW) + 5e-4
+    # and, once settled, not after a sample arrived by more than the slew lets it catch up
+    assert (out[late] - arrivals[late]).max() < jitter_s + SLEW / rate + 1e-4

@@ -92,10 +92,9 @@ def test_synthetic_board_samples_arrive_on_the_session_clock(ctx):
     # the board's own pace, read through its timestamps mapped onto the session clock
     assert np.mean(np.diff(stamps)) == pytest.approx(1 / 250, rel=0.05)
     assert stamps[0] >= opened - 0.1
-    # even sampling times through the arrivals: a sample is read at most a few ms before the
-    # line's time for it (the fit carries the mean latency), and soon after
+    # even sampling times below the arrivals: stamped before it was read, and not long before
     for read_at, chunk in chunks:
-        assert read_at - 0.5 < chunk.timestamps[-1] <= read_at + 0.01
+        assert read_at - 0.5 < chunk.timestamps[-1] <= read_at + 0.1 / 250
     steps = np.diff(stamps) * 250
     assert steps.min() > 0.85 and steps.max() < 1.15  # no fake gaps, unlike the raw arrivals
     assert not any(c.gap_before for _, c in chunks) and amp.counter_gaps == 0

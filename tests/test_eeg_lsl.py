@@ -329,7 +329,7 @@ def test_a_reader_that_falls_behind_gets_a_marked_gap(ctx):
         assert outlet.wait_for_consumers(5.0)
         outlet.push(*_block(0, 600))
         deadline = time.monotonic() + 5
-        while amp._buffer.total_written < 600 and time.monotonic() < deadline:
+        while amp._queue.total_written < 600 and time.monotonic() < deadline:
             time.sleep(0.01)
         chunk = amp.read(1.0)
         assert chunk.gap_before and len(chunk) == 256 and amp.lost_samples == 344
