@@ -34,7 +34,7 @@ from errloop.core.events import DeviceCondition
 from .base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
 from .clock_sync import DeviceClockMap
 from .dejitter import Dejitter
-from .sample_queue import SampleQueue
+from .sample_queue import SampleQueue, stream_params
 from .url import DeviceURL, DeviceURLError
 
 __all__ = ["BOARD_PARAMS", "BrainFlowAmplifier", "board_id"]
@@ -138,12 +138,7 @@ class BrainFlowAmplifier(Amplifier):
         channels = None
         if "channels" in url.params:
             channels = [c.strip() for c in url.param("channels", str).split(",") if c.strip()]
-        stall = url.param("stall_s", float, 1.0)
-        buffer_s = url.param("buffer_s", float, 30.0)
-        if not 0.05 <= stall <= 10:
-            raise url.error(f"parameter 'stall_s'={stall}: expected 0.05-10 s")
-        if not 1 <= buffer_s <= 3600:
-            raise url.error(f"parameter 'buffer_s'={buffer_s}: expected 1-3600 s")
+        stall, buffer_s = stream_params(url, stall_default=1.0)
         try:
             return cls(context, board, params, channels, stall, buffer_s)
         except ValueError as exc:

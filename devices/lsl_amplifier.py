@@ -26,7 +26,7 @@ from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.events import DeviceCondition
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
-from errloop.devices.sample_queue import SampleQueue
+from errloop.devices.sample_queue import SampleQueue, stream_params
 from errloop.devices.url import DeviceURL
 from errloop.sims.montage import PAPER_MONTAGE
 
@@ -124,14 +124,9 @@ class LSLAmplifier(Amplifier):
             if not channels:
                 raise url.error("parameter 'channels' is empty")
         rate = url.param("rate", float, 256.0)
-        stall = url.param("stall_s", float, 0.5)
-        buffer_s = url.param("buffer_s", float, 30.0)
         if rate <= 0:
             raise url.error(f"parameter 'rate'={rate}: expected > 0 Hz")
-        if not 0.05 <= stall <= 10:
-            raise url.error(f"parameter 'stall_s'={stall}: expected 0.05-10 s")
-        if not 1 <= buffer_s <= 3600:
-            raise url.error(f"parameter 'buffer_s'={buffer_s}: expected 1-3600 s")
+        stall, buffer_s = stream_params(url, stall_default=0.5)
         return cls(context, stream_name, stream_type, source_id, channels, rate,
                    url.param("check_labels", bool, True), stall, buffer_s)
 

@@ -18,8 +18,21 @@ import numpy as np
 from errloop.core.buffer import SampleRingBuffer
 
 from .base import DeviceError, SampleChunk
+from .url import DeviceURL
 
-__all__ = ["SampleQueue"]
+__all__ = ["SampleQueue", "stream_params"]
+
+
+def stream_params(url: DeviceURL, stall_default: float) -> tuple[float, float]:
+    """A streaming amplifier URL's ``stall_s`` (silence reported as a lost stream) and
+    ``buffer_s`` (this queue's length), checked."""
+    stall = url.param("stall_s", float, stall_default)
+    buffer_s = url.param("buffer_s", float, 30.0)
+    if not 0.05 <= stall <= 10:
+        raise url.error(f"parameter 'stall_s'={stall}: expected 0.05-10 s")
+    if not 1 <= buffer_s <= 3600:
+        raise url.error(f"parameter 'buffer_s'={buffer_s}: expected 1-3600 s")
+    return stall, buffer_s
 
 
 class SampleQueue:
