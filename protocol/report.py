@@ -66,7 +66,9 @@ def analyse(run_dir: Path) -> SessionFigures:
     names = [c.upper() for c in rec.channel_names]
     ch = names.index("FCZ") if "FCZ" in names else 0
     moves = [e for e in rec.events if e["type"] == "MoveCommanded"]
-    train = [m for m in moves if m["phase"] == "training"]
+    # a session that tested with a model calibrated before has no training moves
+    train = ([m for m in moves if m["phase"] == "training"]
+             or [m for m in moves if m["phase"] == "testing"])
     onsets = np.array([m["t"] for m in train])
     labels = np.array([m["is_error"] for m in train], dtype=bool)
     f, raw, ok = _epochs(rec, onsets, ch)

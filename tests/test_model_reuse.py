@@ -88,6 +88,9 @@ def test_a_session_with_a_model_goes_straight_to_testing_and_records_where_it_ca
     assert (result.run_dir / "decoder.npz").read_bytes() == model.read_bytes()
     offline = json.loads((cal / "report.json").read_text())
     assert s["calibration"]["delay"] == offline["best_delay"]
+    from errloop.protocol.report import write_report  # its ERPs come from the testing moves
+
+    assert write_report([result.run_dir], result.run_dir / "report").exists()
 
 
 @pytest.mark.parametrize(("amplifier", "message"), [
