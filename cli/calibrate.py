@@ -19,6 +19,7 @@ from errloop.core.calibration_report import write_calibration_report
 from errloop.core.datasets import DatasetError, load_dataset
 from errloop.core.decoding import DECODERS
 from errloop.core.model_io import save_model
+from errloop.core.recording import RECORDING_NAME
 
 __all__ = ["register"]
 
@@ -72,7 +73,8 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.input}: {exc}", EXIT_USAGE) from None
     if ds.rejected:
         print(f"{len(ds.rejected)} trial(s) left out (window incomplete or across a gap)")
-    subject = args.subject or args.input.name.split(".")[0]
+    named = args.input.parent if args.input.name == RECORDING_NAME else args.input
+    subject = args.subject or named.name.split(".")[0]
     out = write_calibration_report(result, ds.epochs, ds.labels, args.output, subject=subject,
                                    extra={"input": str(args.input), "source": ds.source})
     save_model(result.model, out / "model.npz")
