@@ -115,3 +115,50 @@ def test_a_model_key_with_no_testing_is_a_config_error():
 
     with pytest.raises(ConfigError, match="calibration.model: a session with a model only tests"):
         parse_config('[calibration]\nmodel = "m.npz"\n[testing]\ntrials = 0\n')
+
+
+CHILD = """
+import sys
+from pathlib import Path
+from errloop.core.config import parse_config
+from errloop.protocol.session import run_session
+def progress(p):
+    print(p.phase, p.done, flush=True)
+run_session(parse_config(Path(sys.argv[1]).read_text()), run_dir=Path(sys.argv[2]),
+            on_progress=progress)
+"""
+
+
+@pytest.mark.timeout(300)
+def test_a_resumed_session_keeps_the_model_it_started_with(day1, tmp_path):
+    import os
+    import shutil
+    import signal
+
+    from errloop.protocol.session import resume_session
+
+    _, cal = day1
+    model = tmp_path / "model.npz"
+    shutil.copyfile(cal / "model.npz", model)
+    digest = hashlib.sha256(model.read_bytes()).hexdigest()
+    config = tmp_path / "day2.toml"
+    config.write_text(_day2(model))
+    run_dir = tmp_path / "day2"
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(config), str(run_dir)],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        for line in child.stdout:
+            phase, done = line.split()
+            if int(done) >= 4:
+                os.kill(child.pid, signal.SIGKILL)
+                break
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == -signal.SIGKILL
+    model.rename(tmp_path / "moved.npz")  # the configured file is gone by day 3
+    summary = resume_session(run_dir).summary
+    assert summary["training_trials"] == 0 and summary["testing_trials"] == 12
+    provenance = json.loads((run_dir / "calibration.json").read_text())["model"]
+    assert provenance["sha256"] == digest and provenance["path"] == str(model.resolve())
