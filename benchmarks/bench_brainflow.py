@@ -1,10 +1,11 @@
 """BrainFlow amplifier: read latency next to polling BrainFlow directly, and ingest throughput.
 
-Latency: how long after a sample's time (the driver's dejittered time on the session
-clock; BrainFlow's own arrival stamp when polling it directly) a reader has it in hand.
-Both read BrainFlow's synthetic board (250 Hz, 16 EEG channels), one after the other,
-each for the same time, the reader polling every 20 ms as the session's acquisition
-does every 100 ms. Throughput: the driver's per-chunk work (clock map, counter check,
+Latency: how long after BrainFlow stamped a sample's arrival (its Unix time, mapped onto
+the session clock for the driver) a reader has it in hand: through the driver (its poll
+thread, clock map, dejitter and queue), and polling BrainFlow directly. Both read
+BrainFlow's synthetic board (250 Hz, 16 EEG channels), one after the other, each for the
+same time, the reader polling every 20 ms. Also: how far the driver's dejittered times
+lie before the arrivals. Throughput: the driver's per-chunk work (clock map, counter check,
 dejitter, queue) on in-memory board rows, as samples per second.
 """
 
@@ -25,7 +26,7 @@ def _percentiles(lat: np.ndarray) -> str:
     return f"p50 {p50:.1f} ms, p95 {p95:.1f} ms, max {lat.max() * 1e3:.1f} ms"
 
 
-def _driver_latency() -> np.ndarray:
+def _driver_latency() -> tuple[np.ndarray, np.ndarray]:
     from errloop.core.clock import WallClock
     from errloop.core.events import EventBus
     from errloop.devices.base import DeviceContext
@@ -34,19 +35,28 @@ def _driver_latency() -> np.ndarray:
     clock = WallClock()
     amp = create_device("amplifier", "brainflow://?board=synthetic",
                         DeviceContext(clock, EventBus()))
+    arrivals: list[np.ndarray] = []
+    dejitter = amp._dejitter
+
+    def recording_arrivals(indices: np.ndarray, times: np.ndarray) -> np.ndarray:
+        arrivals.append(np.array(times))
+        return dejitter(indices, times)
+
+    amp._dejitter = recording_arrivals
     amp.open()
-    lat = []
+    read_at, stamps = [], []
     wait = threading.Event()
     try:
         deadline = time.monotonic() + READ_S
         while time.monotonic() < deadline:
             chunk = amp.read(timeout=0.0)
-            now = clock.now()
-            lat.extend(now - chunk.timestamps)
+            read_at.extend([clock.now()] * len(chunk))
+            stamps.extend(chunk.timestamps)
             wait.wait(POLL_S)
     finally:
         amp.close()
-    return np.asarray(lat)
+    arrived = np.concatenate(arrivals)[: len(read_at)]
+    return np.asarray(read_at) - arrived, arrived - np.asarray(stamps)
 
 
 def _brainflow_latency() -> np.ndarray:
@@ -101,7 +111,7 @@ def main() -> None:
     from brainflow.board_shim import BoardShim
 
     BoardShim.disable_board_logger()
-    ours, theirs = _driver_latency(), _brainflow_latency()
+    (ours, before), theirs = _driver_latency(), _brainflow_latency()
     rate, speed = _throughput()
     rows = [
         (f"errloop brainflow:// read latency ({len(ours)} samples)", _percentiles(ours)),
@@ -109,6 +119,7 @@ def main() -> None:
          _percentiles(theirs)),
         ("median latency ratio (errloop / direct)",
          f"{np.median(ours) / np.median(theirs):.2f}"),
+        ("dejittered time before the arrival", _percentiles(before)),
         ("driver ingest throughput (25-sample chunks, 16 ch)",
          f"{rate:,.0f} samples/s ({speed:,.0f}x the board's 250 Hz)"),
     ]

@@ -9,10 +9,10 @@ against the host clock (its slope is fitted from ``drift_after_s`` of samples on
 only the offset). Like liblsl's, the times carry the link's latency, but the line is
 lowered where a sample arrived before it (it was taken before it arrived), so the times
 sit near the earliest arrivals rather than the mean. The times follow the line by at most
-a tenth of a period per call, so a moving estimate never looks like a gap or a repeated
-sample. Sample indices skip with lost packets, so
-timestamps stay right across a short loss; after a stall the fit starts again
-(:meth:`reset`).
+a quarter of a period per call, so a moving estimate never looks like a gap (1.5 periods,
+:data:`errloop.core.epochs.GAP_TOLERANCE`) or a repeated sample. Sample indices skip
+with lost packets, so timestamps stay right across a short loss; after a stall the fit
+starts again (:meth:`reset`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 __all__ = ["Dejitter"]
 
 #: Most a step between calls may differ from the nominal spacing, in periods.
-SLEW = 0.1
+SLEW = 0.25
 
 
 class Dejitter:

@@ -15,6 +15,7 @@ from errloop.core.clock import VirtualClock, WallClock
 from errloop.core.config import parse_config
 from errloop.core.events import DeviceCondition, EventBus, EventLog
 from errloop.devices.base import DeviceContext, DeviceError
+from errloop.devices.dejitter import SLEW
 from errloop.devices.registry import create_device
 from errloop.devices.url import DeviceURLError
 
@@ -94,9 +95,9 @@ def test_synthetic_board_samples_arrive_on_the_session_clock(ctx):
     assert stamps[0] >= opened - 0.1
     # even sampling times below the arrivals: stamped before it was read, and not long before
     for read_at, chunk in chunks:
-        assert read_at - 0.5 < chunk.timestamps[-1] <= read_at + 0.1 / 250
+        assert read_at - 0.5 < chunk.timestamps[-1] <= read_at + SLEW / 250
     steps = np.diff(stamps) * 250
-    assert steps.min() > 0.85 and steps.max() < 1.15  # no fake gaps, unlike the raw arrivals
+    assert steps.min() >= 1 - SLEW - 1e-6 and steps.max() <= 1 + SLEW + 1e-6  # no fake gaps
     assert not any(c.gap_before for _, c in chunks) and amp.counter_gaps == 0
     assert amp.clock_map.uncertainty < 1e-3
     assert not conditions.of_type(DeviceCondition)
