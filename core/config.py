@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin
 
+import tomli_w
+
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
@@ -34,9 +36,11 @@ __all__ = [
     "SessionSection",
     "TestingConfig",
     "TrainingConfig",
+    "config_fields",
     "load_config",
     "param",
     "parse_config",
+    "to_toml",
 ]
 
 T = TypeVar("T")
@@ -112,6 +116,10 @@ class CalibrationConfig:
                            help="In auto review: re-run training once if the CV AUC is below this")
     decoder: str = param("paper", choices=("paper", "xdawn", "best"),
                          help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
+    model: str = param(
+        "", help="A calibrated model (a run's decoder.npz, or model.npz from 'errloop "
+        "calibrate'): the session skips training and calibration and tests with it; it must "
+        "match the amplifier's channels and rate. Empty: calibrate in the session")
 
 
 @dataclass
@@ -255,6 +263,19 @@ class SessionConfig:
             for f in dataclasses.fields(self)
             if not f.metadata.get("internal")
         }
+
+
+def config_fields() -> list[tuple[str, list[dataclasses.Field[Any]]]]:
+    """Every ``(section name, its fields)`` of a config (the TOML tables), in order."""
+    hints = typing.get_type_hints(SessionConfig)
+    return [(f.name, list(dataclasses.fields(hints[f.name])))
+            for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")]
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Config data (:meth:`SessionConfig.to_dict`) as TOML that :func:`parse_config` reads
+    back to the same values (``inf`` and ``nan`` included)."""
+    return tomli_w.dumps(data)
 
 
 # ---------------------------------------------------------------------------- validation
@@ -425,6 +446,9 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             f"{where(('testing', 'route_trials'))}testing.route_trials: "
             f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"
         )
+    if config.calibration.model and not config.testing.trials:
+        problems.append(f"{where(('calibration', 'model'))}calibration.model: a session with a "
+                        "model only tests, but testing.trials = 0")
     if not config.calibration.delays_s:
         problems.append(f"{where(('calibration', 'delays_s'))}calibration.delays_s: is empty")
     if config.feedback.move_duration_s >= config.training.inter_move_s:
