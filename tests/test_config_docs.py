@@ -77,6 +77,8 @@ def _strategy(section, f, tp):
         return _number(meta, tp is int)
     if tp is str:
         return st.text(max_size=30)
+    if tp == list[str]:
+        return st.lists(st.text(max_size=20), max_size=3)
     raise AssertionError(f"no strategy for {section}.{f.name}: {tp}")
 
 
