@@ -1,7 +1,9 @@
 """The session recording: one XDF file with every stream of the experiment.
 
-Streams: ``EEG`` (the amplifier's samples), ``events`` (every session event as JSON, the
-marker stream), ``robot`` (tool position, moving flag, cell, safety state at 10 Hz),
+Streams: ``EEG`` (the amplifier's samples), ``events`` (the marker stream: one short label
+per session event, from :data:`errloop.core.event_labels.VOCABULARY`), ``events-json`` (the
+full JSON of each of those events, with the same timestamps), ``robot`` (tool position,
+moving flag, cell, safety state at 10 Hz),
 ``cuffs`` (vibration commands and the controller's acknowledged start), ``decoder`` (one
 ErrP decision per testing step) and ``learner`` (a JSON snapshot after every trial, from
 which a session resumes). The header holds the software version and the full config.
@@ -18,12 +20,17 @@ from typing import Any
 
 import numpy as np
 
+from .eeg_header import eeg_stream_spec
+from .event_labels import event_label
 from .events import ErrPDecision, Event, VibrationStarted
 from .xdf import StreamSpec, XdfWriter
 
-__all__ = ["RECORDING_NAME", "Recording", "SessionRecorder", "load_recording", "write_json_atomic"]
+__all__ = ["EVENTS_JSON", "RECORDING_NAME", "Recording", "SessionRecorder", "load_recording",
+           "write_json_atomic"]
 
 RECORDING_NAME = "session.xdf"
+#: The companion of the ``events`` label stream: each event's full JSON, same timestamps.
+EVENTS_JSON = "events-json"
 ROBOT_CHANNELS = ("x", "y", "z", "moving", "cell_x", "cell_y", "safety")
 SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lost": 3}
 DECODER_CHANNELS = ("trial", "is_error", "score", "delay", "latency", "run")
@@ -39,11 +46,14 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _specs(channel_names: Sequence[str], rate: float, units: str) -> list[StreamSpec]:
+def _specs(eeg: StreamSpec) -> list[StreamSpec]:
     return [
-        StreamSpec("EEG", "EEG", len(channel_names), rate, "float32",
-                   channels=[{"label": c, "unit": units, "type": "EEG"} for c in channel_names]),
-        StreamSpec("events", "Markers", 1, 0.0, "string", desc={"encoding": "JSON per event"}),
+        eeg,
+        StreamSpec("events", "Markers", 1, 0.0, "string",
+                   desc={"encoding": "one label per event (errloop.core.event_labels)",
+                         "details": EVENTS_JSON}),
+        StreamSpec(EVENTS_JSON, "EventJSON", 1, 0.0, "string",
+                   desc={"encoding": "JSON per event, stamped as its label in 'events'"}),
         StreamSpec("robot", "Mocap", len(ROBOT_CHANNELS), 0.0, "float32",
                    channels=[{"label": c} for c in ROBOT_CHANNELS],
                    desc={"safety_codes": json.dumps(SAFETY_CODES)}),
@@ -57,12 +67,19 @@ def _specs(channel_names: Sequence[str], rate: float, units: str) -> list[Stream
 
 
 class SessionRecorder:
-    """Feeds the session's streams into an :class:`XdfWriter` (new or continued)."""
+    """Feeds the session's streams into an :class:`XdfWriter` (new or continued).
+
+    ``source_xml`` is the LSL header of the stream the amplifier reads (if it reads one):
+    the EEG stream keeps its name, type, source_id, hostname and desc, as LabRecorder does.
+    Every stream is on the session clock: each gets a zero ClockOffset with its header.
+    """
 
     def __init__(self, path: Path, channel_names: Sequence[str], sampling_rate: float,
                  created_at: float, header: dict[str, Any] | None = None, *,
-                 units: str = "uV", resume: bool = False) -> None:
+                 source_xml: str | None = None, resume: bool = False) -> None:
         self.path = Path(path)
+        eeg = eeg_stream_spec(channel_names, sampling_rate, source_xml)
+        self.eeg_stream = eeg.name
         self.run = 0
         if resume:
             existing = load_recording(self.path)
@@ -73,8 +90,9 @@ class SessionRecorder:
         else:
             self._eeg_after = self._robot_after = -np.inf
             self.writer = XdfWriter(self.path, header)
-        for spec in _specs(channel_names, sampling_rate, units):
-            self.writer.add_stream(spec, created_at)
+        for spec in _specs(eeg):
+            if self.writer.add_stream(spec, created_at):
+                self.writer.clock_offset(spec.name, created_at, 0.0)
         self.n_samples = 0
         self._last_flush_t = -np.inf
 
@@ -82,7 +100,7 @@ class SessionRecorder:
         keep = timestamps > self._eeg_after  # a resumed run does not record samples twice
         if not keep.all():
             data, timestamps = data[keep], timestamps[keep]
-        self.writer.push("EEG", data, timestamps)
+        self.writer.push(self.eeg_stream, data, timestamps)
         self.n_samples += len(timestamps)
 
     def robot(self, t: float, position: Sequence[float], moving: bool,
@@ -94,8 +112,9 @@ class SessionRecorder:
         self.writer.push("robot", np.array([row], dtype=np.float32), np.array([t]))
 
     def event(self, event: Event) -> None:
-        self.writer.push_strings("events", [json.dumps({**event.to_dict(), "run": self.run})],
-                                 [event.t])
+        record = {**event.to_dict(), "run": self.run}
+        self.writer.push_strings("events", [event_label(record)], [event.t])
+        self.writer.push_strings(EVENTS_JSON, [json.dumps(record)], [event.t])
         if isinstance(event, VibrationStarted):
             base = {"trial": event.trial, "sites": list(event.sites), "duration": event.duration}
             self.writer.push_strings(
@@ -108,10 +127,6 @@ class SessionRecorder:
 
     def snapshot(self, t: float, data: dict[str, Any]) -> None:
         self.writer.push_strings("learner", [json.dumps({**data, "run": self.run})], [t])
-
-    def clock_offsets(self, t: float, offsets: dict[str, float]) -> None:
-        for name, value in offsets.items():
-            self.writer.clock_offset(name, t, value)
 
     def flush_due(self, session_t: float, every_s: float = 1.0) -> None:
         """Also flush each second of *session* time (virtual sessions outrun the wall clock)."""
@@ -155,6 +170,15 @@ def _supersede(rows: list[tuple[float, dict[str, Any]]],
             if not any(run > r["run"] and t >= from_t for run, from_t in resumes)]
 
 
+def _eeg_stream(streams: list[dict[str, Any]]) -> dict[str, Any]:
+    """The EEG stream: named after its source, so found by its type."""
+    for s in streams:
+        info = s["info"]
+        if info["type"][0].lower() == "eeg" and info["channel_format"][0] != "string":
+            return s
+    raise ValueError("the recording has no EEG stream")
+
+
 def load_recording(path: Path) -> Recording:
     """Read a session file (complete, or cut short by a crash)."""
     import pyxdf
@@ -162,7 +186,7 @@ def load_recording(path: Path) -> Recording:
     streams, header = pyxdf.load_xdf(str(path), synchronize_clocks=False,
                                      dejitter_timestamps=False)
     by_name = {s["info"]["name"][0]: s for s in streams}
-    eeg = by_name["EEG"]
+    eeg = _eeg_stream(streams)
     channels = [c["label"][0] for c in eeg["info"]["desc"][0]["channels"][0]["channel"]]
 
     def rows(name: str, parse: Any) -> list[tuple[float, dict[str, Any]]]:
@@ -170,7 +194,8 @@ def load_recording(path: Path) -> Recording:
         return [(float(t), parse(v)) for t, v in zip(s["time_stamps"], s["time_series"],
                                                        strict=True)]
 
-    events = rows("events", lambda v: json.loads(v[0]))
+    # recordings before the label vocabulary held the JSON in the marker stream itself
+    events = rows(EVENTS_JSON if EVENTS_JSON in by_name else "events", lambda v: json.loads(v[0]))
     resumes = [(int(e["run"]), float(e["from_t"])) for _, e in events
                if e["type"] == "SessionResumed"]
     decisions = rows("decoder", lambda v: dict(zip(DECODER_CHANNELS, map(float, v), strict=True)))

@@ -13,7 +13,9 @@ Readers: ``pyxdf.load_xdf``, MNE via pyxdf, EEGLAB and MATLAB's ``load_xdf``.
 
 from __future__ import annotations
 
+import datetime as dt
 import os
+import socket
 import struct
 import threading
 import time
@@ -53,6 +55,8 @@ class StreamSpec:
     channels: Sequence[Mapping[str, str]] = ()  # per channel: label, unit, type
     desc: Mapping[str, str] = field(default_factory=dict)
     source_id: str = ""
+    hostname: str = ""  # where the stream comes from; this host unless the spec says otherwise
+    desc_xml: str = ""  # further ``desc`` content as XML, verbatim (e.g. a source's own header)
 
     def __post_init__(self) -> None:
         if self.channel_format != "string" and self.channel_format not in _NUMERIC:
@@ -72,7 +76,8 @@ class StreamSpec:
             for ch in self.channels
         )
         extra = "".join(f"<{k}>{escape(str(v))}</{k}>" for k, v in self.desc.items())
-        desc = f"<desc>{f'<channels>{channels}</channels>' if channels else ''}{extra}</desc>"
+        desc = (f"<desc>{f'<channels>{channels}</channels>' if channels else ''}"
+                f"{self.desc_xml}{extra}</desc>")
         return (
             '<?xml version="1.0"?><info>'
             f"<name>{escape(self.name)}</name><type>{escape(self.type)}</type>"
@@ -80,6 +85,7 @@ class StreamSpec:
             f"<nominal_srate>{self.nominal_srate!r}</nominal_srate>"
             f"<channel_format>{self.channel_format}</channel_format>"
             f"<source_id>{escape(self.source_id or self.name)}</source_id>"
+            f"<hostname>{escape(self.hostname or socket.gethostname())}</hostname>"
             f"<created_at>{created_at!r}</created_at>{desc}</info>"
         )
 
@@ -140,7 +146,9 @@ class XdfWriter:
         if _append_streams is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-            head = _xml_text({"version": "1.0", **(header or {})})
+            # LabRecorder's form of the recording's start (MNE takes its meas_date from it)
+            start = dt.datetime.now().astimezone().strftime("%Y-%m-%dT%H:%M:%S%z")
+            head = _xml_text({"version": "1.0", "datetime": start, **(header or {})})
             self._write(MAGIC + _chunk(TAG_FILE_HEADER,
                                        f'<?xml version="1.0"?><info>{head}</info>'.encode()))
         else:
@@ -167,20 +175,23 @@ class XdfWriter:
 
     # -- streams ------------------------------------------------------------------------
 
-    def add_stream(self, spec: StreamSpec, created_at: float) -> None:
-        """Declare a stream; in an appended file, a stream of the same name continues."""
+    def add_stream(self, spec: StreamSpec, created_at: float) -> bool:
+        """Declare a stream; in an appended file, a stream of the same name continues.
+
+        Returns True when the stream is new to the file (its header was written)."""
         with self._lock:
             self._check_open()
             if spec.name in self._streams:
                 raise XdfError(f"stream {spec.name!r} is already in the recording")
             if spec.name in self._known_ids:
                 self._streams[spec.name] = _StreamState(self._known_ids[spec.name], spec)
-                return
+                return False
             state = _StreamState(self._next_id, spec)
             self._next_id += 1
             self._streams[spec.name] = state
             content = struct.pack("<I", state.id) + spec.header_xml(created_at).encode()
             self._write(_chunk(TAG_STREAM_HEADER, content))
+            return True
 
     def push(self, name: str, data: np.ndarray, timestamps: np.ndarray) -> None:
         """Numeric samples ``data (n, channels)`` with one timestamp each."""

@@ -164,6 +164,11 @@ class Amplifier(Device):
         return "uV"
 
     @property
+    def source_header_xml(self) -> str | None:
+        """The LSL header (``StreamInfo.as_xml()``) of the stream read, kept in recordings."""
+        return None
+
+    @property
     def stream_state(self) -> StreamState:
         """``LOST`` while the stream is stalled or gone (an explicit condition, not a hang)."""
         return StreamState.OK

@@ -151,6 +151,10 @@ class LSLAmplifier(Amplifier):
         return self._rate
 
     @property
+    def source_header_xml(self) -> str | None:
+        return self.stream_info.as_xml() if self.stream_info is not None else None
+
+    @property
     def stream_state(self) -> StreamState:
         return self._state
 

@@ -1,4 +1,4 @@
-"""LSL outlets: EEG as a live "amplifier" stream and session events as a marker stream.
+"""LSL outlets: EEG as a live "amplifier" stream and session events as marker streams.
 
 The EEG outlet describes its channels the way LSL tools expect (``desc/channels/channel``
 with ``label``, ``unit``, ``type``), so recorders, viewers and mne-lsl read it as any lab
@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import pylsl
 
+from errloop.core.event_labels import CODES, event_label
 from errloop.core.events import Event, EventBus
 
 __all__ = ["EEGOutlet", "EventMarkerOutlet"]
@@ -73,37 +74,67 @@ class EEGOutlet:
 
 
 class EventMarkerOutlet:
-    """Publishes every event of an :class:`EventBus` as an LSL marker (a JSON string).
+    """Publishes every event of an :class:`EventBus` as LSL markers, in three streams.
 
-    Each marker's LSL timestamp is the event's ``t`` - when it happened, on the session
-    clock, which is LSL's ``local_clock`` when the session runs on the wall clock - so
-    markers line up with the EEG however late they were published.
+    ``name`` (type ``Markers``) carries one label per event from
+    :data:`~errloop.core.event_labels.VOCABULARY`; ``name-json`` the event's full JSON;
+    ``name-codes`` the label's integer code on one ``stim`` channel, the numeric event stream
+    mne-lsl's ``EpochsStream`` epochs by (it does not take string streams). All three stamp a
+    marker with the event's ``t`` - when it happened, on the session clock, which is LSL's
+    ``local_clock`` when the session runs on the wall clock - so markers line up with the EEG
+    however late they were published.
     """
 
     def __init__(
         self, bus: EventBus, name: str = "errloop-markers", source_id: str = "",
         event_type: type[Event] = Event,
     ) -> None:
-        info = pylsl.StreamInfo(name, "Markers", 1, pylsl.IRREGULAR_RATE, pylsl.cf_string,
-                                source_id or name)
-        info.desc().append_child_value("manufacturer", "errloop")
+        source_id = source_id or name
         self.name = name
-        self._outlet: pylsl.StreamOutlet | None = pylsl.StreamOutlet(info)
+        self._labels = _marker_outlet(name, "Markers", pylsl.cf_string, source_id,
+                                      "one label per event (errloop.core.event_labels)")
+        self._json = _marker_outlet(f"{name}-json", "EventJSON", pylsl.cf_string,
+                                    f"{source_id}-json", f"JSON per event, stamped as in {name}")
+        self._codes = _marker_outlet(f"{name}-codes", "Markers", pylsl.cf_int32,
+                                     f"{source_id}-codes", "the code of each label of " + name,
+                                     channel=("code", "stim"))
         self._lock = threading.Lock()
+        self._closed = False
         self.pushed = 0
         self._unsubscribe = bus.subscribe(event_type, self.push)
 
     def push(self, event: Event) -> None:
+        record = event.to_dict()
+        label = event_label(record)
         with self._lock:
-            if self._outlet is None:
+            if self._closed:
                 return
-            self._outlet.push_sample([json.dumps(event.to_dict())], float(event.t))
+            t = float(event.t)
+            self._labels.push_sample([label], t)
+            self._json.push_sample([json.dumps(record)], t)
+            self._codes.push_sample([CODES[label]], t)
             self.pushed += 1
 
-    def wait_for_consumers(self, timeout: float) -> bool:
-        return self._outlet is not None and self._outlet.wait_for_consumers(timeout)
+    def wait_for_consumers(self, timeout: float, stream: str = "labels") -> bool:
+        """True once ``stream`` ("labels", "json" or "codes") has a consumer."""
+        outlet = {"labels": "_labels", "json": "_json", "codes": "_codes"}[stream]
+        return not self._closed and getattr(self, outlet).wait_for_consumers(timeout)
 
     def close(self) -> None:
         self._unsubscribe()
         with self._lock:
-            self._outlet = None
+            self._closed = True
+            del self._labels, self._json, self._codes  # destroying an outlet ends its stream
+
+
+def _marker_outlet(name: str, stream_type: str, fmt: int, source_id: str, encoding: str,
+                   channel: tuple[str, str] | None = None) -> pylsl.StreamOutlet:
+    info = pylsl.StreamInfo(name, stream_type, 1, pylsl.IRREGULAR_RATE, fmt, source_id)
+    desc = info.desc()
+    desc.append_child_value("manufacturer", "errloop")
+    desc.append_child_value("encoding", encoding)
+    if channel is not None:
+        ch = desc.append_child("channels").append_child("channel")
+        ch.append_child_value("label", channel[0])
+        ch.append_child_value("type", channel[1])
+    return pylsl.StreamOutlet(info)

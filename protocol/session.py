@@ -337,7 +337,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
             dt.UTC).isoformat(), "subject": config.session.subject,
             "condition": config.session.condition, "config": json.dumps(config.to_dict())}
         recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
-                                   clock.now(), header, units=amp.units, resume=resume is not None)
+                                   clock.now(), header, source_xml=amp.source_header_xml,
+                                   resume=resume is not None)
         s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
                      FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
                      on_progress, review, started=clock.now())
@@ -362,7 +363,6 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         phase = "training"
         if resume is not None:
             phase, training_state, testing_snap = _prepare_resume(s, resume, snap, sims)
-        recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
         stop = clock.new_event()
         acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
         try:

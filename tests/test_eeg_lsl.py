@@ -240,7 +240,7 @@ def test_mne_lsl_reads_our_stream_and_markers_carry_event_times():
         )
         bus.publish(event)
         sample, t = inlet.pull_sample(timeout=5.0)
-        assert '"MoveCommanded"' in sample[0]
+        assert sample[0] == "move/correct"
         assert t == pytest.approx(event.t, abs=1e-6)
         deadline = time.monotonic() + 5
         while stream.n_new_samples < 256 and time.monotonic() < deadline:
@@ -286,7 +286,7 @@ def test_stream_cli_is_a_live_amplifier_with_markers(ctx):
         stamps = np.concatenate([c.timestamps for c in chunks])
         assert np.allclose(np.diff(stamps), 1 / FS, atol=1e-6)
         markers, _ = inlet.pull_chunk(timeout=2.0, max_samples=100, min_samples=1)
-        assert any('"MoveCommanded"' in m[0] for m in markers)
+        assert {m[0] for m in markers} & {"move/error", "move/correct"}
     finally:
         del inlet
         amp.close()
@@ -406,7 +406,7 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
         daemon=True,
     )
     thread.start()
-    found = pylsl.resolve_bypred(f"name='errloop-{session}-markers'", 1, 20.0)
+    found = pylsl.resolve_bypred(f"name='errloop-{session}-markers-json'", 1, 20.0)
     assert found, "no marker stream"
     inlet = pylsl.StreamInlet(found[0], recover=False)
     markers = []
