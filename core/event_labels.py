@@ -45,6 +45,16 @@ VOCABULARY: dict[str, tuple[int, str]] = {
     "phase/running": (26, "the session runs again after a pause"),
     "phase/aborted": (27, "the session is aborted"),
     "phase/other": (29, "any other phase"),
+    "state/idle": (40, "a protocol state machine (training or testing) enters idle"),
+    "state/ready": (41, "... enters ready (the next trial is due)"),
+    "state/moving": (42, "... enters moving (the robot moves)"),
+    "state/waiting": (43, "... enters waiting (until the next trial)"),
+    "state/returning": (44, "... enters returning (back to the start cell)"),
+    "state/listening": (45, "... enters listening (the EEG window after a move)"),
+    "state/deciding": (46, "... enters deciding (the decoder's decision)"),
+    "state/learning": (47, "... enters learning (the learner's update)"),
+    "state/done": (48, "... enters done"),
+    "state/other": (49, "... enters any other state"),
     "device/ok": (30, "a device is healthy again"),
     "device/stream_lost": (31, "the EEG stream stalled or vanished"),
     "device/link_lost": (32, "a device link was lost"),
@@ -78,9 +88,11 @@ def event_label(data: Mapping[str, Any]) -> str:
         return "decision/error" if data["is_error"] else "decision/correct"
     if kind == "CursorShown":
         return "cursor/display" if data.get("source") == "display" else "cursor"
-    if kind == "PhaseChanged":
-        phase = str(data["phase"]).removeprefix("control.")
-        return _known(f"phase/{phase}", "phase/other")
+    if kind == "PhaseChanged":  # session phases, pause/resume, and the machines' states
+        machine, _, state = str(data["phase"]).rpartition(".")
+        if machine and machine != "control":
+            return _known(f"state/{state}", "state/other")
+        return _known(f"phase/{state}", "phase/other")
     if kind == "DeviceCondition":
         return _known(f"device/{data['condition']}", "device/fault")
     if kind == "FeedbackModeChanged":
