@@ -1,4 +1,4 @@
-"""``errloop export RUN --to fif|epochs|bids|edf -o DIR``: a recorded session for EEG tools.
+"""``errloop export RUN... --to fif|epochs|bids|edf -o DIR``: recorded sessions for EEG tools.
 
 ``fif``: MNE Raw (``RUN_raw.fif``) with one annotation per event, described by its label
 (``move/error``, ``decision/correct``, ... see docs/recording.md); ``epochs``: the training
@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "export", help="export a recorded session as MNE .fif, epochs, EEG-BIDS or EDF",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run", type=Path, metavar="RUN", help="run folder (or its session.xdf)")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN",
+                   help="run folder (or its session.xdf); several are exported in order")
     p.add_argument("--to", required=True, choices=EXPORT_FORMATS, help="format to write")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="DIR",
                    help="folder to write into (created if missing; the BIDS root for bids)")
@@ -34,11 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     from errloop.core.export import ExportError, export_recording
 
-    try:
-        written = export_recording(args.run, args.to, args.output)
-    except ExportError as exc:
-        raise CliError(str(exc), EXIT_USAGE) from None
-    except FileExistsError as exc:
-        raise CliError(f"{exc}; not overwritten") from None
-    print(f"exported: {written}")
+    for run in args.runs:
+        try:
+            written = export_recording(run, args.to, args.output)
+        except ExportError as exc:
+            raise CliError(str(exc), EXIT_USAGE) from None
+        except FileExistsError as exc:
+            raise CliError(f"{exc}; not overwritten") from None
+        print(f"exported: {written}")
     return 0

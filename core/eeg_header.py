@@ -14,16 +14,19 @@ import functools
 import socket
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
+from typing import Any
 
 from .xdf import StreamSpec
 
-__all__ = ["EEG_UNIT", "eeg_stream_spec", "standard_position_mm"]
+__all__ = ["EEG_UNIT", "eeg_stream_spec", "standard_fiducials_mm", "standard_position_mm"]
 
 EEG_UNIT = "microvolts"
 
 
 @functools.cache
-def _standard_positions() -> dict[str, tuple[float, float, float]]:
+def _standard_montage() -> tuple[dict[str, tuple[float, float, float]],
+                                 dict[str, tuple[float, float, float]]]:
+    """Electrodes (lower-case labels) and fiducials of the 10-05 template head, mm."""
     import mne
 
     # MNE >= 1.13 names the template head of its 10-05 montage; older versions do not
@@ -31,13 +34,23 @@ def _standard_positions() -> dict[str, tuple[float, float, float]]:
             else "standard_1005")
     montage = mne.channels.make_standard_montage(name)
     montage.apply_trans(mne.channels.compute_native_head_t(montage))
-    return {name.lower(): tuple(float(v) * 1000.0 for v in xyz)
-            for name, xyz in montage.get_positions()["ch_pos"].items()}
+    positions = montage.get_positions()
+
+    def mm(xyz: Any) -> tuple[float, float, float]:
+        return tuple(float(v) * 1000.0 for v in xyz)
+
+    return ({name.lower(): mm(xyz) for name, xyz in positions["ch_pos"].items()},
+            {name: mm(positions[name]) for name in ("nasion", "lpa", "rpa")})
 
 
 def standard_position_mm(label: str) -> tuple[float, float, float] | None:
     """Where the 10-05 system puts ``label`` (case-insensitive), or None if not a 10-05 label."""
-    return _standard_positions().get(label.lower())
+    return _standard_montage()[0].get(label.lower())
+
+
+def standard_fiducials_mm() -> dict[str, tuple[float, float, float]]:
+    """Nasion, LPA and RPA of the head the positions are on (for co-registration)."""
+    return dict(_standard_montage()[1])
 
 
 def _child(parent: ET.Element, tag: str) -> ET.Element:

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .eeg_header import standard_position_mm
+from .eeg_header import standard_fiducials_mm, standard_position_mm
 from .event_labels import CODES, event_label
 from .recording import RECORDING_NAME, Recording, load_recording
 from .xdf import XdfError
@@ -91,8 +91,9 @@ def recording_raw(rec: Recording) -> mne.io.RawArray:
     positions = {c: np.array(p) / 1000.0 for c in rec.channel_names
                  if (p := standard_position_mm(c)) is not None}
     if positions:
-        raw.set_montage(mne.channels.make_dig_montage(positions, coord_frame="head"),
-                        on_missing="ignore")
+        fiducials = {k: np.array(v) / 1000.0 for k, v in standard_fiducials_mm().items()}
+        raw.set_montage(mne.channels.make_dig_montage(positions, coord_frame="head",
+                                                      **fiducials), on_missing="ignore")
     raw.set_meas_date(_meas_date(rec.header))
     subject = str(rec.header.get("subject", ""))
     if subject:

@@ -194,8 +194,11 @@ def load_recording(path: Path) -> Recording:
         return [(float(t), parse(v)) for t, v in zip(s["time_stamps"], s["time_series"],
                                                        strict=True)]
 
-    # recordings before the label vocabulary held the JSON in the marker stream itself
-    events = rows(EVENTS_JSON if EVENTS_JSON in by_name else "events", lambda v: json.loads(v[0]))
+    # recordings before the label vocabulary held the JSON in the marker stream itself (and
+    # a run resumed from such a file continues it with labels)
+    events = [(t, json.loads(v)) for t, v in rows("events", lambda v: v[0]) if v[:1] == "{"]
+    if EVENTS_JSON in by_name:
+        events += rows(EVENTS_JSON, lambda v: json.loads(v[0]))
     resumes = [(int(e["run"]), float(e["from_t"])) for _, e in events
                if e["type"] == "SessionResumed"]
     decisions = rows("decoder", lambda v: dict(zip(DECODER_CHANNELS, map(float, v), strict=True)))

@@ -97,9 +97,12 @@ def test_bids_dataset_of_two_runs_of_one_subject(runs, tmp_path):
         trial_type = rows[0].index("trial_type")
         assert Counter(r[trial_type] for r in rows[1:]) == _labels(
             load_recording(run / "session.xdf"))
-        for sidecar in ("eeg.json", "channels.tsv"):
+        for sidecar in ("eeg.json", "channels.tsv", "events.tsv"):
             assert (root / "sub-S03" / "eeg" / f"sub-S03_task-errloop_run-{number}_{sidecar}"
                     ).exists()
+        assert raw.get_montage() is not None
+    electrodes = (root / "sub-S03" / "eeg" / "sub-S03_space-CapTrak_electrodes.tsv").read_text()
+    assert len(electrodes.splitlines()) == 1 + len(PAPER_MONTAGE)
 
 
 def test_edf_keeps_channels_and_labels(runs, tmp_path):
@@ -128,8 +131,9 @@ def test_a_truncated_recording_exports_what_it_holds(runs, tmp_path):
 
 
 def test_cli_export_and_its_errors(runs, tmp_path, capsys):
-    assert main(["export", str(runs[0]), "--to", "fif", "-o", str(tmp_path)]) == 0
-    assert "exported:" in capsys.readouterr().out
+    assert main(["export", *map(str, runs), "--to", "fif", "-o", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.count("exported:") == 2
+    assert {p.name for p in tmp_path.glob("*_raw.fif")} == {"run1_raw.fif", "run2_raw.fif"}
     # the same again: the file exists, nothing overwritten
     assert main(["export", str(runs[0] / "session.xdf"), "--to", "fif",
                  "--output", str(tmp_path)]) == 1

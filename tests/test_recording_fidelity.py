@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import os
 import socket
 import uuid
 import warnings
@@ -137,3 +138,38 @@ def test_a_source_header_is_kept_and_completed():
     assert xml.count("<impedance>5</impedance>") == 2 and "<manufacturer>g.tec" in xml
     assert xml.count(f"<unit>{EEG_UNIT}</unit>") == 2 and "<unit>uV" not in xml
     assert xml.count("<location>") == 1  # Cz is a 10-10 label, EOG1 is not
+
+
+def test_a_recording_of_the_earlier_layout_is_read_and_continued(tmp_path):
+    """Before the labels, ``events`` held the JSON and the EEG stream was named ``EEG``."""
+    from errloop.core.events import MoveCommanded
+    from errloop.core.xdf import StreamSpec, XdfWriter
+
+    path = tmp_path / "old.xdf"
+    writer = XdfWriter(path, {"config": "{}"}, fsync=False)
+    for spec in (StreamSpec("EEG", "EEG", 2, 256.0, "float32",
+                            channels=[{"label": c, "unit": "uV"} for c in ("Cz", "Pz")]),
+                 StreamSpec("events", "Markers", 1, 0.0, "string"),
+                 StreamSpec("robot", "Mocap", 7, 0.0, "float32"),
+                 StreamSpec("cuffs", "Markers", 1, 0.0, "string"),
+                 StreamSpec("decoder", "ErrP", 6, 0.0, "double64"),
+                 StreamSpec("learner", "Snapshots", 1, 0.0, "string")):
+        writer.add_stream(spec, 0.0)
+    writer.push("EEG", np.ones((256, 2)), np.arange(256) / 256)
+    old = {"type": "PhaseChanged", "t": 0.5, "phase": "training", "previous": None, "run": 0}
+    writer.push_strings("events", [json.dumps(old)], [0.5])
+    writer.flush()
+    writer._stop.set()  # killed: no footers
+    writer._flusher.join()
+    os.close(writer._fd)
+    assert load_recording(path).events == [old]
+    recorder = SessionRecorder(path, ["Cz", "Pz"], 256.0, 1.0, resume=True)
+    move = MoveCommanded(t=1.5, phase="training", trial=1, from_cell=(0, 0), to_cell=(1, 0),
+                         direction="right", target=(3, 0), is_error=False)
+    recorder.eeg(np.ones((256, 2), dtype=np.float32), 1 + np.arange(256) / 256)
+    recorder.event(move)
+    recorder.close()
+    rec = load_recording(path)
+    assert rec.events == [old, {**move.to_dict(), "run": 1}] and len(rec.eeg_t) == 512
+    streams, _ = _streams(path)
+    assert [v[0] for v in streams["events"]["time_series"]] == [json.dumps(old), "move/correct"]
