@@ -17,8 +17,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "stream", help="publish synthetic EEG as an LSL amplifier stream",
         description="Publish the synthetic ErrP EEG of a subject preset as an LSL EEG stream "
-        "(NAME, source_id NAME-eeg) and the task's events as an LSL marker stream "
-        "(NAME-markers), in real time, until interrupted or --seconds have passed.",
+        "(NAME, source_id NAME-eeg) and the task's events as LSL marker streams "
+        "(NAME-markers: labels such as move/error; NAME-markers-json: each event's JSON; "
+        "NAME-markers-codes: the labels' codes, for mne-lsl's EpochsStream), in real time, "
+        "until interrupted or --seconds have passed.",
     )
     p.add_argument("--sim", action="store_true", required=True,
                    help="stream the synthetic EEG (the only source for now)")

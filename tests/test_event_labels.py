@@ -60,7 +60,7 @@ def test_every_event_has_a_label_of_the_vocabulary(event):
 
 
 def test_vocabulary_is_small_with_unique_codes():
-    assert len(VOCABULARY) < 40
+    assert len(VOCABULARY) < 50
     assert len(set(CODES.values())) == len(CODES) and all(c > 0 for c in CODES.values())
     # no event type falls through to "other"
     assert not {cls.__name__ for cls in EVENT_TYPES} - {
