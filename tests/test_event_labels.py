@@ -163,3 +163,52 @@ def test_docs_list_the_whole_vocabulary():
     text = (Path(__file__).resolve().parent.parent / "docs" / "recording.md").read_text()
     for label, (code, meaning) in VOCABULARY.items():
         assert f"| `{label}` | {code} | {meaning} |" in text
+
+
+@pytest.mark.timeout(150)
+def test_mne_lsl_epochs_error_moves_of_errloop_stream():
+    """End to end: ``errloop stream --sim`` as the live session, mne-lsl as the consumer."""
+    import signal
+    import subprocess
+    import sys
+
+    from mne_lsl.stream import EpochsStream, StreamLSL
+
+    name = f"errloop-test-{uuid.uuid4().hex[:10]}"
+    proc = subprocess.Popen([sys.executable, "-m", "errloop.cli", "stream", "--sim", "--name",
+                             name, "--interval", "0.4"], stderr=subprocess.PIPE, text=True)
+    eeg = StreamLSL(bufsize=5, name=name)
+    codes = StreamLSL(bufsize=200, name=f"{name}-markers-codes")
+    epochs = inlet = None
+    try:
+        found = pylsl.resolve_bypred(f"name='{name}-markers-json'", 1, 60.0)
+        assert found, "errloop stream did not start"
+        inlet = pylsl.StreamInlet(found[0], recover=False)
+        inlet.open_stream(10.0)
+        eeg.connect(acquisition_delay=0.001, timeout=10)
+        codes.connect(acquisition_delay=0.001, timeout=10)
+        epochs = EpochsStream(eeg, bufsize=50, event_id={"move/error": CODES["move/error"]},
+                              event_channels="code", event_stream=codes, tmin=-0.1, tmax=0.3,
+                              baseline=None).connect(acquisition_delay=0.001)
+        deadline = time.monotonic() + 60
+        while epochs.n_new_epochs < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        n_epochs = epochs.n_new_epochs
+        assert n_epochs >= 3, "no error-move epochs from the live stream"
+        records, _ = inlet.pull_chunk(timeout=2.0, max_samples=10_000)
+        moves = [json.loads(r[0]) for r in records]
+        moves = [m for m in moves if m["type"] == "MoveCommanded"]
+        errors = sum(m["is_error"] for m in moves)
+        # only error moves were epoched: there were at least as many, and correct ones besides
+        assert errors >= n_epochs and len(moves) - errors >= n_epochs
+        assert epochs.get_data(n_epochs=n_epochs).shape[:2] == (n_epochs, 16)
+    finally:
+        if epochs is not None:
+            epochs.disconnect()
+        for stream in (codes, eeg):
+            if stream.connected:
+                stream.disconnect()
+        del inlet
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
