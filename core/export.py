@@ -62,7 +62,8 @@ def recording_path(run: Path) -> Path:
 
 
 def _meas_date(header: dict[str, Any]) -> dt.datetime | None:
-    for key, fmt in (("datetime", "%Y-%m-%dT%H:%M:%S%z"), ("created", None)):
+    # "created" to the microsecond (one recording's own), LabRecorder's "datetime" otherwise
+    for key, fmt in (("created", None), ("datetime", "%Y-%m-%dT%H:%M:%S%z")):
         value = header.get(key)
         if value:
             try:
@@ -133,6 +134,14 @@ def _bids(raw: mne.io.BaseRaw, rec: Recording, root: Path) -> Path:
     from mne_bids import BIDSPath, get_entity_vals, write_raw_bids
 
     subject = re.sub(r"[^A-Za-z0-9]", "", str(rec.header.get("subject", ""))) or "01"
+    scans = root / f"sub-{subject}" / f"sub-{subject}_scans.tsv"
+    when = raw.info["meas_date"]
+    if when is not None and scans.exists():  # the same recording again: not a new run
+        stamp = when.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        for line in scans.read_text().splitlines()[1:]:
+            if stamp in line.split("\t"):
+                raise FileExistsError(f"{root}: the recording is in the dataset already as "
+                                      f"{line.split()[0]}")
     runs = [int(r) for r in get_entity_vals(root, "run", include_match=f"sub-{subject}/")
             ] if root.exists() else []
     path = BIDSPath(subject=subject, task=BIDS_TASK, run=max(runs, default=0) + 1,

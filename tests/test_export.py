@@ -83,6 +83,8 @@ def test_bids_dataset_of_two_runs_of_one_subject(runs, tmp_path):
     written = [export_recording(run, "bids", root) for run in runs]
     assert [p.name for p in written] == ["sub-S03_task-errloop_run-1_eeg.edf",
                                          "sub-S03_task-errloop_run-2_eeg.edf"]
+    with pytest.raises(FileExistsError, match="already as eeg/sub-S03_task-errloop_run-1"):
+        export_recording(runs[0], "bids", root)
     participants = (root / "participants.tsv").read_text().splitlines()
     assert participants[0].startswith("participant_id") and len(participants) == 2
     assert participants[1].startswith("sub-S03")
