@@ -123,7 +123,7 @@ def move_epochs(rec: Recording, raw: mne.io.BaseRaw | None = None) -> mne.Epochs
     codes = [MOVE_EVENT_ID[f"{m['phase']}/{event_label(m)}"] for m in moves]
     events = np.column_stack([_samples(rec, np.array([m["t"] for m in moves])),
                               np.zeros(len(moves), dtype=int), codes])
-    calibration = rec.config.get("calibration", {})
+    calibration = (rec.config if "config" in rec.header else {}).get("calibration", {})
     tmax = max(calibration.get("delays_s", [1.0])) + calibration.get("window_s", 0.8)
     present = {k: v for k, v in MOVE_EVENT_ID.items() if v in set(codes)}
     return mne.Epochs(raw, events, present, tmin=EPOCH_TMIN_S, tmax=tmax, baseline=None,

@@ -157,3 +157,27 @@ def test_cli_usage_error_exit_code(tmp_path):
                            "--to", "mat", "-o", str(tmp_path)], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 2 and "invalid choice" in proc.stderr
+
+
+def test_events_stay_on_their_samples_across_a_gap_in_the_eeg():
+    from errloop.core.export import move_epochs, recording_raw
+    from errloop.core.recording import Recording
+
+    fs = 256.0
+    t = np.concatenate([np.arange(512), 1024 + np.arange(1536)]) / fs  # 2 s missing after 2 s
+    eeg = np.repeat(np.arange(len(t), dtype=float)[:, None], 2, axis=1)
+    moves = [{"type": "MoveCommanded", "t": when, "phase": "training", "is_error": err}
+             for when, err in ((1.0, False), (4.5, True), (6.0, False))]
+    rec = Recording(header={"subject": "S01"}, channel_names=["Cz", "Pz"], sampling_rate=fs,
+                    eeg=eeg, eeg_t=t, events=moves, decisions=[], snapshots=[],
+                    robot_last_t=0.0, runs=1)
+    raw = recording_raw(rec)
+    ann = raw.annotations
+    at = sorted(zip(np.round(ann.onset * fs).astype(int), ann.description, strict=True))
+    # events by their time, not by their position in the data; the gap marked where it is
+    assert at == [(256, "move/correct"), (512, "BAD boundary"), (512, "EDGE boundary"),
+                  (512 + 128, "move/error"), (512 + 512, "move/correct")]
+    epochs = move_epochs(rec, raw)
+    # the first move's epoch runs across the gap: left out, as MNE leaves such epochs out
+    assert len(epochs) == 2 and epochs.drop_log[0] == ("BAD boundary",)
+    assert epochs.get_data()[0, 0, 0] == pytest.approx((512 + 128 - 51) * 1e-6)
