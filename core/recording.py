@@ -25,12 +25,14 @@ from .event_labels import event_label
 from .events import ErrPDecision, Event, VibrationStarted
 from .xdf import StreamSpec, XdfWriter
 
-__all__ = ["EVENTS_JSON", "RECORDING_NAME", "Recording", "SessionRecorder", "load_recording",
-           "write_json_atomic"]
+__all__ = ["EEG_STREAM_KEY", "EVENTS_JSON", "RECORDING_NAME", "Recording", "SessionRecorder",
+           "eeg_stream", "load_recording", "write_json_atomic"]
 
 RECORDING_NAME = "session.xdf"
 #: The companion of the ``events`` label stream: each event's full JSON, same timestamps.
 EVENTS_JSON = "events-json"
+#: File-header key naming the EEG stream (it carries its source's name).
+EEG_STREAM_KEY = "eeg_stream"
 ROBOT_CHANNELS = ("x", "y", "z", "moving", "cell_x", "cell_y", "safety")
 SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lost": 3}
 DECODER_CHANNELS = ("trial", "is_error", "score", "delay", "latency", "run")
@@ -89,7 +91,8 @@ class SessionRecorder:
             self.writer = XdfWriter.append(self.path)
         else:
             self._eeg_after = self._robot_after = -np.inf
-            self.writer = XdfWriter(self.path, header)
+            # the EEG is named after its source: the header says which stream it is
+            self.writer = XdfWriter(self.path, {**(header or {}), EEG_STREAM_KEY: eeg.name})
         for spec in _specs(eeg):
             if self.writer.add_stream(spec, created_at):
                 self.writer.clock_offset(spec.name, created_at, 0.0)
@@ -170,13 +173,16 @@ def _supersede(rows: list[tuple[float, dict[str, Any]]],
             if not any(run > r["run"] and t >= from_t for run, from_t in resumes)]
 
 
-def _eeg_stream(streams: list[dict[str, Any]]) -> dict[str, Any]:
-    """The EEG stream: named after its source, so found by its type."""
+def eeg_stream(streams: Sequence[dict[str, Any]], header: dict[str, Any]) -> dict[str, Any]:
+    """The EEG stream of a recording read by pyxdf: the one the header names, else (files
+    from before the source's name was kept) the first numeric stream of type EEG."""
+    named = header["info"].get(EEG_STREAM_KEY, [None])[0]
     for s in streams:
         info = s["info"]
-        if info["type"][0].lower() == "eeg" and info["channel_format"][0] != "string":
+        if (info["name"][0] == named if named else
+                info["type"][0].lower() == "eeg" and info["channel_format"][0] != "string"):
             return s
-    raise ValueError("the recording has no EEG stream")
+    raise ValueError(f"the recording has no EEG stream{f' {named!r}' if named else ''}")
 
 
 def load_recording(path: Path) -> Recording:
@@ -186,7 +192,7 @@ def load_recording(path: Path) -> Recording:
     streams, header = pyxdf.load_xdf(str(path), synchronize_clocks=False,
                                      dejitter_timestamps=False)
     by_name = {s["info"]["name"][0]: s for s in streams}
-    eeg = _eeg_stream(streams)
+    eeg = eeg_stream(streams, header)
     channels = [c["label"][0] for c in eeg["info"]["desc"][0]["channels"][0]["channel"]]
 
     def rows(name: str, parse: Any) -> list[tuple[float, dict[str, Any]]]:

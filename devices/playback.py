@@ -27,7 +27,7 @@ from typing import Self
 import numpy as np
 
 from errloop.core.events import DeviceCondition
-from errloop.core.recording import RECORDING_NAME
+from errloop.core.recording import EEG_STREAM_KEY, RECORDING_NAME, eeg_stream
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -68,10 +68,11 @@ def _from_npz(path: Path) -> Recording:
 def _from_xdf(path: Path) -> Recording:
     import pyxdf
 
-    streams, _ = pyxdf.load_xdf(str(path))
-    for stream in streams:
+    streams, header = pyxdf.load_xdf(str(path))
+    session = EEG_STREAM_KEY in header["info"]  # a session's header names its EEG stream
+    for stream in [eeg_stream(streams, header)] if session else streams:
         info = stream["info"]
-        if info["type"][0].lower() == "eeg" and len(stream["time_stamps"]):
+        if (session or info["type"][0].lower() == "eeg") and len(stream["time_stamps"]):
             labels: list[str] = []
             try:
                 for ch in info["desc"][0]["channels"][0]["channel"]:

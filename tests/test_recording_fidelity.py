@@ -103,8 +103,9 @@ def test_mne_xdf_reads_labels_as_a_few_annotations_and_a_meas_date(session_file)
 def test_the_lsl_source_identity_is_kept(tmp_path):
     name = f"errloop-test-{uuid.uuid4().hex[:10]}"
     outlet = EEGOutlet(name, PAPER_MONTAGE, 256.0, source_id=f"{name}-sid",
-                       manufacturer="ACME amplifiers")
-    amp = LSLAmplifier(DeviceContext(WallClock(), EventBus()), stream_name=name)
+                       stream_type="ExG", manufacturer="ACME amplifiers")
+    amp = LSLAmplifier(DeviceContext(WallClock(), EventBus()), stream_name=name,
+                       stream_type="")
     try:
         amp.open(10.0)
         recorder = SessionRecorder(tmp_path / "s.xdf", amp.channel_names, amp.sampling_rate,
@@ -117,10 +118,14 @@ def test_the_lsl_source_identity_is_kept(tmp_path):
         outlet.close()
     streams, _ = _streams(tmp_path / "s.xdf")
     info = streams[name]["info"]
-    assert info["type"] == ["EEG"] and info["source_id"] == [f"{name}-sid"]
+    assert info["type"] == ["ExG"] and info["source_id"] == [f"{name}-sid"]
     assert info["hostname"] == [socket.gethostname()]
     assert info["desc"][0]["manufacturer"] == ["ACME amplifiers"]
+    # the readers find the EEG by the name the file header gives, whatever its type
     assert load_recording(tmp_path / "s.xdf").channel_names == list(PAPER_MONTAGE)
+    from errloop.devices.playback import load_recording as load_playback
+
+    assert load_playback(tmp_path / "s.xdf").channel_names == tuple(PAPER_MONTAGE)
 
 
 def test_a_source_header_is_kept_and_completed():
