@@ -121,10 +121,12 @@ class EventMarkerOutlet:
         return not self._closed and getattr(self, outlet).wait_for_consumers(timeout)
 
     def close(self) -> None:
+        """Unsubscribe and destroy the outlets (readers see the streams vanish); idempotent."""
         self._unsubscribe()
         with self._lock:
-            self._closed = True
-            del self._labels, self._json, self._codes  # destroying an outlet ends its stream
+            if not self._closed:
+                self._closed = True
+                del self._labels, self._json, self._codes  # destroying an outlet ends it
 
 
 def _marker_outlet(name: str, stream_type: str, fmt: int, source_id: str, encoding: str,

@@ -108,6 +108,9 @@ def test_live_markers_are_labels_with_json_and_codes_on_the_same_timestamps():
     finally:
         inlets.clear()
         outlet.close()
+    outlet.close()  # idempotent
+    bus.publish(_move(0.0, 4, True))  # no longer subscribed: nothing pushed, no error
+    assert outlet.pushed == len(sent)
 
 
 @pytest.mark.timeout(90)
