@@ -147,7 +147,7 @@ def _bids(raw: mne.io.BaseRaw, rec: Recording, root: Path) -> Path:
     path = BIDSPath(subject=subject, task=BIDS_TASK, run=max(runs, default=0) + 1,
                     datatype="eeg", root=root)
     event_id = {label: CODES.get(label, 0) for label in set(raw.annotations.description)}
-    write_raw_bids(raw, path, event_id=event_id, format="EDF", allow_preload=True,
+    write_raw_bids(raw, path, event_id=event_id, format="BrainVision", allow_preload=True,
                    overwrite=False, verbose="error")
     return path.fpath
 

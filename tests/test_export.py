@@ -81,8 +81,8 @@ def test_bids_dataset_of_two_runs_of_one_subject(runs, tmp_path):
 
     root = tmp_path / "bids"
     written = [export_recording(run, "bids", root) for run in runs]
-    assert [p.name for p in written] == ["sub-S03_task-errloop_run-1_eeg.edf",
-                                         "sub-S03_task-errloop_run-2_eeg.edf"]
+    assert [p.name for p in written] == ["sub-S03_task-errloop_run-1_eeg.vhdr",
+                                         "sub-S03_task-errloop_run-2_eeg.vhdr"]
     with pytest.raises(FileExistsError, match="already as eeg/sub-S03_task-errloop_run-1"):
         export_recording(runs[0], "bids", root)
     participants = (root / "participants.tsv").read_text().splitlines()
@@ -93,12 +93,13 @@ def test_bids_dataset_of_two_runs_of_one_subject(runs, tmp_path):
         path = BIDSPath(subject="S03", task="errloop", run=number, datatype="eeg", root=root)
         raw = read_raw_bids(path, verbose="error")
         assert raw.ch_names == list(PAPER_MONTAGE)
+        rec = load_recording(run / "session.xdf")
+        assert np.allclose(raw.get_data(units="uV"), rec.eeg.T, atol=1e-3)  # float32, lossless
         rows = [line.split("\t") for line in
                 path.copy().update(suffix="events", extension=".tsv").fpath.read_text()
                 .splitlines()]
         trial_type = rows[0].index("trial_type")
-        assert Counter(r[trial_type] for r in rows[1:]) == _labels(
-            load_recording(run / "session.xdf"))
+        assert Counter(r[trial_type] for r in rows[1:]) == _labels(rec)
         for sidecar in ("eeg.json", "channels.tsv", "events.tsv"):
             assert (root / "sub-S03" / "eeg" / f"sub-S03_task-errloop_run-{number}_{sidecar}"
                     ).exists()
