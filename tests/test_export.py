@@ -10,6 +10,8 @@ from collections import Counter
 import mne
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from errloop.cli.main import main
 from errloop.core.config import parse_config
@@ -182,3 +184,29 @@ def test_events_stay_on_their_samples_across_a_gap_in_the_eeg():
     # the first move's epoch runs across the gap: left out, as MNE leaves such epochs out
     assert len(epochs) == 2 and epochs.drop_log[0] == ("BAD boundary",)
     assert epochs.get_data()[0, 0, 0] == pytest.approx((512 + 128 - 51) * 1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(3, 300), min_size=1, max_size=4),
+       st.lists(st.floats(0, 1), min_size=0, max_size=12), st.integers(0, 2**32 - 1))
+def test_annotations_are_on_the_first_sample_at_or_after_each_event(segments, where, seed):
+    from errloop.core.export import recording_raw
+    from errloop.core.recording import Recording
+
+    fs = 128.0
+    rng = np.random.default_rng(seed)
+    starts = np.cumsum([0] + [n + rng.integers(2, 200) for n in segments[:-1]])
+    t = np.concatenate([(s + np.arange(n)) / fs for s, n in zip(starts, segments, strict=True)])
+    times = sorted(t[0] + w * (t[-1] - t[0]) for w in where)
+    events = [{"type": "ArrivalEvent", "t": float(x), "trial": 1, "cell": [0, 0]}
+              for x in times]
+    rec = Recording(header={}, channel_names=["Cz"], sampling_rate=fs,
+                    eeg=np.zeros((len(t), 1)), eeg_t=t, events=events, decisions=[],
+                    snapshots=[], robot_last_t=0.0, runs=1)
+    ann = recording_raw(rec).annotations
+    samples = np.round(ann.onset * fs).astype(int)
+    arrivals = samples[ann.description == "arrival"]
+    assert len(arrivals) == len(times)
+    for sample, when in zip(arrivals, times, strict=True):
+        assert t[sample] >= when - 1e-9 and (sample == 0 or t[sample - 1] < when)
+    assert list(samples[ann.description == "BAD boundary"]) == list(np.cumsum(segments)[:-1])
