@@ -31,6 +31,7 @@ SUBCOMMANDS = (
     "errloop.cli.calibrate",
     "errloop.cli.ur_sim",
     "errloop.cli.config",
+    "errloop.cli.export",
 )
 
 
