@@ -9,7 +9,8 @@ export MUJOCO_GL ?= egl
 
 help:
 	@echo "make demo   - install into .venv and run the full simulated session (configs/sim.toml)"
-	@echo "make test   - install into .venv with test dependencies and run the whole test suite"
+	@echo "make test   - install into .venv with test dependencies (and the missing system packages"
+	@echo "              of tests/system-packages.txt, when permitted) and run the whole test suite"
 	@echo "make bench  - run the benchmarks (printed as tables)"
 	@echo "make lint   - ruff over the code"
 
@@ -28,7 +29,9 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.installed
 	$(BIN)/errloop run configs/sim.toml --report
 
+# The Debian packages the tests need are listed in tests/system-packages.txt.
 test: $(VENV)/.installed-test
+	@$(PYTHON) tests/system_packages.py
 	$(BIN)/python -m pytest
 
 bench: $(VENV)/.installed-test

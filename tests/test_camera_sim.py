@@ -15,7 +15,8 @@ from errloop.devices.url import DeviceURLError
 from errloop.sims.camera import SimCamera
 from errloop.sims.manipulator import SimManipulator
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120),
+              pytest.mark.system_packages("libegl1", "libgl1-mesa-dri")]
 
 
 def test_frames_are_rgb_640x480_and_stamped_on_the_session_clock():

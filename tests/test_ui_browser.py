@@ -30,7 +30,7 @@ from errloop.ui.browser import browser_context
 from errloop.ui.demo import run_demo
 from errloop.ui.server import UiServer
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.system_packages("chromium")]
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 

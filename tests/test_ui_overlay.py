@@ -19,7 +19,8 @@ from errloop.sims.camera import SimCamera
 from errloop.sims.manipulator import SimManipulator
 from errloop.ui.calibrate import calibrate_overlay, session_overlay
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120),
+              pytest.mark.system_packages("libegl1", "libgl1-mesa-dri")]
 
 H_TRUE = np.array([[30.0, 8.0, 320.0], [1.5, -25.0, 240.0], [0.002, 0.01, 1.0]])
 
