@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from errloop.devices.registry import DEVICE_KINDS, available_devices
+from errloop.devices.registry import DEVICE_KINDS, available_devices, broken_plugins
 
 __all__ = ["register"]
 
@@ -31,4 +31,9 @@ def _run(args: argparse.Namespace) -> int:
             print(f"  {entry.scheme + '://':<14} {summary}{origin}")
         if not entries:
             print("  (none)")
+    broken = broken_plugins()
+    if broken:
+        print("broken plugins (configs using them fail):")
+    for plugin in broken:
+        print(f"  {plugin.name + '://':<14} {plugin.target} [{plugin.origin}]: {plugin.reason}")
     return 0

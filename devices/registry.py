@@ -8,6 +8,9 @@ where it goes::
 
     [project.entry-points."errloop.devices"]
     myamp = "my_package.amp:MyAmplifier"   # MyAmplifier.kind == "amplifier", scheme == "myamp"
+
+A plugin that fails to import or to register is set aside (:func:`broken_plugins`): only a
+config naming its scheme fails, with the reason.
 """
 
 from __future__ import annotations
@@ -21,10 +24,12 @@ from .url import DeviceURL, DeviceURLError
 
 __all__ = [
     "BUILTIN_DEVICES",
+    "BrokenPlugin",
     "DEVICE_KINDS",
     "ENTRY_POINT_GROUP",
     "DeviceEntry",
     "available_devices",
+    "broken_plugins",
     "create_device",
     "resolve",
 ]
@@ -70,38 +75,61 @@ class DeviceEntry:
         return cls
 
 
-def _plugin_entries() -> list[DeviceEntry]:
-    entries = []
+@dataclass(frozen=True)
+class BrokenPlugin:
+    """An ``errloop.devices`` entry point that cannot be used, and why."""
+
+    name: str  # the entry point's name: by convention the scheme it provides
+    target: str
+    origin: str
+    reason: str
+
+
+def _plugins(taken: set[tuple[str, str]]) -> tuple[list[DeviceEntry], list[BrokenPlugin]]:
+    """Usable plugin entries and broken ones; a broken plugin never hides the others."""
+    entries, broken = [], []
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         dist = ep.dist.name if ep.dist is not None else "unknown distribution"
-        entry = DeviceEntry(kind="?", scheme=ep.name, target=ep.value, origin=dist)
-        cls = entry.load()
+        try:
+            cls = DeviceEntry(kind="?", scheme=ep.name, target=ep.value, origin=dist).load()
+        except Exception as exc:  # whatever a third-party import raises
+            broken.append(BrokenPlugin(ep.name, ep.value, dist, _reason(exc)))
+            continue
         kind, scheme = getattr(cls, "kind", None), getattr(cls, "scheme", None)
         if kind not in DEVICE_KINDS or not isinstance(scheme, str) or not scheme:
-            raise DeviceURLError(
-                f"entry point {ep.name!r} of {dist}: {ep.value} needs a kind in "
-                f"{DEVICE_KINDS} and a non-empty scheme (got kind={kind!r}, scheme={scheme!r})"
-            )
-        entries.append(DeviceEntry(kind=kind, scheme=scheme.lower(), target=ep.value, origin=dist))
-    return entries
+            broken.append(BrokenPlugin(ep.name, ep.value, dist, (
+                f"needs a kind in {DEVICE_KINDS} and a non-empty scheme "
+                f"(got kind={kind!r}, scheme={scheme!r})")))
+            continue
+        entry = DeviceEntry(kind=kind, scheme=scheme.lower(), target=ep.value, origin=dist)
+        if (entry.kind, entry.scheme) in taken:
+            broken.append(BrokenPlugin(ep.name, ep.value, dist,
+                                       f"{kind} scheme {entry.scheme!r} is already taken"))
+            continue
+        taken.add((entry.kind, entry.scheme))
+        entries.append(entry)
+    return entries, broken
+
+
+def _reason(exc: BaseException) -> str:
+    cause = exc.__cause__ if isinstance(exc, DeviceURLError) and exc.__cause__ else exc
+    return f"{type(cause).__name__}: {cause}"
+
+
+def _builtins() -> list[DeviceEntry]:
+    return [DeviceEntry(kind=k, scheme=s, target=t, origin="builtin")
+            for (k, s), t in BUILTIN_DEVICES.items()]
 
 
 def available_devices() -> list[DeviceEntry]:
-    """Every registered device, builtins first; a plugin may not shadow a builtin."""
-    entries = [
-        DeviceEntry(kind=k, scheme=s, target=t, origin="builtin")
-        for (k, s), t in BUILTIN_DEVICES.items()
-    ]
-    taken = {(e.kind, e.scheme) for e in entries}
-    for entry in _plugin_entries():
-        if (entry.kind, entry.scheme) in taken:
-            raise DeviceURLError(
-                f"{entry.origin} registers {entry.kind} scheme {entry.scheme!r}, "
-                "which is already taken"
-            )
-        taken.add((entry.kind, entry.scheme))
-        entries.append(entry)
-    return entries
+    """Every usable registered device, builtins first; a plugin may not shadow a builtin."""
+    entries = _builtins()
+    return entries + _plugins({(e.kind, e.scheme) for e in entries})[0]
+
+
+def broken_plugins() -> list[BrokenPlugin]:
+    """The entry points that failed to load or to register, with the reason."""
+    return _plugins({(e.kind, e.scheme) for e in _builtins()})[1]
 
 
 def resolve(kind: str, url: str | DeviceURL) -> tuple[type[Device], DeviceURL]:
@@ -109,10 +137,16 @@ def resolve(kind: str, url: str | DeviceURL) -> tuple[type[Device], DeviceURL]:
     if kind not in DEVICE_KINDS:
         raise ValueError(f"unknown device kind {kind!r}; expected one of {DEVICE_KINDS}")
     parsed = url if isinstance(url, DeviceURL) else DeviceURL.parse(url)
-    entries = [e for e in available_devices() if e.kind == kind]
+    builtins = _builtins()
+    plugins, broken = _plugins({(e.kind, e.scheme) for e in builtins})
+    entries = [e for e in builtins + plugins if e.kind == kind]
     for entry in entries:
         if entry.scheme == parsed.scheme:
             return entry.load(), parsed
+    for plugin in broken:
+        if plugin.name.lower() == parsed.scheme:
+            raise parsed.error(f"the plugin for scheme {parsed.scheme!r} ({plugin.target}, "
+                               f"{plugin.origin}) is broken: {plugin.reason}")
     known = ", ".join(f"{e.scheme}://" for e in entries) or "none"
     raise parsed.error(f"no {kind} is registered for scheme {parsed.scheme!r}; known: {known}")
 

@@ -3,10 +3,16 @@ import textwrap
 
 import pytest
 
+from errloop.cli.main import main
 from errloop.core.clock import VirtualClock
 from errloop.core.events import EventBus
 from errloop.devices.base import DeviceContext
-from errloop.devices.registry import available_devices, create_device, resolve
+from errloop.devices.registry import (
+    available_devices,
+    broken_plugins,
+    create_device,
+    resolve,
+)
 from errloop.devices.url import DeviceURL, DeviceURLError
 from errloop.sims.amplifier import SimAmplifier
 
@@ -92,16 +98,49 @@ def test_out_of_tree_plugin_is_discovered(tmp_path, monkeypatch, context):
     sys.modules.pop("acme_amp", None)
 
 
-def test_plugin_may_not_shadow_a_builtin(tmp_path, monkeypatch):
-    (tmp_path / "shadow_amp.py").write_text(
-        "from errloop.sims.amplifier import SimAmplifier\n"
-        "class Shadow(SimAmplifier):\n    scheme = 'sim'\n"
-    )
-    dist = tmp_path / "shadow_amp-1.0.dist-info"
+def _plugin(tmp_path, monkeypatch, module: str, source: str, entry: str) -> None:
+    """A distribution on sys.path that declares ``entry`` in errloop.devices."""
+    (tmp_path / f"{module}.py").write_text(source)
+    dist = tmp_path / f"{module}-1.0.dist-info"
     dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: shadow-amp\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text("[errloop.devices]\nsim = shadow_amp:Shadow\n")
+    (dist / "METADATA").write_text(
+        f"Metadata-Version: 2.1\nName: {module.replace('_', '-')}\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(f"[errloop.devices]\n{entry}\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    with pytest.raises(DeviceURLError, match="already taken"):
-        available_devices()
-    sys.modules.pop("shadow_amp", None)
+    monkeypatch.delitem(sys.modules, module, raising=False)
+
+
+def test_plugin_may_not_shadow_a_builtin(tmp_path, monkeypatch, context):
+    _plugin(tmp_path, monkeypatch, "shadow_amp",
+            "from errloop.sims.amplifier import SimAmplifier\n"
+            "class Shadow(SimAmplifier):\n    scheme = 'sim'\n", "sim = shadow_amp:Shadow")
+    [broken] = broken_plugins()
+    assert broken.origin == "shadow-amp" and "already taken" in broken.reason
+    assert isinstance(create_device("amplifier", "sim://", context), SimAmplifier)
+
+
+@pytest.mark.parametrize("source", [
+    "import no_such_module_anywhere\n",
+    "raise RuntimeError('licence server unreachable')\n",
+    "def broken(:\n",
+    "class NotADevice:\n    pass\n",
+])
+def test_a_broken_plugin_fails_only_the_configs_that_use_it(tmp_path, monkeypatch, context,
+                                                            source):
+    _plugin(tmp_path, monkeypatch, "broken_amp", source, "brk = broken_amp:NotADevice")
+    assert ("amplifier", "sim") in {(e.kind, e.scheme) for e in available_devices()}
+    assert isinstance(create_device("amplifier", "sim://", context), SimAmplifier)
+    [broken] = broken_plugins()
+    assert (broken.name, broken.origin) == ("brk", "broken-amp") and broken.reason
+    with pytest.raises(DeviceURLError, match=r"'brk' \(broken_amp:NotADevice, broken-amp\) "
+                       r"is broken: "):
+        create_device("amplifier", "brk://x", context)
+
+
+def test_devices_command_lists_a_broken_plugin_with_its_reason(tmp_path, monkeypatch, capsys):
+    _plugin(tmp_path, monkeypatch, "broken_amp", "raise RuntimeError('no licence')\n",
+            "brk = broken_amp:Amp")
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "sim://" in out and "broken plugins" in out
+    assert "brk://" in out and "RuntimeError: no licence" in out and "[broken-amp]" in out
