@@ -18,6 +18,8 @@ from errloop.core.datasets import DatasetError, load_dataset
 from errloop.core.decoding import DECODERS
 from errloop.core.model_io import save_model
 
+from .progress import Progress
+
 __all__ = ["register"]
 
 
@@ -53,18 +55,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    bar = Progress.for_args("calibrate", args)
     try:
         ds = load_dataset(args.input, args.error_event, args.preprocess)
         result = calibrate(
             ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
             folds=args.folds, decoder=args.decoder, seed=args.seed,
-            channel_names=ds.channel_names, progress=True, n_jobs=args.jobs,
+            channel_names=ds.channel_names, progress=bar.callback("delays"), n_jobs=args.jobs,
             band_width_hz=args.band_width,
         )
     except DatasetError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     except ValueError as exc:
         raise CliError(f"{args.input}: {exc}", EXIT_USAGE) from None
+    finally:
+        bar.close()
     subject = args.subject or args.input.name.split(".")[0]
     out = write_calibration_report(result, ds.epochs, ds.labels, args.output, subject=subject,
                                    extra={"input": str(args.input), "source": ds.source})

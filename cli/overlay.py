@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "workspace clear.",
     )
     p.add_argument("config", type=Path, help="session config naming the manipulator and camera")
-    p.add_argument("--output", type=Path, required=True, help="homography JSON to write")
+    p.add_argument("-o", "--output", type=Path, required=True, help="homography JSON to write")
     p.add_argument("--cells", type=_cells, help="reference cells, e.g. '0,3;3,0;0,-3;-3,0'")
     p.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (always with hardware)")

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from .main import CliError
+from errloop.core.recording import RECORDING_NAME
+
+from .main import EXIT_USAGE, CliError
 
 __all__ = ["register"]
 
@@ -16,8 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Grand averages, time-frequency, calibration and testing tables, route and "
         "target learning figures. Several run folders are aggregated per condition.",
     )
-    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
-    p.add_argument("--output", type=Path,
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="run folders (each with its session.xdf); other folders are skipped")
+    p.add_argument("-o", "--output", type=Path,
                    help="report folder (default: RUN_DIR/report, or ./report for several)")
     p.set_defaults(func=_report)
 
@@ -25,10 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _report(args: argparse.Namespace) -> int:
     from errloop.protocol.report import write_report
 
+    runs = [d for d in args.run_dirs if (d / RECORDING_NAME).is_file()]
     for d in args.run_dirs:
-        if not (d / "session.xdf").exists():
-            raise CliError(f"{d}: no session.xdf (not a run folder)", code=2)
-    out = args.output or (args.run_dirs[0] / "report" if len(args.run_dirs) == 1
-                          else Path("report"))
-    print(f"report: {write_report(args.run_dirs, out)}")
+        if d not in runs:
+            print(f"errloop report: skipping {d}: no {RECORDING_NAME} (not a run folder)",
+                  file=sys.stderr)
+    if not runs:
+        raise CliError("no run folder among the arguments", EXIT_USAGE)
+    out = args.output or (runs[0] / "report" if len(runs) == 1 else Path("report"))
+    print(f"report: {write_report(runs, out)}")
     return 0

@@ -3,13 +3,13 @@
 Runs on the PC next to the arm: receives authenticated commands from the control side
 (driver ``ur5+udp://``) and executes them on a backend (the MuJoCo UR5 for now). Binds
 127.0.0.1 unless told otherwise, stops the arm when the control side falls silent for the
-watchdog timeout, and prints what it rejected when it ends (Ctrl-C, SIGTERM, ``--run-for``).
+watchdog timeout, and prints what it rejected when it ends (Ctrl-C, SIGTERM, ``--seconds``);
+``-v`` logs every rejection.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import signal
 import sys
@@ -47,8 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(errloop_rtde.urscript playing on it) (default: %(default)s)")
     p.add_argument("--watchdog", type=float, metavar="S",
                    help="stop the arm after S s of silence (default: [robot] watchdog_s)")
-    p.add_argument("--run-for", type=float, metavar="S", help="exit after S seconds")
-    p.add_argument("-v", "--verbose", action="store_true", help="log every rejection")
+    p.add_argument("--seconds", "--run-for", type=float, metavar="S",
+                   help="exit after S seconds (--run-for: the old name)")
     p.set_defaults(func=_run)
 
 
@@ -79,8 +79,6 @@ def _bind(text: str) -> tuple[str, int]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s: %(message)s")
     key = _key(args)
     host, port = _bind(args.bind)
     config = load_config(args.config) if args.config else SessionConfig()
@@ -150,7 +148,7 @@ def _run(args: argparse.Namespace) -> int:
         try:
             while not done.wait(0.2):
                 server.check()
-                if args.run_for is not None and backend.now() - started >= args.run_for:
+                if args.seconds is not None and backend.now() - started >= args.seconds:
                     break
         except KeyboardInterrupt:
             pass

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 from errloop.core.calibration import CalibrationResult
 from errloop.core.config import load_config
-from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
+from errloop.protocol.session import Progress as SessionProgress
+from errloop.protocol.session import ResumeError, resume_session, run_session
 
 from .main import CliError
+from .progress import Progress
 
-__all__ = ["ProgressLine", "register"]
+__all__ = ["register", "session_progress"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,40 +31,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--ui", action="store_true",
                    help="serve the GUI (person's and operator's views; implies --realtime)")
-    p.add_argument("--output", type=Path, help="run folder (default: under session.output_dir)")
+    p.add_argument("-o", "--output", type=Path,
+                   help="run folder (default: under session.output_dir)")
     p.add_argument("--report", action="store_true", help="write the HTML report at the end")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
 
 
-class ProgressLine:
-    """One terminal line: phase, trial n of N, decoder accuracy so far, ETA (wall time)."""
+def session_progress(reporter: Progress) -> Callable[[SessionProgress], None]:
+    """The session's progress as the command's: phase, trial n of N, decoder accuracy, ETA."""
 
-    def __init__(self, stream=sys.stderr, min_interval: float = 0.1) -> None:
-        self.stream, self.min_interval = stream, min_interval
-        self._last = 0.0
-        self._phase_start: dict[str, tuple[float, int]] = {}
-        self.text = ""
-
-    def __call__(self, p: Progress) -> None:
-        now = time.monotonic()
-        group = "training" if p.phase == "training" else "testing"
-        start_t, start_n = self._phase_start.setdefault(group, (now, p.done - 1))
-        if now - self._last < self.min_interval and p.done < p.total:
-            return
-        self._last = now
-        rate = (p.done - start_n) / max(now - start_t, 1e-9)
-        eta = (p.total - p.done) / rate if rate > 0 else float("nan")
+    def on_progress(p: SessionProgress) -> None:
         acc = f"  decoder acc {p.accuracy:.2f}" if p.accuracy is not None else ""
-        self.text = (f"{p.phase:<16} trial {p.done:>4}/{p.total}{acc}  "
-                     f"session t {p.session_t:7.0f} s  ETA {eta:5.1f} s")
-        self.stream.write("\r" + self.text)
-        self.stream.flush()
+        reporter.update(p.done, p.total, f"{p.phase:<16} session t {p.session_t:.0f} s{acc}",
+                        group="training" if p.phase == "training" else "testing")
 
-    def close(self) -> None:
-        if self.text:
-            self.stream.write("\n")
-            self.stream.flush()
+    return on_progress
 
 
 def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bool:
@@ -83,22 +66,22 @@ def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bo
 def _run(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.resume is None):
         raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
-    line = None if args.quiet else ProgressLine()
+    reporter = Progress.for_args("run", args)
+    on_progress = session_progress(reporter)
     try:
         if args.resume is not None:
             try:
                 result = resume_session(args.resume, realtime=args.realtime or args.ui,
-                                        on_progress=line, ui=args.ui, review=ask_operator)
+                                        on_progress=on_progress, ui=args.ui, review=ask_operator)
             except ResumeError as exc:
                 raise CliError(str(exc), code=2) from None
         else:
             config = load_config(args.config)
             result = run_session(config, realtime=args.realtime or args.ui,
-                                 run_dir=args.output, on_progress=line, ui=args.ui,
+                                 run_dir=args.output, on_progress=on_progress, ui=args.ui,
                                  review=ask_operator)
     finally:
-        if line is not None:
-            line.close()
+        reporter.close()
     s = result.summary
     cal, acc = s["calibration"], s["decoder_accuracy"]
     line = f"training: {s['training_trials']} trials ({s['training_errors']} errors)"

@@ -13,6 +13,8 @@ import numpy as np
 from errloop.cli.main import EXIT_USAGE, CliError
 from errloop.core.config import LearningConfig, load_config, parse_config
 
+from .progress import Progress
+
 __all__ = ["parse_accuracies", "register"]
 
 EPILOG = """\
@@ -51,8 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="set a [learning] parameter (TOML value), repeatable")
     p.add_argument("--max-steps", type=int, default=10_000,
                    help="stop a simulation whose iteration takes this many steps")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--output", type=Path, help="output folder (default runs/study-<time>)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("-o", "--output", type=Path,
+                   help="output folder (default runs/study-<time>)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (-1 = all cores)")
     p.add_argument("--chunk", type=int, default=50,
                    help="simulations per condition in one vectorised batch (seeds are per "
@@ -63,7 +66,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
 
@@ -114,8 +116,6 @@ def _learning(args: argparse.Namespace) -> tuple[LearningConfig, int | None, str
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from errloop.sims.study import Condition, StudySettings, run_study
     from errloop.sims.study_report import comparison_table, write_outputs
 
@@ -143,17 +143,12 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     out_dir = args.output or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-    bar = tqdm(desc="study", unit="iteration", unit_scale=True, disable=args.quiet,
-               file=sys.stderr)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
-
+    bar = Progress.for_args("study", args)
     start = time.perf_counter()
     try:
         result = run_study(settings, conditions, args.seed, chunk=args.chunk, n_jobs=args.jobs,
-                           scheduler=args.scheduler, engine=args.engine, progress=progress,
+                           scheduler=args.scheduler, engine=args.engine,
+                           progress=bar.callback("iterations"),
                            connect_timeout=args.connect_timeout)
     except OSError as exc:
         if args.scheduler is None:

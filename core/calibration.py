@@ -23,7 +23,7 @@ same way, at that delay.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -232,7 +232,7 @@ def calibrate(
     channel_names: Sequence[str] | None = None,
     time_step: int = 4,
     band_width_hz: float = 2.0,
-    progress: bool = False,
+    progress: Callable[[int, int], None] | None = None,
     n_jobs: int = 1,
 ) -> CalibrationResult:
     """Cross-validate every decoder at every delay; fit the best one at its best delay.
@@ -240,7 +240,8 @@ def calibrate(
     ``decoder`` is a name from :data:`~errloop.core.decoding.DECODERS`, a sequence of names,
     or ``"best"`` (the paper's SVM against xDAWN + tangent space). ``time_step`` and
     ``band_width_hz`` set the paper-feature counts (4 and 2.0 Hz give 51 + 4 per channel).
-    ``n_jobs`` delays are cross-validated in parallel threads (results do not depend on it).
+    ``n_jobs`` delays are cross-validated in parallel threads (results do not depend on it);
+    ``progress(done, total)`` hears of each delay done.
     """
     delays = [float(d) for d in delays]
     epochs, labels, names = _check_inputs(
@@ -285,13 +286,11 @@ def calibrate(
     runs = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(
         delayed(one_delay)(d) for d in delays
     )
-    if progress:
-        from tqdm import tqdm
-
-        runs = tqdm(runs, total=len(delays), desc="calibrating", unit="delay")
     for i, per_decoder in enumerate(runs):
         for name, row in per_decoder.items():
             results[name][i] = row
+        if progress is not None:
+            progress(i + 1, len(delays))
 
     scores = {
         name: DelayScores(name, np.array(delays), r[:, 0], r[:, 1], r[:, 2], r[:, 3])

@@ -403,10 +403,29 @@ class VirtualClock(Clock):
             return me.woken_by_event
 
     def _await_baton(self, me: _Participant) -> None:
-        while self._active is not me and me.aborted is None:
-            self._cond.wait()
+        try:
+            while self._active is not me and me.aborted is None:
+                self._cond.wait()
+        except BaseException:  # Ctrl-C while waiting: take the baton back, then raise
+            self._reclaim_baton(me)
+            raise
         if me.aborted is not None:
             raise me.aborted
+
+    def _reclaim_baton(self, me: _Participant) -> None:
+        """Make ``me`` runnable now and wait for the baton (KeyboardInterrupt lands here).
+
+        The interrupted participant then unwinds holding the baton, so its clean-up
+        (``finally`` blocks that stop tasks and close devices) still runs on the clock.
+        """
+        if self._active is me or me.aborted is not None:
+            return
+        if me.waiting:
+            me.deadline, me.event, me.ticket = self._now, None, -1
+        if self._active is None:
+            self._schedule()
+        while self._active is not me and me.aborted is None:
+            self._cond.wait()
 
     def _leave(self) -> None:
         with self._cond:

@@ -446,7 +446,7 @@ def _robot_checks(config: SessionConfig, where: Any) -> list[str]:
 
 
 def load_config(path: str | Path) -> SessionConfig:
-    """Read and validate a session TOML file."""
+    """Read and validate a session TOML file; an empty file is an error, not the defaults."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -454,4 +454,7 @@ def load_config(path: str | Path) -> SessionConfig:
         raise ConfigError([f"{p}: no such config file"]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"{p}: cannot read: {exc}"]) from None
+    if all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines()):
+        raise ConfigError([f"{p}: the config file is empty (a session needs at least its "
+                           "[devices] or [session]; see configs/sim.toml)"])
     return parse_config(text, source=str(p))

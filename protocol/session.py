@@ -456,10 +456,18 @@ def run_session(
     run_dir = run_dir or make_run_dir(config)
     if (run_dir / RECORDING_NAME).exists():
         raise FileExistsError(f"{run_dir} already holds a recording; use resume to continue it")
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / "config.json", config.to_dict())
-    summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
-                       review=review, control_hook=control_hook, resume=None, ui=ui)
+    try:
+        summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
+                           review=review, control_hook=control_hook, resume=None, ui=ui)
+    except BaseException:
+        if not (run_dir / RECORDING_NAME).exists():  # it never started: leave nothing behind
+            (run_dir / "config.json").unlink(missing_ok=True)
+            if created and not any(run_dir.iterdir()):
+                run_dir.rmdir()
+        raise
     return RunResult(run_dir=run_dir, summary=summary)
 
 

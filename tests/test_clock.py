@@ -1,5 +1,6 @@
 import itertools
 import math
+import signal
 import threading
 import time
 
@@ -127,3 +128,27 @@ def test_wall_clock_sleep_wait_and_timers():
     assert clock.wait(event, timeout=5.0)
     task = clock.spawn(lambda: 42, "answer")
     assert clock.join(task, timeout=5.0) == 42
+
+
+def test_ctrl_c_while_waiting_unwinds_holding_the_baton():
+    """SIGINT lands in the main participant while another runs: its clean-up still works."""
+    clock = VirtualClock()
+    stop = clock.new_event()
+    main_thread = threading.main_thread().ident
+    ticks = []
+
+    def worker():
+        clock.sleep(1.0)
+        signal.pthread_kill(main_thread, signal.SIGINT)
+        while not clock.wait(stop, 0.1):
+            ticks.append(clock.now())
+
+    with pytest.raises(KeyboardInterrupt) as info, clock.participant():
+        task = clock.spawn(worker, "worker")
+        try:
+            clock.sleep(1000.0)
+        finally:
+            stop.set()
+            clock.join(task, timeout=10.0)  # raised "runs without holding the baton" before
+    assert info.value.__context__ is None and task.done and task.error is None
+    assert clock.now() < 1000.0

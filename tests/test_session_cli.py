@@ -5,22 +5,24 @@ import io
 import pytest
 
 from errloop.cli.main import main
-from errloop.cli.run import ProgressLine, ask_operator
+from errloop.cli.progress import Progress
+from errloop.cli.run import ask_operator, session_progress
 from errloop.core.config import parse_config
 from errloop.core.recording import load_recording
-from errloop.protocol.session import Progress, run_session
+from errloop.protocol.session import Progress as SessionProgress
+from errloop.protocol.session import run_session
 
 
 def test_progress_line_shows_phase_trial_accuracy_eta():
     out = io.StringIO()
-    line = ProgressLine(out, min_interval=0.0)
-    line(Progress("training", 1, 600, 2.5))
-    line(Progress("route_learning", 10, 600, 1600.0, accuracy=0.75))
-    line.close()
+    line = session_progress(Progress("run", out, live=True, min_interval=0.0))
+    line(SessionProgress("training", 1, 600, 2.5))
+    line(SessionProgress("route_learning", 10, 600, 1600.0, accuracy=0.75))
     text = out.getvalue()
-    assert "training" in text and "trial    1/600" in text
-    assert "route_learning" in text and "trial   10/600" in text and "decoder acc 0.75" in text
-    assert "ETA" in text and text.endswith("\n")
+    assert text.startswith("\r") and "\n" not in text
+    assert "training" in text and "1/600" in text
+    assert "route_learning" in text and "10/600" in text and "decoder acc 0.75" in text
+    assert "ETA" in text
 
 
 @pytest.mark.timeout(180)
