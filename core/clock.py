@@ -398,7 +398,11 @@ class VirtualClock(Clock):
             me.waiting, me.deadline, me.event = True, deadline, event
             me.ticket, me.woken_by_event = next(self._seq), False
             self._active = None
-            self._schedule()
+            try:
+                self._schedule()
+            except BaseException:  # Ctrl-C while handing the baton on
+                self._reclaim_baton(me)
+                raise
             self._await_baton(me)
             return me.woken_by_event
 
@@ -424,6 +428,7 @@ class VirtualClock(Clock):
             me.deadline, me.event, me.ticket = self._now, None, -1
         if self._active is None:
             self._schedule()
+        self._cond.notify_all()  # in case the interrupt cut a hand-over short
         while self._active is not me and me.aborted is None:
             self._cond.wait()
 
@@ -453,7 +458,7 @@ class VirtualClock(Clock):
                 self._now = max(self._now, t)
                 try:
                     callback()
-                except BaseException as exc:
+                except Exception as exc:  # a KeyboardInterrupt is the participant's
                     self._timer_error = self._timer_error or exc
                     self._abort_all(TaskFailed(f"a clock timer callback failed: {exc!r}"))
                     return

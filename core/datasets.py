@@ -17,6 +17,7 @@ as ``from_mne_raw`` does, is better because per-epoch filtering starts from rest
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,7 +80,7 @@ def load_npz(path: str | os.PathLike[str], preprocess: bool = False) -> ErrPData
     try:
         with np.load(path, allow_pickle=False) as data:
             contents = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise DatasetError(f"{path}: cannot read as .npz without pickle ({exc})") from None
     missing = [k for k in ("epochs", "labels", "sampling_rate") if k not in contents]
     if missing:

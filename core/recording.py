@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from .events import ErrPDecision, Event, VibrationStarted
-from .xdf import StreamSpec, XdfWriter
+from .xdf import StreamSpec, XdfError, XdfWriter, load_xdf
 
 __all__ = ["RECORDING_NAME", "Recording", "SessionRecorder", "load_recording", "write_json_atomic"]
 
@@ -156,11 +156,16 @@ def _supersede(rows: list[tuple[float, dict[str, Any]]],
 
 
 def load_recording(path: Path) -> Recording:
-    """Read a session file (complete, or cut short by a crash)."""
-    import pyxdf
+    """Read a session file (complete, or cut short by a crash); XdfError when damaged."""
+    streams, header, _ = load_xdf(path, synchronize_clocks=False, dejitter_timestamps=False)
+    try:
+        return _recording(streams, header)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:  # JSON, missing streams
+        raise XdfError(f"{path}: not a readable session recording "
+                       f"({type(exc).__name__}: {exc})") from exc
 
-    streams, header = pyxdf.load_xdf(str(path), synchronize_clocks=False,
-                                     dejitter_timestamps=False)
+
+def _recording(streams: list[dict[str, Any]], header: dict[str, Any]) -> Recording:
     by_name = {s["info"]["name"][0]: s for s in streams}
     eeg = by_name["EEG"]
     channels = [c["label"][0] for c in eeg["info"]["desc"][0]["channels"][0]["channel"]]

@@ -21,11 +21,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 from xml.sax.saxutils import escape, unescape
 
 import numpy as np
 
-__all__ = ["BOUNDARY_UUID", "StreamSpec", "XdfError", "XdfWriter", "scan_chunks", "valid_length"]
+__all__ = ["BOUNDARY_UUID", "StreamSpec", "XdfCheck", "XdfError", "XdfWriter", "check_xdf",
+           "load_xdf", "scan_chunks", "valid_length"]
 
 MAGIC = b"XDF:"
 TAG_FILE_HEADER, TAG_STREAM_HEADER, TAG_SAMPLES, TAG_CLOCK_OFFSET = 1, 2, 3, 4
@@ -390,3 +392,162 @@ def valid_length(path: Path) -> int:
     while (end := _chunk_end(data, pos)) is not None:
         pos = end[1]
     return pos
+
+
+# ----------------------------------------------------------------------------- reading
+
+_TAG_NAMES = {TAG_FILE_HEADER: "FileHeader", TAG_STREAM_HEADER: "StreamHeader",
+              TAG_SAMPLES: "Samples", TAG_CLOCK_OFFSET: "ClockOffset",
+              TAG_BOUNDARY: "Boundary", TAG_STREAM_FOOTER: "StreamFooter"}
+
+
+@dataclass(frozen=True)
+class XdfCheck:
+    """What :func:`check_xdf` found: where the readable part ends, and whether it is whole."""
+
+    valid_length: int  # bytes up to the end of the last complete chunk
+    size: int  # bytes in the file
+    streams: int  # stream headers
+    chunks: int
+
+    @property
+    def incomplete(self) -> bool:
+        """The file ends in a torn chunk (a crash or a copy cut short), cut off on reading."""
+        return self.valid_length < self.size
+
+
+def _xml(raw: bytes, at: int, what: str) -> ElementTree.Element:
+    try:
+        return ElementTree.fromstring(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ElementTree.ParseError) as exc:
+        raise XdfError(f"{what} at byte {at}: not valid XML ({exc})") from None
+
+
+def _stream_format(info: ElementTree.Element, at: int) -> tuple[int, str]:
+    try:
+        count = int(info.findtext("channel_count", ""))
+        fmt = info.findtext("channel_format", "")
+        float(info.findtext("nominal_srate", ""))
+    except ValueError as exc:
+        raise XdfError(f"StreamHeader at byte {at}: bad channel_count or nominal_srate "
+                       f"({exc})") from None
+    if count < 1 or (fmt != "string" and fmt not in _NUMERIC):
+        raise XdfError(f"StreamHeader at byte {at}: channel_count {count} / channel_format "
+                       f"{fmt!r} not usable")
+    return count, fmt
+
+
+def _varint(data: bytes, pos: int, end: int, at: int) -> tuple[int, int]:
+    nbytes = data[pos] if pos < end else 0
+    fmt = {1: "<B", 4: "<I", 8: "<Q"}.get(nbytes)
+    if fmt is None or pos + 1 + nbytes > end:
+        raise XdfError(f"Samples chunk at byte {at}: bad length field at byte {pos}")
+    return struct.unpack_from(fmt, data, pos + 1)[0], pos + 1 + nbytes
+
+
+def _check_samples(data: bytes, start: int, end: int, at: int, count: int, fmt: str) -> None:
+    """Decode every sample of a Samples chunk (content ``data[start:end]``)."""
+    n, pos = _varint(data, start, end, at)
+    value_bytes = 0 if fmt == "string" else count * np.dtype(_NUMERIC[fmt]).itemsize
+    size = 9 + value_bytes
+    if fmt != "string" and n * size == end - pos and (
+            n == 0 or np.all(np.frombuffer(data, np.uint8, n * size, pos)[::size] == 8)):
+        return  # every sample stamped: the writer's own layout, checked at once
+    for _ in range(n):
+        if pos >= end or data[pos] not in (0, 8):
+            raise XdfError(f"Samples chunk at byte {at}: bad timestamp field at byte {pos}")
+        pos += 1 + data[pos]
+        if fmt == "string":
+            for _ in range(count):
+                length, pos = _varint(data, pos, end, at)
+                try:
+                    data[pos : pos + length].decode("utf-8")
+                except UnicodeDecodeError:
+                    raise XdfError(f"Samples chunk at byte {at}: a string at byte {pos} is "
+                                   "not UTF-8") from None
+                pos += length
+        else:
+            pos += value_bytes
+        if pos > end:
+            raise XdfError(f"Samples chunk at byte {at}: {n} samples do not fit its length")
+    if pos != end:
+        raise XdfError(f"Samples chunk at byte {at}: {end - pos} bytes left after {n} samples")
+
+
+def check_xdf(data: bytes, name: str = "XDF") -> XdfCheck:
+    """Check every chunk of an XDF file's bytes; :class:`XdfError` names what and the offset.
+
+    A torn last chunk is not an error (the file is :attr:`XdfCheck.incomplete`); anything
+    else that a reader could trip over is: a bad length, an unknown tag, XML that does not
+    parse, samples of an undeclared stream or that do not decode.
+    """
+    if data[:4] != MAGIC:
+        raise XdfError(f"{name}: not an XDF file (no 'XDF:' magic at byte 0)")
+    formats: dict[int, tuple[int, str]] = {}
+    pos, chunks = 4, 0
+    while pos < len(data):
+        nbytes = data[pos]
+        if nbytes not in (1, 4, 8):
+            raise XdfError(f"{name}: bad chunk length field at byte {pos}")
+        if pos + 1 + nbytes > len(data):
+            break  # torn
+        length = struct.unpack_from({1: "<B", 4: "<I", 8: "<Q"}[nbytes], data, pos + 1)[0]
+        tag_at = pos + 1 + nbytes
+        end = tag_at + length
+        if length < 2:
+            raise XdfError(f"{name}: chunk at byte {pos} is shorter than its tag")
+        if end > len(data):
+            break  # torn
+        tag = struct.unpack_from("<H", data, tag_at)[0]
+        what = f"{name}: {_TAG_NAMES.get(tag, 'chunk')}"
+        body = tag_at + 2
+        if tag not in _TAG_NAMES:
+            raise XdfError(f"{name}: unknown chunk tag {tag} at byte {pos}")
+        if (chunks == 0) != (tag == TAG_FILE_HEADER):
+            raise XdfError(f"{what} at byte {pos}: the file must start with one FileHeader")
+        if tag in (TAG_STREAM_HEADER, TAG_SAMPLES, TAG_CLOCK_OFFSET, TAG_STREAM_FOOTER):
+            if end - body < 4:
+                raise XdfError(f"{what} at byte {pos}: no stream id")
+            stream_id = struct.unpack_from("<I", data, body)[0]
+            known = stream_id in formats
+            if tag == TAG_STREAM_HEADER and known:
+                raise XdfError(f"{what} at byte {pos}: stream {stream_id} declared twice")
+            if tag != TAG_STREAM_HEADER and not known:
+                raise XdfError(f"{what} at byte {pos}: stream {stream_id} was never declared")
+        if tag == TAG_FILE_HEADER:
+            _xml(data[body:end], pos, what)
+        elif tag == TAG_STREAM_HEADER:
+            formats[stream_id] = _stream_format(_xml(data[body + 4 : end], pos, what), pos)
+        elif tag == TAG_SAMPLES:
+            _check_samples(data, body + 4, end, pos, *formats[stream_id])
+        elif tag == TAG_CLOCK_OFFSET and end - body != 20:
+            raise XdfError(f"{what} at byte {pos}: {end - body} bytes, expected 20")
+        elif tag == TAG_BOUNDARY and data[body:end] != BOUNDARY_UUID:
+            raise XdfError(f"{what} at byte {pos}: not the boundary signature")
+        elif tag == TAG_STREAM_FOOTER:
+            _xml(data[body + 4 : end], pos, what)
+        chunks += 1
+        pos = end
+    if chunks == 0:
+        raise XdfError(f"{name}: no complete FileHeader (the file ends at byte {len(data)})")
+    return XdfCheck(valid_length=pos, size=len(data), streams=len(formats), chunks=chunks)
+
+
+def load_xdf(path: Path, **kwargs: Any) -> tuple[list[dict[str, Any]], dict[str, Any], XdfCheck]:
+    """``pyxdf.load_xdf`` of a file that :func:`check_xdf` passed (a torn tail cut off).
+
+    Returns pyxdf's streams and header and the check, whose ``incomplete`` says whether the
+    file was cut short. A damaged file raises :class:`XdfError` with the byte offset.
+    """
+    import io
+
+    import pyxdf
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise XdfError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    check = check_xdf(data, str(path))
+    streams, header = pyxdf.load_xdf(io.BytesIO(data[: check.valid_length]), **kwargs)
+    return streams, header, check

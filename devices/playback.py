@@ -28,6 +28,7 @@ import numpy as np
 
 from errloop.core.events import DeviceCondition
 from errloop.core.recording import RECORDING_NAME
+from errloop.core.xdf import XdfError, load_xdf
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -66,9 +67,7 @@ def _from_npz(path: Path) -> Recording:
 
 
 def _from_xdf(path: Path) -> Recording:
-    import pyxdf
-
-    streams, _ = pyxdf.load_xdf(str(path))
+    streams, _, _ = load_xdf(path)
     for stream in streams:
         info = stream["info"]
         if info["type"][0].lower() == "eeg" and len(stream["time_stamps"]):
@@ -186,7 +185,7 @@ class PlaybackAmplifier(Amplifier):
     def _open(self, timeout: float) -> None:
         try:
             self.channel_names  # noqa: B018 - loads the recording
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, XdfError) as exc:
             raise DeviceError(f"{self.name}: {exc}") from exc
         rec = self._rec()
         self._rel = rec.timestamps - rec.timestamps[0]
