@@ -423,31 +423,32 @@ def _xml(raw: bytes, at: int, what: str) -> ElementTree.Element:
         raise XdfError(f"{what} at byte {at}: not valid XML ({exc})") from None
 
 
-def _stream_format(info: ElementTree.Element, at: int) -> tuple[int, str]:
+def _stream_format(info: ElementTree.Element, what: str) -> tuple[int, str]:
     try:
         count = int(info.findtext("channel_count", ""))
         fmt = info.findtext("channel_format", "")
         float(info.findtext("nominal_srate", ""))
     except ValueError as exc:
-        raise XdfError(f"StreamHeader at byte {at}: bad channel_count or nominal_srate "
+        raise XdfError(f"{what}: bad channel_count or nominal_srate "
                        f"({exc})") from None
     if count < 1 or (fmt != "string" and fmt not in _NUMERIC):
-        raise XdfError(f"StreamHeader at byte {at}: channel_count {count} / channel_format "
+        raise XdfError(f"{what}: channel_count {count} / channel_format "
                        f"{fmt!r} not usable")
     return count, fmt
 
 
-def _varint(data: bytes, pos: int, end: int, at: int) -> tuple[int, int]:
+def _varint(data: bytes, pos: int, end: int, what: str) -> tuple[int, int]:
     nbytes = data[pos] if pos < end else 0
     fmt = {1: "<B", 4: "<I", 8: "<Q"}.get(nbytes)
     if fmt is None or pos + 1 + nbytes > end:
-        raise XdfError(f"Samples chunk at byte {at}: bad length field at byte {pos}")
+        raise XdfError(f"{what}: bad length field at byte {pos}")
     return struct.unpack_from(fmt, data, pos + 1)[0], pos + 1 + nbytes
 
 
-def _check_samples(data: bytes, start: int, end: int, at: int, count: int, fmt: str) -> None:
+def _check_samples(data: bytes, start: int, end: int, what: str, count: int,
+                   fmt: str) -> None:
     """Decode every sample of a Samples chunk (content ``data[start:end]``)."""
-    n, pos = _varint(data, start, end, at)
+    n, pos = _varint(data, start, end, what)
     value_bytes = 0 if fmt == "string" else count * np.dtype(_NUMERIC[fmt]).itemsize
     size = 9 + value_bytes
     if fmt != "string" and n * size == end - pos and (
@@ -455,23 +456,23 @@ def _check_samples(data: bytes, start: int, end: int, at: int, count: int, fmt: 
         return  # every sample stamped: the writer's own layout, checked at once
     for _ in range(n):
         if pos >= end or data[pos] not in (0, 8):
-            raise XdfError(f"Samples chunk at byte {at}: bad timestamp field at byte {pos}")
+            raise XdfError(f"{what}: bad timestamp field at byte {pos}")
         pos += 1 + data[pos]
         if fmt == "string":
             for _ in range(count):
-                length, pos = _varint(data, pos, end, at)
+                length, pos = _varint(data, pos, end, what)
                 try:
                     data[pos : pos + length].decode("utf-8")
                 except UnicodeDecodeError:
-                    raise XdfError(f"Samples chunk at byte {at}: a string at byte {pos} is "
+                    raise XdfError(f"{what}: a string at byte {pos} is "
                                    "not UTF-8") from None
                 pos += length
         else:
             pos += value_bytes
         if pos > end:
-            raise XdfError(f"Samples chunk at byte {at}: {n} samples do not fit its length")
+            raise XdfError(f"{what}: {n} samples do not fit its length")
     if pos != end:
-        raise XdfError(f"Samples chunk at byte {at}: {end - pos} bytes left after {n} samples")
+        raise XdfError(f"{what}: {end - pos} bytes left after {n} samples")
 
 
 def check_xdf(data: bytes, name: str = "XDF") -> XdfCheck:
@@ -517,9 +518,10 @@ def check_xdf(data: bytes, name: str = "XDF") -> XdfCheck:
         if tag == TAG_FILE_HEADER:
             _xml(data[body:end], pos, what)
         elif tag == TAG_STREAM_HEADER:
-            formats[stream_id] = _stream_format(_xml(data[body + 4 : end], pos, what), pos)
+            formats[stream_id] = _stream_format(_xml(data[body + 4 : end], pos, what),
+                                                f"{what} at byte {pos}")
         elif tag == TAG_SAMPLES:
-            _check_samples(data, body + 4, end, pos, *formats[stream_id])
+            _check_samples(data, body + 4, end, f"{what} at byte {pos}", *formats[stream_id])
         elif tag == TAG_CLOCK_OFFSET and end - body != 20:
             raise XdfError(f"{what} at byte {pos}: {end - body} bytes, expected 20")
         elif tag == TAG_BOUNDARY and data[body:end] != BOUNDARY_UUID:

@@ -148,3 +148,26 @@ def test_ctrl_c_in_virtual_time_is_one_line_and_exit_130(tmp_path):
     assert_one_line(r, 130, "interrupted")
     assert "baton" not in err
     assert_no_config_only_folder(tmp_path)
+
+
+def test_report_on_a_damaged_recording_names_the_offset(tmp_path, recorded_run):
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    data = bytearray((recorded_run / "session.xdf").read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 40] = b"\xff" * 40
+    (damaged / "session.xdf").write_bytes(bytes(data))
+    line = assert_one_line(errloop("report", str(damaged), "-o", "out", cwd=tmp_path), 1,
+                           str(damaged / "session.xdf"), "at byte ")
+    assert int(line.split("at byte ")[1].split(":")[0]) <= middle + 40
+    assert not (tmp_path / "out").exists()
+
+
+def test_report_on_a_recording_cut_short_still_reports(tmp_path, recorded_run):
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    data = (recorded_run / "session.xdf").read_bytes()
+    (cut / "session.xdf").write_bytes(data[: len(data) * 2 // 3])
+    r = errloop("report", str(cut), "-o", "out", "-q", cwd=tmp_path)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert (tmp_path / "out" / "index.html").exists()
