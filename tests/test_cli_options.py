@@ -109,3 +109,18 @@ def test_report_skips_folders_that_are_not_runs(tmp_path, capsys):
                    f"errloop report: skipping {tmp_path / 'absent'}: no session.xdf "
                    "(not a run folder)",
                    "errloop report: no run folder among the arguments"]
+
+
+def test_run_into_a_log_writes_plain_progress_lines(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[session]\noutput_dir = "{tmp_path}"\n[training]\ntrials = 8\n'
+                   '[testing]\ntrials = 0\n')
+    r = subprocess.run([sys.executable, "-m", "errloop.cli", "run", str(cfg)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    assert "\r" not in r.stderr and "INFO|" not in r.stderr
+    progress = [line for line in r.stderr.splitlines() if line.startswith("run: ")]
+    assert progress and progress[-1].startswith("run: training") and " 8/8 " in progress[-1]
+    quiet = subprocess.run([sys.executable, "-m", "errloop.cli", "run", str(cfg), "-q"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
