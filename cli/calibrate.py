@@ -21,6 +21,8 @@ from errloop.core.decoding import DECODERS
 from errloop.core.model_io import save_model
 from errloop.core.recording import RECORDING_NAME
 
+from .progress import Progress
+
 __all__ = ["register"]
 
 
@@ -58,19 +60,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    bar = Progress.for_args("calibrate", args)
     try:
         ds = load_dataset(args.input, args.error_event, args.preprocess,
                           epoch_s=max(args.delays) + args.window)
         result = calibrate(
             ds.epochs, ds.labels, ds.sampling_rate, delays=args.delays, window_s=args.window,
             folds=args.folds, decoder=args.decoder, seed=args.seed,
-            channel_names=ds.channel_names, progress=True, n_jobs=args.jobs,
+            channel_names=ds.channel_names, progress=bar.callback("delays"), n_jobs=args.jobs,
             band_width_hz=args.band_width,
         )
     except DatasetError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     except ValueError as exc:
         raise CliError(f"{args.input}: {exc}", EXIT_USAGE) from None
+    finally:
+        bar.close()
     if ds.rejected:
         print(f"{len(ds.rejected)} trial(s) left out (window incomplete or across a gap)")
     named = args.input.parent if args.input.name == RECORDING_NAME else args.input

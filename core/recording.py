@@ -23,7 +23,7 @@ import numpy as np
 from .eeg_header import eeg_stream_spec
 from .event_labels import event_label
 from .events import ErrPDecision, Event, VibrationStarted
-from .xdf import StreamSpec, XdfWriter
+from .xdf import StreamSpec, XdfError, XdfWriter, load_xdf
 
 __all__ = ["EEG_STREAM_KEY", "EVENTS_JSON", "RECORDING_NAME", "Recording", "SessionRecorder",
            "eeg_stream", "load_recording", "write_json_atomic"]
@@ -186,11 +186,16 @@ def eeg_stream(streams: Sequence[dict[str, Any]], header: dict[str, Any]) -> dic
 
 
 def load_recording(path: Path) -> Recording:
-    """Read a session file (complete, or cut short by a crash)."""
-    import pyxdf
+    """Read a session file (complete, or cut short by a crash); XdfError when damaged."""
+    streams, header, _ = load_xdf(path, synchronize_clocks=False, dejitter_timestamps=False)
+    try:
+        return _recording(streams, header)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:  # JSON, missing streams
+        raise XdfError(f"{path}: not a readable session recording "
+                       f"({type(exc).__name__}: {exc})") from exc
 
-    streams, header = pyxdf.load_xdf(str(path), synchronize_clocks=False,
-                                     dejitter_timestamps=False)
+
+def _recording(streams: list[dict[str, Any]], header: dict[str, Any]) -> Recording:
     by_name = {s["info"]["name"][0]: s for s in streams}
     eeg = eeg_stream(streams, header)
     channels = [c["label"][0] for c in eeg["info"]["desc"][0]["channels"][0]["channel"]]

@@ -28,6 +28,7 @@ import numpy as np
 
 from errloop.core.events import DeviceCondition
 from errloop.core.recording import EEG_STREAM_KEY, RECORDING_NAME, eeg_stream
+from errloop.core.xdf import XdfError, load_xdf
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -66,9 +67,7 @@ def _from_npz(path: Path) -> Recording:
 
 
 def _from_xdf(path: Path) -> Recording:
-    import pyxdf
-
-    streams, header = pyxdf.load_xdf(str(path))
+    streams, header, _ = load_xdf(path)
     session = EEG_STREAM_KEY in header["info"]  # a session's header names its EEG stream
     for stream in [eeg_stream(streams, header)] if session else streams:
         info = stream["info"]
@@ -187,7 +186,7 @@ class PlaybackAmplifier(Amplifier):
     def _open(self, timeout: float) -> None:
         try:
             self.channel_names  # noqa: B018 - loads the recording
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, XdfError) as exc:
             raise DeviceError(f"{self.name}: {exc}") from exc
         rec = self._rec()
         self._rel = rec.timestamps - rec.timestamps[0]
