@@ -37,7 +37,12 @@ def test_every_command_takes_the_common_flags(flags):
                                  and a.nargs in (None, "+"))
         required = [arg for a in parser._actions if a.required and a.option_strings
                     for arg in (a.option_strings[:1] if a.nargs == 0
-                                else (a.option_strings[0], "1"))]
+                                else (a.option_strings[0], str(next(iter(a.choices or ["1"])))))]
+        for group in parser._mutually_exclusive_groups:  # one of a required group, e.g. config
+            first = group._group_actions[0]
+            if group.required and first.option_strings:
+                required += first.option_strings[:1] if first.nargs == 0 else [
+                    first.option_strings[0], "1"]
         parser.parse_args([*positional, *required, *flags])
 
 
