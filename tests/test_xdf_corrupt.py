@@ -32,7 +32,6 @@ def recording(tmp_path_factory) -> bytes:
         rec.snapshot(t[-1], {"phase": "training", "trial": k})
         rec.writer.flush(sync=False)
     rec.event(PhaseChanged(t=3.0, phase="done"))
-    rec.clock_offsets(3.0, {"EEG": 0.0, "robot": 0.0})
     rec.close()
     return path.read_bytes()
 
@@ -63,7 +62,7 @@ def _corrupt(data: bytes, rng: np.random.Generator) -> bytes:
 
 def test_the_intact_recording_loads_whole(tmp_path, recording):
     streams, _, check = _load(tmp_path, recording)
-    assert not check.incomplete and len(streams) == 6
+    assert not check.incomplete and len(streams) == check.streams == 7  # every stream written
 
 
 @pytest.mark.parametrize("seed", range(4))
