@@ -54,6 +54,8 @@ COMMAND_INPUTS = (prog.CMD_SEQ, prog.CMD_KIND, *prog.TARGET, prog.DURATION)
 HEARTBEAT_HZ = 50.0
 #: Slowest state stream that still carries enough heartbeats (they are sent on packages).
 MIN_FREQUENCY = 20.0
+#: ``runtime_state`` of a paused program (a safety stop pauses it; the dashboard plays it).
+RUNTIME_PAUSED = 4
 
 _EMERGENCY_BITS = (
     (1 << SafetyMode.BIT_SYSTEM_EMERGENCY_STOPPED)
@@ -195,28 +197,56 @@ class URProgramLink:
         return safety_from_bits(self.state()["safety_status_bits"])
 
     def unlock_protective_stop(self) -> None:
-        """Ask the dashboard server to unlock; raises with the controller's refusal."""
+        """Ask the dashboard server to unlock, then play the program the stop paused.
+
+        Raises with the controller's refusal. Commands written while the program was paused
+        are superseded by a stop before it plays again, so no stale move runs on resume.
+        """
+        reply = self.dashboard("unlock protective stop")
+        if not reply.startswith("Protective stop releasing"):
+            raise DeviceError(f"{self.host}: protective stop not unlocked: {reply!r}")
+        try:
+            state = self.client.wait_for(
+                lambda v: safety_from_bits(v["safety_status_bits"]) is SafetyState.NORMAL,
+                self.timeout,
+            )
+        except TimeoutError:
+            raise DeviceError(f"{self.host}: still safety-stopped after unlocking") from None
+        if state["runtime_state"] == RUNTIME_PAUSED:
+            self._resume()
+
+    def _resume(self) -> None:
+        with self._cmd_lock:
+            self._seq = max(self._seq, int(self.state()[prog.OUT_ACK])) + 1
+            seq = self._seq
+            values: dict[str, Any] = {prog.CMD_SEQ: seq, prog.CMD_KIND: prog.Command.STOP}
+            values.update({n: 0.0 for n in prog.TARGET})
+            values[prog.DURATION] = 0.0
+            self.client.send(0, values)
+            reply = self.dashboard("play")
+            if not reply.startswith("Starting program"):
+                raise DeviceError(f"{self.host}: the paused program did not play: {reply!r}")
+            try:
+                self.client.wait_for(lambda v: v[prog.OUT_ACK] == seq, self.timeout)
+            except TimeoutError:
+                raise DeviceError(
+                    f"{self.host}: the program did not resume within {self.timeout} s"
+                ) from None
+
+    def dashboard(self, command: str) -> str:
+        """One dashboard server command (port 29999) and its reply line."""
         try:
             with socket.create_connection(
                 (self.host, self.dashboard_port), timeout=self.timeout
             ) as sock:
                 reader = sock.makefile("rb")
                 reader.readline()  # "Connected: Universal Robots Dashboard Server"
-                sock.sendall(b"unlock protective stop\n")
-                reply = reader.readline().decode("ascii", "replace").strip()
+                sock.sendall(command.encode("ascii") + b"\n")
+                return reader.readline().decode("ascii", "replace").strip()
         except OSError as exc:
             raise DeviceError(
                 f"{self.host}:{self.dashboard_port}: dashboard server unreachable: {exc}"
             ) from exc
-        if not reply.startswith("Protective stop releasing"):
-            raise DeviceError(f"{self.host}: protective stop not unlocked: {reply!r}")
-        try:
-            self.client.wait_for(
-                lambda v: safety_from_bits(v["safety_status_bits"]) is SafetyState.NORMAL,
-                self.timeout,
-            )
-        except TimeoutError:
-            raise DeviceError(f"{self.host}: still safety-stopped after unlocking") from None
 
 
 class UR5RTDE(Manipulator):
@@ -418,7 +448,11 @@ class UR5RTDE(Manipulator):
                 events.append(MovementOnset(t=t_event, trial=trial, cell=cell))
             status = values[prog.OUT_STATUS]
             arrived = values[prog.OUT_DONE] >= seq and status != prog.Status.MOVING
-            halted = status in (prog.Status.STOPPED, prog.Status.WATCHDOG_STOPPED)
+            # a safety stop pauses the program, whose status stays "moving": the move is over
+            halted = (
+                status in (prog.Status.STOPPED, prog.Status.WATCHDOG_STOPPED)
+                or safety is not SafetyState.NORMAL
+            )
             if arrived:
                 self._cell = cell if cell != (-1, -1) else None
                 events.append(ArrivalEvent(t=t_event, trial=trial, cell=cell))

@@ -19,6 +19,8 @@ Public API (what servers and simulated controllers use):
   (a move while moving blends smoothly); raises :class:`BackendError` for a target outside
   the joint limits or a duration that breaks the speed/acceleration limits, and
   :class:`BackendSafetyError` while in a protective stop.
+* ``follow(trajectory)`` executes a trajectory planned elsewhere (the URScript moves of the
+  simulated controller), starting from ``commanded()`` at ``command_time()``.
 * ``stop()`` decelerates smoothly to a standstill; ``rearm()`` clears a protective stop.
 * Ground truth for tests: ``motion_starts`` (time every move actually started),
   ``arrivals`` (time the arm settled at each target), ``target``.
@@ -35,10 +37,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Protocol
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from errloop.core.grids import Cell
 from errloop.core.task_space import TaskSpace
@@ -48,11 +50,22 @@ from errloop.devices.robot_backend import RobotBackend
 
 from .ur5_model import JOINT_NAMES, MENAGERIE_JOINTS, load_menagerie_model, load_model
 
-__all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend"]
+__all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend", "Trajectory"]
 
 #: Settled: every joint within this of its target (rad) and slower than SETTLE_SPEED (rad/s).
 SETTLE_POSITION = 2e-4
 SETTLE_SPEED = 5e-3
+
+
+class Trajectory(Protocol):
+    """What the arm follows: a :class:`~errloop.core.trajectory.Quintic` or a URScript move."""
+
+    target: np.ndarray
+
+    @property
+    def t_end(self) -> float: ...
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
 class BackendError(ValueError):
@@ -84,8 +97,9 @@ class MujocoUR5Backend(RobotBackend):
             self.model = load_model(self.kinematics, self.space, cells, physics_dt)
             joints = JOINT_NAMES
         else:
-            self.model = load_menagerie_model(menagerie, self.kinematics, self.space, cells,
-                                              physics_dt)
+            self.model = load_menagerie_model(
+                menagerie, self.kinematics, self.space, cells, physics_dt
+            )
             joints = MENAGERIE_JOINTS
         self.data = mujoco.MjData(self.model)
         self.control_dt = float(control_dt)
@@ -107,13 +121,14 @@ class MujocoUR5Backend(RobotBackend):
         mujoco.mj_forward(self.model, self.data)
         self._ticks = 0
         self._pending = 0.0
-        self._trajectory: Quintic | None = None
+        self._trajectory: Trajectory | None = None
         self.target = q0.copy()
         self._settled = True
         self._safety = SafetyState.NORMAL
         self.safety_reason = ""
         self.feedback_lost = False
         self._frozen: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._read_tick = -1
         self.motion_starts: list[float] = []
         self.arrivals: list[float] = []
 
@@ -129,11 +144,15 @@ class MujocoUR5Backend(RobotBackend):
     def _readings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.feedback_lost and self._frozen is not None:
             return self._frozen
+        if self._frozen is not None and self._read_tick == self._ticks:
+            return self._frozen  # the arm only changes when time advances
         q = self.data.qpos[self._qadr].copy()
         v = self.data.qvel[self._vadr].copy()
-        rot = Rotation.from_matrix(self.data.site_xmat[self._site].reshape(3, 3)).as_rotvec()
-        pose = np.concatenate([self.data.site_xpos[self._site], rot])
+        pose = np.concatenate(
+            [self.data.site_xpos[self._site], _rotvec(self.data.site_xmat[self._site])]
+        )
         self._frozen = (q, v, pose)
+        self._read_tick = self._ticks
         return q, v, pose
 
     def joint_positions(self) -> np.ndarray:
@@ -211,6 +230,41 @@ class MujocoUR5Backend(RobotBackend):
             if self._settled:  # already there: arrived without moving
                 self._trajectory = None
                 self.arrivals.append(t_cmd)
+
+    def follow(self, trajectory: Trajectory) -> None:
+        """Execute a planned trajectory as it is (URScript moves plan their own profiles).
+
+        It must start at the commanded state (:meth:`commanded`) at :meth:`command_time`;
+        raises like :meth:`move_joints` for a target outside the limits or a safety stop.
+        """
+        with self._lock:
+            if self._safety is not SafetyState.NORMAL:
+                raise BackendSafetyError(
+                    f"arm is in {self._safety.value} ({self.safety_reason}); rearm first"
+                )
+            target = np.asarray(trajectory.target, dtype=float)
+            if not self.kinematics.within_limits(target):
+                raise BackendError(
+                    f"joint target {np.round(target, 4).tolist()} is outside the limits"
+                )
+            t_cmd = self._command_time()
+            moves = trajectory.t_end > t_cmd
+            if self._settled and moves:
+                self.motion_starts.append(t_cmd)
+            self._trajectory = trajectory if moves else None
+            self.target = target.copy()
+            self._settled = not moves and not np.any(self._commanded(t_cmd)[1] != 0)
+
+    def command_time(self) -> float:
+        """Where a command given now takes effect (between control ticks)."""
+        with self._lock:
+            return self._command_time()
+
+    def commanded(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) of the plan now: the state a new trajectory starts from."""
+        with self._lock:
+            q, v, _ = self._commanded(self._command_time())
+            return q, v
 
     def stop(self) -> None:
         with self._lock:
@@ -320,3 +374,16 @@ class MujocoUR5Backend(RobotBackend):
             if err < SETTLE_POSITION and speed < SETTLE_SPEED:
                 self._settled = True
                 self.arrivals.append(self._t)
+
+
+def _rotvec(xmat: np.ndarray) -> np.ndarray:
+    """Rotation vector of a flat 3x3 rotation matrix (MuJoCo's quaternion, no scipy overhead)."""
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(xmat, dtype=float))
+    w, xyz = quat[0], quat[1:]
+    if w < 0:
+        w, xyz = -w, -xyz
+    s = float(np.linalg.norm(xyz))
+    if s < 1e-12:
+        return 2.0 * xyz  # small angle: the rotation vector is twice the vector part
+    return (2.0 * np.arctan2(s, w) / s) * xyz

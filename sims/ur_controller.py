@@ -1,10 +1,11 @@
-"""A simulated UR controller: RTDE protocol v2 on TCP and a dashboard server, on a RobotBackend.
+"""A simulated UR controller: RTDE protocol v2 on TCP and a dashboard server, on the MuJoCo arm.
 
 Real clients (ours, ``ur-rtde``) connect to it exactly as to a robot. It runs in real time: a
 control loop at the controller's rate (500 Hz e-Series, 125 Hz CB-series) paced on absolute
-deadlines steps the backend, runs the behaviour of the shipped URScript program
-(:mod:`errloop.devices.ur5_program`) on the registers, and streams each client's output
-recipes. Like a real controller: unknown names answer ``NOT_FOUND``, an input already taken
+deadlines steps the backend, runs one cycle of the URScript program that is playing
+(:mod:`errloop.sims.ur_script_program`; by default the shipped ``errloop_rtde.urscript``),
+and streams each client's output recipes. Like a real controller: unknown names answer
+``NOT_FOUND``, an input already taken
 by another client ``IN_USE``, a name list may end with a comma, recipes are numbered from 1
 in setup order, each request gets exactly one reply, input data packages apply with or
 without a start, the output rate is capped by the controller series, and a client that stops
@@ -27,7 +28,6 @@ from errloop.core.clock import Clock, WallClock
 from errloop.core.task_space import TaskSpace
 from errloop.devices import ur5_program as prog
 from errloop.devices.base import SafetyState
-from errloop.devices.robot_backend import RobotBackend
 from errloop.devices.rtde_protocol import (
     INPUT_VARIABLES,
     OUTPUT_VARIABLES,
@@ -51,6 +51,21 @@ from errloop.devices.rtde_protocol import (
     types_for,
 )
 
+from .mujoco_ur5 import MujocoUR5Backend
+from .ur_dashboard import BUILD_DATES, ROBOT_MODES, dashboard_reply
+from .ur_primary import (
+    PRIMARY_RATE,
+    RobotSnapshot,
+    realtime_package,
+    robot_state_package,
+    runtime_exception_message,
+    script_complete,
+    version_message,
+)
+from .ur_primary import text_message as primary_text_message
+from .ur_script_program import ProgramState, ScriptProgram
+from .urscript import ScriptSyntaxError
+
 __all__ = ["SERIES_VERSIONS", "SimURController", "mujoco_controller"]
 
 log = logging.getLogger(__name__)
@@ -61,10 +76,12 @@ SERIES_VERSIONS: dict[str, tuple[tuple[int, int, int, int], float]] = {
     "cb": ((3, 15, 7, 106331), 125.0),
 }
 
-_ROBOT_MODE_RUNNING = 7
 _JOINT_MODE_RUNNING = 253
-_RUNTIME_STOPPED, _RUNTIME_PLAYING = 1, 2
+_RUNTIME_STATE = {ProgramState.STOPPED: 1, ProgramState.PLAYING: 2, ProgramState.PAUSED: 4}
 _REQUEST_LIMIT = 8192  # no client request is longer than a full variable list
+#: A program sent to a client interface runs when it is complete and no bytes came for this long.
+SCRIPT_QUIET_S = 0.02
+MAX_SCRIPT_BYTES = 1 << 20
 
 _SAFETY = {
     SafetyState.NORMAL: (SafetyMode.NORMAL, 1 << SafetyMode.BIT_NORMAL),
@@ -108,74 +125,17 @@ class _Conn:
     pending: bytearray = field(default_factory=bytearray)
     closed: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-class _Program:
-    """What ``errloop_rtde.urscript`` does on the registers, one control cycle at a time."""
-
-    def __init__(self, inputs: dict[str, Any], outputs: dict[str, Any]) -> None:
-        self.inputs, self.outputs = inputs, outputs
-        self.last_seq = inputs[prog.CMD_SEQ]
-        self.beat = inputs[prog.HEARTBEAT]
-        self.quiet = 0.0
-        self.tripped = False
-        self.moving = False
-        self.move_seq = 0
-        outputs[prog.OUT_ACK] = outputs[prog.OUT_DONE] = self.last_seq
-        outputs[prog.OUT_STATUS] = prog.Status.IDLE
-
-    def _halt(self, backend: RobotBackend) -> None:
-        if self.moving:
-            backend.stop()
-            self.moving = False
-
-    def step(self, backend: RobotBackend, dt: float, safe: bool) -> None:
-        out, inp = self.outputs, self.inputs
-        if self.moving and not safe:
-            self._halt(backend)
-            out[prog.OUT_STATUS] = prog.Status.STOPPED
-        if self.moving and not backend.is_moving():
-            self.moving = False
-            out[prog.OUT_DONE] = self.move_seq
-            out[prog.OUT_STATUS] = prog.Status.IDLE
-        # watchdog thread
-        if inp[prog.HEARTBEAT] != self.beat:
-            self.beat, self.quiet = inp[prog.HEARTBEAT], 0.0
-            if self.tripped:
-                self.tripped = False
-                out[prog.OUT_STATUS] = prog.Status.IDLE
-        else:
-            self.quiet += dt
-        if self.quiet > prog.WATCHDOG_S and not self.tripped:
-            self.tripped = True
-            self._halt(backend)
-            out[prog.OUT_STATUS] = prog.Status.WATCHDOG_STOPPED
-        # main loop
-        seq = inp[prog.CMD_SEQ]
-        if seq == self.last_seq:
-            return
-        self.last_seq = seq
-        kind = inp[prog.CMD_KIND]
-        if kind == prog.Command.STOP:
-            self._halt(backend)
-            out[prog.OUT_STATUS] = prog.Status.STOPPED
-        elif kind == prog.Command.MOVE_JOINTS and not (self.moving or self.tripped or not safe):
-            target = np.array([inp[name] for name in prog.TARGET])
-            try:
-                backend.move_joints(target, float(inp[prog.DURATION]))
-            except ValueError as exc:  # limits, speed, safety: movej fails on the arm too
-                log.info("move %d rejected: %s", seq, exc)
-                out[prog.OUT_STATUS] = prog.Status.REJECTED
-            else:
-                self.moving, self.move_seq = True, seq
-                out[prog.OUT_STATUS] = prog.Status.MOVING
-        else:
-            out[prog.OUT_STATUS] = prog.Status.REJECTED
-        out[prog.OUT_ACK] = seq
+    #: "rtde", or the client interface ("primary", "secondary", "realtime") it came in on.
+    kind: str = "rtde"
+    script: bytearray = field(default_factory=bytearray)  # program text being received
+    script_at: float = 0.0  # clock time of its last bytes
 
 
 class SimURController:
-    """RTDE server (``host:port``, 30004 by default) plus dashboard server on a backend.
+    """RTDE server (``host:port``, 30004 by default) plus dashboard server on a MuJoCo arm.
+
+    ``program_running=True`` starts with ``errloop_rtde.urscript`` loaded and playing;
+    :meth:`load_program` replaces the program, as the script ports do.
 
     ``series="cb"`` reports a CB3 controller (3.x, 125 Hz); ``"e"`` an e-Series (5.x, 500 Hz).
     ``port=0`` binds an ephemeral port (see :attr:`port`). ``max_pending`` bounds what is
@@ -184,16 +144,21 @@ class SimURController:
 
     def __init__(
         self,
-        backend: RobotBackend,
+        backend: MujocoUR5Backend,
         host: str = "127.0.0.1",
         port: int = 30004,
         *,
         dashboard_port: int | None = 29999,
+        primary_port: int | None = 30001,
+        secondary_port: int | None = 30002,
+        realtime_port: int | None = 30003,
         series: str = "e",
         program_running: bool = True,
         unlock_delay: float = 5.0,
         max_pending: int = 64 * 1024,
         clock: Clock | None = None,
+        remote_control: bool = True,
+        programs: dict[str, str] | None = None,
     ) -> None:
         if series not in SERIES_VERSIONS:
             raise ValueError(f"series {series!r}: expected one of {sorted(SERIES_VERSIONS)}")
@@ -203,13 +168,16 @@ class SimURController:
         self.host = host
         self.series = series
         self.version, self.rate = SERIES_VERSIONS[series]
-        self.program_running = program_running
         self.unlock_delay = unlock_delay
         self.max_pending = max_pending
         self.clock = clock or WallClock()
         self._requested = (port, dashboard_port)
         self.port = port
         self.dashboard_port = dashboard_port
+        #: Client interface -> port (bound ports after :meth:`start`; None: not served).
+        self.script_ports: dict[str, int | None] = {
+            "primary": primary_port, "secondary": secondary_port, "realtime": realtime_port
+        }  # fmt: skip
         self._lock = threading.RLock()
         self._conns: list[_Conn] = []
         self._input_owner: dict[str, _Conn] = {}
@@ -217,13 +185,25 @@ class SimURController:
         self.registers: dict[str, Any] = {
             n: _default(k) for n, k in OUTPUT_VARIABLES.items() if n.startswith("output_")
         }
-        self.program = _Program(self.inputs, self.registers)
+        self._written_at: dict[str, float] = {}
+        self.program: ScriptProgram | None = None
+        #: Every ``textmsg``/``popup``/runtime exception of the programs: (time, source, text).
+        self.program_log: list[tuple[float, str, str]] = []
+        if program_running:
+            self.load_program(prog.script_text(), "errloop_rtde")
         self._forced: SafetyState | None = None
-        self._stopped_at = 0.0
+        #: Clock time of the last protective stop (the dashboard refuses to unlock before
+        #: ``unlock_delay`` has passed).
+        self.stopped_at = 0.0
+        self.robot_mode = "RUNNING"
+        self.remote_control = remote_control
+        #: Programs ``load`` finds by file name: the shipped one, plus ``programs``.
+        self.programs: dict[str, str] = {"errloop_rtde.urp": prog.script_text()}
+        self.programs.update(programs or {})
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._error: BaseException | None = None
-        self._listeners: list[socket.socket] = []
+        self._listeners: dict[socket.socket, str] = {}
         self._last_pose = np.zeros(6)
         #: Ground truth of the last 20 s: ``actual_q`` + ``actual_TCP_pose`` per cycle,
         #: stamped with the ``timestamp`` the clients receive.
@@ -239,15 +219,17 @@ class SimURController:
 
     def start(self) -> SimURController:
         port, dash = self._requested
-        rtde_sock = self._listen(port)
-        self.port = rtde_sock.getsockname()[1]
+        self.port = self._listen(port, "rtde")
         if dash is not None:
-            self.dashboard_port = self._listen(dash).getsockname()[1]
+            self.dashboard_port = self._listen(dash, "dashboard")
+        for kind, script_port in self.script_ports.items():
+            if script_port is not None:
+                self.script_ports[kind] = self._listen(script_port, kind)
         self._spawn(self._control_loop, "ur-sim-control")
         self._spawn(self._io_loop, "ur-sim-io")
         return self
 
-    def _listen(self, port: int) -> socket.socket:
+    def _listen(self, port: int, tag: str) -> int:
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -258,8 +240,8 @@ class SimURController:
             raise
         sock.listen(8)
         sock.setblocking(False)
-        self._listeners.append(sock)
-        return sock
+        self._listeners[sock] = tag
+        return sock.getsockname()[1]
 
     def _spawn(self, target: Any, name: str) -> None:
         def run() -> None:
@@ -293,6 +275,9 @@ class SimURController:
         for sock in self._listeners:
             sock.close()
         self._listeners.clear()
+        with self._lock:
+            if self.program is not None:
+                self.program.stop()
         self.check()
 
     def __enter__(self) -> Self:
@@ -310,6 +295,76 @@ class SimURController:
         with self._lock:
             return len(self._conns)
 
+    # -------------------------------------------------------------------- programs
+
+    @property
+    def program_running(self) -> bool:
+        program = self.program
+        return program is not None and program.state is ProgramState.PLAYING
+
+    def load_program(self, source: str, name: str) -> ScriptProgram:
+        """Replace the running program and play the new one (raises on a syntax error)."""
+        program = ScriptProgram(
+            source,
+            name,
+            self.backend,
+            self.inputs,
+            self.registers,
+            1.0 / self.rate,
+            written_at=lambda n: self._written_at.get(n, 0.0),
+            on_message=self._program_message,
+        )
+        with self._lock:
+            if self.program is not None:
+                self.program.stop()
+            self.program = program
+        return program
+
+    def load_named_program(self, name: str) -> ScriptProgram:
+        """The dashboard's ``load``: a program of :attr:`programs` (FileNotFoundError)."""
+        if name not in self.programs:
+            raise FileNotFoundError(name)
+        program = self.load_program(self.programs[name], name.rsplit(".", 1)[0])
+        program.pause()  # loaded, not yet playing
+        return program
+
+    def reload_program(self) -> ScriptProgram:
+        """``play`` after a program ended starts it again from the top."""
+        assert self.program is not None
+        return self.load_program(self.program.source, self.program.name)
+
+    def set_robot_mode(self, mode: str) -> None:
+        """Power and brakes (``power on/off``, ``brake release``); power off stops the program."""
+        with self._lock:
+            self.robot_mode = mode
+            if mode != "RUNNING" and self.program is not None:
+                self.program.stop()
+
+    def safe(self) -> bool:
+        return self.safety_state() is SafetyState.NORMAL
+
+    def release_protective_stop(self) -> None:
+        """Unlocked (the dashboard checked the delay): the program stays paused until play."""
+        with self._lock:
+            self._forced = None
+            self.backend.rearm()
+
+    def _program_message(self, text: str, source: str, line: int | None = None) -> None:
+        """Log a program message and send it to the primary/secondary clients."""
+        t = float(self.backend.now())
+        log.info("program %s: %s", source, text)
+        self.program_log.append((t, source, text))
+        if source == "runtime":
+            if line is None:
+                error = None if self.program is None else self.program.error
+                line = 0 if error is None else error.line
+            package = runtime_exception_message(t, line, 0, text)
+        else:
+            package = primary_text_message(t, text)
+        for conn in self._script_conns():
+            if conn.kind in ("primary", "secondary"):
+                self._send(conn, package)
+
     # -------------------------------------------------------------- safety controls
 
     def protective_stop(self) -> None:
@@ -317,7 +372,9 @@ class SimURController:
         with self._lock:
             self.backend.stop()
             self._forced = SafetyState.PROTECTIVE_STOP
-            self._stopped_at = self.clock.now()
+            self.stopped_at = self.clock.now()
+            if self.program is not None:
+                self.program.pause()
 
     def emergency_stop(self, pressed: bool = True) -> None:
         """Press (or release) the emergency-stop button."""
@@ -325,6 +382,8 @@ class SimURController:
             if pressed:
                 self.backend.stop()
                 self._forced = SafetyState.EMERGENCY_STOP
+                if self.program is not None:
+                    self.program.pause()
             elif self._forced is SafetyState.EMERGENCY_STOP:
                 self._forced = None
 
@@ -356,18 +415,29 @@ class SimURController:
             self.clock.sleep_until(deadline)
             with self._lock:
                 self.backend.advance(step)
-                safe = self.safety_state() is SafetyState.NORMAL
-                if self.program_running:
-                    self.program.step(self.backend, step, safe)
+                if self.program is not None:
+                    if self.safety_state() is not SafetyState.NORMAL:
+                        self.program.pause()
+                    self.program.cycle()
                 self.cycles += 1
                 values = self._state(dt)
+                snapshot = self._snapshot(values)
+                primary_due = self.cycles % max(1, round(self.rate / PRIMARY_RATE)) == 0
                 for conn in list(self._conns):
-                    self._stream(conn, values)
+                    if conn.kind == "rtde":
+                        self._stream(conn, values)
+                    elif conn.kind == "realtime":
+                        self._send(conn, realtime_package(snapshot, self.version[0]))
+                    elif primary_due:
+                        self._send(conn, robot_state_package(snapshot))
 
     def _state(self, dt: float) -> dict[str, Any]:
         b = self.backend
         q = tuple(float(v) for v in b.joint_positions())
         qd = tuple(float(v) for v in b.joint_velocities())
+        target_q, target_qd = (tuple(float(v) for v in x) for x in b.commanded())
+        program = self.program
+        state = ProgramState.STOPPED if program is None else program.state
         pose = np.asarray(b.tool_pose(), dtype=float)
         speed = (
             tuple(float(v) for v in (pose - self._last_pose) / dt)
@@ -381,20 +451,21 @@ class SimURController:
         values: dict[str, Any] = {
             "timestamp": float(b.now()),
             "actual_q": q,
-            "target_q": q,
+            "target_q": target_q,
             "actual_qd": qd,
-            "target_qd": qd,
+            "target_qd": target_qd,
             "actual_TCP_pose": pose_t,
             "target_TCP_pose": pose_t,
             "actual_TCP_speed": speed,
             "target_TCP_speed": speed,
-            "robot_mode": _ROBOT_MODE_RUNNING,
+            "robot_mode": ROBOT_MODES[self.robot_mode],
             "joint_mode": (_JOINT_MODE_RUNNING,) * 6,
             "safety_mode": mode,
             "safety_status": mode,
             "safety_status_bits": bits,
-            "robot_status_bits": 0b0011 if self.program_running else 0b0001,
-            "runtime_state": _RUNTIME_PLAYING if self.program_running else _RUNTIME_STOPPED,
+            "robot_status_bits": 0b0011 if state is ProgramState.PLAYING else 0b0001,
+            "runtime_state": _RUNTIME_STATE[state],
+            "script_control_line": 0 if program is None else program.line,
             "speed_scaling": 1.0,
             "target_speed_fraction": 1.0,
             "actual_execution_time": 0.1,
@@ -410,6 +481,27 @@ class SimURController:
                 values[name] = value
         return values
 
+    def _snapshot(self, values: dict[str, Any]) -> RobotSnapshot:
+        program = self.program
+        state = ProgramState.STOPPED if program is None else program.state
+        safety = self.safety_state()
+        return RobotSnapshot(
+            t=values["timestamp"],
+            q=np.asarray(values["actual_q"]),
+            qd=np.asarray(values["actual_qd"]),
+            q_target=np.asarray(values["target_q"]),
+            qd_target=np.asarray(values["target_qd"]),
+            tcp=np.asarray(values["actual_TCP_pose"]),
+            tcp_speed=np.asarray(values["actual_TCP_speed"]),
+            tcp_offset=np.zeros(6),
+            robot_mode=values["robot_mode"],
+            safety_mode=values["safety_mode"],
+            program_running=state is ProgramState.PLAYING,
+            program_paused=state is ProgramState.PAUSED,
+            protective_stopped=safety is SafetyState.PROTECTIVE_STOP,
+            emergency_stopped=safety is SafetyState.EMERGENCY_STOP,
+        )
+
     def _stream(self, conn: _Conn, values: dict[str, Any]) -> None:
         if not conn.started:
             return
@@ -423,10 +515,16 @@ class SimURController:
     # ------------------------------------------------------------------- sockets
 
     def _send(self, conn: _Conn, data: bytes) -> None:
-        """Queue and flush without blocking; a client whose queue overflows is dropped."""
+        """Queue and flush without blocking; an RTDE client whose queue overflows is dropped.
+
+        A client interface (30001-30003) keeps its connection when it does not read (ur_rtde
+        sends programs there and never reads): its state packages are skipped instead.
+        """
         with conn.lock:
             if conn.closed:
                 return
+            if conn.kind != "rtde" and len(conn.pending) + len(data) > self.max_pending:
+                data = b""
             conn.pending += data
             try:
                 while conn.pending:
@@ -464,21 +562,24 @@ class SimURController:
 
     def _io_loop(self) -> None:
         sel = selectors.DefaultSelector()
-        rtde_listener = self._listeners[0]
-        sel.register(rtde_listener, selectors.EVENT_READ, "rtde")
-        if len(self._listeners) > 1:
-            sel.register(self._listeners[1], selectors.EVENT_READ, "dashboard")
+        for sock, tag in self._listeners.items():
+            sel.register(sock, selectors.EVENT_READ, tag)
         dashboards: dict[socket.socket, bytearray] = {}
         try:
             while not self._stop.is_set():
-                for key, _ in sel.select(timeout=0.05):
+                receiving = [c for c in self._script_conns() if c.script]
+                for key, _ in sel.select(timeout=SCRIPT_QUIET_S / 2 if receiving else 0.05):
                     tag = key.data
-                    if tag in ("rtde", "dashboard"):
+                    if isinstance(tag, str) and tag != "dash-conn":
                         self._accept(key.fileobj, tag, sel, dashboards)  # type: ignore[arg-type]
-                    elif isinstance(tag, _Conn):
+                    elif isinstance(tag, _Conn) and tag.kind == "rtde":
                         self._read_rtde(tag, sel)
+                    elif isinstance(tag, _Conn):
+                        self._read_script(tag, sel)
                     else:
                         self._read_dashboard(key.fileobj, dashboards, sel)  # type: ignore[arg-type]
+                for conn in receiving:
+                    self._take_script(conn)
                 for key in list(sel.get_map().values()):  # retry queued output, forget dropped
                     conn = key.data
                     if isinstance(conn, _Conn):
@@ -499,13 +600,7 @@ class SimURController:
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         peer = f"{addr[0]}:{addr[1]}"
-        if tag == "rtde":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.max_pending)
-            conn = _Conn(sock, peer)
-            with self._lock:
-                self._conns.append(conn)
-            sel.register(sock, selectors.EVENT_READ, conn)
-        else:
+        if tag == "dashboard":
             try:
                 sock.send(b"Connected: Universal Robots Dashboard Server\n")
             except OSError:
@@ -513,6 +608,70 @@ class SimURController:
                 return
             dashboards[sock] = bytearray()
             sel.register(sock, selectors.EVENT_READ, "dash-conn")
+            return
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.max_pending)
+        conn = _Conn(sock, peer, kind=tag)
+        log.debug("%s client %s connected", tag, peer)
+        with self._lock:
+            self._conns.append(conn)
+        sel.register(sock, selectors.EVENT_READ, conn)
+        if tag in ("primary", "secondary"):
+            date = BUILD_DATES[self.version[0]]
+            self._send(conn, version_message(self.version, float(self.backend.now()), date))
+
+    def _script_conns(self) -> list[_Conn]:
+        with self._lock:
+            return [c for c in self._conns if c.kind != "rtde"]
+
+    def _read_script(self, conn: _Conn, sel: Any) -> None:
+        """Program text on a client interface; it runs once complete and the sender paused."""
+        try:
+            data = conn.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            _unregister(sel, conn.sock)
+            self._take_script(conn, closing=True)
+            with self._lock:
+                self._drop(conn, None)
+            return
+        conn.script += data
+        conn.script_at = self.clock.now()
+        if len(conn.script) > MAX_SCRIPT_BYTES:
+            log.warning("script from %s longer than %d bytes: dropped", conn.peer, MAX_SCRIPT_BYTES)
+            conn.script.clear()
+
+    def _take_script(self, conn: _Conn, closing: bool = False) -> None:
+        if not conn.script:
+            return
+        text = conn.script.decode("utf-8", "replace")
+        quiet = self.clock.now() - conn.script_at >= SCRIPT_QUIET_S
+        if not (closing or (quiet and script_complete(text))):
+            return
+        conn.script.clear()
+        log.debug("%d bytes of script from %s client %s", len(text), conn.kind, conn.peer)
+        self.run_script(text)
+
+    def run_script(self, text: str) -> ScriptProgram | None:
+        """Script text from a client interface replaces the running program, as on the robot.
+
+        A program that is not URScript stops the running one and is reported as the robot
+        reports it (a runtime exception message naming the line); it returns None.
+        """
+        with self._lock:
+            try:
+                program = self.load_program(text, _program_name(text))
+            except ScriptSyntaxError as exc:
+                if self.program is not None:
+                    self.program.stop()
+                self._program_message(f"syntax error: {exc}", "runtime", exc.line)
+                return None
+            if self.robot_mode != "RUNNING" or not self.safe():
+                program.stop()
+                self._program_message("the robot cannot run a program now", "runtime", 0)
+            return program
 
     def _read_rtde(self, conn: _Conn, sel: Any) -> None:
         try:
@@ -600,7 +759,11 @@ class SimURController:
                 raise RTDEProtocolError(f"data package for unknown input recipe {rid}")
             # like a real controller, inputs apply whether or not outputs are started
             # (ur-rtde's RTDEIOInterface never sends a start)
-            self.inputs.update(conn.inputs[packet.payload[0]].unpack(packet.payload))
+            values = conn.inputs[packet.payload[0]].unpack(packet.payload)
+            self.inputs.update(values)
+            now = float(self.backend.now())
+            for name in values:
+                self._written_at[name] = now
         else:
             raise RTDEProtocolError(f"{packet.type_name!r} is a reply, not a request")
 
@@ -635,43 +798,20 @@ class SimURController:
                 return
 
     def _dashboard(self, command: str) -> tuple[str, bool]:
-        """One dashboard command -> (reply line, close connection)."""
-        cmd = command.lower()
         with self._lock:
-            state = self.safety_state()
-            if cmd == "unlock protective stop":
-                if state is not SafetyState.PROTECTIVE_STOP:
-                    return (
-                        "Cannot unlock protective stop: the robot is not protective stopped",
-                        False,
-                    )
-                if self.clock.now() - self._stopped_at < self.unlock_delay:
-                    reply = (
-                        f"Cannot unlock protective stop until {self.unlock_delay:g}s after "
-                        "occurrence. Always inspect cause of protective stop before unlocking"
-                    )
-                    return reply, False
-                self._forced = None
-                self.backend.rearm()
-                return "Protective stop releasing", False
-        if cmd == "safetystatus":
-            names = {
-                SafetyState.NORMAL: "NORMAL",
-                SafetyState.PROTECTIVE_STOP: "PROTECTIVE_STOP",
-                SafetyState.EMERGENCY_STOP: "ROBOT_EMERGENCY_STOP",
-                SafetyState.LINK_LOST: "FAULT",
-            }
-            return f"Safetystatus: {names[state]}", False
-        if cmd == "robotmode":
-            return "Robotmode: RUNNING", False
-        if cmd == "programstate":
-            return ("PLAYING errloop_rtde.urp" if self.program_running else "STOPPED"), False
-        if cmd == "quit":
-            return "Disconnected", True
-        return f"could not understand: '{command}'", False
+            return dashboard_reply(self, command)
 
 
 _DEFAULTS = {n: _default(k) for n, k in OUTPUT_VARIABLES.items()}
+
+
+def _program_name(text: str) -> str:
+    """What ``programState`` calls a script: its first ``def``, as the controller does."""
+    for line in text.splitlines():
+        words = line.split()
+        if len(words) > 1 and words[0] == "def":
+            return words[1].split("(", 1)[0]
+    return "script"
 
 
 def _unregister(sel: Any, sock: socket.socket) -> None:
@@ -690,8 +830,6 @@ def mujoco_controller(
     **options: Any,
 ) -> SimURController:
     """A (not yet started) controller on the MuJoCo UR5, stepped at the series' rate."""
-    from .mujoco_ur5 import MujocoUR5Backend
-
     if series not in SERIES_VERSIONS:
         raise ValueError(f"series {series!r}: expected one of {sorted(SERIES_VERSIONS)}")
     space = space or TaskSpace()

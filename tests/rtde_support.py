@@ -25,8 +25,9 @@ def fast_space() -> TaskSpace:
 
 
 def controller(host: str | None = None, port: int = 0, **options: Any) -> SimURController:
-    """A started MuJoCo-backed controller (ephemeral RTDE and dashboard ports by default)."""
-    options.setdefault("dashboard_port", 0)
+    """A started MuJoCo-backed controller (ephemeral ports for every interface by default)."""
+    for name in ("dashboard_port", "primary_port", "secondary_port", "realtime_port"):
+        options.setdefault(name, 0)
     options.setdefault("unlock_delay", 0.2)
     options.setdefault("space", fast_space())
     return mujoco_controller(host or loopback_host(), port, **options).start()

@@ -105,15 +105,20 @@ def test_protective_stop_is_surfaced_and_must_be_unlocked(sim):
         arm.link.client.wait_for(lambda v: v["safety_mode"] == 3, 2)
         assert arm.state().safety is SafetyState.PROTECTIVE_STOP
         assert arm.wait_until_arrived(1)
-        with pytest.raises(DeviceError, match="rejected"):
+        # the stop paused the program: like a real controller, it takes no command now
+        arm.link.timeout = 0.5
+        with pytest.raises(DeviceError, match="did not take command"):
             arm.move_to_cell((0, 1))
+        assert "PAUSED" in arm.link.dashboard("programState")
+        arm.link.timeout = 2.0
         # the controller refuses an unlock within its delay after the stop...
         sim.unlock_delay = 60.0
         with pytest.raises(DeviceError, match="Cannot unlock"):
             arm.rearm()
         sim.unlock_delay = 0.0
-        arm.rearm()
+        arm.rearm()  # unlocks, supersedes the command sent while paused, plays again
         assert arm.state().safety is SafetyState.NORMAL
+        assert arm.link.dashboard("programState").startswith("PLAYING")
         arm.move_duration = 0.05
         arm.move_to_cell((0, 1))
         assert arm.wait_until_arrived(3)

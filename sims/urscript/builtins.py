@@ -48,6 +48,12 @@ def _pose(value: Any, what: str = "pose") -> np.ndarray:
     return _vector(value, what)
 
 
+def _in_range(value: Any, what: str, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise ValueError(f"{what} must be a number in [{low:g}, {high:g}], got {render(value)}")
+    return float(value)
+
+
 def _list(v: np.ndarray) -> list[float]:
     return [float(x) for x in v]
 
@@ -65,6 +71,7 @@ class _Builtins:
         self.robot = robot
         self.tcp = np.zeros(6)
         self.payload = (0.0, [0.0, 0.0, 0.0])
+        self.force_settings: dict[str, float] = {}
 
     # ------------------------------------------------------------------ registers
 
@@ -149,11 +156,12 @@ class _Builtins:
     ) -> Wait:
         goal = _pose(pose) if isinstance(pose, Pose) else self._forward(self._joint_target(pose))
         q0, _ = self.robot.commanded()
-        path = motion.movel_path(
-            self.robot.now(), self.robot.dt, q0, self._forward(q0), goal, a, v, t,
-            lambda p, near: self._solve(p, near),
+        flange_goal = pose_trans(goal, pose_inv(self.tcp))
+        line = motion.ToolLine(
+            self.robot.now(), q0, self.robot.kinematics.fk_pose(q0), flange_goal, float(a),
+            float(v), float(t), self.robot.kinematics,
         )  # fmt: skip
-        yield from self._run(path)
+        yield from self._run(line)
 
     def servoj(
         self, line: int, q: Any, a: Any = 0, v: Any = 0, t: Any = 0.002,
@@ -204,6 +212,13 @@ class _Builtins:
         top = float(np.max(np.abs(v)))
         joint_a = float(a) * top / tool if tool > 1e-9 else max(float(a), 1e-3) * 4.0
         yield from self._run(motion.stop_profile(self.robot.now(), q, v, joint_a))
+
+    def force_mode_set_gain_scaling(self, line: int, scaling: Any) -> None:
+        """A force-mode setting: kept (force mode itself is not simulated)."""
+        self.force_settings["gain_scaling"] = _in_range(scaling, "scaling", 0.0, 2.0)
+
+    def force_mode_set_damping(self, line: int, damping: Any) -> None:
+        self.force_settings["damping"] = _in_range(damping, "damping", 0.0, 1.0)
 
     def is_steady(self, line: int) -> bool:
         return not self.robot.is_moving()
@@ -391,7 +406,7 @@ def builtins_for(robot: ScriptRobot) -> dict[str, Builtin]:
     impl = _Builtins(robot)
     table: dict[str, Builtin] = {}
     for name in dir(impl):
-        if name.startswith("_") or name == "robot" or name in ("tcp", "payload"):
+        if name.startswith("_") or name in ("robot", "tcp", "payload", "force_settings"):
             continue
         fn = getattr(impl, name)
         table[name] = Builtin(fn, waits=_is_generator(fn))

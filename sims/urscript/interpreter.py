@@ -117,8 +117,11 @@ class Interpreter:
                 _mark(stmt, self._waits)
         for stmt in self.program.body:
             _mark(stmt, self._waits)
-        top = _Frame(self.globals)
-        self._spawn("main", self._exec_block(self.program.body, top))
+        body = self.program.body
+        if not body and self.program.entry is not None:  # only definitions: run the first
+            body = [ExprStmt(1, Call(1, self.program.entry, [], {}))]
+            _mark(body[0], self._waits)
+        self._spawn("main", self._exec_block(body, _Frame(self.globals)))
         #: Line of the statement each thread is at (``script_control_line``).
         self.line = 0
 
@@ -189,15 +192,22 @@ class Interpreter:
 
     def _exec_block(self, block: Block, frame: _Frame) -> Wait:
         for stmt in block:
-            yield from self._exec(stmt, frame)
+            if stmt.waits:
+                yield from self._exec(stmt, frame)
+            else:
+                self._run_now(stmt, frame)
 
-    def _exec(self, stmt: Stmt, frame: _Frame) -> Wait:
+    def _count(self, stmt: Stmt) -> None:
         self._current.line = self.line = stmt.line
         self._budget -= 1
         if self._budget < 0:
             raise ScriptRuntimeError(
                 stmt.line, f"infinite loop: {STATEMENTS_PER_CYCLE} statements without a wait"
             )
+
+    def _exec(self, stmt: Stmt, frame: _Frame) -> Wait:
+        """A statement that may wait (the others run in :meth:`_run_now`, without generators)."""
+        self._count(stmt)
         if isinstance(stmt, Assign):
             value = copy_value((yield from self._eval_waiting(stmt.value, frame)))
             self._assign(stmt, value, frame)
@@ -219,10 +229,37 @@ class Interpreter:
                 except _Continue:
                     continue
         elif isinstance(stmt, Return):
-            value = (
-                None if stmt.value is None else (yield from self._eval_waiting(stmt.value, frame))
-            )
-            raise _Return(value)
+            raise _Return((yield from self._eval_waiting(stmt.value, frame)))  # type: ignore[arg-type]
+        elif isinstance(stmt, Join):
+            handle = self._eval(stmt.handle, frame)
+            while (thread := self._thread(handle, stmt.line)) is not None and not thread.done:
+                yield
+        else:  # pragma: no cover - _mark marks no other statement as waiting
+            raise ScriptRuntimeError(stmt.line, f"cannot run {type(stmt).__name__}")
+
+    def _run_now(self, stmt: Stmt, frame: _Frame) -> None:
+        self._count(stmt)
+        if isinstance(stmt, Assign):
+            self._assign(stmt, copy_value(self._eval(stmt.value, frame)), frame)
+        elif isinstance(stmt, ExprStmt):
+            self._eval(stmt.expr, frame)
+        elif isinstance(stmt, If):
+            for condition, body in stmt.branches:
+                if truth(self._eval(condition, frame), stmt.line):
+                    self._run_block(body, frame)
+                    break
+            else:
+                self._run_block(stmt.orelse, frame)
+        elif isinstance(stmt, While):
+            while truth(self._eval(stmt.condition, frame), stmt.line):
+                try:
+                    self._run_block(stmt.body, frame)
+                except _Break:
+                    break
+                except _Continue:
+                    continue
+        elif isinstance(stmt, Return):
+            raise _Return(None if stmt.value is None else self._eval(stmt.value, frame))
         elif isinstance(stmt, Global):
             if stmt.scope == "global":
                 self.globals.setdefault(stmt.name, 0)
@@ -230,10 +267,6 @@ class Interpreter:
             else:
                 frame.local.add(stmt.name)
                 frame.names.setdefault(stmt.name, 0)
-        elif isinstance(stmt, Join):
-            handle = self._eval(stmt.handle, frame)
-            while (thread := self._thread(handle, stmt.line)) is not None and not thread.done:
-                yield
         elif isinstance(stmt, Kill):
             thread = self._thread(self._eval(stmt.handle, frame), stmt.line)
             if thread is not None and not thread.done:
@@ -250,6 +283,10 @@ class Interpreter:
                 raise _Continue
         else:  # pragma: no cover - the parser builds no other statement
             raise ScriptRuntimeError(stmt.line, f"cannot run {type(stmt).__name__}")
+
+    def _run_block(self, block: Block, frame: _Frame) -> None:
+        for stmt in block:
+            self._run_now(stmt, frame)
 
     def _assign(self, stmt: Assign, value: Any, frame: _Frame) -> None:
         target = stmt.target
@@ -475,6 +512,9 @@ def _mark(node: Node, waits: Callable[[Call], bool]) -> bool:
     if isinstance(node, Expr):
         node.blocks = any_child or (isinstance(node, Call) and waits(node))
         return node.blocks
+    if isinstance(node, Stmt):
+        node.waits = any_child or isinstance(node, Join)
+        return node.waits
     return any_child
 
 

@@ -80,5 +80,5 @@ def tokenize(source: str) -> list[Token]:
             tokens.append(Token(kind.upper(), text, line))
     if tokens and tokens[-1].kind != "NEWLINE":
         tokens.append(Token("NEWLINE", "\n", line))
-    tokens.append(Token("EOF", "", line))
+    tokens.append(Token("EOF", "", tokens[-1].line if tokens else line))
     return tokens

@@ -4,19 +4,20 @@
 ``a`` and ``v``, the others are scaled so that every joint starts and ends together.
 ``speedj`` ramps to a joint speed at ``a``; ``stopj(a)`` ramps to standstill. All of them
 are :class:`AccelerationProfile`: constant-acceleration pieces from a start state.
-``movel`` is a straight tool line (:class:`SampledPath`, the joints solved at every
-control tick). Each trajectory offers ``evaluate(t) -> (q, qd, qdd)``, ``t_end`` and
+``movel`` is a straight tool line (:class:`ToolLine`, the joints solved as the arm goes). Each trajectory offers ``evaluate(t) -> (q, qd, qdd)``, ``t_end`` and
 ``target``, what :meth:`~errloop.sims.mujoco_ur5.MujocoUR5Backend.follow` needs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
-__all__ = ["AccelerationProfile", "SampledPath", "movel_path", "speed_profile", "stop_profile",
+from errloop.core.ur5_kinematics import DHParameters, pose_to_matrix
+
+__all__ = ["AccelerationProfile", "SampledPath", "ToolLine", "speed_profile", "stop_profile",
            "trapezoid"]  # fmt: skip
 
 
@@ -138,39 +139,67 @@ class SampledPath:
         return self.q[i] + frac * (self.q[i + 1] - self.q[i]), v, zero
 
 
-def movel_path(
-    t0: float,
-    dt: float,
-    q0: np.ndarray,
-    pose0: np.ndarray,
-    pose1: np.ndarray,
-    a: float,
-    v: float,
-    duration: float,
-    solve: Callable[[np.ndarray, np.ndarray], np.ndarray | None],
-) -> SampledPath:
-    """A straight tool line from ``pose0`` to ``pose1`` with a trapezoid along it.
+class ToolLine:
+    """``movel``: the tool on a straight line (slerped orientation), a trapezoid along it.
 
-    ``a``/``v`` are m/s^2 and m/s along the line (rad/s^2, rad/s for a pure rotation);
-    ``solve(pose, q_near)`` gives joints or None, which ends the move with a ValueError.
+    ``a``/``v`` are m/s^2 and m/s along the line (rad/s^2, rad/s for a pure rotation). The
+    joints are solved where they are asked for, by Newton steps from the last solution, as a
+    controller does each cycle; poses are of the flange (the caller removes the TCP offset).
     """
-    pose0, pose1 = np.asarray(pose0, float), np.asarray(pose1, float)
-    rotations = Rotation.from_rotvec([pose0[3:], pose1[3:]])
-    length = float(np.linalg.norm(pose1[:3] - pose0[:3]))
-    if length < 1e-9:
-        length = float((rotations[0].inv() * rotations[1]).magnitude())
-    if length < 1e-12:
-        return SampledPath(t0, dt, np.asarray([q0], float))
-    profile = trapezoid(t0, np.zeros(1), np.array([length]), a, v, duration)
-    slerp = Slerp([0.0, 1.0], rotations)
-    steps = max(1, int(np.ceil((profile.t_end - t0) / dt)))
-    qs = [np.asarray(q0, float)]
-    for k in range(1, steps + 1):
-        s = float(profile.evaluate(t0 + k * dt)[0][0]) / length
-        pose = np.concatenate([pose0[:3] + s * (pose1[:3] - pose0[:3]),
-                               slerp([s]).as_rotvec()[0]])  # fmt: skip
-        q = solve(pose, qs[-1])
-        if q is None:
-            raise ValueError(f"no joint solution on the line at {np.round(pose[:3], 4).tolist()}")
-        qs.append(q)
-    return SampledPath(t0, dt, np.array(qs))
+
+    def __init__(
+        self,
+        t0: float,
+        q0: np.ndarray,
+        pose0: np.ndarray,
+        pose1: np.ndarray,
+        a: float,
+        v: float,
+        duration: float,
+        kinematics: DHParameters,
+    ) -> None:
+        self.kinematics = kinematics
+        self.p0, self.p1 = np.asarray(pose0[:3], float), np.asarray(pose1[:3], float)
+        r0, r1 = Rotation.from_rotvec(pose0[3:]), Rotation.from_rotvec(pose1[3:])
+        self.r0 = r0
+        self.turn = (r1 * r0.inv()).as_rotvec()  # base-frame rotation from start to end
+        length = float(np.linalg.norm(self.p1 - self.p0)) or float(np.linalg.norm(self.turn))
+        self.length = length
+        self.profile = trapezoid(t0, np.zeros(1), np.array([max(length, 1e-12)]), a, v, duration)
+        self.t_end = self.profile.t_end if length > 0 else t0
+        goal = kinematics.ik_closest(pose_to_matrix(np.asarray(pose1, float)), q0)
+        if goal is None:
+            raise ValueError(f"no joint solution for the pose {np.round(pose1, 4).tolist()}")
+        self.target = goal
+        self._last = (t0, np.asarray(q0, float).copy())
+
+    def _pose(self, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        position = self.p0 + fraction * (self.p1 - self.p0)
+        rotation = Rotation.from_rotvec(fraction * self.turn) * self.r0
+        return position, rotation.as_matrix()
+
+    def _solve(self, fraction: float, q: np.ndarray) -> np.ndarray:
+        position, rot = self._pose(fraction)
+        for _ in range(3):
+            frames = self.kinematics.frames(q)
+            end = frames[-1]
+            error = np.concatenate(
+                [position - end[:3, 3], Rotation.from_matrix(rot @ end[:3, :3].T).as_rotvec()]
+            )
+            if np.max(np.abs(error)) < 1e-9:
+                break
+            q = q + np.linalg.solve(self.kinematics.jacobian(q), error)
+        return q
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        zero = np.zeros_like(self.target)
+        if t >= self.t_end or self.length == 0:
+            return self.target.copy(), zero, zero.copy()
+        s, sd, _ = (x[0] for x in self.profile.evaluate(t))
+        fraction = s / self.length
+        t_last, q_last = self._last
+        q = q_last if t == t_last else self._solve(fraction, q_last)
+        self._last = (t, q)
+        rate = sd / self.length
+        twist = np.concatenate([(self.p1 - self.p0) * rate, self.turn * rate])
+        return q.copy(), np.linalg.solve(self.kinematics.jacobian(q), twist), zero

@@ -49,6 +49,8 @@ class _Parser:
         self.tokens = tokens
         self.i = 0
         self.functions: dict[str, FunctionDef] = {}
+        self.nesting = 0
+        self.entry: str | None = None
 
     # -- token helpers -----------------------------------------------------------------
 
@@ -74,7 +76,16 @@ class _Parser:
         return tok
 
     def end_of_statement(self) -> None:
-        self.take(kind="NEWLINE")
+        """A statement ends at a newline, or where the next one starts on the same line.
+
+        The controller's parser reads ``x = 1    y = 2`` as two statements and continues an
+        expression on the next line (ur_rtde's script relies on both); so does this one.
+        """
+        if self.tok.kind == "NEWLINE":
+            self.i += 1
+        elif self.tok.kind in ("OP",) and self.tok.text not in ("(", "[", "-", "+"):
+            got = repr(self.tok.text)
+            raise ScriptSyntaxError(self.tok.line, f"expected end of line, found {got}")
 
     def skip_newlines(self) -> None:
         while self.tok.kind == "NEWLINE":
@@ -84,7 +95,7 @@ class _Parser:
 
     def program(self) -> Program:
         body = self.block(("",), top=True)
-        return Program(1, self.functions, body)
+        return Program(1, self.functions, body, self.entry)
 
     def block(self, enders: tuple[str, ...], top: bool = False) -> Block:
         body: Block = []
@@ -182,9 +193,13 @@ class _Parser:
         self.take(")")
         self.take(":")
         self.end_of_statement()
+        self.nesting += 1
         body = self.block(("end",))
+        self.nesting -= 1
         self.take("end")
         self.end_of_statement()
+        if kw.text == "def" and self.nesting == 0 and self.entry is None:
+            self.entry = name_tok.text
         if kw.text == "thread" and params:
             raise ScriptSyntaxError(kw.line, f"thread {name_tok.text!r} cannot take arguments")
         if name_tok.text in self.functions:
@@ -289,6 +304,7 @@ class _Parser:
         return out
 
     def primary(self) -> Expr:
+        self.skip_newlines()  # an expression may continue on the next line
         tok = self.tok
         if tok.kind == "NUMBER":
             self.i += 1

@@ -83,7 +83,8 @@ class Run(Expr):
 
 @dataclass(eq=False)
 class Stmt(Node):
-    pass
+    #: True when running it may wait (a waiting expression, a join, or such a body).
+    waits: bool = field(default=False, init=False)
 
 
 Block = list[Stmt]
@@ -155,3 +156,5 @@ class FunctionDef(Stmt):
 class Program(Node):
     functions: dict[str, FunctionDef]
     body: Block  # top-level statements (definitions hoisted into ``functions``)
+    #: The first top-level ``def``: what a program of definitions only runs, as on the robot.
+    entry: str | None = None
