@@ -8,8 +8,14 @@ inter-packet interval (|interval - 2 ms|). Our client is timed on its receive th
 ur-rtde (whose Python API has no callback) is timed in its own process by polling
 ``getTimestamp()`` every 0.1 ms, which adds up to 0.1 ms to its figures.
 
+Then ur-rtde's RTDEControlInterface, which uploads its own control script into the
+controller's URScript interpreter, moves joint 0 by 0.5 rad with ``moveJ`` (default speed
+1.05 rad/s, acceleration 1.4 rad/s^2: a 1.195 s triangle profile) back and forth; per move,
+the wall time ``moveJ`` blocked, next to the profile's duration, and the controller's count
+of late/missed cycles at 500 Hz while the script ran.
+
 ``python -m benchmarks.bench_rtde --seconds 60`` (default 60 s); ``python -m benchmarks rtde``
-runs 10 s.
+runs 10 s and 4 moves.
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ from errloop.devices.ur5_rtde import STATE_OUTPUTS, UR5RTDE
 
 HOST = "127.0.0.77"  # ur-rtde always dials port 30004, so the controller gets its own address
 DASHBOARD = 29977
+CONTROL_HOST = "127.0.0.78"  # ur-rtde's control interface: standard ports on an address of its own
+MOVE_RAD, MOVE_SPEED, MOVE_ACCELERATION = 0.5, 1.05, 1.4
 PERIOD = 0.002
 VARIABLES = list(STATE_OUTPUTS)
 
@@ -54,6 +62,56 @@ while (now := time.monotonic()) < end:
 r.disconnect()
 print(json.dumps({"recv": recv, "stamps": stamps}))
 """
+
+
+UR_RTDE_MOVER = r"""
+import json, sys, time
+import rtde_control, rtde_receive
+host, moves, rad, speed, acc = sys.argv[1], int(sys.argv[2]), *map(float, sys.argv[3:6])
+c = rtde_control.RTDEControlInterface(host)
+r = rtde_receive.RTDEReceiveInterface(host)
+q0 = r.getActualQ()
+seconds = []
+for k in range(moves):
+    target = [q0[0] + (rad if k % 2 == 0 else 0.0)] + q0[1:]
+    t = time.monotonic()
+    if not c.moveJ(target, speed, acc):
+        sys.exit("moveJ failed")
+    seconds.append(time.monotonic() - t)
+c.stopScript()
+c.disconnect()
+print(json.dumps({"seconds": seconds}))
+"""
+
+
+def _triangle_or_trapezoid(distance: float, v: float, a: float) -> float:
+    """Duration of the controller's movej profile for one joint from rest to rest."""
+    if distance * a >= v * v:
+        return distance / v + v / a
+    return 2.0 * float(np.sqrt(distance / a))
+
+
+def run_movej(moves: int) -> tuple[list[float], str]:
+    """ur-rtde moveJ durations (s) and the controller's summary line."""
+    sim = _start_controller(
+        120,
+        CONTROL_HOST,
+        "--dashboard-port", "29999", "--primary-port", "30001", "--secondary-port", "30002",
+        "--realtime-port", "30003", "--idle",
+    )  # fmt: skip
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", UR_RTDE_MOVER, CONTROL_HOST, str(moves),
+             str(MOVE_RAD), str(MOVE_SPEED), str(MOVE_ACCELERATION)],
+            capture_output=True, text=True, timeout=60 + 5 * moves, check=False,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            raise RuntimeError(f"ur-rtde control failed: {proc.stderr[-1000:]}")
+        seconds = json.loads(proc.stdout.splitlines()[-1])["seconds"]
+    finally:
+        sim.terminate()
+        out, _ = sim.communicate(timeout=20)
+    return seconds, out.strip().splitlines()[-1] if out.strip() else "no summary"
 
 
 def _figures(recv: np.ndarray, stamps: np.ndarray, seconds: float) -> dict[str, float]:
@@ -95,8 +153,9 @@ def _keep_moving(stop: threading.Event) -> None:
             i += 1
 
 
-def _start_controller(seconds: float) -> subprocess.Popen:
+def _start_controller(seconds: float, host: str = HOST, *options: str) -> subprocess.Popen:
     """The simulated controller in its own process, as a real one would be."""
+    ports = options or ("--dashboard-port", str(DASHBOARD))
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -104,9 +163,8 @@ def _start_controller(seconds: float) -> subprocess.Popen:
             "errloop.cli",
             "ur-sim",
             "--host",
-            HOST,
-            "--dashboard-port",
-            str(DASHBOARD),
+            host,
+            *ports,
             "--seconds",
             str(seconds),
         ],
@@ -209,6 +267,9 @@ def main(argv: list[str] | None = None) -> None:
         help="how long both clients stream (default 60 s; 10 s via 'python -m benchmarks')",
     )
     parser.add_argument("--plot", type=Path, help="save a histogram of the intervals (PNG)")
+    parser.add_argument(
+        "--moves", type=int, default=10 if argv is not None else 4, help="ur-rtde moveJ moves"
+    )
     args = parser.parse_args(argv if argv is not None else [])
     summary = [""]
     raw = run(args.seconds, summary)
@@ -234,6 +295,19 @@ def main(argv: list[str] | None = None) -> None:
         )
     ours, theirs = result["errloop RTDEClient"], result["ur-rtde RTDEReceiveInterface"]
     print(f"\np99 jitter ratio errloop / ur-rtde: {ours['p99'] / theirs['p99']:.2f}")
+    seconds, controller = run_movej(args.moves)
+    planned = _triangle_or_trapezoid(MOVE_RAD, MOVE_SPEED, MOVE_ACCELERATION)
+    print(
+        f"\nur-rtde moveJ of {MOVE_RAD:g} rad (v={MOVE_SPEED:g} rad/s, a={MOVE_ACCELERATION:g} "
+        f"rad/s^2), {len(seconds)} moves through its control script in the interpreter:\n"
+    )
+    print("| planned profile | moveJ mean | min | max | mean / planned |")
+    print("|---|---|---|---|---|")
+    print(
+        f"| {planned:.3f} s | {np.mean(seconds):.3f} s | {np.min(seconds):.3f} s | "
+        f"{np.max(seconds):.3f} s | {np.mean(seconds) / planned:.3f} |"
+    )
+    print(f"\ncontroller with the control script running: {controller}")
 
 
 if __name__ == "__main__":

@@ -186,6 +186,7 @@ class SimURController:
             n: _default(k) for n, k in OUTPUT_VARIABLES.items() if n.startswith("output_")
         }
         self._written_at: dict[str, float] = {}
+        self._next_primary = 0.0
         self.program: ScriptProgram | None = None
         #: Every ``textmsg``/``popup``/runtime exception of the programs: (time, source, text).
         self.program_log: list[tuple[float, str, str]] = []
@@ -422,7 +423,11 @@ class SimURController:
                 self.cycles += 1
                 values = self._state(dt)
                 snapshot = self._snapshot(values)
-                primary_due = self.cycles % max(1, round(self.rate / PRIMARY_RATE)) == 0
+                primary_due = snapshot.t >= self._next_primary - 1e-9  # 10 Hz of controller time
+                if primary_due:
+                    self._next_primary = (
+                        np.floor(snapshot.t * PRIMARY_RATE + 1e-6) + 1
+                    ) / PRIMARY_RATE
                 for conn in list(self._conns):
                     if conn.kind == "rtde":
                         self._stream(conn, values)

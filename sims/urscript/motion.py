@@ -4,8 +4,10 @@
 ``a`` and ``v``, the others are scaled so that every joint starts and ends together.
 ``speedj`` ramps to a joint speed at ``a``; ``stopj(a)`` ramps to standstill. All of them
 are :class:`AccelerationProfile`: constant-acceleration pieces from a start state.
-``movel`` is a straight tool line (:class:`ToolLine`, the joints solved as the arm goes). Each trajectory offers ``evaluate(t) -> (q, qd, qdd)``, ``t_end`` and
-``target``, what :meth:`~errloop.sims.mujoco_ur5.MujocoUR5Backend.follow` needs.
+``movel`` is a straight tool line (:class:`ToolLine`, the joints solved as the arm goes);
+``servoj`` a joint line (:class:`SampledPath`). Each trajectory offers ``evaluate(t) ->
+(q, qd, qdd)``, ``t_end`` and ``target``, what
+:meth:`~errloop.sims.mujoco_ur5.MujocoUR5Backend.follow` needs.
 """
 
 from __future__ import annotations
