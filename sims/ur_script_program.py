@@ -102,6 +102,7 @@ class ScriptProgram(ScriptRobot):
         """Resume a paused program; False if it has stopped (it must be loaded again)."""
         if self.state is ProgramState.PAUSED:
             self.state = ProgramState.PLAYING
+            self.resumes += 1
         return self.state is ProgramState.PLAYING
 
     def stop(self) -> None:

@@ -327,3 +327,40 @@ def test_the_shipped_program_takes_moves_and_its_watchdog_trips():
     cycles(3)
     assert robot.values[prog.OUT_STATUS] == prog.Status.IDLE
     assert interp.error is None and not interp.finished
+
+
+def test_a_move_interrupted_by_a_pause_goes_on_to_its_target_on_play():
+    target = HOME + np.array([0.4, 0, 0, 0, 0, 0])
+    robot = PlanRobot()
+    interp = Interpreter(f"movej({target.tolist()}, a=2.0, v=1.0)\n", builtins_for(robot))
+    robot.tick(interp, 200)  # part of the way
+    q, _ = robot.commanded()
+    robot.plan, robot.q = None, q  # a safety stop halted the arm where it was
+    robot.t += 1.0  # the program paused a while
+    robot.resumes += 1  # ... and plays again
+    robot.tick(interp, 1000)
+    assert interp.error is None and interp.finished
+    assert np.allclose(robot.q, target)
+
+
+def test_tcp_payload_messages_and_steadiness():
+    source = """
+set_tcp(p[0, 0, 0.1, 0, 0, 0])
+global tool = get_actual_tcp_pose()
+global flange = get_actual_tool_flange_pose()
+set_payload(1.5, [0, 0, 0.05])
+global mass = get_target_payload()
+global cog = get_target_payload_cog()
+global steady = is_steady()
+textmsg("mass ", mass)
+popup("check the gripper", title="Operator")
+"""
+    interp, robot = run(source, 1)
+    assert interp.error is None
+    g = interp.globals
+    offset = UR5.fk(HOME)[:3, :3] @ np.array([0, 0, 0.1])
+    assert np.allclose(np.array(g["tool"][:3]) - g["flange"][:3], offset, atol=1e-12)
+    assert (g["mass"], g["cog"], g["steady"]) == (1.5, [0, 0, 0.05], True)
+    assert robot.messages == [("mass 1.5", "textmsg"), ("Operator: check the gripper", "popup")]
+    interp, _ = run("set_payload(-1)\n", 1)
+    assert interp.error is not None and "mass must be" in str(interp.error)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from typing import Any
 
 import numpy as np
@@ -132,10 +132,16 @@ class _Builtins:
 
     # ------------------------------------------------------------------ moves
 
-    def _run(self, trajectory: Any) -> Wait:
+    def _run(self, plan: Callable[[], Any]) -> Wait:
+        """Follow ``plan()`` to its end; planned again from where the arm is after a pause
+        (a safety stop stops the arm; on play the move goes on to its target, as on a UR)."""
+        trajectory, resumed = plan(), self.robot.resumes
         self.robot.follow(trajectory)
         while self.robot.now() < trajectory.t_end - 1e-9 or self.robot.is_moving():
             yield
+            if self.robot.resumes != resumed:
+                trajectory, resumed = plan(), self.robot.resumes
+                self.robot.follow(trajectory)
 
     def _joint_target(self, value: Any) -> np.ndarray:
         if isinstance(value, Pose):
@@ -148,20 +154,24 @@ class _Builtins:
 
     def movej(self, line: int, q: Any, a: Any = 1.4, v: Any = 1.05, t: Any = 0, r: Any = 0) -> Wait:
         target = self._joint_target(q)
-        start, _ = self.robot.commanded()
-        yield from self._run(motion.trapezoid(self.robot.now(), start, target, a, v, t))
+        yield from self._run(
+            lambda: motion.trapezoid(self.robot.now(), self.robot.commanded()[0], target, a, v, t)
+        )
 
     def movel(
         self, line: int, pose: Any, a: Any = 1.2, v: Any = 0.25, t: Any = 0, r: Any = 0
     ) -> Wait:
         goal = _pose(pose) if isinstance(pose, Pose) else self._forward(self._joint_target(pose))
-        q0, _ = self.robot.commanded()
         flange_goal = pose_trans(goal, pose_inv(self.tcp))
-        line = motion.ToolLine(
-            self.robot.now(), q0, self.robot.kinematics.fk_pose(q0), flange_goal, float(a),
-            float(v), float(t), self.robot.kinematics,
-        )  # fmt: skip
-        yield from self._run(line)
+
+        def plan() -> motion.ToolLine:
+            q0, _ = self.robot.commanded()
+            return motion.ToolLine(
+                self.robot.now(), q0, self.robot.kinematics.fk_pose(q0), flange_goal, float(a),
+                float(v), float(t), self.robot.kinematics,
+            )  # fmt: skip
+
+        yield from self._run(plan)
 
     def servoj(
         self, line: int, q: Any, a: Any = 0, v: Any = 0, t: Any = 0.002,
@@ -203,7 +213,8 @@ class _Builtins:
 
     def stopj(self, line: int, a: Any, aRot: Any = None) -> Wait:
         q, v = self.robot.commanded()
-        yield from self._run(motion.stop_profile(self.robot.now(), q, v, float(a)))
+        profile = motion.stop_profile(self.robot.now(), q, v, float(a))
+        yield from self._run(lambda: profile)
 
     def stopl(self, line: int, a: Any, aRot: Any = None) -> Wait:
         q, v = self.robot.commanded()
@@ -211,7 +222,8 @@ class _Builtins:
         tool = float(np.linalg.norm((jac @ v)[:3]))
         top = float(np.max(np.abs(v)))
         joint_a = float(a) * top / tool if tool > 1e-9 else max(float(a), 1e-3) * 4.0
-        yield from self._run(motion.stop_profile(self.robot.now(), q, v, joint_a))
+        profile = motion.stop_profile(self.robot.now(), q, v, joint_a)
+        yield from self._run(lambda: profile)
 
     def force_mode_set_gain_scaling(self, line: int, scaling: Any) -> None:
         """A force-mode setting: kept (force mode itself is not simulated)."""

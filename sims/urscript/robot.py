@@ -21,6 +21,8 @@ class ScriptRobot(ABC):
     #: Seconds per control cycle (``get_steptime()``).
     dt: float
     kinematics: DHParameters
+    #: Counts the times the program played again after a pause: moves in progress re-plan.
+    resumes: int = 0
 
     @abstractmethod
     def read(self, name: str) -> Any:
