@@ -630,12 +630,9 @@ class SimURController:
 
     def _read_script(self, conn: _Conn, sel: Any) -> None:
         """Program text on a client interface; it runs once complete and the sender paused."""
-        try:
-            data = conn.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
+        data = _receive(conn.sock)
+        if data is None:
             return
-        except OSError:
-            data = b""
         if not data:
             _unregister(sel, conn.sock)
             self._take_script(conn, closing=True)
@@ -679,12 +676,9 @@ class SimURController:
             return program
 
     def _read_rtde(self, conn: _Conn, sel: Any) -> None:
-        try:
-            data = conn.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
+        data = _receive(conn.sock)
+        if data is None:
             return
-        except OSError:
-            data = b""
         if not data:
             _unregister(sel, conn.sock)
             with self._lock:
@@ -775,12 +769,9 @@ class SimURController:
     # ----------------------------------------------------------------- dashboard
 
     def _read_dashboard(self, sock: socket.socket, buffers: dict, sel: Any) -> None:
-        try:
-            data = sock.recv(4096)
-        except (BlockingIOError, InterruptedError):
+        data = _receive(sock)
+        if data is None:
             return
-        except OSError:
-            data = b""
         buf = buffers[sock]
         buf += data
         if not data or len(buf) > 4096:
@@ -808,6 +799,16 @@ class SimURController:
 
 
 _DEFAULTS = {n: _default(k) for n, k in OUTPUT_VARIABLES.items()}
+
+
+def _receive(sock: socket.socket) -> bytes | None:
+    """What arrived (b"" when the peer closed or the link broke; None: nothing yet)."""
+    try:
+        return sock.recv(65536)
+    except (BlockingIOError, InterruptedError):
+        return None
+    except OSError:
+        return b""
 
 
 def _program_name(text: str) -> str:

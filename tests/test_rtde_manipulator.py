@@ -238,14 +238,22 @@ def test_rtde_robot_backend_drives_the_controller(sim):
         backend.close()
 
 
-def test_robot_server_runs_on_a_controller_through_rtde():
-    """``errloop robot-server --backend rtde://`` serves the UDP link with a UR behind it."""
+@pytest.mark.parametrize("uploaded", [False, True], ids=["playing", "sent-to-30002"])
+def test_robot_server_runs_on_a_controller_through_rtde(uploaded):
+    """``errloop robot-server --backend rtde://`` serves the UDP link with a UR behind it.
+
+    The program is the one playing at start, or sent to the secondary interface as a user
+    would send it to a robot.
+    """
     import subprocess
     import sys
 
     from errloop.core.task_space import TaskSpace
 
-    sim = controller(space=TaskSpace())
+    sim = controller(space=TaskSpace(), program_running=not uploaded)
+    if uploaded:
+        with socket.create_connection((sim.host, sim.script_ports["secondary"]), 5) as sock:
+            sock.sendall(prog.script_text().encode())
     key = "hex:" + "ab" * 16
     server = subprocess.Popen(
         [
@@ -279,6 +287,8 @@ def test_robot_server_runs_on_a_controller_through_rtde():
             assert arm.wait_until_arrived(10)
         tool = sim.backend.tool_pose()[:3]
         assert np.allclose(tool, sim.backend.space.cell_position((1, 0)), atol=1e-3)
+        assert sim.program is not None and sim.program.name == "errloop_rtde"
+        assert sim.program.error is None
     finally:
         server.terminate()
         out, err = server.communicate(timeout=20)
