@@ -3,8 +3,9 @@
 ``errloop_rtde.urscript`` (shipped next to this module) runs on the UR: it executes moves
 that the client writes into input registers (a sequence-number handshake), reports progress
 in output registers, and stops the arm when the client's heartbeat register stops changing.
-The client (:mod:`.ur5_rtde`) and the simulated controller (:mod:`errloop.sims.ur_controller`)
-both use the constants below, so the three cannot drift apart; a test checks the script.
+The client (:mod:`.ur5_rtde`) uses the constants below and a test checks the script against
+them; the simulated controller (:mod:`errloop.sims.ur_controller`) runs the script itself in
+its URScript interpreter, so client, script and simulator cannot drift apart.
 Registers 24-47 are the range UR reserves for external RTDE clients.
 """
 
