@@ -364,3 +364,25 @@ popup("check the gripper", title="Operator")
     assert robot.messages == [("mass 1.5", "textmsg"), ("Operator: check the gripper", "popup")]
     interp, _ = run("set_payload(-1)\n", 1)
     assert interp.error is not None and "mass must be" in str(interp.error)
+
+
+def test_functions_that_wait_through_other_functions_wait():
+    source = """
+def pause_one():
+  sync()
+  return 1
+end
+def twice():
+  return pause_one() + pause_one()
+end
+def plain(x):
+  return x + 1
+end
+global n = plain(twice())
+"""
+    robot = PlanRobot()
+    interp = Interpreter(source, builtins_for(robot))
+    robot.tick(interp, 2)
+    assert not interp.finished  # two syncs: still waiting after two cycles
+    robot.tick(interp, 1)
+    assert interp.finished and interp.error is None and interp.globals["n"] == 3

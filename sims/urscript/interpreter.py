@@ -112,9 +112,18 @@ class Interpreter:
         self._threads: list[_Thread] = []
         self._next_handle = 1
         self._budget = STATEMENTS_PER_CYCLE
-        for fn in self.program.functions.values():
-            for stmt in fn.body:
-                _mark(stmt, self._waits)
+        # which functions may wait: the least fixpoint over the call graph, so a function
+        # that never waits runs as a plain call (no generator per statement)
+        self._function_waits = dict.fromkeys(self.program.functions, False)
+        changed = True
+        while changed:
+            changed = False
+            for fn in self.program.functions.values():
+                waits = False
+                for stmt in fn.body:
+                    waits |= _mark(stmt, self._waits)
+                if waits and not self._function_waits[fn.name]:
+                    self._function_waits[fn.name] = changed = True
         for stmt in self.program.body:
             _mark(stmt, self._waits)
         body = self.program.body
@@ -440,15 +449,22 @@ class Interpreter:
         if isinstance(expr, Call):
             if id(expr) in frame.results:
                 return frame.results[id(expr)]
-            builtin = self._builtin(expr)
             args = [self._eval(a, frame) for a in expr.args]
             kwargs = {k: self._eval(v, frame) for k, v in expr.kwargs.items()}
-            return self._invoke(builtin, expr, args, kwargs)
+            fn = self.program.functions.get(expr.name)
+            if fn is None:
+                return self._invoke(self._builtin(expr), expr, args, kwargs)
+            run = self._call_waiting(expr, args, kwargs)  # a function that never waits
+            try:
+                next(run)
+            except StopIteration as done:
+                return done.value
+            raise AssertionError(f"{fn.name}() waited although it cannot")
         raise ScriptRuntimeError(expr.line, f"cannot evaluate {type(expr).__name__}")
 
     def _waits(self, call: Call) -> bool:
         if call.name in self.program.functions:
-            return True
+            return self._function_waits[call.name]
         builtin = self.builtins.get(call.name)
         return builtin is not None and builtin.waits
 
