@@ -114,6 +114,23 @@ def run_movej(moves: int) -> tuple[list[float], str]:
     return seconds, out.strip().splitlines()[-1] if out.strip() else "no summary"
 
 
+def interpreter_cost(cycles: int = 3000) -> float:
+    """CPU seconds per control cycle of errloop_rtde.urscript in the interpreter (arm idle)."""
+    import time
+
+    from errloop.devices import ur5_program as prog
+    from errloop.sims.ur_controller import mujoco_controller
+
+    sim = mujoco_controller(CONTROL_HOST, 0, dashboard_port=None)  # not started: no sockets
+    program = sim.program
+    assert program is not None
+    start = time.process_time()
+    for k in range(cycles):
+        sim.inputs[prog.HEARTBEAT] = k
+        program.cycle()
+    return (time.process_time() - start) / cycles
+
+
 def _figures(recv: np.ndarray, stamps: np.ndarray, seconds: float) -> dict[str, float]:
     recv, stamps = np.asarray(recv), np.asarray(stamps)
     cycles = np.round((stamps - stamps[0]) / PERIOD).astype(int)
@@ -308,6 +325,11 @@ def main(argv: list[str] | None = None) -> None:
         f"{np.max(seconds):.3f} s | {np.mean(seconds) / planned:.3f} |"
     )
     print(f"\ncontroller with the control script running: {controller}")
+    cost = interpreter_cost()
+    print(
+        f"\nerrloop_rtde.urscript in the interpreter: {1e6 * cost:.1f} us CPU per control "
+        f"cycle ({100 * cost * 500:.1f}% of a 2 ms cycle)"
+    )
 
 
 if __name__ == "__main__":
