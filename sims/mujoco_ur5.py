@@ -373,6 +373,8 @@ class MujocoUR5Backend(RobotBackend):
             speed = np.max(np.abs(self.data.qvel[self._vadr]))
             if err < SETTLE_POSITION and speed < SETTLE_SPEED:
                 self._settled = True
+                # physics stops here: the arm rests, so it reports no residual speed
+                self.data.qvel[self._vadr] = 0.0
                 self.arrivals.append(self._t)
 
 
