@@ -329,6 +329,26 @@ def test_the_shipped_program_takes_moves_and_its_watchdog_trips():
     assert interp.error is None and not interp.finished
 
 
+def test_a_move_rejected_as_the_watchdog_clears_stays_rejected():
+    """A command that arrives in the cycle the heartbeat resumes is refused (the watchdog was
+    still tripped); clearing the watchdog must not overwrite that "rejected" with "idle", or
+    the client would take the ack for an accepted move and wait for it forever."""
+    robot = PlanRobot()
+    interp = Interpreter(prog.script_text(), builtins_for(robot))
+    robot.values[prog.HEARTBEAT] = 1
+    for _ in range(200):  # 0.4 s without a change of heartbeat: tripped
+        robot.tick(interp)
+    assert robot.values[prog.OUT_STATUS] == prog.Status.WATCHDOG_STOPPED
+    robot.values.update({n: float(v) for n, v in zip(prog.TARGET, HOME + 0.1, strict=True)})
+    robot.values.update({prog.DURATION: 0.2, prog.CMD_KIND: prog.Command.MOVE_JOINTS,
+                         prog.CMD_SEQ: 1, prog.HEARTBEAT: 2})  # one cycle: command and beat
+    for _ in range(3):
+        robot.tick(interp)
+    assert robot.values[prog.OUT_ACK] == 1
+    assert robot.values[prog.OUT_STATUS] == prog.Status.REJECTED
+    assert robot.values[prog.OUT_DONE] != 1
+
+
 def test_a_move_interrupted_by_a_pause_goes_on_to_its_target_on_play():
     target = HOME + np.array([0.4, 0, 0, 0, 0, 0])
     robot = PlanRobot()
