@@ -148,8 +148,11 @@ def test_script_uses_the_register_map_of_the_client():
         f"kind == {prog.Command.MOVE_JOINTS}" in script and f"kind == {prog.Command.STOP}" in script
     )
     assert f"read_input_float_register({prog.TARGET[0].rsplit('_', 1)[1]} + i)" in script
-    for status in ("WATCHDOG_STOPPED", "STOPPED", "MOVING", "REJECTED"):
-        assert f"write_output_integer_register(26, {getattr(prog.Status, status)})" in script
+    assert "write_output_integer_register(26, status)" in script  # the only status writes
+    assert "write_output_integer_register(26," not in script.replace(
+        "write_output_integer_register(26, status)", "")
+    for status in ("IDLE", "WATCHDOG_STOPPED", "STOPPED", "MOVING", "REJECTED"):
+        assert f"status = {getattr(prog.Status, status)}" in script
 
 
 # ------------------------------------------------------------------ fuzz the codec
