@@ -44,7 +44,11 @@ class _Pending:
 
 
 class OnlineDecoder:
-    """Classifies the window at the model's delay after every onset event."""
+    """Classifies the window at the model's delay after every onset event.
+
+    ``dtype`` is that of the filtered samples kept for the windows (a session keeps float32,
+    as its calibration epochs are).
+    """
 
     def __init__(
         self,
@@ -56,6 +60,7 @@ class OnlineDecoder:
         onset_event: type[Event] = MoveCommanded,
         buffer_s: float = 10.0,
         band: tuple[float, float] = (1.0, 10.0),
+        dtype: type = np.float64,
     ) -> None:
         model.check_stream(channel_names, sampling_rate)
         self.model = model
@@ -66,7 +71,7 @@ class OnlineDecoder:
         self._pre = StreamingPreprocessor(self.sampling_rate, n_channels, band)
         needed = model.start_sample + model.window_samples
         capacity = max(int(buffer_s * self.sampling_rate), needed + int(self.sampling_rate))
-        self._buffer = SampleRingBuffer(capacity, n_channels)
+        self._buffer = SampleRingBuffer(capacity, n_channels, dtype=dtype)
         self._piece = capacity - needed
         self._window_offset = model.delay
         self._window_end = model.delay + model.window_samples / self.sampling_rate
@@ -84,6 +89,23 @@ class OnlineDecoder:
         """Register a move whose onset (time zero of the epoch) was at ``t``."""
         with self._lock:
             self._pending.append(_Pending(trial, float(t)))
+
+    def warm_start(self, preprocessor: StreamingPreprocessor, filtered: np.ndarray,
+                   timestamps: np.ndarray, gaps: Sequence[float] = ()) -> None:
+        """Continue from a filter that already ran over the stream (the session's own):
+        its state, the newest of its ``filtered`` samples and the stream's gap times.
+
+        A decoder started this way decides exactly as one fed the whole stream would, so a
+        resumed session's decoder is the uninterrupted session's.
+        """
+        if (preprocessor.sos.shape != self._pre.sos.shape
+                or not np.array_equal(preprocessor.sos, self._pre.sos)):
+            raise ValueError("warm_start needs a preprocessor with the decoder's band-pass")
+        self._pre.load_state(preprocessor)
+        keep = min(len(timestamps), self._buffer.capacity)
+        if keep:
+            self._buffer.append(filtered[-keep:], timestamps[-keep:])
+        self._gap_at = [float(g) for g in gaps]
 
     @property
     def pending(self) -> int:

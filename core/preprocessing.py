@@ -74,6 +74,10 @@ class StreamingPreprocessor:
         """Forget the filter state (after a gap in the stream the old state is meaningless)."""
         self._zi = np.zeros((self.sos.shape[0], 2, self.n_channels))
 
+    def load_state(self, other: StreamingPreprocessor) -> None:
+        """Carry on from where ``other`` (the same filter) is in the stream."""
+        self._zi = other._zi.copy()
+
     def process(self, chunk: np.ndarray) -> np.ndarray:
         """Filtered copy of ``chunk`` (n, channels); the filter state carries to the next call."""
         chunk = np.asarray(chunk, dtype=float)

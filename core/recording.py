@@ -57,25 +57,27 @@ def _specs(channel_names: Sequence[str], rate: float, units: str) -> list[Stream
 
 
 class SessionRecorder:
-    """Feeds the session's streams into an :class:`XdfWriter` (new or continued)."""
+    """Feeds the session's streams into an :class:`XdfWriter` (new, or continuing the
+    interrupted recording ``resume`` read from the same file)."""
 
     def __init__(self, path: Path, channel_names: Sequence[str], sampling_rate: float,
                  created_at: float, header: dict[str, Any] | None = None, *,
-                 units: str = "uV", resume: bool = False) -> None:
+                 units: str = "uV", resume: Recording | None = None) -> None:
         self.path = Path(path)
         self.run = 0
-        if resume:
-            existing = load_recording(self.path)
-            self.run = existing.runs
-            self._eeg_after = float(existing.eeg_t[-1]) if len(existing.eeg_t) else -np.inf
-            self._robot_after = existing.robot_last_t
+        #: EEG samples in the file, over every run of the session.
+        self.n_samples = 0
+        if resume is not None:
+            self.run = resume.runs
+            self.n_samples = len(resume.eeg_t)
+            self._eeg_after = float(resume.eeg_t[-1]) if len(resume.eeg_t) else -np.inf
+            self._robot_after = resume.robot_last_t
             self.writer = XdfWriter.append(self.path)
         else:
             self._eeg_after = self._robot_after = -np.inf
             self.writer = XdfWriter(self.path, header)
         for spec in _specs(channel_names, sampling_rate, units):
             self.writer.add_stream(spec, created_at)
-        self.n_samples = 0
         self._last_flush_t = -np.inf
 
     def eeg(self, data: np.ndarray, timestamps: np.ndarray) -> None:
@@ -119,8 +121,9 @@ class SessionRecorder:
             self.writer.flush(sync=False)
             self._last_flush_t = session_t
 
-    def close(self) -> None:
-        self.writer.close()
+    def close(self, finished: bool = True) -> None:
+        """``finished=False``: the session stopped early; no footers, so it can resume."""
+        self.writer.close(footers=finished)
 
 
 @dataclass

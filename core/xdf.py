@@ -245,8 +245,12 @@ class XdfWriter:
             if self._fsync and sync:
                 os.fsync(self._fd)
 
-    def close(self) -> None:
-        """Flush, write the stream footers, close the file; idempotent."""
+    def close(self, footers: bool = True) -> None:
+        """Flush, write the stream footers, close the file; idempotent.
+
+        ``footers=False`` leaves the file open-ended, as a crash would (footers are
+        optional in XDF): :meth:`append` continues it.
+        """
         self._stop.set()
         if self._flusher.is_alive() and threading.current_thread() is not self._flusher:
             self._flusher.join(timeout=5.0)
@@ -257,7 +261,7 @@ class XdfWriter:
                 for s in self._streams.values():
                     self._flush_stream(s)
                 self._write(_chunk(TAG_BOUNDARY, BOUNDARY_UUID))
-                for s in self._streams.values():
+                for s in self._streams.values() if footers else ():
                     self._write(_chunk(TAG_STREAM_FOOTER,
                                        struct.pack("<I", s.id) + self._footer(s).encode()))
                 os.fsync(self._fd)

@@ -50,6 +50,18 @@ class FilteredSignal:
         self.n = need
 
 
+    @property
+    def preprocessor(self) -> StreamingPreprocessor:
+        """The filter where the stream is now (an online decoder continues from it)."""
+        return self._pre
+
+    def latest(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The newest ``n`` filtered samples, their timestamps and the stream's gap times."""
+        lo = max(0, self.n - n)
+        stamps = self._t[lo : self.n]
+        return self._data[lo : self.n], stamps, stamps[self._gap[lo : self.n]]
+
+
 def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequence[bool],
                       delays: Sequence[float], window_s: float, folds: int, decoder: str,
                       channel_names: Sequence[str], seed: int) -> CalibrationResult:

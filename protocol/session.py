@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
@@ -18,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.buffer import SampleRingBuffer
 from errloop.core.calibration import CalibrationResult
 from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
 from errloop.core.config import SessionConfig, parse_config
@@ -59,8 +60,6 @@ __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "resume_sessi
            "run_session"]
 
 ACQUISITION_PERIOD_S = 0.1
-#: Raw EEG kept to start the online decoder's filter warm (its transients last ~2 s).
-RAW_TAIL_S = 20.0
 MODEL_NAME = "decoder.npz"
 #: Calibration re-runs of the training phase allowed in ``review = "auto"``.
 MAX_AUTO_RERUNS = 1
@@ -95,17 +94,20 @@ class _Session:
     bus: EventBus
     devices: DeviceSet
     ctx: StepContext
-    recorder: SessionRecorder
+    recorder: SessionRecorder | None  # None while a resume prepares (nothing on record yet)
     signal: FilteredSignal
     rng: np.random.Generator
     on_progress: Callable[[Progress], None] | None
     review: Callable[[CalibrationResult], bool] | None
     training_moves: list[tuple[float, bool]] = field(default_factory=list)
-    feed_after: float = -np.inf  # the filter already holds the recorded EEG up to here
-    #: The last seconds of raw EEG: the online decoder's filter starts warm on them.
-    raw_tail: SampleRingBuffer | None = None
+    fed_until: float = -np.inf  # the filter holds the EEG up to this timestamp
+    #: A resumed run checks once that the live EEG continues the recorded one without a gap.
+    check_seam: bool = False
+    #: The filter and the decoder take each chunk together (and a decoder starts between two).
+    feed_lock: threading.Lock = field(default_factory=threading.Lock)
     decoder_hits: int = 0
     decoder_total: int = 0
+    reruns: int = 0  # calibration re-runs of the training so far
     gui: Any = None  # errloop.ui.server.UiServer when the session runs with its GUI
     decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
     started: float = 0.0  # session-clock time this run started (LSL time on the wall clock)
@@ -149,27 +151,51 @@ def _acquire(s: _Session, stop: ClockEvent) -> None:
         unsubscribe()
 
 
+def _tick_index(t: float) -> int:
+    """The first acquisition tick after ``t``: ticks lie at ``(k + 0.5) * period`` of session
+    time, the same in an interrupted and in a resumed run, and between the protocol's own
+    instants (a simulated session's are multiples of 0.5 s), so no tie decides who runs first."""
+    return math.floor(t / ACQUISITION_PERIOD_S - 0.5) + 1
+
+
+def _take_eeg(s: _Session, amplifier: Any, chunk: Any) -> None:
+    if not np.all(np.isfinite(chunk.data)):
+        raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
+    # the recording holds float32: the filter and the decoder see exactly what it holds,
+    # so a resume that re-reads it continues them bit for bit
+    data = chunk.data.astype(np.float32)
+    s.recorder.eeg(data, chunk.timestamps)
+    keep = chunk.timestamps > s.fed_until  # a resumed run's filter already holds the rest
+    if keep.any():
+        data, stamps = data[keep], chunk.timestamps[keep]
+        gap = chunk.gap_before and bool(keep[0])
+        if s.check_seam:
+            gap = gap or stamps[0] - s.fed_until > 1.5 / amplifier.sampling_rate
+            s.check_seam = False
+        with s.feed_lock:
+            s.signal.feed(data, stamps, gap)
+            if s.decoder is not None:
+                s.decoder.feed(data, stamps, gap)
+        s.fed_until = float(stamps[-1])
+    if s.gui is not None:
+        s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
+                       amplifier.sampling_rate)
+        s.gui.set_health(amplifier.name, stream=amplifier.stream_state.value,
+                         samples=s.recorder.n_samples, gap=bool(chunk.gap_before))
+
+
 def _acquire_loop(s: _Session, stop: ClockEvent, amplifier: Any, clock: Clock,
                   state: StreamState, moving: list[bool], last_robot_t: float) -> None:
+    # first everything the amplifier holds (after a resume: the EEG since the interruption)
+    while len(chunk := amplifier.read(timeout=0.0)):
+        _take_eeg(s, amplifier, chunk)
+    tick = _tick_index(clock.now())
     while True:
-        stopped = clock.wait(stop, ACQUISITION_PERIOD_S)
+        stopped = clock.wait(stop, max(0.0, (tick + 0.5) * ACQUISITION_PERIOD_S - clock.now()))
+        tick = max(tick + 1, _tick_index(clock.now()))  # on the wall clock, skip missed ticks
         chunk = amplifier.read(timeout=0.0)
         if len(chunk):
-            if not np.all(np.isfinite(chunk.data)):
-                raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
-            s.recorder.eeg(chunk.data, chunk.timestamps)
-            keep = chunk.timestamps >= s.feed_after
-            if keep.any():
-                gap = chunk.gap_before and bool(keep[0])
-                s.signal.feed(chunk.data[keep], chunk.timestamps[keep], gap)
-                s.raw_tail.append(chunk.data[keep], chunk.timestamps[keep])
-                if s.decoder is not None:
-                    s.decoder.feed(chunk.data[keep], chunk.timestamps[keep], gap)
-            if s.gui is not None:
-                s.gui.push_eeg(chunk.data, chunk.timestamps, amplifier.channel_names,
-                               amplifier.sampling_rate)
-                s.gui.set_health(amplifier.name, stream=amplifier.stream_state.value,
-                                 samples=s.recorder.n_samples, gap=bool(chunk.gap_before))
+            _take_eeg(s, amplifier, chunk)
         if moving[0] or clock.now() - last_robot_t >= 1.0:
             robot = s.devices.manipulator.state()
             s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
@@ -191,7 +217,8 @@ def _snapshot(s: _Session, phase: str, training: TrainingState | None,
               testing: TestingProtocol | None) -> None:
     data = {"phase": phase, "rng": s.rng.bit_generator.state,
             "training": training.to_dict() if training else None,
-            "testing": testing.snapshot() if testing else None}
+            "testing": testing.snapshot() if testing else None,
+            "reruns": s.reruns, "decoder": [s.decoder_hits, s.decoder_total]}
     s.recorder.snapshot(s.clock.now(), data)
 
 
@@ -243,9 +270,11 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
     cfg = s.config.testing
     seed = s.config.session.seed
     amp = s.devices.amplifier
-    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate)
-    decoder.feed(*s.raw_tail.latest(len(s.raw_tail)))  # a warm filter from the first window
-    s.decoder = decoder
+    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate,
+                            dtype=np.float32)  # the windows as the calibration epochs were
+    with s.feed_lock:  # the decoder continues the session's filter: warm from the first window
+        decoder.warm_start(s.signal.preprocessor, *s.signal.latest(s.signal.n))
+        s.decoder = decoder
     protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model,
                                rng=np.random.default_rng([seed, 2]),
                                learner_rng=np.random.default_rng([seed, 3]))
@@ -283,7 +312,6 @@ def _phases(s: _Session, phase: str, training_state: TrainingState | None,
             testing_snap: dict[str, Any] | None) -> TestingProtocol | None:
     """Training (re-run while the calibration review rejects), calibration, testing."""
     model: ErrPModel | None = None
-    reruns = 0
     if phase == "training":
         while model is None:
             _run_training(s, training_state)
@@ -291,8 +319,8 @@ def _phases(s: _Session, phase: str, training_state: TrainingState | None,
                 return None  # a training-only session: calibration data for later
             result = _run_calibration(s)
             if result is None:
-                reruns += 1
-                if s.review is None and reruns > MAX_AUTO_RERUNS:
+                s.reruns += 1
+                if s.review is None and s.reruns > MAX_AUTO_RERUNS:
                     raise RuntimeError("calibration rejected after a re-run of training")
                 s.training_moves.clear()
                 training_state = None
@@ -336,14 +364,20 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         header = {"software": f"errloop {_software_version()}", "created": dt.datetime.now(
             dt.UTC).isoformat(), "subject": config.session.subject,
             "condition": config.session.condition, "config": json.dumps(config.to_dict())}
-        recorder = SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names, amp.sampling_rate,
-                                   clock.now(), header, units=amp.units, resume=resume is not None)
-        s = _Session(config, run_dir, clock, bus, devices, ctx, recorder,
+
+        def open_recorder() -> SessionRecorder:
+            return SessionRecorder(run_dir / RECORDING_NAME, amp.channel_names,
+                                   amp.sampling_rate, clock.now(), header, units=amp.units,
+                                   resume=resume)
+
+        # a resume writes nothing until it is ready to continue: one that fails before
+        # (a device, the reposition) leaves the run folder exactly as it was
+        s = _Session(config, run_dir, clock, bus, devices, ctx,
+                     open_recorder() if resume is None else None,
                      FilteredSignal(len(amp.channel_names), amp.sampling_rate), rng,
                      on_progress, review, started=clock.now())
-        s.raw_tail = SampleRingBuffer(int(RAW_TAIL_S * amp.sampling_rate),
-                                      len(amp.channel_names))
-        unsubscribe = [bus.subscribe(Event, recorder.event),
+        unsubscribe = [bus.subscribe(Event, lambda e: s.recorder.event(e)
+                                     if s.recorder is not None else None),
                        bus.subscribe(MoveCommanded, lambda e: s.training_moves.append(
                            (e.t, e.is_error)) if e.phase == "training" else None)]
         faults = FaultMonitor(config.faults, ctx)
@@ -358,21 +392,28 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
             s.gui = UiServer.for_session(config, bus, control, clock, devices)
             s.gui.start()
         sims = SimulationLink(amp, bus)
-        training_state = testing_snap = None
-        phase = "training"
-        if resume is not None:
-            phase, training_state, testing_snap = _prepare_resume(s, resume, snap, sims)
-        recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
         stop = clock.new_event()
-        acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
+        acquisition = None
+        finished = False
         try:
+            training_state = testing_snap = None
+            phase = "training"
+            if resume is not None:
+                phase, training_state, testing_snap, resumed = _prepare_resume(
+                    s, resume, snap, sims)
+                s.recorder = open_recorder()
+                bus.publish(resumed)
+            s.recorder.clock_offsets(clock.now(), {"EEG": 0.0, "robot": 0.0})
+            acquisition = clock.spawn(lambda: _acquire(s, stop), "acquisition")
             testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)
             bus.publish(PhaseChanged(t=clock.now(), phase="done"))
+            finished = True
         finally:
             stop.set()
             try:
-                clock.join(acquisition, timeout=10.0)
+                if acquisition is not None:
+                    clock.join(acquisition, timeout=10.0)
             finally:
                 sims.close()
                 if markers is not None:
@@ -384,10 +425,11 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     ctx.tactile.close()
                 for u in unsubscribe:
                     u()
-                recorder.close()
+                if s.recorder is not None:
+                    # only a finished session gets the stream footers: any stop before
+                    # (signal, abort, device failure) leaves a file to resume
+                    s.recorder.close(finished=finished)
                 devices.close()
-    steps = testing.steps if testing is not None else []
-    decided = [st for st in steps if st.decision is not None]
     calibration = run_dir / "calibration.json"
     summary = {
         "run_dir": str(run_dir),
@@ -397,10 +439,10 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "testing_trials": testing.state.trials_done if testing is not None else 0,
         "calibration": (json.loads(calibration.read_text())["best"] if calibration.exists()
                         else None),
-        "decoder_accuracy": (float(np.mean([st.decision == st.is_error for st in decided]))
-                             if decided else None),
+        # counted over the whole run: a resumed run restores the counts of the interrupted one
+        "decoder_accuracy": s.decoder_hits / s.decoder_total if s.decoder_total else None,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
-        "eeg_samples": recorder.n_samples,
+        "eeg_samples": s.recorder.n_samples,
         "final_learner": testing.snapshot() if testing is not None else None,
     }
     write_json_atomic(run_dir / "summary.json", summary)
@@ -409,12 +451,18 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
 
 def _prepare_resume(
     s: _Session, rec: Recording, snap: dict[str, Any] | None, sims: SimulationLink
-) -> tuple[str, TrainingState | None, dict[str, Any] | None]:
-    """Restore counters, random state and EEG history; put the robot where it was."""
+) -> tuple[str, TrainingState | None, dict[str, Any] | None, SessionResumed]:
+    """Restore counters, random state and EEG history; put the robot where it was.
+
+    Returns where to continue and the :class:`SessionResumed` event to publish once the
+    recording is open again.
+    """
     if snap is None:
         phase, training, testing, from_t, cell = "training", None, None, 0.0, (0, 0)
     else:
         s.rng.bit_generator.state = snap["rng"]
+        s.reruns = snap.get("reruns", 0)
+        s.decoder_hits, s.decoder_total = snap.get("decoder", (0, 0))
         phase = snap["phase"]
         training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
         testing = snap["testing"]
@@ -422,21 +470,26 @@ def _prepare_resume(
             from_t, cell = training.next_t, training.cell
         else:
             from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
-    keep = rec.eeg_t < from_t
-    s.signal.feed(rec.eeg[keep], rec.eeg_t[keep])
-    s.raw_tail.append(rec.eeg[keep][-s.raw_tail.capacity:], rec.eeg_t[keep][-s.raw_tail.capacity:])
-    s.feed_after = from_t
+    # the filter runs over everything recorded; the live EEG continues where the file ends
+    s.signal.feed(rec.eeg, rec.eeg_t)
+    if len(rec.eeg_t):
+        s.fed_until, s.check_seam = float(rec.eeg_t[-1]), True
+    # the training moves since the last rejected calibration (a rejection re-runs training)
+    since = max((e["t"] for e in rec.events if e["type"] == "CalibrationFinished"
+                 and not e["accepted"] and e["t"] < from_t), default=-np.inf)
     s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
                             if e["type"] == "MoveCommanded" and e["phase"] == "training"
-                            and e["t"] < from_t)
-    reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)
+                            and since < e["t"] < from_t)
+    robot = s.devices.manipulator.state()
+    if robot.cell != cell or robot.moving:
+        reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)
     # simulations re-live the recorded stimuli, so they continue as the interrupted run would
     sims.replay(e for e in rec.events if e["t"] < from_t)
     s.clock.sleep_until(from_t)
     trial = (training.trials_done if training is not None
              else testing["state"]["trials_done"] if testing else 0)
-    s.bus.publish(SessionResumed(t=s.clock.now(), from_t=from_t, phase=phase, trial=trial))
-    return phase, training, testing
+    return phase, training, testing, SessionResumed(t=s.clock.now(), from_t=from_t,
+                                                    phase=phase, trial=trial)
 
 
 def run_session(
