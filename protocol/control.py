@@ -14,11 +14,19 @@ import threading
 from errloop.core.clock import Clock
 from errloop.core.events import EventBus, PhaseChanged
 
-__all__ = ["ControlState", "SessionAborted", "SessionControl"]
+__all__ = ["ControlState", "SessionAborted", "SessionControl", "SessionInterrupted"]
 
 
 class SessionAborted(RuntimeError):
     """The operator (or a fault policy) aborted the session."""
+
+
+class SessionInterrupted(SessionAborted):
+    """A stop was requested from outside (a signal); ``reason`` names it (``"SIGINT"``)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(f"session stopped by {reason}")
+        self.reason = reason
 
 
 class ControlState(enum.Enum):
@@ -38,6 +46,12 @@ class SessionControl:
         self._lock = threading.Lock()
         self._state = ControlState.RUNNING
         self.reason = ""
+        self._stop_request: str | None = None
+
+    @property
+    def clock(self) -> Clock:
+        """The session clock (for whatever must act at a session time)."""
+        return self._clock
 
     @property
     def state(self) -> ControlState:
@@ -63,13 +77,28 @@ class SessionControl:
     def abort(self, reason: str = "operator") -> None:
         self._set(ControlState.ABORTED, reason)
 
+    def request_stop(self, reason: str) -> None:
+        """Stop at the next checkpoint (:class:`SessionInterrupted`).
+
+        Safe in a signal handler: it only sets a flag, so it never re-enters the bus, the
+        recording or the clock in the middle of whatever the interrupted thread was doing.
+        """
+        self._stop_request = reason
+
+    def check_aborted(self) -> None:
+        """Raise if the session was aborted or a stop was requested; never waits."""
+        if self._stop_request is not None:
+            self.abort(self._stop_request)
+            raise SessionInterrupted(self._stop_request)
+        if self._state is ControlState.ABORTED:
+            raise SessionAborted(f"session aborted: {self.reason}")
+
     def checkpoint(self, max_wait: float | None = None) -> None:
         """Return while running; wait while paused (up to ``max_wait``); raise if aborted."""
         waited = 0.0
-        while self._state is ControlState.PAUSED:
+        while self._state is ControlState.PAUSED and self._stop_request is None:
             if max_wait is not None and waited >= max_wait:
                 raise TimeoutError(f"session still paused after {max_wait} s ({self.reason})")
             self._clock.sleep(self.POLL_S)
             waited += self.POLL_S
-        if self._state is ControlState.ABORTED:
-            raise SessionAborted(f"session aborted: {self.reason}")
+        self.check_aborted()

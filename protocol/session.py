@@ -147,6 +147,10 @@ def _acquire(s: _Session, stop: ClockEvent) -> None:
     last_robot_t = -np.inf
     try:
         _acquire_loop(s, stop, amplifier, clock, state, moving, last_robot_t)
+    except BaseException as exc:
+        # without EEG no trial can be completed: stop the protocol before its next step
+        s.ctx.control.abort(f"acquisition failed: {exc!r}")
+        raise
     finally:
         unsubscribe()
 

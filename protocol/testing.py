@@ -236,6 +236,9 @@ class TestingProtocol:
             self._outcome.clear()
             clock.wait(self._outcome, give_up - clock.now())
         outcome = self._outcomes.pop(trial, None)
+        # a session stopped meanwhile (the EEG failed, a signal) leaves this trial undone
+        # rather than learn from a window that never came
+        self.ctx.control.check_aborted()
         if not isinstance(outcome, ErrPDecision):
             self.machine.fire("window_missing")
             return None
