@@ -3,13 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from errloop.core.calibration import CalibrationResult
 from errloop.core.config import load_config
-from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
+from errloop.protocol.control import SessionAborted, SessionControl, SessionInterrupted
+from errloop.protocol.session import (
+    Progress,
+    ResumeError,
+    make_run_dir,
+    resume_session,
+    run_session,
+)
 
 from .main import CliError
 
@@ -65,6 +77,13 @@ class ProgressLine:
             self.stream.flush()
 
 
+def _exit_code(stop: SessionAborted) -> int:
+    """128 + the signal's number for a signal (130 for Ctrl-C), else 1."""
+    if isinstance(stop, SessionInterrupted):
+        return 128 + int(getattr(signal.Signals, stop.reason, signal.SIGINT))
+    return 1
+
+
 def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bool:
     """Show the calibration table on the terminal; the operator accepts or re-runs training."""
     stream.write("\ncalibration (10-fold CV per delay):\n  delay   AUC     C     E\n")
@@ -80,22 +99,83 @@ def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bo
             return False
 
 
+class StopOnSignal:
+    """SIGINT and SIGTERM stop the session cleanly: it ends before its next step, with the
+    recording left open for ``--resume``. A second signal, or one at the calibration
+    prompt, interrupts at once (KeyboardInterrupt)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.control: SessionControl | None = None
+        self.received: signal.Signals | None = None
+        self._prompting = False
+        self._previous: dict[int, Any] = {}
+
+    def hook(self, control: SessionControl) -> None:
+        self.control = control
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        first = self.received is None
+        self.received = signal.Signals(signum)
+        if not first or self.control is None or self._prompting:
+            raise KeyboardInterrupt
+        self.control.request_stop(self.received.name)
+
+    def review(self, ask: Callable[[CalibrationResult], bool]
+               ) -> Callable[[CalibrationResult], bool]:
+        """``ask`` at the terminal; its end of input or a signal stops the session (resumable)."""
+
+        def asking(result: CalibrationResult) -> bool:
+            self._prompting = True
+            try:
+                return ask(result)
+            except EOFError:
+                raise SessionAborted("no answer at the calibration review (end of input)") from None
+            except KeyboardInterrupt:
+                raise SessionInterrupted((self.received or signal.SIGINT).name) from None
+            finally:
+                self._prompting = False
+
+        return asking
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
 def _run(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.resume is None):
         raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
     line = None if args.quiet else ProgressLine()
+    realtime = args.realtime or args.ui
     try:
-        if args.resume is not None:
+        with StopOnSignal() as stop:
+            review = stop.review(ask_operator)
             try:
-                result = resume_session(args.resume, realtime=args.realtime or args.ui,
-                                        on_progress=line, ui=args.ui, review=ask_operator)
-            except ResumeError as exc:
-                raise CliError(str(exc), code=2) from None
-        else:
-            config = load_config(args.config)
-            result = run_session(config, realtime=args.realtime or args.ui,
-                                 run_dir=args.output, on_progress=line, ui=args.ui,
-                                 review=ask_operator)
+                if args.resume is not None:
+                    run_dir = args.resume
+                    try:
+                        result = resume_session(run_dir, realtime=realtime, on_progress=line,
+                                                ui=args.ui, review=review,
+                                                control_hook=stop.hook)
+                    except ResumeError as exc:
+                        raise CliError(str(exc), code=2) from None
+                else:
+                    config = load_config(args.config)
+                    run_dir = args.output or make_run_dir(config)
+                    result = run_session(config, realtime=realtime, run_dir=run_dir,
+                                         on_progress=line, ui=args.ui, review=review,
+                                         control_hook=stop.hook)
+            except SessionAborted as exc:
+                raise CliError(f"{exc}; continue it with: errloop run --resume {run_dir}",
+                               code=_exit_code(exc)) from None
     finally:
         if line is not None:
             line.close()

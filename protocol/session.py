@@ -284,8 +284,9 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                learner_rng=np.random.default_rng([seed, 3]))
     if snap is not None:
         protocol.restore(snap)
-    else:
-        _snapshot(s, "testing", None, protocol)
+    # no snapshot before the first step: one stamped with the time of the first command
+    # could not tell the calibration's events (kept) from the first move's (redone); a stop
+    # before the first step resumes after the last training trial and calibrates again
 
     def on_step(step: TestingStep, p: TestingProtocol) -> None:
         if step.decision is not None:
@@ -474,16 +475,19 @@ def _prepare_resume(
             from_t, cell = training.next_t, training.cell
         else:
             from_t, cell = testing["state"]["next_t"], tuple(testing["state"]["cell"])
-    # the filter runs over everything recorded; the live EEG continues where the file ends
-    s.signal.feed(rec.eeg, rec.eeg_t)
-    if len(rec.eeg_t):
-        s.fed_until, s.check_seam = float(rec.eeg_t[-1]), True
+    # the filter runs over the recorded EEG up to where the session continues; what comes
+    # after arrives live, tick by tick as it did (a simulation delivers it again), so every
+    # window completes at the moment it did in the interrupted run
+    history = rec.eeg_t < from_t
+    s.signal.feed(rec.eeg[history], rec.eeg_t[history])
+    if history.any():
+        s.fed_until, s.check_seam = float(rec.eeg_t[history][-1]), True
     # the training moves since the last rejected calibration (a rejection re-runs training)
     since = max((e["t"] for e in rec.events if e["type"] == "CalibrationFinished"
                  and not e["accepted"] and e["t"] < from_t), default=-np.inf)
     s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
                             if e["type"] == "MoveCommanded" and e["phase"] == "training"
-                            and since < e["t"] < from_t)
+                            and since <= e["t"] < from_t)
     robot = s.devices.manipulator.state()
     if robot.cell != cell or robot.moving:
         reposition(s.ctx, cell, s.config.training.inter_move_s + 5.0)

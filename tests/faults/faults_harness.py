@@ -88,7 +88,8 @@ def differences(ref: Outcome, got: Outcome) -> list[str]:
         a, b = getattr(ref, key), getattr(got, key)
         if a != b:
             if isinstance(a, list) and isinstance(b, list):
-                i = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+                pairs = enumerate(zip(a, b, strict=False))
+                i = next((i for i, (x, y) in pairs if x != y), min(len(a), len(b)))
                 out.append(f"{key}: {len(a)} vs {len(b)}, first difference at {i}: "
                            f"{a[i] if i < len(a) else None} vs {b[i] if i < len(b) else None}")
             elif isinstance(a, dict) and isinstance(b, dict):
