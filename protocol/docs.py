@@ -21,7 +21,9 @@ CALIBRATION_TRANSITIONS = (
 
 CONTROL = """Every phase calls `SessionControl.checkpoint()` before each command, so pause, resume
 and abort work in any state: *pause* holds the protocol before the next command; *resume*
-continues from the same state; *abort* ends the session (the recording is closed cleanly).
+continues from the same state; *abort* ends the session (the recording is left open, so
+`errloop run --resume` can continue it; a testing step whose decision had not come yet is
+left undone and made again by the resumed run).
 A `DeviceCondition` other than `ok` (stream lost, link lost, cuffs gone, protective stop)
 stops the robot and the cuffs and pauses (`[faults] policy = "pause"`) or aborts
 (`"abort"`); lost cuffs may continue visual-only (`cuffs_lost = "visual_only"`). When every

@@ -112,6 +112,7 @@ class SimCuffs(Vibrotactile):
         self.latency, self.jitter = latency, jitter
         self.stuck = frozenset(stuck)
         self.felt = FeltLog()
+        self._seed = seed
         self._rng = np.random.default_rng(seed)
 
     @classmethod
@@ -147,7 +148,7 @@ class SimCuffs(Vibrotactile):
             raise ValueError(f"{self.name}: need duration > 0 and 0 <= intensity <= 1")
         clock = self.context.clock
         sent = clock.now()
-        start = sent + self.latency + (self._rng.uniform(0, self.jitter) if self.jitter else 0)
+        start = sent + self.latency + self._jitter(trial)
         started = tuple(s for s in sites if s not in self.stuck)
         if not started:
             self._condition("motor_fault", f"{', '.join(sites)} did not start")
@@ -161,6 +162,14 @@ class SimCuffs(Vibrotactile):
                                  sent_t=sent)
         clock.call_at(start, lambda: self.context.bus.publish(event))
         return start
+
+    def _jitter(self, trial: int) -> float:
+        """A trial's start jitter depends on the trial alone, so a resumed session draws
+        what the interrupted one did."""
+        if not self.jitter:
+            return 0.0
+        rng = np.random.default_rng([self._seed, trial]) if trial > 0 else self._rng
+        return float(rng.uniform(0, self.jitter))
 
     def stop_all(self) -> None:
         self._require_open()

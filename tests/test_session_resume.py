@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import pyxdf
 
@@ -67,14 +66,11 @@ def test_kill9_then_resume_matches_uninterrupted(tmp_path, phase, at):
               if e["type"] == "MoveCommanded" and e["phase"] == "testing"]
     assert trials == list(range(1, 61))  # superseded duplicates dropped, nothing missing
     ref = load_recording(tmp_path / "ref" / "session.xdf")
-    # the filter history comes back from the float32 recording: same decisions, scores to 1e-6,
-    # except the few windows right after the resume point when the kill came before the last
-    # moments of EEG were flushed: the filter then restarts across that short gap
-    assert [d["is_error"] for d in rec.decisions] == [d["is_error"] for d in ref.decisions]
-    diffs = np.abs(np.array([d["score"] for d in rec.decisions])
-                   - np.array([d["score"] for d in ref.decisions]))
-    off = np.flatnonzero(diffs > 1e-6)
-    assert len(off) <= 3 and (len(off) == 0 or off[-1] - off[0] < 3), diffs
-    assert diffs.max() < 0.05, diffs
+    # the filter and the decoder continue on the recorded float32 EEG, and what the kill
+    # lost comes again from the simulation: every decision, score and moment is the same
+    assert [(d["trial"], d["score"], d["latency"]) for d in rec.decisions] == [
+        (d["trial"], d["score"], d["latency"]) for d in ref.decisions]
+    assert {k: v for k, v in resumed.items() if k != "run_dir"} == {
+        k: v for k, v in reference.items() if k != "run_dir"}
     with pytest.raises(ResumeError, match="finished"):
         resume_session(run_dir)

@@ -24,7 +24,7 @@ from faults_harness import (
     run_until_stopped,
 )
 
-from errloop.core.config import parse_config
+from errloop.core.config import load_config, parse_config
 from errloop.core.recording import load_recording
 from errloop.core.xdf import TAG_STREAM_FOOTER, scan_chunks
 from errloop.protocol.session import ResumeError, resume_session, run_session
@@ -152,3 +152,38 @@ def test_stop_during_a_rerun_of_training_after_a_rejected_calibration(tmp_path):
     run_until_stopped(parse_config(OPERATOR), run_dir, "kill", at, review=lambda r: next(answers))
     resume_session(run_dir, review=lambda r: True)
     assert differences(outcome(ref_dir), outcome(run_dir)) == []
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_full_paper_session_stopped_in_every_learning_phase(tmp_path):
+    """configs/sim.toml (600 training and 600 testing trials): a kill -9 in route learning,
+    then a SIGTERM-like stop of the resumed run in target learning."""
+    config = load_config(Path(__file__).resolve().parents[2] / "configs" / "sim.toml")
+    ref_dir = tmp_path / "ref"
+    run_session(config, run_dir=ref_dir)
+    windows = phase_windows(ref_dir)
+    rng = np.random.default_rng([SEED, 600])
+    run_dir = tmp_path / "run"
+    assert run_until_stopped(config, run_dir, "kill",
+                             float(rng.uniform(*windows["route_learning"]))) is not None
+    assert run_until_stopped(config, run_dir, "signal",
+                             float(rng.uniform(*windows["target_learning"])),
+                             resume=True) is not None
+    _resume_to_end(run_dir)
+    assert differences(outcome(ref_dir), outcome(run_dir)) == []
+
+
+@pytest.mark.timeout(900)
+def test_jittered_cuff_starts_are_drawn_again_the_same(tmp_path):
+    """Simulated cuffs with start jitter: their random draws depend on the trial alone."""
+    config = parse_config(CONFIG + "[devices]\nvibrotactile = \"sim://?jitter_s=0.02&seed=3\"\n")
+    ref_dir = tmp_path / "ref"
+    run_session(config, run_dir=ref_dir)
+    windows = phase_windows(ref_dir)
+    rng = np.random.default_rng([SEED, 5])
+    for phase in ("training", "route_learning"):
+        run_dir = tmp_path / phase
+        run_until_stopped(config, run_dir, "kill", float(rng.uniform(*windows[phase])))
+        _resume_to_end(run_dir)
+        assert differences(outcome(ref_dir), outcome(run_dir)) == [], phase
