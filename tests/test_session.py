@@ -30,7 +30,7 @@ def test_short_session_records_every_stream(tmp_path):
     vib = [e for e in events if e["type"] == "VibrationStarted"]
     assert len(vib) == 90 and all(v["t"] >= v["sent_t"] for v in vib)
     assert len(rec.decisions) == 30
-    assert len(rec.snapshots) == 60 + 1 + 30
+    assert len(rec.snapshots) == 60 + 30  # after every trial
     assert len(rec.channel_names) == 16 and rec.sampling_rate == 256
     assert len(rec.eeg_t) == result.summary["eeg_samples"]
     assert np.allclose(np.diff(rec.eeg_t), 1 / 256)
