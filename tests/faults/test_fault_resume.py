@@ -187,3 +187,16 @@ def test_jittered_cuff_starts_are_drawn_again_the_same(tmp_path):
         run_until_stopped(config, run_dir, "kill", float(rng.uniform(*windows[phase])))
         _resume_to_end(run_dir)
         assert differences(outcome(ref_dir), outcome(run_dir)) == [], phase
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("kind", ["kill", "amplifier"])
+def test_stop_before_the_first_trial_completes(reference, tmp_path, kind):
+    _, ref, _ = reference
+    run_dir = tmp_path / "run"
+    assert run_until_stopped(parse_config(CONFIG), run_dir, kind, 0.3) is not None
+    # killed: nothing to continue from but the file; a failed amplifier: the first move
+    # (under way) is finished before the session stops
+    assert len(load_recording(run_dir / "session.xdf").snapshots) == (kind == "amplifier")
+    _resume_to_end(run_dir)
+    assert differences(ref, outcome(run_dir)) == []
