@@ -18,11 +18,21 @@ from errloop.protocol.session import run_session
 CONFIG = ("[session]\nseed = 5\n[training]\ntrials = 40\n"
           "[testing]\ntrials = 60\nroute_trials = 40\n")
 
-#: ``errloop run`` with every progress report on stdout, so the test knows where it is.
+#: ``errloop run`` with every progress report also on stdout, so the test knows where it is.
 CHILD = """
 import sys
 from errloop.cli import main, run
-run.ProgressLine.__call__ = lambda self, p: print(p.phase, p.done, flush=True)
+
+def tap(start):
+    def started(*args, on_progress=None, **kwargs):
+        def report(p):
+            print(p.phase, p.done, flush=True)
+            if on_progress is not None:
+                on_progress(p)
+        return start(*args, on_progress=report, **kwargs)
+    return started
+
+run.run_session, run.resume_session = tap(run.run_session), tap(run.resume_session)
 sys.exit(main.main(sys.argv[1:]))
 """
 
@@ -70,14 +80,15 @@ def test_signal_then_resume_is_exact(reference, tmp_path, sigs, phase, at, code)
     rc, err = _errloop(["run", str(config), "--output", str(run_dir)], phase, at, sigs)
     assert rc == code, err
     if code > 0:
-        assert "Traceback" not in err and err.strip().count("\n") == 0, err
-        if len(sigs) == 1:  # a clean stop says how to go on
-            assert f"errloop run --resume {run_dir}" in err
+        assert "Traceback" not in err, err
+        if len(sigs) == 1:  # a clean stop says, in one line, how to go on
+            (message,) = [line for line in err.splitlines() if "--resume" in line]
+            assert message.endswith(f"errloop run --resume {run_dir}"), err
     assert not (run_dir / "summary.json").exists()
     assert not any(tag == TAG_STREAM_FOOTER for tag, _, _ in scan_chunks(run_dir / "session.xdf"))
     # the resumed run is itself stopped by SIGTERM once, then resumed to the end
     rc, err = _errloop(["run", "--resume", str(run_dir)], "target", 15, [signal.SIGTERM])
     assert rc == 143, err
-    rc, err = _errloop(["run", "--resume", str(run_dir), "--quiet"], "", 0, [])
+    rc, err = _errloop(["run", "--resume", str(run_dir)], "", 0, [])
     assert rc == 0, err
     assert differences(reference, outcome(run_dir)) == []
