@@ -43,7 +43,7 @@ from errloop.core.recording import (
     load_recording,
     write_json_atomic,
 )
-from errloop.devices.base import DeviceContext, StreamState
+from errloop.devices.base import Amplifier, DeviceContext, SampleChunk, StreamState
 from errloop.devices.lsl_outlet import EventMarkerOutlet
 
 from .control import SessionControl
@@ -162,7 +162,8 @@ def _tick_index(t: float) -> int:
     return math.floor(t / ACQUISITION_PERIOD_S - 0.5) + 1
 
 
-def _take_eeg(s: _Session, amplifier: Any, chunk: Any) -> None:
+def _take_eeg(s: _Session, amplifier: Amplifier, chunk: SampleChunk) -> None:
+    """One chunk into the recording, the filter and the decoder (each sample once)."""
     if not np.all(np.isfinite(chunk.data)):
         raise ValueError(f"{amplifier.name} delivered NaN or infinite samples")
     # the recording holds float32: the filter and the decoder see exactly what it holds,
