@@ -125,7 +125,7 @@ def test_end_of_input_at_the_operator_prompt_is_one_line(tmp_path):
     r = errloop("run", str(cfg), "-q", cwd=tmp_path)
     errors = [line for line in r.stderr.splitlines() if line.startswith("errloop ")]
     assert r.returncode == 1 and "Traceback" not in r.stderr
-    assert errors == ["errloop run: end of input at the prompt (stdin closed)"]
+    assert len(errors) == 1 and "end of input" in errors[0] and "--resume" in errors[0]
     assert r.stderr.strip().splitlines()[-1] == errors[0]  # below the calibration table
     assert_no_config_only_folder(tmp_path)
 
@@ -145,21 +145,30 @@ def test_ctrl_c_in_virtual_time_is_one_line_and_exit_130(tmp_path):
     finally:
         proc.kill()
     r = subprocess.CompletedProcess(proc.args, proc.returncode, "", err)
-    assert_one_line(r, 130, "interrupted")
+    assert_one_line(r, 130, "SIGINT", "--resume")
     assert "baton" not in err
     assert_no_config_only_folder(tmp_path)
+
+
+def _chunk_after(data: bytes, offset: int) -> int:
+    """Where the first XDF chunk at or after ``offset`` starts (walking the chunk headers)."""
+    at = 4  # after the magic "XDF:"
+    while at < offset:
+        width = data[at]
+        at += 1 + width + int.from_bytes(data[at + 1 : at + 1 + width], "little")
+    return at
 
 
 def test_report_on_a_damaged_recording_names_the_offset(tmp_path, recorded_run):
     damaged = tmp_path / "damaged"
     damaged.mkdir()
     data = bytearray((recorded_run / "session.xdf").read_bytes())
-    middle = len(data) // 2
-    data[middle : middle + 40] = b"\xff" * 40
+    middle = _chunk_after(data, len(data) // 2)
+    data[middle] = 3  # a chunk's length-of-length byte may only be 1, 4 or 8
     (damaged / "session.xdf").write_bytes(bytes(data))
     line = assert_one_line(errloop("report", str(damaged), "-o", "out", cwd=tmp_path), 1,
                            str(damaged / "session.xdf"), "at byte ")
-    assert int(line.split("at byte ")[1].split(":")[0]) <= middle + 40
+    assert int(line.split("at byte ")[1].split(":")[0]) <= middle + 16
     assert not (tmp_path / "out").exists()
 
 

@@ -168,7 +168,7 @@ def test_a_recording_of_the_earlier_layout_is_read_and_continued(tmp_path):
     writer._flusher.join()
     os.close(writer._fd)
     assert load_recording(path).events == [old]
-    recorder = SessionRecorder(path, ["Cz", "Pz"], 256.0, 1.0, resume=True)
+    recorder = SessionRecorder(path, ["Cz", "Pz"], 256.0, 1.0, resume=load_recording(path))
     move = MoveCommanded(t=1.5, phase="training", trial=1, from_cell=(0, 0), to_cell=(1, 0),
                          direction="right", target=(3, 0), is_error=False)
     recorder.eeg(np.ones((256, 2), dtype=np.float32), 1 + np.arange(256) / 256)
