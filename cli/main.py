@@ -30,6 +30,7 @@ SUBCOMMANDS = (
     "errloop.cli.overlay",
     "errloop.cli.calibrate",
     "errloop.cli.ur_sim",
+    "errloop.cli.replicate",
 )
 
 

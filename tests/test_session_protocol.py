@@ -39,8 +39,10 @@ def test_errp_visible_in_grand_average_and_report(tmp_path):
     index = write_report([a, b], tmp_path / "report")
     page = index.read_text()
     assert "mean VT" in page and "mean V" in page
-    for png in ("grand_average.png", "tf.png", "route_learning.png", "target_learning.png"):
-        assert (tmp_path / "report" / png).stat().st_size > 1000
+    for name in ("fig5_grand_average", "fig5_causal", "fig5_time_frequency",
+                 "fig6_route_learning", "fig7_target_learning"):
+        assert (tmp_path / "report" / f"{name}.png").stat().st_size > 1000
+        assert (tmp_path / "report" / f"{name}.csv").read_text().count("\n") > 1
 
 
 @pytest.mark.timeout(120)

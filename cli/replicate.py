@@ -1,0 +1,104 @@
+"""``errloop replicate``: the paper's online experiment for the synthetic subjects, closed loop."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+from pathlib import Path
+
+from errloop.cli.main import EXIT_USAGE, CliError
+
+__all__ = ["register"]
+
+EPILOG = """\
+examples:
+  errloop replicate                                 the eight subjects in their paper conditions
+  errloop replicate --conditions both --seeds 3 --jobs 2
+  errloop replicate --subjects S01,S02 --set testing.trials=100 --set testing.route_trials=80
+  errloop replicate --seeds 20 --scheduler tcp://10.0.0.5:8786
+
+Each run's seed is derived from its subject, condition and base seed (--seed .. --seed +
+--seeds - 1): see errloop.protocol.replicate.run_seed. An output folder that already holds
+runs of the same config keeps the finished ones and resumes the interrupted ones.
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "replicate", help="run the paper's online experiment for the synthetic subjects",
+        description="Closed-loop sessions (training, calibration, testing) of the synthetic "
+        "subjects S01-S08 on the simulated devices in virtual time, in parallel; writes "
+        "DIR/runs/<run>/, DIR/tables.csv (one row per run, the paper's values beside it) and "
+        "DIR/report/.", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--subjects", default="S01,S02,S03,S04,S05,S06,S07,S08", metavar="LIST",
+                   help="comma-separated subjects (default: all eight)")
+    p.add_argument("--conditions", default="paper", choices=("paper", "V", "VT", "both"),
+                   help="paper: each subject in its condition of the paper (default); both: "
+                   "each subject in V and in VT")
+    p.add_argument("--seeds", type=int, default=1, metavar="N", help="base seeds per run (1)")
+    p.add_argument("--seed", type=int, default=0, help="first base seed (0)")
+    p.add_argument("--set", dest="settings", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="config value for every run, repeatable "
+                   "(TOML value; a bare word is a string)")
+    p.add_argument("-o", "--output", type=Path, help="output folder "
+                   "(default runs/replicate-<time>)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--jobs", type=int, default=1, help="worker processes (-1 = all cores)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="run on this Dask scheduler (joblib's Dask backend)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to wait for the Dask scheduler (30)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _progress_bar(total: int, quiet: bool):
+    """The progress display of the runs (one place, so it can be swapped)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="replicate", unit="run", disable=quiet, file=sys.stderr)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from errloop.protocol.replicate import plan_runs, replicate
+
+    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
+                                                       args.scheduler):
+        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
+                       EXIT_USAGE)
+    if args.jobs == 0:
+        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    try:
+        runs = plan_runs([s.strip() for s in args.subjects.split(",") if s.strip()],
+                         args.conditions, args.seeds, args.seed)
+    except ValueError as exc:
+        raise CliError(str(exc), EXIT_USAGE) from None
+    out_dir = args.output or Path("runs") / time.strftime("replicate-%Y%m%d-%H%M%S")
+    bar = _progress_bar(len(runs), args.quiet)
+    start = time.perf_counter()
+    try:
+        rows, index = replicate(runs, out_dir, args.settings, n_jobs=args.jobs,
+                                scheduler=args.scheduler, connect_timeout=args.connect_timeout,
+                                progress=lambda done, _: bar.update(done - bar.n))
+    except OSError as exc:
+        if args.scheduler is None:
+            raise CliError(f"{exc}") from None
+        raise CliError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - start
+    for cond in sorted({r["condition"] for r in rows}):
+        group = [r for r in rows if r["condition"] == cond]
+        mean = {k: sum(r[k] for r in group) / len(group) for k in ("train_auc", "test_auc",
+                                                                  "delay")}
+        print(f"{cond}: {len(group)} run(s), mean train AUC {mean['train_auc']:.3f}, "
+              f"test AUC {mean['test_auc']:.3f}, delay {mean['delay']:.2f} s")
+    incomplete = [r["run"] for r in rows if r["status"] != "complete"]
+    if incomplete:
+        print(f"warning: incomplete runs: {', '.join(incomplete)}", file=sys.stderr)
+    print(f"{len(runs)} run(s) in {elapsed:.1f} s")
+    print(f"tables: {out_dir / 'tables.csv'}")
+    print(f"report: {index}")
+    return 0
