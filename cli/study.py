@@ -29,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "study", help="run the simulation study (route and target learning)",
         description="Simulate route learning (Algorithm 1) and target learning (Algorithm 2) "
         "with a simulated ErrP critic, per condition; write the figures (Fig. 3/4 layout), a "
-        "CSV of every run and a Markdown table next to the paper's numbers.",
+        "table of every iteration (Parquet, or CSV with --format csv) and a Markdown table "
+        "next to the paper's numbers.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--accuracies", default="1.0,0.8,0.6", metavar="LIST",
@@ -63,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
+    p.add_argument("--format", dest="table_format", choices=("parquet", "csv"),
+                   default="parquet", help="route_runs/target_runs tables: columnar Parquet "
+                   "(default) or CSV")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -163,7 +167,7 @@ def _run(args: argparse.Namespace) -> int:
         bar.close()
     elapsed = time.perf_counter() - start
     try:
-        summaries, written = write_outputs(result, out_dir)
+        summaries, written = write_outputs(result, out_dir, args.table_format)
     except OSError as exc:
         raise CliError(f"cannot write the results to {out_dir}: {exc}") from None
     print(comparison_table(summaries))

@@ -1,5 +1,6 @@
-"""What a study run produces: per-condition statistics, the CSV of every run, the paper's
-Fig. 3 / Fig. 4 as PNG and a Markdown table of our numbers next to the paper's.
+"""What a study run produces: per-condition statistics, a table of every iteration of every
+run (Parquet, or CSV on request), the paper's Fig. 3 / Fig. 4 as PNG and a Markdown table of
+our numbers next to the paper's.
 
 Statistics pool both targets: route-learning point k is over every (simulation, target)
 pair's k-th iteration of that target (the two targets' maps learn independently).
@@ -7,8 +8,6 @@ pair's k-th iteration of that target (the two targets' maps learn independently)
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 from dataclasses import dataclass
@@ -26,8 +25,11 @@ __all__ = [
     "plot_accuracy",
     "plot_route",
     "plot_target",
+    "route_table",
     "summarise",
+    "target_table",
     "write_outputs",
+    "write_table",
 ]
 
 #: Converged = mean steps at most this many times the optimum and mean best-route length
@@ -351,61 +353,84 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _csv(header: list[str], rows: list[list[Any]]) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
-    return buf.getvalue()
+#: Formats of the per-iteration tables: columnar Parquet (default), or CSV.
+TABLE_FORMATS = ("parquet", "csv")
 
 
-def route_csv(result: StudyResult) -> str:
-    """One row per route-learning iteration of every simulation."""
+def _column_table(columns: dict[str, Any]) -> Any:
+    import pyarrow as pa
+
+    return pa.table({k: v if isinstance(v, pa.Array) else pa.array(v)
+                     for k, v in columns.items()})
+
+
+def _condition_columns(result: StudyResult, k: np.ndarray) -> dict[str, Any]:
+    import pyarrow as pa
+
+    cond = result.results.condition[k]
+    names = np.array([c.name for c in result.conditions], dtype=object)
+    return {"condition": pa.array(names[cond], type=pa.string()),
+            "correct_rate": np.array([c.correct_rate for c in result.conditions])[cond],
+            "error_rate": np.array([c.error_rate for c in result.conditions])[cond],
+            "sim": result.sim[k].astype(np.int64)}
+
+
+def route_table(result: StudyResult) -> Any:
+    """One row per route-learning iteration of every simulation (a pyarrow Table)."""
+    import pyarrow as pa
+
     r, grid = result.results, result.settings.grid()
-    targets = grid.targets(result.settings.targets)
-    rows = []
-    for k in range(len(r.condition)):
-        cond = result.conditions[r.condition[k]]
-        for t, target in enumerate(targets):
-            for i in range(r.route_steps.shape[2]):
-                if r.route_steps[k, t, i] < 0:
-                    continue
-                best = r.route_best[k, t, i]
-                rows.append([cond.name, cond.correct_rate, cond.error_rate, int(result.sim[k]),
-                             grid.number(target), i + 1, int(r.route_steps[k, t, i]),
-                             "" if np.isnan(best) else f"{best:.4f}"])
-    return _csv(["condition", "correct_rate", "error_rate", "sim", "target", "iteration",
-                 "steps", "best_route_length"], rows)
+    numbers = np.array([grid.number(t) for t in grid.targets(result.settings.targets)])
+    k, t, i = np.nonzero(r.route_steps >= 0)  # C order: simulation, target, iteration
+    best = np.round(r.route_best[k, t, i], 4)
+    return _column_table({**_condition_columns(result, k), "target": numbers[t],
+                          "iteration": i + 1, "steps": r.route_steps[k, t, i],
+                          "best_route_length": pa.array(best, mask=np.isnan(best))})
 
 
-def target_csv(result: StudyResult) -> str:
-    """One row per target-learning iteration of every simulation."""
+def target_table(result: StudyResult) -> Any:
+    """One row per target-learning iteration of every simulation (a pyarrow Table)."""
     r, grid = result.results, result.settings.grid()
-    targets = grid.targets(result.settings.targets)
-    rows = []
-    for k in range(len(r.condition)):
-        cond = result.conditions[r.condition[k]]
-        for i in range(r.target_steps.shape[1]):
-            if r.target_steps[k, i] < 0:
-                continue
-            rows.append([cond.name, cond.correct_rate, cond.error_rate, int(result.sim[k]), i + 1,
-                         grid.number(targets[r.target_person[k, i]]), int(r.target_steps[k, i]),
-                         int(r.target_correct[k, i])])
-    return _csv(["condition", "correct_rate", "error_rate", "sim", "iteration", "target",
-                 "steps", "correct_guess_steps"], rows)
+    numbers = np.array([grid.number(t) for t in grid.targets(result.settings.targets)])
+    k, i = np.nonzero(r.target_steps >= 0)
+    return _column_table({**_condition_columns(result, k), "iteration": i + 1,
+                          "target": numbers[r.target_person[k, i]],
+                          "steps": r.target_steps[k, i],
+                          "correct_guess_steps": r.target_correct[k, i]})
 
 
-def write_outputs(result: StudyResult, out_dir: Path) -> tuple[list[ConditionSummary],
-                                                                list[Path]]:
-    """Everything into ``out_dir``: CSVs, figures, ``comparison.md``, ``summary.json``."""
+def write_table(table: Any, path: Path) -> None:
+    """A pyarrow Table as Parquet (``.parquet``) or CSV (``.csv``), atomically."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    if path.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        pq.write_table(table, tmp)
+    elif path.suffix == ".csv":
+        import pyarrow.csv as pcsv
+
+        pcsv.write_csv(table, tmp)
+    else:
+        raise ValueError(f"table format must be one of {TABLE_FORMATS}, got {path.suffix!r}")
+    os.replace(tmp, path)
+
+
+def write_outputs(result: StudyResult, out_dir: Path, table_format: str = "parquet"
+                  ) -> tuple[list[ConditionSummary], list[Path]]:
+    """Everything into ``out_dir``: the per-iteration tables (``route_runs`` and
+    ``target_runs`` in ``table_format``), figures, ``comparison.md``, ``summary.json``."""
+    if table_format not in TABLE_FORMATS:
+        raise ValueError(f"table format must be one of {TABLE_FORMATS}, got {table_format!r}")
     out_dir.mkdir(parents=True, exist_ok=True)
     summaries = summarise(result)
     written = []
-    for name, text in (("route_runs.csv", route_csv(result)),
-                       ("target_runs.csv", target_csv(result)),
-                       ("comparison.md", comparison_table(summaries))):
-        _write_text(out_dir / name, text)
-        written.append(out_dir / name)
+    for name, table in (("route_runs", route_table(result)),
+                        ("target_runs", target_table(result))):
+        path = out_dir / f"{name}.{table_format}"
+        write_table(table, path)
+        written.append(path)
+    _write_text(out_dir / "comparison.md", comparison_table(summaries))
+    written.append(out_dir / "comparison.md")
     settings = result.settings
     meta = {"seed": result.seed, "sims": settings.sims,
             "route_iterations": settings.route_iterations,

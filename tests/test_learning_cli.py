@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import pyarrow.parquet as pq
 import pytest
 
 from errloop.cli.study import parse_accuracies
@@ -24,16 +25,16 @@ def test_study_writes_figures_csv_and_table(tmp_path):
     for name in ("fig3_route_learning.png", "fig4_target_learning.png", "accuracy.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
-    with open(out / "route_runs.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = pq.read_table(out / "route_runs.parquet").to_pylist()
     assert len(rows) == 4 * 6 * 2 * 5
-    assert {r["target"] for r in rows} == {"1", "25"}
+    assert {r["target"] for r in rows} == {1, 25}
     assert {r["condition"] for r in rows} == {"100% ErrP", "80% ErrP", "60% ErrP",
                                               "simple Q-learning"}
-    with open(out / "target_runs.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    assert all(r["best_route_length"] is None or r["best_route_length"] >= 3 for r in rows)
+    rows = pq.read_table(out / "target_runs.parquet").to_pylist()
     assert len(rows) == 3 * 6 * 4
-    assert all(int(r["correct_guess_steps"]) <= int(r["steps"]) for r in rows)
+    assert all(r["correct_guess_steps"] <= r["steps"] for r in rows)
+    assert not list(out.glob("*.csv"))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sims"] == 6 and len(summary["conditions"]) == 4
     assert (out / "comparison.md").read_text().startswith("| condition |")
@@ -46,7 +47,8 @@ def test_study_options_flags_and_config(tmp_path):
     r = study("--sims", "3", "--route-iterations", "2", "--target-iterations", "1",
               "--accuracies", "0.9", "--error-rate", "0.7", "--no-baseline", "--config",
               str(cfg), "--learning", "switch_reward_sign='listing'",
-              "--learning", "reward_before_update=true", "--output", str(tmp_path / "o"))
+              "--learning", "reward_before_update=true", "--format", "csv",
+              "--output", str(tmp_path / "o"))
     assert r.returncode == 0, r.stderr
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["radius"] == 2 and summary["targets"] == "horizontal"
@@ -108,5 +110,5 @@ def test_study_on_a_dask_scheduler(tmp_path):
     local = study("--sims", "4", "--route-iterations", "3", "--target-iterations", "2",
                   "--chunk", "2", "--output", str(tmp_path / "l"))
     assert local.returncode == 0
-    assert ((tmp_path / "d" / "route_runs.csv").read_text()
-            == (tmp_path / "l" / "route_runs.csv").read_text())
+    for name in ("route_runs.parquet", "target_runs.parquet"):
+        assert pq.read_table(tmp_path / "d" / name).equals(pq.read_table(tmp_path / "l" / name))
