@@ -368,8 +368,8 @@ def _condition_columns(result: StudyResult, k: np.ndarray) -> dict[str, Any]:
     import pyarrow as pa
 
     cond = result.results.condition[k]
-    names = np.array([c.name for c in result.conditions], dtype=object)
-    return {"condition": pa.array(names[cond], type=pa.string()),
+    names = pa.array([c.name for c in result.conditions], type=pa.string())
+    return {"condition": pa.DictionaryArray.from_arrays(pa.array(cond.astype(np.int32)), names),
             "correct_rate": np.array([c.correct_rate for c in result.conditions])[cond],
             "error_rate": np.array([c.error_rate for c in result.conditions])[cond],
             "sim": result.sim[k].astype(np.int64)}
