@@ -54,6 +54,7 @@ _ERRP_COMPONENTS = (
     (0.88, 0.060, +0.60),
     (1.13, 0.040, -0.60),
 )
+_MAIN_NEGATIVITY_S = 0.65
 # VT: the sustained difference over 700-1200 ms.
 _ERRP_VT_COMPONENTS = ((0.95, 0.15, +0.20),)
 # Stimulus-evoked response of every move, in units of ``evoked_uv``.
@@ -90,12 +91,18 @@ class ResponseModel:
     difficulty: float = 0.0  # 0 = full ErrP ... 1 = no ErrP at all
     evoked_uv: float = 3.0  # response every perceived move evokes
     condition: str = "V"  # "V" or "VT"
-    latency_s: float = 0.0  # the subject's shift of the whole ErrP
-    vt_shift_s: float = -0.1  # additional shift in the VT condition
+    #: The subject's shift of the 650 ms negativity; the whole ErrP stretches with it (every
+    #: component's latency and width scale alike), so that subjects of different latency
+    #: still average into the paper's grand average (peaks at ~270 and ~650 ms).
+    latency_s: float = 0.0
+    vt_shift_s: float = -0.05  # additional shift in the VT condition
     jitter_s: float = 0.04  # trial-to-trial latency SD
     amplitude_cv: float = 0.3  # trial-to-trial amplitude variability (log-normal SD)
     lapse_rate: float = 0.1  # share of error trials without ErrP (when not set per trial)
-    theta_gain: float = 0.3  # relative 5-10 Hz power increase 1-1.5 s after an error (V)
+    #: Relative 5-10 Hz power increase 1-1.5 s after an attended error (V), as the paper
+    #: measures it: at FCz after the common average reference. Induced activity: it does not
+    #: shrink with the ErrP's difficulty.
+    theta_gain: float = 0.3
     theta_vt_factor: float = 1.5  # the increase is this much stronger in VT
 
     def __post_init__(self) -> None:
@@ -364,8 +371,11 @@ class SyntheticEEG:
         """Every registered response, by onset."""
         return list(self._responses)
 
-    def _theta_reference(self) -> np.ndarray:
-        """5-10 Hz RMS of the background per channel (what the +30 % refers to)."""
+    def _theta_pattern(self) -> np.ndarray:
+        """Per channel, the amplitude of a unit-RMS 5-10 Hz burst that raises the band's
+        power by 100 % at the ErrP's peak channel after the common average reference (what
+        the paper's +30 % refers to): the background's CAR'd 5-10 Hz RMS times the ErrP
+        topography, scaled up for what the reference removes of a broad topography."""
         if self._theta_rms is None:
             ref = SyntheticEEG(
                 self.channel_names,
@@ -374,8 +384,13 @@ class SyntheticEEG:
                 dataclasses.replace(self.background, blink_rate_hz=0.0, muscle_rate_hz=0.0),
             )
             x = ref.background_samples(0, int(30 * self.sampling_rate))
+            x = x - x.mean(axis=1, keepdims=True)
             assert self._theta_sos is not None
-            self._theta_rms = np.sqrt((sosfiltfilt(self._theta_sos, x, axis=0) ** 2).mean(0))
+            rms = np.sqrt((sosfiltfilt(self._theta_sos, x, axis=0) ** 2).mean(0))
+            u = rms * self._errp_topo
+            peak = int(np.argmax(self._errp_topo))
+            kept = (u[peak] - u.mean()) / u[peak] if self.n_channels > 1 else 1.0
+            self._theta_rms = u / max(kept, 0.1)
         return self._theta_rms
 
     def _render(self, info: ResponseInfo, first: int, n: int) -> np.ndarray:
@@ -390,7 +405,9 @@ class SyntheticEEG:
             return out
         amp = m.errp_uv * (1.0 - m.difficulty) * info.gain
         components = _ERRP_COMPONENTS + (_ERRP_VT_COMPONENTS if m.condition == "VT" else ())
-        errp = amp * _bumps(t, components, info.latency_s)
+        stretch = (_MAIN_NEGATIVITY_S + m.shift_s) / _MAIN_NEGATIVITY_S
+        errp = amp * _bumps(t, [(lat * stretch, width * stretch, g)
+                                for lat, width, g in components], jitter)
         out += np.outer(errp * ramp, self._errp_topo)
         gain = m.theta_gain * (m.theta_vt_factor if m.condition == "VT" else 1.0)
         if gain > 0 and self._theta_sos is not None and m.difficulty < 1.0:
@@ -403,13 +420,13 @@ class SyntheticEEG:
                 burst /= np.sqrt((burst**2).mean())
                 tb = (k0 + np.arange(length) - info.onset) / fs
                 window = np.clip(1 - ((tb - 1.25) / 0.45) ** 2, 0, None)  # peaks 1-1.5 s
-                burst *= np.sqrt(gain * (1.0 - m.difficulty)) * window
+                burst *= np.sqrt(gain) * window
                 self._theta_bursts[info.index] = burst
             k = first + np.arange(n) - k0
             ok = (k >= 0) & (k < length)
             theta = np.zeros(n)
             theta[ok] = burst[k[ok]]
-            out += np.outer(theta, self._theta_reference() * self._errp_topo)
+            out += np.outer(theta, self._theta_pattern())
         return out
 
     def samples(self, start: int, n: int) -> np.ndarray:

@@ -3,7 +3,9 @@
 Each preset sets the ErrP's latency and difficulty so that the paper's decoding pipeline,
 run on a simulated 600-trial training phase (seed :data:`CALIBRATION_SEED`), lands
 within ±0.05 of the subject's published 10-fold CV AUC and within ±0.1 s of its best
-delay. ``python -m errloop.sims.calibrate_presets`` re-derives the values.
+delay. ``python -m errloop.sims.calibrate_presets`` re-derives the values. The latencies
+stay within ±0.1 s (the ErrP stretches with them, see ``ResponseModel.latency_s``) so that
+the eight subjects still average into the paper's grand average (~270 and ~650 ms).
 """
 
 from __future__ import annotations
@@ -56,12 +58,12 @@ PRESETS: dict[str, SubjectPreset] = {
     p.name: p
     for p in (
         SubjectPreset("S01", "V", 0.00, 0.059, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
-        SubjectPreset("S03", "V", 0.20, 0.713, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
+        SubjectPreset("S03", "V", 0.10, 0.713, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
         SubjectPreset("S05", "V", 0.00, 0.594, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
-        SubjectPreset("S07", "V", 0.20, 0.475, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
-        SubjectPreset("S02", "VT", 0.20, 0.475, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
+        SubjectPreset("S07", "V", 0.10, 0.475, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
+        SubjectPreset("S02", "VT", 0.10, 0.475, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
         SubjectPreset("S04", "VT", -0.10, 0.653, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
-        SubjectPreset("S06", "VT", -0.10, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
+        SubjectPreset("S06", "VT", -0.05, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
         SubjectPreset("S08", "VT", 0.00, 0.594, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
     )
 }

@@ -135,7 +135,8 @@ def test_lapses_difficulty_and_correct_moves_give_smaller_responses():
 
 
 def test_theta_power_rises_after_errors():
-    model = ResponseModel(errp_uv=0.0, evoked_uv=0.0, theta_gain=0.3)
+    """By the preset's gain at FCz after the common average reference, as the paper measures."""
+    model = ResponseModel(errp_uv=0.0, evoked_uv=0.0, theta_gain=0.3, lapse_rate=0.0)
     bg = BackgroundModel(blink_rate_hz=0, muscle_rate_hz=0)
     sos = butter(4, [5, 10], btype="bandpass", fs=FS, output="sos")
     fcz, n = PAPER_MONTAGE.index("FCz"), 400
@@ -145,12 +146,13 @@ def test_theta_power_rises_after_errors():
         onsets = [int(2 * FS) + k * int(2.5 * FS) for k in range(n)]
         for o in onsets:
             eeg.add_response(o, is_error)
-        x = sosfiltfilt(sos, eeg.samples(0, onsets[-1] + int(2 * FS))[:, fcz])
+        x = eeg.samples(0, onsets[-1] + int(2 * FS))
+        x = sosfiltfilt(sos, (x - x.mean(axis=1, keepdims=True))[:, fcz])
         win = slice(int(1.0 * FS), int(1.5 * FS))
         return np.mean([np.mean(x[o:][win] ** 2) for o in onsets])
 
     ratio = band_power(True) / band_power(False)
-    assert 1.15 < ratio < 1.45
+    assert 1.12 < ratio < 1.4
 
 
 def test_other_montages_and_rates():
