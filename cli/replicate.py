@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.workers import check_workers
 
 __all__ = ["register"]
 
@@ -64,12 +64,7 @@ def _progress_bar(total: int, quiet: bool):
 def _run(args: argparse.Namespace) -> int:
     from errloop.protocol.replicate import plan_runs, replicate
 
-    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
-                                                       args.scheduler):
-        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
-                       EXIT_USAGE)
-    if args.jobs == 0:
-        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    check_workers(args.jobs, args.scheduler)
     try:
         runs = plan_runs([s.strip() for s in args.subjects.split(",") if s.strip()],
                          args.conditions, args.seeds, args.seed)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.workers import check_workers
 from errloop.core.config import LearningConfig, load_config, parse_config
 
 __all__ = ["parse_accuracies", "register"]
@@ -130,12 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     conditions = [Condition.accuracy(a, args.error_rate) for a in accuracies]
     if not args.no_baseline:
         conditions.append(Condition.baseline())
-    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
-                                                       args.scheduler):
-        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
-                       EXIT_USAGE)
-    if args.jobs == 0:
-        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    check_workers(args.jobs, args.scheduler)
     try:
         settings = StudySettings(
             sims=args.sims, route_iterations=args.route_iterations,

@@ -10,7 +10,7 @@ subject. A figure with an incomplete recording in it says so in its title.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from .report import BAND_HZ, TF_BASELINE_S, SessionFigures  # noqa: E402
 from .report_tables import write_csv  # noqa: E402
@@ -197,83 +198,76 @@ def _by_subject(sessions: Sequence[SessionFigures]) -> tuple[Any, np.ndarray, li
     return fig, axes.flat, subjects
 
 
-def _route_learning(sessions: Sequence[SessionFigures], out: Path) -> Figure:
+def _learning_panels(sessions: Sequence[SessionFigures], steps: Callable[[SessionFigures],
+                     list[int]], extra: Callable[[SessionFigures], dict[str, list[Any]]],
+                     note: Callable[[list[SessionFigures]], str], marker: str
+                     ) -> tuple[Any, list[dict[str, Any]]]:
+    """One panel per subject: steps to the target per iteration of each of its sessions
+    (linear axes, the 3-step optimum dashed); ``extra`` adds per-iteration CSV columns,
+    ``note`` a line in the panel's title."""
     fig, axes, subjects = _by_subject(sessions)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for ax, subject in zip(axes, subjects, strict=False):
         group = [s for s in sessions if s.subject == subject]
-        notes = []
         for s in group:
-            x = np.arange(1, len(s.route_steps) + 1)
-            ax.plot(x, s.route_steps, marker="o", ms=3, lw=1.0, color=_colour(s.condition),
+            y = steps(s)
+            x = np.arange(1, len(y) + 1)
+            ax.plot(x, y, marker=marker, ms=3, lw=1.0, color=_colour(s.condition),
                     alpha=0.9 if len(group) < 3 else 0.5,
-                    label=f"{s.condition}" + ("" if s.complete else " (incomplete)"))
-            if s.route_truncated:
-                notes.append(f"{s.route_truncated} cut")
-            rows += [{"session": s.name, "subject": subject, "condition": s.condition,
-                      "iteration": int(i), "steps": int(v), "complete": s.complete}
-                     for i, v in zip(x, s.route_steps, strict=True)]
-        ax.axhline(OPTIMUM_STEPS, color="k", lw=0.6, ls="--")
-        ax.set_ylim(bottom=0)
-        ax.set_title(f"{subject}{' (incomplete)' if not all(s.complete for s in group) else ''}",
-                     fontsize=10)
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("steps to target")
-        ax.grid(alpha=0.3)
-        if notes:
-            ax.text(0.98, 0.95, "not shown: " + ", ".join(sorted(set(notes))), fontsize=6,
-                    ha="right", va="top", transform=ax.transAxes)
-        handles, labels = ax.get_legend_handles_labels()
-        unique = dict(zip(labels, handles, strict=True))
-        ax.legend(unique.values(), unique.keys(), fontsize=7)
-    fig.suptitle("Route learning per subject (complete iterations; dashed: the 3-step optimum)"
-                 f"{_incomplete(sessions)}", fontsize=11)
-    fig.tight_layout()
-    csv = "fig6_route_learning.csv"
-    write_csv(rows or [{"session": "", "iteration": "", "steps": ""}], out / csv)
-    return ("Route learning (Fig. 6)",
-            "Steps from the start to the target in each route-learning iteration that reached "
-            "its target; an iteration cut by the switch to target learning is not a point.",
-            _save(fig, out / "fig6_route_learning.png"), csv)
-
-
-def _target_learning(sessions: Sequence[SessionFigures], out: Path) -> Figure:
-    fig, axes, subjects = _by_subject(sessions)
-    rows = []
-    for ax, subject in zip(axes, subjects, strict=False):
-        group = [s for s in sessions if s.subject == subject]
-        shares = []
-        for s in group:
-            x = np.arange(1, len(s.target_steps) + 1)
-            ax.plot(x, s.target_steps, marker="s", ms=3, lw=1.0, color=_colour(s.condition),
                     label=s.condition + ("" if s.complete else " (incomplete)"))
-            if s.target_correct is not None:
-                shares.append(s.target_correct)
+            columns = extra(s)
             rows += [{"session": s.name, "subject": subject, "condition": s.condition,
-                      "iteration": int(i), "steps": int(v), "correct_guess_share": c,
-                      "complete": s.complete}
-                     for i, v, c in zip(x, s.target_steps, s.target_correct_share, strict=True)]
+                      "iteration": int(i), "steps": int(v), "complete": s.complete,
+                      **{k: c[i - 1] for k, c in columns.items()}}
+                     for i, v in zip(x, y, strict=True)]
         ax.axhline(OPTIMUM_STEPS, color="k", lw=0.6, ls="--")
         ax.set_ylim(bottom=0)
-        share = f", correct guess {100 * np.mean(shares):.0f}%" if shares else ""
-        ax.set_title(f"{subject}{share}"
-                     f"{' (incomplete)' if not all(s.complete for s in group) else ''}",
-                     fontsize=10)
+        cut = "" if all(s.complete for s in group) else " (incomplete)"
+        ax.set_title(f"{subject}{cut}\n{note(group)}".rstrip(), fontsize=9)
         ax.set_xlabel("iteration")
         ax.set_ylabel("steps to target")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
         if handles:
             unique = dict(zip(labels, handles, strict=True))
             ax.legend(unique.values(), unique.keys(), fontsize=7)
-    fig.suptitle(f"Target learning per subject{_incomplete(sessions)}", fontsize=11)
+    return fig, rows
+
+
+def _route_learning(sessions: Sequence[SessionFigures], out: Path) -> Figure:
+    def note(group: list[SessionFigures]) -> str:
+        cut = sum(s.route_truncated for s in group)
+        return f"{cut} iteration(s) cut by the switch, not shown" if cut else ""
+
+    fig, rows = _learning_panels(sessions, lambda s: s.route_steps, lambda s: {}, note, "o")
+    fig.suptitle("Route learning per subject (iterations that reached the target; dashed: "
+                 f"the 3-step optimum){_incomplete(sessions)}", fontsize=11)
+    return _finish(fig, rows, out, "fig6_route_learning", "Route learning (Fig. 6)",
+                   "Steps from the start to the target in each route-learning iteration that "
+                   "reached its target; an iteration cut by the switch to target learning is "
+                   "not a point.")
+
+
+def _finish(fig: Any, rows: list[dict[str, Any]], out: Path, stem: str, title: str,
+            caption: str) -> Figure:
     fig.tight_layout()
-    csv = "fig7_target_learning.csv"
-    write_csv(rows or [{"session": "", "iteration": "", "steps": ""}], out / csv)
-    return ("Target learning (Fig. 7)",
-            "Steps to the person's target per target-learning iteration; the title gives the "
-            "share of steps taken on the right guess.",
-            _save(fig, out / "fig7_target_learning.png"), csv)
+    write_csv(rows or [{"session": "", "iteration": "", "steps": ""}], out / f"{stem}.csv")
+    return title, caption, _save(fig, out / f"{stem}.png"), f"{stem}.csv"
+
+
+def _target_learning(sessions: Sequence[SessionFigures], out: Path) -> Figure:
+    def note(group: list[SessionFigures]) -> str:
+        shares = [s.target_correct for s in group if s.target_correct is not None]
+        return f"correct guess {100 * np.mean(shares):.0f}% of steps" if shares else ""
+
+    fig, rows = _learning_panels(
+        sessions, lambda s: s.target_steps,
+        lambda s: {"correct_guess_share": s.target_correct_share}, note, "s")
+    fig.suptitle(f"Target learning per subject{_incomplete(sessions)}", fontsize=11)
+    return _finish(fig, rows, out, "fig7_target_learning", "Target learning (Fig. 7)",
+                   "Steps to the person's target per target-learning iteration; the title "
+                   "gives the share of steps taken on the right guess.")
 
 
 def write_figures(sessions: Sequence[SessionFigures], out: Path) -> list[Figure]:
