@@ -114,6 +114,13 @@ def _grand_average(sessions: Sequence[SessionFigures], out: Path) -> Figure:
         rows += [{"condition": cond, "time_s": float(ti), "error_uv": float(a),
                   "correct_uv": float(b), "diff_uv": float(a - b), "significant": bool(m)}
                  for ti, a, b, m in zip(t, e, c, mask, strict=True)]
+    if len(conditions) > 1:
+        t = sessions[0].times
+        d = np.nanmean([s.error - s.correct for s in sessions], 0)
+        axes[-1].plot(t, d, color="k", lw=1.5, ls="--", label="E − C all sessions")
+        rows += [{"condition": "all", "time_s": float(ti), "error_uv": math.nan,
+                  "correct_uv": math.nan, "diff_uv": float(v), "significant": False}
+                 for ti, v in zip(t, d, strict=True)]
     axes[-1].set_title("E − C per condition", fontsize=10)
     for ax in axes:
         ax.axvline(0, color="k", lw=0.6)
