@@ -3,17 +3,26 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-import time
+import threading
+from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from errloop.core.calibration import CalibrationResult
 from errloop.core.config import load_config
-from errloop.protocol.session import Progress, ResumeError, resume_session, run_session
+from errloop.core.model import MontageMismatchError
+from errloop.core.model_io import ModelFileError
+from errloop.protocol.control import SessionAborted, SessionControl, SessionInterrupted
+from errloop.protocol.session import Progress as SessionProgress
+from errloop.protocol.session import ResumeError, make_run_dir, resume_session, run_session
 
 from .main import CliError
+from .progress import Progress
 
-__all__ = ["ProgressLine", "register"]
+__all__ = ["register", "session_progress"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,40 +38,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="run on the wall clock")
     p.add_argument("--ui", action="store_true",
                    help="serve the GUI (person's and operator's views; implies --realtime)")
-    p.add_argument("--output", type=Path, help="run folder (default: under session.output_dir)")
+    p.add_argument("-o", "--output", type=Path,
+                   help="run folder (default: under session.output_dir)")
     p.add_argument("--report", action="store_true", help="write the HTML report at the end")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
 
 
-class ProgressLine:
-    """One terminal line: phase, trial n of N, decoder accuracy so far, ETA (wall time)."""
+def session_progress(reporter: Progress) -> Callable[[SessionProgress], None]:
+    """The session's progress as the command's: phase, trial n of N, decoder accuracy, ETA."""
 
-    def __init__(self, stream=sys.stderr, min_interval: float = 0.1) -> None:
-        self.stream, self.min_interval = stream, min_interval
-        self._last = 0.0
-        self._phase_start: dict[str, tuple[float, int]] = {}
-        self.text = ""
-
-    def __call__(self, p: Progress) -> None:
-        now = time.monotonic()
-        group = "training" if p.phase == "training" else "testing"
-        start_t, start_n = self._phase_start.setdefault(group, (now, p.done - 1))
-        if now - self._last < self.min_interval and p.done < p.total:
-            return
-        self._last = now
-        rate = (p.done - start_n) / max(now - start_t, 1e-9)
-        eta = (p.total - p.done) / rate if rate > 0 else float("nan")
+    def on_progress(p: SessionProgress) -> None:
         acc = f"  decoder acc {p.accuracy:.2f}" if p.accuracy is not None else ""
-        self.text = (f"{p.phase:<16} trial {p.done:>4}/{p.total}{acc}  "
-                     f"session t {p.session_t:7.0f} s  ETA {eta:5.1f} s")
-        self.stream.write("\r" + self.text)
-        self.stream.flush()
+        reporter.update(p.done, p.total, f"{p.phase:<16} session t {p.session_t:.0f} s{acc}",
+                        group="training" if p.phase == "training" else "testing")
 
-    def close(self) -> None:
-        if self.text:
-            self.stream.write("\n")
-            self.stream.flush()
+    return on_progress
+
+
+def _exit_code(stop: SessionAborted) -> int:
+    """128 + the signal's number for a signal (130 for Ctrl-C), else 1."""
+    if isinstance(stop, SessionInterrupted):
+        return 128 + int(getattr(signal.Signals, stop.reason, signal.SIGINT))
+    return 1
 
 
 def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bool:
@@ -80,25 +77,89 @@ def ask_operator(result: CalibrationResult, stream=sys.stderr, read=input) -> bo
             return False
 
 
+class StopOnSignal:
+    """SIGINT and SIGTERM stop the session cleanly: it ends before its next step, with the
+    recording left open for ``--resume``. A second signal, or one at the calibration
+    prompt, interrupts at once (KeyboardInterrupt)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.control: SessionControl | None = None
+        self.received: signal.Signals | None = None
+        self._prompting = False
+        self._previous: dict[int, Any] = {}
+
+    def hook(self, control: SessionControl) -> None:
+        self.control = control
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        first = self.received is None
+        self.received = signal.Signals(signum)
+        if not first or self.control is None or self._prompting:
+            raise KeyboardInterrupt
+        self.control.request_stop(self.received.name)
+
+    def review(self, ask: Callable[[CalibrationResult], bool]
+               ) -> Callable[[CalibrationResult], bool]:
+        """``ask`` at the terminal; its end of input or a signal stops the session (resumable)."""
+
+        def asking(result: CalibrationResult) -> bool:
+            self._prompting = True
+            try:
+                return ask(result)
+            except EOFError:
+                raise SessionAborted("no answer at the calibration review (end of input)") from None
+            except KeyboardInterrupt:
+                raise SessionInterrupted((self.received or signal.SIGINT).name) from None
+            finally:
+                self._prompting = False
+
+        return asking
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
 def _run(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.resume is None):
         raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
-    line = None if args.quiet else ProgressLine()
+    reporter = Progress.for_args("run", args)
+    on_progress = session_progress(reporter)
+    realtime = args.realtime or args.ui
     try:
-        if args.resume is not None:
+        with StopOnSignal() as stop:
+            review = stop.review(ask_operator)
             try:
-                result = resume_session(args.resume, realtime=args.realtime or args.ui,
-                                        on_progress=line, ui=args.ui, review=ask_operator)
-            except ResumeError as exc:
-                raise CliError(str(exc), code=2) from None
-        else:
-            config = load_config(args.config)
-            result = run_session(config, realtime=args.realtime or args.ui,
-                                 run_dir=args.output, on_progress=line, ui=args.ui,
-                                 review=ask_operator)
+                if args.resume is not None:
+                    run_dir = args.resume
+                    try:
+                        result = resume_session(run_dir, realtime=realtime,
+                                                on_progress=on_progress, ui=args.ui,
+                                                review=review, control_hook=stop.hook)
+                    except ResumeError as exc:
+                        raise CliError(str(exc), code=2) from None
+                else:
+                    config = load_config(args.config)
+                    run_dir = args.output or make_run_dir(config)
+                    try:
+                        result = run_session(config, realtime=realtime, run_dir=run_dir,
+                                             on_progress=on_progress, ui=args.ui,
+                                             review=review, control_hook=stop.hook)
+                    except (MontageMismatchError, ModelFileError) as exc:  # calibration.model
+                        raise CliError(f"calibration.model: {exc}", code=2) from None
+            except SessionAborted as exc:
+                raise CliError(f"{exc}; continue it with: errloop run --resume {run_dir}",
+                               code=_exit_code(exc)) from None
     finally:
-        if line is not None:
-            line.close()
+        reporter.close()
     s = result.summary
     cal, acc = s["calibration"], s["decoder_accuracy"]
     line = f"training: {s['training_trials']} trials ({s['training_errors']} errors)"

@@ -398,15 +398,39 @@ class VirtualClock(Clock):
             me.waiting, me.deadline, me.event = True, deadline, event
             me.ticket, me.woken_by_event = next(self._seq), False
             self._active = None
-            self._schedule()
+            try:
+                self._schedule()
+            except BaseException:  # Ctrl-C while handing the baton on
+                self._reclaim_baton(me)
+                raise
             self._await_baton(me)
             return me.woken_by_event
 
     def _await_baton(self, me: _Participant) -> None:
-        while self._active is not me and me.aborted is None:
-            self._cond.wait()
+        try:
+            while self._active is not me and me.aborted is None:
+                self._cond.wait()
+        except BaseException:  # Ctrl-C while waiting: take the baton back, then raise
+            self._reclaim_baton(me)
+            raise
         if me.aborted is not None:
             raise me.aborted
+
+    def _reclaim_baton(self, me: _Participant) -> None:
+        """Make ``me`` runnable now and wait for the baton (KeyboardInterrupt lands here).
+
+        The interrupted participant then unwinds holding the baton, so its clean-up
+        (``finally`` blocks that stop tasks and close devices) still runs on the clock.
+        """
+        if self._active is me or me.aborted is not None:
+            return
+        if me.waiting:
+            me.deadline, me.event, me.ticket = self._now, None, -1
+        if self._active is None:
+            self._schedule()
+        self._cond.notify_all()  # in case the interrupt cut a hand-over short
+        while self._active is not me and me.aborted is None:
+            self._cond.wait()
 
     def _leave(self) -> None:
         with self._cond:
@@ -434,7 +458,7 @@ class VirtualClock(Clock):
                 self._now = max(self._now, t)
                 try:
                     callback()
-                except BaseException as exc:
+                except Exception as exc:  # a KeyboardInterrupt is the participant's
                     self._timer_error = self._timer_error or exc
                     self._abort_all(TaskFailed(f"a clock timer callback failed: {exc!r}"))
                     return

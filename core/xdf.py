@@ -13,7 +13,9 @@ Readers: ``pyxdf.load_xdf``, MNE via pyxdf, EEGLAB and MATLAB's ``load_xdf``.
 
 from __future__ import annotations
 
+import datetime as dt
 import os
+import socket
 import struct
 import threading
 import time
@@ -21,11 +23,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 from xml.sax.saxutils import escape, unescape
 
 import numpy as np
 
-__all__ = ["BOUNDARY_UUID", "StreamSpec", "XdfError", "XdfWriter", "scan_chunks", "valid_length"]
+__all__ = ["BOUNDARY_UUID", "StreamSpec", "XdfCheck", "XdfError", "XdfWriter", "check_xdf",
+           "load_xdf", "scan_chunks", "valid_length"]
 
 MAGIC = b"XDF:"
 TAG_FILE_HEADER, TAG_STREAM_HEADER, TAG_SAMPLES, TAG_CLOCK_OFFSET = 1, 2, 3, 4
@@ -53,6 +57,8 @@ class StreamSpec:
     channels: Sequence[Mapping[str, str]] = ()  # per channel: label, unit, type
     desc: Mapping[str, str] = field(default_factory=dict)
     source_id: str = ""
+    hostname: str = ""  # where the stream comes from; this host unless the spec says otherwise
+    desc_xml: str = ""  # further ``desc`` content as XML, verbatim (e.g. a source's own header)
 
     def __post_init__(self) -> None:
         if self.channel_format != "string" and self.channel_format not in _NUMERIC:
@@ -72,7 +78,8 @@ class StreamSpec:
             for ch in self.channels
         )
         extra = "".join(f"<{k}>{escape(str(v))}</{k}>" for k, v in self.desc.items())
-        desc = f"<desc>{f'<channels>{channels}</channels>' if channels else ''}{extra}</desc>"
+        desc = (f"<desc>{f'<channels>{channels}</channels>' if channels else ''}"
+                f"{self.desc_xml}{extra}</desc>")
         return (
             '<?xml version="1.0"?><info>'
             f"<name>{escape(self.name)}</name><type>{escape(self.type)}</type>"
@@ -80,6 +87,7 @@ class StreamSpec:
             f"<nominal_srate>{self.nominal_srate!r}</nominal_srate>"
             f"<channel_format>{self.channel_format}</channel_format>"
             f"<source_id>{escape(self.source_id or self.name)}</source_id>"
+            f"<hostname>{escape(self.hostname or socket.gethostname())}</hostname>"
             f"<created_at>{created_at!r}</created_at>{desc}</info>"
         )
 
@@ -140,7 +148,9 @@ class XdfWriter:
         if _append_streams is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
-            head = _xml_text({"version": "1.0", **(header or {})})
+            # LabRecorder's form of the recording's start (MNE takes its meas_date from it)
+            start = dt.datetime.now().astimezone().strftime("%Y-%m-%dT%H:%M:%S%z")
+            head = _xml_text({"version": "1.0", "datetime": start, **(header or {})})
             self._write(MAGIC + _chunk(TAG_FILE_HEADER,
                                        f'<?xml version="1.0"?><info>{head}</info>'.encode()))
         else:
@@ -167,20 +177,23 @@ class XdfWriter:
 
     # -- streams ------------------------------------------------------------------------
 
-    def add_stream(self, spec: StreamSpec, created_at: float) -> None:
-        """Declare a stream; in an appended file, a stream of the same name continues."""
+    def add_stream(self, spec: StreamSpec, created_at: float) -> bool:
+        """Declare a stream; in an appended file, a stream of the same name continues.
+
+        Returns True when the stream is new to the file (its header was written)."""
         with self._lock:
             self._check_open()
             if spec.name in self._streams:
                 raise XdfError(f"stream {spec.name!r} is already in the recording")
             if spec.name in self._known_ids:
                 self._streams[spec.name] = _StreamState(self._known_ids[spec.name], spec)
-                return
+                return False
             state = _StreamState(self._next_id, spec)
             self._next_id += 1
             self._streams[spec.name] = state
             content = struct.pack("<I", state.id) + spec.header_xml(created_at).encode()
             self._write(_chunk(TAG_STREAM_HEADER, content))
+            return True
 
     def push(self, name: str, data: np.ndarray, timestamps: np.ndarray) -> None:
         """Numeric samples ``data (n, channels)`` with one timestamp each."""
@@ -245,8 +258,12 @@ class XdfWriter:
             if self._fsync and sync:
                 os.fsync(self._fd)
 
-    def close(self) -> None:
-        """Flush, write the stream footers, close the file; idempotent."""
+    def close(self, footers: bool = True) -> None:
+        """Flush, write the stream footers, close the file; idempotent.
+
+        ``footers=False`` leaves the file open-ended, as a crash would (footers are
+        optional in XDF): :meth:`append` continues it.
+        """
         self._stop.set()
         if self._flusher.is_alive() and threading.current_thread() is not self._flusher:
             self._flusher.join(timeout=5.0)
@@ -257,7 +274,7 @@ class XdfWriter:
                 for s in self._streams.values():
                     self._flush_stream(s)
                 self._write(_chunk(TAG_BOUNDARY, BOUNDARY_UUID))
-                for s in self._streams.values():
+                for s in self._streams.values() if footers else ():
                     self._write(_chunk(TAG_STREAM_FOOTER,
                                        struct.pack("<I", s.id) + self._footer(s).encode()))
                 os.fsync(self._fd)
@@ -390,3 +407,164 @@ def valid_length(path: Path) -> int:
     while (end := _chunk_end(data, pos)) is not None:
         pos = end[1]
     return pos
+
+
+# ----------------------------------------------------------------------------- reading
+
+_TAG_NAMES = {TAG_FILE_HEADER: "FileHeader", TAG_STREAM_HEADER: "StreamHeader",
+              TAG_SAMPLES: "Samples", TAG_CLOCK_OFFSET: "ClockOffset",
+              TAG_BOUNDARY: "Boundary", TAG_STREAM_FOOTER: "StreamFooter"}
+
+
+@dataclass(frozen=True)
+class XdfCheck:
+    """What :func:`check_xdf` found: where the readable part ends, and whether it is whole."""
+
+    valid_length: int  # bytes up to the end of the last complete chunk
+    size: int  # bytes in the file
+    streams: int  # stream headers
+    chunks: int
+
+    @property
+    def incomplete(self) -> bool:
+        """The file ends in a torn chunk (a crash or a copy cut short), cut off on reading."""
+        return self.valid_length < self.size
+
+
+def _xml(raw: bytes, at: int, what: str) -> ElementTree.Element:
+    try:
+        return ElementTree.fromstring(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ElementTree.ParseError) as exc:
+        raise XdfError(f"{what} at byte {at}: not valid XML ({exc})") from None
+
+
+def _stream_format(info: ElementTree.Element, what: str) -> tuple[int, str]:
+    try:
+        count = int(info.findtext("channel_count", ""))
+        fmt = info.findtext("channel_format", "")
+        float(info.findtext("nominal_srate", ""))
+    except ValueError as exc:
+        raise XdfError(f"{what}: bad channel_count or nominal_srate "
+                       f"({exc})") from None
+    if count < 1 or (fmt != "string" and fmt not in _NUMERIC):
+        raise XdfError(f"{what}: channel_count {count} / channel_format "
+                       f"{fmt!r} not usable")
+    return count, fmt
+
+
+def _varint(data: bytes, pos: int, end: int, what: str) -> tuple[int, int]:
+    nbytes = data[pos] if pos < end else 0
+    fmt = {1: "<B", 4: "<I", 8: "<Q"}.get(nbytes)
+    if fmt is None or pos + 1 + nbytes > end:
+        raise XdfError(f"{what}: bad length field at byte {pos}")
+    return struct.unpack_from(fmt, data, pos + 1)[0], pos + 1 + nbytes
+
+
+def _check_samples(data: bytes, start: int, end: int, what: str, count: int,
+                   fmt: str) -> None:
+    """Decode every sample of a Samples chunk (content ``data[start:end]``)."""
+    n, pos = _varint(data, start, end, what)
+    value_bytes = 0 if fmt == "string" else count * np.dtype(_NUMERIC[fmt]).itemsize
+    size = 9 + value_bytes
+    if fmt != "string" and n * size == end - pos and (
+            n == 0 or np.all(np.frombuffer(data, np.uint8, n * size, pos)[::size] == 8)):
+        return  # every sample stamped: the writer's own layout, checked at once
+    for _ in range(n):
+        if pos >= end or data[pos] not in (0, 8):
+            raise XdfError(f"{what}: bad timestamp field at byte {pos}")
+        pos += 1 + data[pos]
+        if fmt == "string":
+            for _ in range(count):
+                length, pos = _varint(data, pos, end, what)
+                try:
+                    data[pos : pos + length].decode("utf-8")
+                except UnicodeDecodeError:
+                    raise XdfError(f"{what}: a string at byte {pos} is "
+                                   "not UTF-8") from None
+                pos += length
+        else:
+            pos += value_bytes
+        if pos > end:
+            raise XdfError(f"{what}: {n} samples do not fit its length")
+    if pos != end:
+        raise XdfError(f"{what}: {end - pos} bytes left after {n} samples")
+
+
+def check_xdf(data: bytes, name: str = "XDF") -> XdfCheck:
+    """Check every chunk of an XDF file's bytes; :class:`XdfError` names what and the offset.
+
+    A torn last chunk is not an error (the file is :attr:`XdfCheck.incomplete`); anything
+    else that a reader could trip over is: a bad length, an unknown tag, XML that does not
+    parse, samples of an undeclared stream or that do not decode.
+    """
+    if data[:4] != MAGIC:
+        raise XdfError(f"{name}: not an XDF file (no 'XDF:' magic at byte 0)")
+    formats: dict[int, tuple[int, str]] = {}
+    pos, chunks = 4, 0
+    while pos < len(data):
+        nbytes = data[pos]
+        if nbytes not in (1, 4, 8):
+            raise XdfError(f"{name}: bad chunk length field at byte {pos}")
+        if pos + 1 + nbytes > len(data):
+            break  # torn
+        length = struct.unpack_from({1: "<B", 4: "<I", 8: "<Q"}[nbytes], data, pos + 1)[0]
+        tag_at = pos + 1 + nbytes
+        end = tag_at + length
+        if length < 2:
+            raise XdfError(f"{name}: chunk at byte {pos} is shorter than its tag")
+        if end > len(data):
+            break  # torn
+        tag = struct.unpack_from("<H", data, tag_at)[0]
+        what = f"{name}: {_TAG_NAMES.get(tag, 'chunk')}"
+        body = tag_at + 2
+        if tag not in _TAG_NAMES:
+            raise XdfError(f"{name}: unknown chunk tag {tag} at byte {pos}")
+        if (chunks == 0) != (tag == TAG_FILE_HEADER):
+            raise XdfError(f"{what} at byte {pos}: the file must start with one FileHeader")
+        if tag in (TAG_STREAM_HEADER, TAG_SAMPLES, TAG_CLOCK_OFFSET, TAG_STREAM_FOOTER):
+            if end - body < 4:
+                raise XdfError(f"{what} at byte {pos}: no stream id")
+            stream_id = struct.unpack_from("<I", data, body)[0]
+            known = stream_id in formats
+            if tag == TAG_STREAM_HEADER and known:
+                raise XdfError(f"{what} at byte {pos}: stream {stream_id} declared twice")
+            if tag != TAG_STREAM_HEADER and not known:
+                raise XdfError(f"{what} at byte {pos}: stream {stream_id} was never declared")
+        if tag == TAG_FILE_HEADER:
+            _xml(data[body:end], pos, what)
+        elif tag == TAG_STREAM_HEADER:
+            formats[stream_id] = _stream_format(_xml(data[body + 4 : end], pos, what),
+                                                f"{what} at byte {pos}")
+        elif tag == TAG_SAMPLES:
+            _check_samples(data, body + 4, end, f"{what} at byte {pos}", *formats[stream_id])
+        elif tag == TAG_CLOCK_OFFSET and end - body != 20:
+            raise XdfError(f"{what} at byte {pos}: {end - body} bytes, expected 20")
+        elif tag == TAG_BOUNDARY and data[body:end] != BOUNDARY_UUID:
+            raise XdfError(f"{what} at byte {pos}: not the boundary signature")
+        elif tag == TAG_STREAM_FOOTER:
+            _xml(data[body + 4 : end], pos, what)
+        chunks += 1
+        pos = end
+    if chunks == 0:
+        raise XdfError(f"{name}: no complete FileHeader (the file ends at byte {len(data)})")
+    return XdfCheck(valid_length=pos, size=len(data), streams=len(formats), chunks=chunks)
+
+
+def load_xdf(path: Path, **kwargs: Any) -> tuple[list[dict[str, Any]], dict[str, Any], XdfCheck]:
+    """``pyxdf.load_xdf`` of a file that :func:`check_xdf` passed (a torn tail cut off).
+
+    Returns pyxdf's streams and header and the check, whose ``incomplete`` says whether the
+    file was cut short. A damaged file raises :class:`XdfError` with the byte offset.
+    """
+    import io
+
+    import pyxdf
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise XdfError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    check = check_xdf(data, str(path))
+    streams, header = pyxdf.load_xdf(io.BytesIO(data[: check.valid_length]), **kwargs)
+    return streams, header, check

@@ -27,7 +27,8 @@ from typing import Self
 import numpy as np
 
 from errloop.core.events import DeviceCondition
-from errloop.core.recording import RECORDING_NAME
+from errloop.core.recording import EEG_STREAM_KEY, RECORDING_NAME, eeg_stream
+from errloop.core.xdf import XdfError, load_xdf
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -66,12 +67,11 @@ def _from_npz(path: Path) -> Recording:
 
 
 def _from_xdf(path: Path) -> Recording:
-    import pyxdf
-
-    streams, _ = pyxdf.load_xdf(str(path))
-    for stream in streams:
+    streams, header, _ = load_xdf(path)
+    session = EEG_STREAM_KEY in header["info"]  # a session's header names its EEG stream
+    for stream in [eeg_stream(streams, header)] if session else streams:
         info = stream["info"]
-        if info["type"][0].lower() == "eeg" and len(stream["time_stamps"]):
+        if (session or info["type"][0].lower() == "eeg") and len(stream["time_stamps"]):
             labels: list[str] = []
             try:
                 for ch in info["desc"][0]["channels"][0]["channel"]:
@@ -186,7 +186,7 @@ class PlaybackAmplifier(Amplifier):
     def _open(self, timeout: float) -> None:
         try:
             self.channel_names  # noqa: B018 - loads the recording
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, XdfError) as exc:
             raise DeviceError(f"{self.name}: {exc}") from exc
         rec = self._rec()
         self._rel = rec.timestamps - rec.timestamps[0]

@@ -105,15 +105,20 @@ def test_protective_stop_is_surfaced_and_must_be_unlocked(sim):
         arm.link.client.wait_for(lambda v: v["safety_mode"] == 3, 2)
         assert arm.state().safety is SafetyState.PROTECTIVE_STOP
         assert arm.wait_until_arrived(1)
-        with pytest.raises(DeviceError, match="rejected"):
+        # the stop paused the program: like a real controller, it takes no command now
+        arm.link.timeout = 0.5
+        with pytest.raises(DeviceError, match="did not take command"):
             arm.move_to_cell((0, 1))
+        assert "PAUSED" in arm.link.dashboard("programState")
+        arm.link.timeout = 2.0
         # the controller refuses an unlock within its delay after the stop...
         sim.unlock_delay = 60.0
         with pytest.raises(DeviceError, match="Cannot unlock"):
             arm.rearm()
         sim.unlock_delay = 0.0
-        arm.rearm()
+        arm.rearm()  # unlocks, supersedes the command sent while paused, plays again
         assert arm.state().safety is SafetyState.NORMAL
+        assert arm.link.dashboard("programState").startswith("PLAYING")
         arm.move_duration = 0.05
         arm.move_to_cell((0, 1))
         assert arm.wait_until_arrived(3)
@@ -233,14 +238,22 @@ def test_rtde_robot_backend_drives_the_controller(sim):
         backend.close()
 
 
-def test_robot_server_runs_on_a_controller_through_rtde():
-    """``errloop robot-server --backend rtde://`` serves the UDP link with a UR behind it."""
+@pytest.mark.parametrize("uploaded", [False, True], ids=["playing", "sent-to-30002"])
+def test_robot_server_runs_on_a_controller_through_rtde(uploaded):
+    """``errloop robot-server --backend rtde://`` serves the UDP link with a UR behind it.
+
+    The program is the one playing at start, or sent to the secondary interface as a user
+    would send it to a robot.
+    """
     import subprocess
     import sys
 
     from errloop.core.task_space import TaskSpace
 
-    sim = controller(space=TaskSpace())
+    sim = controller(space=TaskSpace(), program_running=not uploaded)
+    if uploaded:
+        with socket.create_connection((sim.host, sim.script_ports["secondary"]), 5) as sock:
+            sock.sendall(prog.script_text().encode())
     key = "hex:" + "ab" * 16
     server = subprocess.Popen(
         [
@@ -274,6 +287,8 @@ def test_robot_server_runs_on_a_controller_through_rtde():
             assert arm.wait_until_arrived(10)
         tool = sim.backend.tool_pose()[:3]
         assert np.allclose(tool, sim.backend.space.cell_position((1, 0)), atol=1e-3)
+        assert sim.program is not None and sim.program.name == "errloop_rtde"
+        assert sim.program.error is None
     finally:
         server.terminate()
         out, err = server.communicate(timeout=20)
