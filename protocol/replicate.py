@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.config import ConfigError, parse_config
+from errloop.core.config import ConfigError, parse_config, to_toml
 from errloop.core.recording import RECORDING_NAME
 
 from .report import SessionFigures, analyse, report_sessions, session_row
 from .report_tables import PAPER_COLUMNS, paper_values, write_csv
-from .session import config_toml, resume_session, run_session
+from .session import resume_session, run_session
 
 __all__ = ["CONDITION_CHOICES", "RunSpec", "apply_settings", "plan_runs", "replicate",
            "run_config", "run_seed", "table_row"]
@@ -121,7 +121,7 @@ def run_config(spec: RunSpec, settings: dict[str, dict[str, Any]], runs_dir: Pat
     }
     for section, values in settings.items():
         data.setdefault(section, {}).update(values)
-    text = config_toml(data)
+    text = to_toml(data)
     try:
         parse_config(text, source="--set")
     except ConfigError as exc:
