@@ -34,6 +34,7 @@ SUBCOMMANDS = (
     "errloop.cli.ur_sim",
     "errloop.cli.config",
     "errloop.cli.export",
+    "errloop.cli.replicate",
 )
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.workers import check_workers
 from errloop.core.config import LearningConfig, load_config, parse_config
 
 from .progress import Progress
@@ -31,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "study", help="run the simulation study (route and target learning)",
         description="Simulate route learning (Algorithm 1) and target learning (Algorithm 2) "
         "with a simulated ErrP critic, per condition; write the figures (Fig. 3/4 layout), a "
-        "CSV of every run and a Markdown table next to the paper's numbers.",
+        "table of every iteration (Parquet, or CSV with --format csv) and a Markdown table "
+        "next to the paper's numbers.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--accuracies", default="1.0,0.8,0.6", metavar="LIST",
@@ -66,6 +68,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
+    p.add_argument("--format", dest="table_format", choices=("parquet", "csv"),
+                   default="parquet", help="route_runs/target_runs tables: columnar Parquet "
+                   "(default) or CSV")
     p.set_defaults(func=_run)
 
 
@@ -126,12 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     conditions = [Condition.accuracy(a, args.error_rate) for a in accuracies]
     if not args.no_baseline:
         conditions.append(Condition.baseline())
-    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
-                                                       args.scheduler):
-        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
-                       EXIT_USAGE)
-    if args.jobs == 0:
-        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    check_workers(args.jobs, args.scheduler)
     try:
         settings = StudySettings(
             sims=args.sims, route_iterations=args.route_iterations,
@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
         bar.close()
     elapsed = time.perf_counter() - start
     try:
-        summaries, written = write_outputs(result, out_dir)
+        summaries, written = write_outputs(result, out_dir, args.table_format)
     except OSError as exc:
         raise CliError(f"cannot write the results to {out_dir}: {exc}") from None
     print(comparison_table(summaries))
