@@ -11,7 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.workers import check_workers
 from errloop.core.config import LearningConfig, load_config, parse_config
+
+from .progress import Progress
 
 __all__ = ["parse_accuracies", "register"]
 
@@ -29,7 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "study", help="run the simulation study (route and target learning)",
         description="Simulate route learning (Algorithm 1) and target learning (Algorithm 2) "
         "with a simulated ErrP critic, per condition; write the figures (Fig. 3/4 layout), a "
-        "CSV of every run and a Markdown table next to the paper's numbers.",
+        "table of every iteration (Parquet, or CSV with --format csv) and a Markdown table "
+        "next to the paper's numbers.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--accuracies", default="1.0,0.8,0.6", metavar="LIST",
@@ -51,8 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="set a [learning] parameter (TOML value), repeatable")
     p.add_argument("--max-steps", type=int, default=10_000,
                    help="stop a simulation whose iteration takes this many steps")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--output", type=Path, help="output folder (default runs/study-<time>)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("-o", "--output", type=Path,
+                   help="output folder (default runs/study-<time>)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (-1 = all cores)")
     p.add_argument("--chunk", type=int, default=50,
                    help="simulations per condition in one vectorised batch (seeds are per "
@@ -63,7 +68,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds to wait for the Dask scheduler (30)")
     p.add_argument("--engine", choices=("vectorised", "scalar"), default="vectorised",
                    help="vectorised (default) or the one-step-at-a-time reference learners")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--format", dest="table_format", choices=("parquet", "csv"),
+                   default="parquet", help="route_runs/target_runs tables: columnar Parquet "
+                   "(default) or CSV")
     p.set_defaults(func=_run)
 
 
@@ -114,8 +121,6 @@ def _learning(args: argparse.Namespace) -> tuple[LearningConfig, int | None, str
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from errloop.sims.study import Condition, StudySettings, run_study
     from errloop.sims.study_report import comparison_table, write_outputs
 
@@ -126,12 +131,7 @@ def _run(args: argparse.Namespace) -> int:
     conditions = [Condition.accuracy(a, args.error_rate) for a in accuracies]
     if not args.no_baseline:
         conditions.append(Condition.baseline())
-    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
-                                                       args.scheduler):
-        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
-                       EXIT_USAGE)
-    if args.jobs == 0:
-        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    check_workers(args.jobs, args.scheduler)
     try:
         settings = StudySettings(
             sims=args.sims, route_iterations=args.route_iterations,
@@ -143,17 +143,12 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     out_dir = args.output or Path("runs") / time.strftime("study-%Y%m%d-%H%M%S")
-    bar = tqdm(desc="study", unit="iteration", unit_scale=True, disable=args.quiet,
-               file=sys.stderr)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
-
+    bar = Progress.for_args("study", args)
     start = time.perf_counter()
     try:
         result = run_study(settings, conditions, args.seed, chunk=args.chunk, n_jobs=args.jobs,
-                           scheduler=args.scheduler, engine=args.engine, progress=progress,
+                           scheduler=args.scheduler, engine=args.engine,
+                           progress=bar.callback("iterations"),
                            connect_timeout=args.connect_timeout)
     except OSError as exc:
         if args.scheduler is None:
@@ -163,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
         bar.close()
     elapsed = time.perf_counter() - start
     try:
-        summaries, written = write_outputs(result, out_dir)
+        summaries, written = write_outputs(result, out_dir, args.table_format)
     except OSError as exc:
         raise CliError(f"cannot write the results to {out_dir}: {exc}") from None
     print(comparison_table(summaries))

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin
 
+import tomli_w
+
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
@@ -34,9 +36,11 @@ __all__ = [
     "SessionSection",
     "TestingConfig",
     "TrainingConfig",
+    "config_fields",
     "load_config",
     "param",
     "parse_config",
+    "to_toml",
 ]
 
 T = TypeVar("T")
@@ -112,6 +116,10 @@ class CalibrationConfig:
                            help="In auto review: re-run training once if the CV AUC is below this")
     decoder: str = param("paper", choices=("paper", "xdawn", "best"),
                          help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
+    model: str = param(
+        "", help="A calibrated model (a run's decoder.npz, or model.npz from 'errloop "
+        "calibrate'): the session skips training and calibration and tests with it; it must "
+        "match the amplifier's channels and rate. Empty: calibrate in the session")
 
 
 @dataclass
@@ -220,7 +228,11 @@ class RobotConfig:
 class GuiConfig:
     """The session's web GUI (person's and operator's views)."""
 
-    host: str = param("127.0.0.1", help="Address to serve on; off loopback a token is required")
+    host: str = param("127.0.0.1", help="Address to serve on")
+    allowed_hosts: list[str] = param(
+        default_factory=list, help="Host names (besides loopback's) browsers may use to reach "
+        "the GUI, e.g. the PC's LAN name; requests naming any other host are refused",
+    )
     port: int = param(8765, min=0, max=65535, help="TCP port (0: any free port)")
     overlay: str = param(
         "", help="Grid-to-image homography (JSON from 'errloop calibrate-overlay'); empty: "
@@ -251,6 +263,19 @@ class SessionConfig:
             for f in dataclasses.fields(self)
             if not f.metadata.get("internal")
         }
+
+
+def config_fields() -> list[tuple[str, list[dataclasses.Field[Any]]]]:
+    """Every ``(section name, its fields)`` of a config (the TOML tables), in order."""
+    hints = typing.get_type_hints(SessionConfig)
+    return [(f.name, list(dataclasses.fields(hints[f.name])))
+            for f in dataclasses.fields(SessionConfig) if not f.metadata.get("internal")]
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Config data (:meth:`SessionConfig.to_dict`) as TOML that :func:`parse_config` reads
+    back to the same values (``inf`` and ``nan`` included)."""
+    return tomli_w.dumps(data)
 
 
 # ---------------------------------------------------------------------------- validation
@@ -421,6 +446,9 @@ def _cross_checks(config: SessionConfig, where: Any) -> list[str]:
             f"{where(('testing', 'route_trials'))}testing.route_trials: "
             f"{config.testing.route_trials} exceeds testing.trials = {config.testing.trials}"
         )
+    if config.calibration.model and not config.testing.trials:
+        problems.append(f"{where(('calibration', 'model'))}calibration.model: a session with a "
+                        "model only tests, but testing.trials = 0")
     if not config.calibration.delays_s:
         problems.append(f"{where(('calibration', 'delays_s'))}calibration.delays_s: is empty")
     if config.feedback.move_duration_s >= config.training.inter_move_s:
@@ -446,7 +474,7 @@ def _robot_checks(config: SessionConfig, where: Any) -> list[str]:
 
 
 def load_config(path: str | Path) -> SessionConfig:
-    """Read and validate a session TOML file."""
+    """Read and validate a session TOML file; an empty file is an error, not the defaults."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -454,4 +482,7 @@ def load_config(path: str | Path) -> SessionConfig:
         raise ConfigError([f"{p}: no such config file"]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"{p}: cannot read: {exc}"]) from None
+    if all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines()):
+        raise ConfigError([f"{p}: the config file is empty (a session needs at least its "
+                           "[devices] or [session]; see configs/sim.toml)"])
     return parse_config(text, source=str(p))
