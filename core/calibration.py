@@ -240,7 +240,9 @@ def calibrate(
     ``decoder`` is a name from :data:`~errloop.core.decoding.DECODERS`, a sequence of names,
     or ``"best"`` (the paper's SVM against xDAWN + tangent space). ``time_step`` and
     ``band_width_hz`` set the paper-feature counts (4 and 2.0 Hz give 51 + 4 per channel).
-    ``n_jobs`` delays are cross-validated in parallel threads (results do not depend on it);
+    ``n_jobs`` delays are cross-validated in parallel threads; liblinear (the paper's SVM)
+    draws its coordinate order from one process-wide random generator, so with more than one
+    thread its scores can differ in the last digits from run to run (``n_jobs=1`` is exact).
     ``progress(done, total)`` hears of each delay done.
     """
     delays = [float(d) for d in delays]

@@ -76,4 +76,4 @@ def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequ
                          labels=labels, gap_before=sig._gap[: sig.n])
     return calibrate(cut.epochs, cut.labels, sig.rate, delays, window_s,
                      min(folds, minority), decoder, seed, channel_names=channel_names,
-                     n_jobs=-1)
+                     n_jobs=1)  # exact: a resumed session calibrates again to the same digits
