@@ -16,6 +16,11 @@ Schedules, per target, one-way: ε = ``epsilon_first`` (0) in the first iteratio
 end of every iteration: every greedy route from the start (whichever way its ties are broken)
 reaches the target in the minimum number of steps (see :func:`greedy_routes`).
 
+The ErrP bit may be ``None``: no decision (the step's EEG window was lost,
+:class:`~errloop.core.events.ErrPWindowLost`). Such a step carries no evidence: r is left as
+it is, while the every-step Q update of step 3 and the arrival reward still apply (they do not
+depend on the EEG), so the maps change exactly as without an ErrP.
+
 With ``use_errp = False`` the ErrP bit is ignored: the paper's simple Q-learning baseline.
 This scalar learner is the reference implementation; :mod:`errloop.sims.study` runs the same
 rules vectorised across simulations.
@@ -214,8 +219,10 @@ class RouteLearner:
             return int(np.argmax(values))
         return tie_break(values, self.rng)
 
-    def update(self, state: Cell, next_state: Cell, target: Cell, errp: bool) -> bool:
-        """Steps 2–4 after the move ``state -> next_state``; True when the target was reached."""
+    def update(self, state: Cell, next_state: Cell, target: Cell, errp: bool | None) -> bool:
+        """Steps 2–4 after the move ``state -> next_state``; True when the target was reached.
+
+        ``errp`` None: no decision for this move (window lost), r is not touched."""
         t = self.target_index(target)
         s, s2 = self.move_indices(state, next_state)
         arrived = tuple(next_state) == self.targets[t]
@@ -225,14 +232,15 @@ class RouteLearner:
             self._end_iteration(t)
         return arrived
 
-    def learn(self, t: int, s: int, s2: int, errp: bool, gamma: float, arrived: bool) -> None:
+    def learn(self, t: int, s: int, s2: int, errp: bool | None, gamma: float, arrived: bool
+              ) -> None:
         """The update of one step on target ``t``'s maps (cell indices), without schedules.
 
         Shared with target learning, which runs it with its own γ.
         """
         p = self.params
         r, q = self.r[t], self.q[t]
-        if errp and p.use_errp:
+        if errp is True and p.use_errp:
             r[s, s2] = p.errp_decay * r[s, s2] - 1.0
         if arrived and p.reward_before_update:
             r[s, s2] = p.target_reward

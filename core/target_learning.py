@@ -12,6 +12,8 @@ After each move, with m_t the mean of Q[t](s, k) over the neighbours k ≠ s' of
 - g ← argmax Qt(g, ·), keeping g on ties;
 - if g did not change, the route map Q[g], r[g] learns this step as in Algorithm 1 with
   γ = ``gamma_target_learning`` (0.9);
+- a step without a decision (``errp`` None, its EEG window lost) changes neither rt nor r;
+  Qt and the route map still take their every-step updates;
 - at the person's target, that target's r gets the +100 of Algorithm 1 and the iteration
   ends; call :meth:`TargetLearner.start_iteration` for the next one (Qt, rt zeroed, new guess).
 """
@@ -77,16 +79,17 @@ class TargetLearner:
         return self.routes.choose(state, self.routes.targets[g],
                                   epsilon=self.routes.params.epsilon_target_learning)
 
-    def update(self, state: Cell, next_state: Cell, errp: bool, at_target: bool) -> bool:
+    def update(self, state: Cell, next_state: Cell, errp: bool | None, at_target: bool) -> bool:
         """Learn from the move ``state -> next_state``; True when the guess changed.
 
         ``at_target`` means ``next_state`` is the person's target: the iteration ends.
+        ``errp`` None: no decision for this move (its EEG window was lost).
         """
         routes, p = self.routes, self.routes.params
         g = self._guess_index()
         s, s2 = routes.move_indices(state, next_state)
         reached = routes.target_index(next_state) if at_target else -1
-        if errp:
+        if errp is True:
             nbrs = routes.neighbour_indices[s]
             means = neighbour_means(routes.q[:, s, :], nbrs, s2)
             moved = routes.q[:, s, s2]

@@ -27,8 +27,19 @@ stops the robot and the cuffs and pauses (`[faults] policy = "pause"`) or aborts
 (`"abort"`); lost cuffs may continue visual-only (`cuffs_lost = "visual_only"`). When every
 faulted device reports `ok` the session resumes by itself (`recovery = "auto"`) or waits for
 the operator; a fault longer than `max_pause_s` aborts. A move cut short by a pause is
-re-issued after the resume; a testing step whose EEG window overlaps a gap gets no decision
-(`window_missing`) and the learner sees no ErrP for it."""
+re-issued after the resume.
+
+### A step without a decision
+
+A testing step whose EEG window overlaps a stream gap, or whose EEG does not arrive within
+2 s of the window's end, gets no decision (`ErrPWindowLost`, `window_missing`). The learner
+update is then told "no decision" explicitly (`errp = None`), not "no ErrP": the step carries
+no evidence, so r (route learning) and rt (target learning) are left as they are; the updates
+that do not depend on the EEG still run (Q and Qt by Eq. 2 at every step, the +100 at the
+target), and the position advances. Such steps are counted: `windows_lost` in
+`summary.json`, `lost` in the report's testing performance (`test_lost` in its table). The
+simulated amplifier loses windows on purpose with `sim://?dropout=PERIOD_S:LENGTH_S` (the
+last `LENGTH_S` s of every `PERIOD_S` s never arrive, as on a lossy wireless link)."""
 
 
 def _mermaid(transitions: tuple[Transition, ...]) -> str:

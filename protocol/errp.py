@@ -62,6 +62,9 @@ def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequ
     n = window_start(max(delays), sig.rate) + window_length(window_s, sig.rate)
     cut = extract_epochs(sig._data[: sig.n], sig._t[: sig.n], onsets, sig.rate, n_samples=n,
                          labels=labels, gap_before=sig._gap[: sig.n])
+    # epochs lost to stream gaps are dropped: the folds follow the epochs that remain
+    kept = np.asarray(cut.labels, dtype=int)
+    minority = int(min(kept.sum(), len(kept) - kept.sum()))
     return calibrate(cut.epochs, cut.labels, sig.rate, delays, window_s,
-                     min(folds, minority), decoder, seed, channel_names=channel_names,
+                     max(2, min(folds, minority)), decoder, seed, channel_names=channel_names,
                      n_jobs=-1)

@@ -127,15 +127,16 @@ def _testing_performance(rec: Recording) -> dict[str, float]:
     truth = {m["trial"]: m["is_error"] for m in moves if m["phase"] == "testing"}
     dec = [(truth[int(d["trial"])], d["is_error"] > 0.5, d["score"]) for d in rec.decisions
            if int(d["trial"]) in truth]
+    lost = sum(1 for e in rec.events if e["type"] == "ErrPWindowLost" and e["trial"] in truth)
     if not dec:
-        return {}
+        return {"lost": float(lost)} if lost else {}
     y = np.array([d[0] for d in dec])
     p = np.array([d[1] for d in dec])
     sc = np.array([d[2] for d in dec])
     return {"c": float(np.mean(~p[~y])) if (~y).any() else float("nan"),
             "e": float(np.mean(p[y])) if y.any() else float("nan"),
             "auc": float(roc_auc_score(y, sc)) if 0 < y.sum() < len(y) else float("nan"),
-            "n": float(len(y))}
+            "n": float(len(y)), "lost": float(lost)}
 
 
 def _target_guesses(rec: Recording) -> dict[int, list[bool]]:
@@ -198,7 +199,7 @@ def analyse(run_dir: Path) -> SessionFigures:
 
 #: The columns of one session's row (Tables I/II plus the learning outcome).
 ROW_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e", "test_auc",
-               "route_iterations", "target_iterations", "correct_guess")
+               "test_lost", "route_iterations", "target_iterations", "correct_guess")
 
 
 def session_row(s: SessionFigures) -> dict[str, Any]:
@@ -208,7 +209,8 @@ def session_row(s: SessionFigures) -> dict[str, Any]:
     return {"delay": best.get("delay", nan), "train_c": best.get("c", nan),
             "train_e": best.get("e", nan), "train_auc": best.get("auc", nan),
             "test_c": s.testing.get("c", nan), "test_e": s.testing.get("e", nan),
-            "test_auc": s.testing.get("auc", nan), "route_iterations": len(s.route_steps),
+            "test_auc": s.testing.get("auc", nan), "test_lost": s.testing.get("lost", nan),
+            "route_iterations": len(s.route_steps),
             "target_iterations": len(s.target_steps),
             "correct_guess": s.target_correct if s.target_correct is not None else nan}
 

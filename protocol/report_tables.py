@@ -95,8 +95,9 @@ def html_tables(sessions: Sequence[SessionFigures], out_dir: Path) -> str:
     write_csv(rows, out_dir / "tables_I_II.csv")
     head1 = ("<tr><th rowspan=2>session</th><th rowspan=2>subject</th>"
              + "".join(f"<th colspan=3>{_LABELS[c]}</th>" for c in PAPER_COLUMNS)
-             + "<th rowspan=2>route iters</th><th rowspan=2>target iters</th>"
-             "<th rowspan=2>correct guess</th><th rowspan=2>status</th></tr>")
+             + "<th rowspan=2>windows lost</th><th rowspan=2>route iters</th>"
+             "<th rowspan=2>target iters</th><th rowspan=2>correct guess</th>"
+             "<th rowspan=2>status</th></tr>")
     head2 = "<tr>" + "<th>ours</th><th>paper</th><th>Δ</th>" * len(PAPER_COLUMNS) + "</tr>"
     out = []
     for number, cond in (("I", "V"), ("II", "VT")):
@@ -108,8 +109,8 @@ def html_tables(sessions: Sequence[SessionFigures], out_dir: Path) -> str:
             cells = [_cell(r["session"]), _cell(r["subject"])]
             for c in PAPER_COLUMNS:
                 cells += [_cell(r[c]), _cell(r[f"paper_{c}"]), _cell(r[f"diff_{c}"], True)]
-            cells += [_cell(r["route_iterations"]), _cell(r["target_iterations"]),
-                      _cell(r["correct_guess"]), _cell(r["status"])]
+            cells += [_cell(r["test_lost"]), _cell(r["route_iterations"]),
+                      _cell(r["target_iterations"]), _cell(r["correct_guess"]), _cell(r["status"])]
             style = " class='warn'" if r["status"] == "incomplete" else ""
             body.append(f"<tr{style}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
         incomplete = (" (incomplete)" if any(r["status"] == "incomplete" for r in group)

@@ -397,6 +397,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "testing_trials": testing.state.trials_done if testing is not None else 0,
         "calibration": (json.loads(calibration.read_text())["best"] if calibration.exists()
                         else None),
+        # testing steps without a decision (EEG window lost): the learners got "no decision"
+        "windows_lost": testing.state.windows_lost if testing is not None else 0,
         "decoder_accuracy": (float(np.mean([st.decision == st.is_error for st in decided]))
                              if decided else None),
         "route_iterations": list(testing.route.iterations) if testing is not None else [],

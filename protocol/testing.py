@@ -34,7 +34,7 @@ TESTING_TRANSITIONS = (
     Transition("moving", "arrived", "listening", "robot reached the commanded cell"),
     Transition("listening", "window_complete", "deciding", "EEG up to command + delay + window"),
     Transition("listening", "window_missing", "learning",
-               "ErrPWindowLost (or no EEG in time): no decision, no ErrP"),
+               "ErrPWindowLost (or no EEG in time): no decision, the learner gets None"),
     Transition("deciding", "decision", "learning", "the online decoder's ErrPDecision"),
     Transition("learning", "updated", "waiting", "learner updated (Eq. 2 every step)"),
     Transition("waiting", "interval_elapsed", "ready", "2.5 s after the command: next step"),
@@ -65,6 +65,7 @@ class TestingState:
     iteration: int = 0
     steps: int = 0  # trials of the current iteration
     correct_guesses: int = 0  # target learning: steps with the right guess
+    windows_lost: int = 0  # steps without a decision (ErrPWindowLost or no EEG in time)
     route_steps: list[int] = field(default_factory=lambda: [0, 0])  # per target
     last_route_target: int = 1  # so the first iteration goes to target 0
     cell: Cell = (0, 0)
@@ -192,15 +193,15 @@ class TestingProtocol:
         t = execute_move(self.ctx, PHASE, trial, st.iteration, self.grid, cell, nxt,
                          target_cell, timeout)
         self.machine.fire("arrived")
-        decision = self._decide(trial, t)
-        errp = bool(decision)
+        decision = self._decide(trial, t)  # None: the window was lost, no decision
         guess_correct: bool | None = None
+        st.windows_lost += int(decision is None)
         if mode == "route":
-            self.route.update(cell, nxt, target_cell, errp)
+            self.route.update(cell, nxt, target_cell, decision)
             st.route_steps[st.target] += 1
         else:
             guess = self.targets.index(self.target_learner.guess)
-            self.target_learner.update(cell, nxt, errp, at_target=nxt == target_cell)
+            self.target_learner.update(cell, nxt, decision, at_target=nxt == target_cell)
             if self.target_learner.g is not None:
                 guess = self.target_learner.g
             guess_correct = guess == st.target

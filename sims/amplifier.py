@@ -22,14 +22,15 @@ from .presets import CALIBRATION_SEED, PRESETS, subject_eeg
 
 __all__ = ["SimAmplifier"]
 
-_PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "channels", "max_read_s"}
+_PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "channels", "max_read_s",
+           "dropout"}
 
 
 class SimAmplifier(Amplifier):
     scheme = "sim"
     summary = (
         "synthetic ErrP EEG (sim://?subject=S01&seed=1&rate=256&difficulty=&condition=&"
-        "lapse=&channels=Fz,FCz,...)"
+        "lapse=&channels=Fz,FCz,...&dropout=PERIOD_S:LENGTH_S)"
     )
 
     def __init__(
@@ -38,10 +39,15 @@ class SimAmplifier(Amplifier):
         generator: SyntheticEEG,
         name: str = "sim-amplifier",
         max_read_s: float = 60.0,
+        dropout: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(context, name)
         self.generator = generator
         self.max_read_s = max_read_s
+        #: (period, length) in seconds: the last ``length`` s of every ``period`` s of the
+        #: stream never arrive (a lossy wireless link); the chunk after a hole has gap_before.
+        self.dropout = dropout
+        self._gap_pending = False
         self._t0 = 0.0
         self._next_index = 0
         #: Responses registered after part of them had already been read out.
@@ -83,12 +89,22 @@ class SimAmplifier(Amplifier):
         max_read = url.param("max_read_s", float, 60.0)
         if max_read <= 0:
             raise url.error(f"parameter 'max_read_s'={max_read}: expected > 0")
+        dropout = None
+        if "dropout" in url.params:
+            try:
+                period, length = (float(v) for v in url.param("dropout", str).split(":"))
+            except ValueError:
+                raise url.error("parameter 'dropout': expected PERIOD_S:LENGTH_S") from None
+            if not 0 < length < period:
+                raise url.error(f"parameter 'dropout'={period}:{length}: expected "
+                                "0 < LENGTH_S < PERIOD_S")
+            dropout = (period, length)
         try:
             generator = subject_eeg(subject, url.param("seed", int, CALIBRATION_SEED), channels,
                                     rate, **changes)
         except ValueError as exc:
             raise url.error(str(exc)) from None
-        return cls(context, generator, max_read_s=max_read)
+        return cls(context, generator, max_read_s=max_read, dropout=dropout)
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -132,8 +148,31 @@ class SimAmplifier(Amplifier):
         if self._available() <= self._next_index and timeout > 0:
             clock.sleep_until(min(self.sample_time(self._next_index), clock.now() + timeout))
         start = self._next_index
-        n = max(0, min(self._available() - start, int(self.max_read_s * self.sampling_rate)))
+        end = min(self._available(), start + int(self.max_read_s * self.sampling_rate))
+        gap = False
+        if self.dropout is not None:
+            start, end, gap = self._skip_dropout(start, end)
+        n = max(0, end - start)
         data = self.generator.samples(start, n)
         timestamps = self._t0 + (start + np.arange(n)) / self.sampling_rate
-        self._next_index += n
-        return SampleChunk(data=data, timestamps=timestamps)
+        self._next_index = max(self._next_index, start + n)
+        return SampleChunk(data=data, timestamps=timestamps, gap_before=gap)
+
+    def _skip_dropout(self, start: int, end: int) -> tuple[int, int, bool]:
+        """Samples [start, end) without the dropped ones: past a hole (gap) or up to one."""
+        assert self.dropout is not None
+        period, length = (v * self.sampling_rate for v in self.dropout)
+
+        def hole(i: int) -> tuple[int, int]:  # the hole at the end of sample i's period
+            k = math.floor(i / period) + 1
+            return math.ceil(k * period - length), math.ceil(k * period)
+
+        hole_start, hole_end = hole(start)
+        if start >= hole_start:
+            self._gap_pending = True
+            start = min(hole_end, end)
+            hole_start, _ = hole(start)
+        end = min(end, hole_start)
+        gap = self._gap_pending and end > start
+        self._gap_pending &= not gap
+        return start, end, gap
