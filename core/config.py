@@ -24,6 +24,7 @@ from typing import Any, TypeVar, get_args, get_origin
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
+    "DecodingConfig",
     "DevicesConfig",
     "FaultsConfig",
     "FeedbackConfig",
@@ -112,6 +113,18 @@ class CalibrationConfig:
                            help="In auto review: re-run training once if the CV AUC is below this")
     decoder: str = param("paper", choices=("paper", "xdawn", "best"),
                          help="ErrP decoder; best = the higher CV AUC of paper and xdawn")
+
+
+@dataclass
+class DecodingConfig:
+    adaptation: str = param(
+        "none", choices=("none", "supervised", "unsupervised", "both"),
+        help="Online decoder updates in testing: none (the paper), supervised (route-learning "
+             "labels), unsupervised (re-centring in target learning), both")
+    forgetting: float = param(0.98, min=0.5, max=0.9999,
+                              help="Forgetting factor per update (memory ~ 1/(1-λ) windows)")
+    aggressiveness: float = param(0.05, min=0.0, max=10.0,
+                                  help="Supervised: largest passive-aggressive step (PA-I C)")
 
 
 @dataclass
@@ -239,6 +252,7 @@ class SessionConfig:
     devices: DevicesConfig = field(default_factory=DevicesConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
     testing: TestingConfig = field(default_factory=TestingConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)

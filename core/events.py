@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 __all__ = [
     "ArrivalEvent",
     "CursorShown",
+    "DecoderUpdated",
     "DeviceCondition",
     "ErrPDecision",
     "ErrPWindowLost",
@@ -121,6 +122,19 @@ class ErrPWindowLost(Event):
 
     trial: int
     reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class DecoderUpdated(Event):
+    """The adaptive decoder learned from ``trial``'s window (after its decision): ``kind``
+    "supervised" (``label`` from the task logic) or "unsupervised" (``label`` None); ``size``
+    is the hinge loss or the re-centring shift; ``updates`` counts them so far."""
+
+    trial: int
+    kind: str
+    label: bool | None
+    size: float
+    updates: int
 
 
 @dataclass(frozen=True, kw_only=True)

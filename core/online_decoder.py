@@ -17,6 +17,11 @@ publishes :class:`~errloop.core.events.ErrPDecision` stamped with ``clock.now()`
 :class:`~errloop.core.events.ErrPWindowLost` with the reason when the window cannot be
 had (gap in the stream, onset older than the buffer). It owns no thread: it runs in the
 thread that feeds it, so in a :class:`VirtualClock` session it is driven by the chunks.
+
+With an ``adaptation`` (:class:`~errloop.core.adaptation.FeatureAdaptation`) the features of
+each decided window are kept until the protocol calls :meth:`OnlineDecoder.learn` with the
+move's label (route learning) or None (target learning), after the decision; the update is
+published as :class:`~errloop.core.events.DecoderUpdated` (and so recorded).
 """
 
 from __future__ import annotations
@@ -27,10 +32,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from errloop.core.adaptation import FeatureAdaptation
 from errloop.core.buffer import SampleRingBuffer
 from errloop.core.clock import Clock
 from errloop.core.epochs import find_window
-from errloop.core.events import ErrPDecision, ErrPWindowLost, Event, EventBus, MoveCommanded
+from errloop.core.events import (
+    DecoderUpdated,
+    ErrPDecision,
+    ErrPWindowLost,
+    Event,
+    EventBus,
+    MoveCommanded,
+)
 from errloop.core.model import ErrPModel
 from errloop.core.preprocessing import StreamingPreprocessor
 
@@ -56,6 +69,7 @@ class OnlineDecoder:
         onset_event: type[Event] = MoveCommanded,
         buffer_s: float = 10.0,
         band: tuple[float, float] = (1.0, 10.0),
+        adaptation: FeatureAdaptation | None = None,
     ) -> None:
         model.check_stream(channel_names, sampling_rate)
         self.model = model
@@ -75,6 +89,10 @@ class OnlineDecoder:
         self._gap_at: list[float] = []  # timestamps of the first sample after each gap
         self.decisions: list[ErrPDecision] = []
         self.lost: list[ErrPWindowLost] = []
+        self.adaptation = adaptation
+        #: prepared features of decided windows not yet learned from (adaptive decoding only)
+        self._features: dict[int, np.ndarray] = {}
+        self._model_lock = threading.Lock()  # decisions (feeding thread) vs updates (protocol)
         self._unsubscribe = bus.subscribe(onset_event, self._on_event)
 
     def _on_event(self, event: Event) -> None:
@@ -156,7 +174,12 @@ class OnlineDecoder:
                 self.bus.publish(lost)
                 continue
             window = data[i0 : i0 + n].T[None]
-            score = float(self.model.decoder.decision_windows(window)[0])
+            decoder = self.model.decoder
+            with self._model_lock:
+                features = decoder.prepare(window)
+                score = float(decoder.decision_function(features)[0])
+                if self.adaptation is not None:
+                    self._features[p.trial] = features[0]
             now = self.clock.now()
             decision = ErrPDecision(
                 t=now,
@@ -170,6 +193,26 @@ class OnlineDecoder:
             made.append(decision)
             self.bus.publish(decision)
         return made
+
+    def learn(self, trial: int, label: bool | None) -> DecoderUpdated | None:
+        """After ``trial``'s decision: adapt on its window with the move's label (None when
+        unknown). Nothing happens without an adaptation, for a lost window, or when the mode
+        does not use such a window; returns the published update."""
+        if self.adaptation is None:
+            return None
+        with self._model_lock:
+            features = self._features.pop(trial, None)
+            self._features = {k: v for k, v in self._features.items() if k > trial}
+            if features is None:
+                return None
+            step = self.adaptation.update(features, label)
+        if step is None:
+            return None
+        event = DecoderUpdated(t=self.clock.now(), trial=trial, kind=step.kind,
+                               label=step.label, size=step.size,
+                               updates=self.adaptation.updates)
+        self.bus.publish(event)
+        return event
 
     def close(self) -> None:
         """Stop listening for onsets; moves still pending are reported lost."""

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from errloop.core.adaptation import FeatureAdaptation
 from errloop.core.buffer import SampleRingBuffer
 from errloop.core.calibration import CalibrationResult
 from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
@@ -243,12 +244,16 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
     cfg = s.config.testing
     seed = s.config.session.seed
     amp = s.devices.amplifier
-    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate)
+    d = s.config.decoding
+    adaptation = (None if d.adaptation == "none" else
+                  FeatureAdaptation(model.decoder, d.adaptation, d.forgetting, d.aggressiveness))
+    decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate,
+                            adaptation=adaptation)
     decoder.feed(*s.raw_tail.latest(len(s.raw_tail)))  # a warm filter from the first window
     s.decoder = decoder
     protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model,
                                rng=np.random.default_rng([seed, 2]),
-                               learner_rng=np.random.default_rng([seed, 3]))
+                               learner_rng=np.random.default_rng([seed, 3]), adaptive=decoder)
     if snap is not None:
         protocol.restore(snap)
     else:

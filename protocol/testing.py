@@ -18,6 +18,7 @@ from errloop.core.config import LearningConfig, TestingConfig
 from errloop.core.events import ErrPDecision, ErrPWindowLost, IterationEnded, PhaseChanged
 from errloop.core.grids import Cell, diamond_grid
 from errloop.core.model import ErrPModel
+from errloop.core.online_decoder import OnlineDecoder
 from errloop.core.route_learning import RouteLearner
 from errloop.core.target_learning import TargetLearner
 
@@ -102,8 +103,11 @@ class TestingProtocol:
         learner_rng: np.random.Generator,
         state: TestingState | None = None,
         on_step: Callable[[TestingStep, TestingProtocol], None] | None = None,
+        adaptive: OnlineDecoder | None = None,
     ) -> None:
         self.config, self.ctx, self.model = config, ctx, model
+        #: the online decoder when it adapts: told each move's label after its decision
+        self.adaptive = adaptive if adaptive is not None and adaptive.adaptation else None
         self.rng, self.on_step = rng, on_step
         # the online decoder answers every testing move with a decision or a lost window
         self._outcomes: dict[int, ErrPDecision | ErrPWindowLost] = {}
@@ -122,15 +126,20 @@ class TestingProtocol:
 
     def snapshot(self) -> dict[str, Any]:
         """Protocol state, both learners (the route maps inside the target learner's state),
-        the protocol's random state and the last step."""
+        the protocol's random state, the last step and an adaptive decoder's state."""
         last = asdict(self.steps[-1]) if self.steps else None
+        decoder = self.adaptive.adaptation.state_dict() if self.adaptive else None
         return {"state": self.state.to_dict(), "learner": self.target_learner.state_dict(),
-                "rng": self.rng.bit_generator.state, "last_step": last}
+                "rng": self.rng.bit_generator.state, "last_step": last, "decoder": decoder}
 
     def restore(self, snap: dict[str, Any]) -> None:
         self.state = TestingState.from_dict(snap["state"])
         self.target_learner.load_state_dict(snap["learner"])
         self.rng.bit_generator.state = snap["rng"]
+        if self.adaptive is not None:
+            if snap.get("decoder") is None:
+                raise ValueError("the snapshot holds no adaptive decoder state to resume")
+            self.adaptive.adaptation.load_state_dict(snap["decoder"])
 
     # -- the phase ------------------------------------------------------------------------
 
@@ -194,6 +203,9 @@ class TestingProtocol:
                          target_cell, timeout)
         self.machine.fire("arrived")
         decision = self._decide(trial, t)  # None: the window was lost, no decision
+        is_error = self.grid.is_error(cell, nxt, target_cell)
+        if self.adaptive is not None:  # after the decision: the label never decides its move
+            self.adaptive.learn(trial, is_error if mode == "route" else None)
         guess_correct: bool | None = None
         st.windows_lost += int(decision is None)
         if mode == "route":
@@ -207,7 +219,6 @@ class TestingProtocol:
             guess_correct = guess == st.target
             st.correct_guesses += int(guess_correct)
         self.machine.fire("updated")
-        is_error = self.grid.is_error(cell, nxt, target_cell)
         record = TestingStep(trial, mode, cell, nxt, target_cell, is_error, decision, guess_correct,
                              t)
         self.steps.append(record)

@@ -1,0 +1,126 @@
+"""The adaptive decoder: supervised and unsupervised updates, causality, exact state."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+from errp_synth import FS, MONTAGE, make_epochs, make_stream
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sklearn.metrics import roc_auc_score
+
+from errloop.core.adaptation import FeatureAdaptation
+from errloop.core.calibration import calibrate
+from errloop.core.clock import VirtualClock
+from errloop.core.decoding import FeatureDecoder, XdawnTangentDecoder
+from errloop.core.epochs import extract_epochs
+from errloop.core.events import DecoderUpdated, EventBus, EventLog
+from errloop.core.online_decoder import OnlineDecoder
+from errloop.core.preprocessing import preprocess_offline
+
+WINDOW = slice(int(0.4 * FS), int(0.4 * FS) + 204)
+
+
+def _features(latency: float, n: int, seed: int, amplitude: float = 3.0):
+    epochs, labels = make_epochs(n, latency=latency, amplitude=amplitude, seed=seed)
+    decoder = FeatureDecoder(FS)
+    return decoder, decoder.prepare(epochs[:, :, WINDOW]), labels
+
+
+def _auc(decoder, X, y) -> float:
+    return float(roc_auc_score(y, decoder.decision_function(X)))
+
+
+def test_supervised_updates_follow_a_latency_shift():
+    """Calibrated on a 0.4 s ErrP, tested on one that came 150 ms later: the labelled moves
+    of route learning bring the decoder back; the frozen one stays worse."""
+    static, X, y = _features(0.4, 240, seed=1)
+    static.fit(X, y)
+    _, X2, y2 = _features(0.55, 700, seed=2)
+    learn, held = slice(0, 500), slice(500, None)
+    adaptive = copy.deepcopy(static)
+    adapt = FeatureAdaptation(adaptive, "supervised", forgetting=0.98, aggressiveness=0.05)
+    for x, label in zip(X2[learn], y2[learn], strict=True):
+        assert adapt.update(x, bool(label)).kind == "supervised"
+    before, after = _auc(static, X2[held], y2[held]), _auc(adaptive, X2[held], y2[held])
+    assert after > before + 0.05, (before, after)
+
+
+@settings(max_examples=30, deadline=None)
+@given(lam=st.floats(0.8, 0.999), seed=st.integers(0, 10_000), shift=st.floats(-5, 5))
+def test_unsupervised_recentring_is_an_exponential_average(lam, seed, shift):
+    rng = np.random.default_rng(seed)
+    decoder = FeatureDecoder(FS)
+    decoder.mean_, decoder.scale_ = rng.normal(size=6), rng.uniform(0.5, 2, 6)
+    decoder.coef_, decoder.intercept_ = rng.normal(size=6), np.zeros(1)
+    adapt = FeatureAdaptation(decoder, "unsupervised", forgetting=lam)
+    xs = rng.normal(shift, 1.5, size=(40, 6))
+    expected = decoder.mean_.copy()
+    for x in xs:
+        expected = lam * expected + (1 - lam) * x
+        adapt.update(x, None)
+    np.testing.assert_allclose(decoder.mean_, expected, rtol=1e-12, atol=1e-12)
+    assert np.all(decoder.scale_ > 0)
+    assert adapt.update(xs[0], True) is None  # labels are for the supervised mode
+
+
+@settings(max_examples=25, deadline=None)
+@given(mode=st.sampled_from(["supervised", "unsupervised", "both"]),
+       seed=st.integers(0, 10_000))
+def test_state_round_trips_exactly_through_json(mode, seed):
+    rng = np.random.default_rng(seed)
+    decoder = FeatureDecoder(FS)
+    decoder.mean_, decoder.scale_ = rng.normal(size=8), rng.uniform(0.5, 2, 8)
+    decoder.coef_, decoder.intercept_ = rng.normal(size=8), rng.normal(size=1)
+    adapt = FeatureAdaptation(decoder, mode)
+    for _ in range(20):
+        adapt.update(rng.normal(size=8), None if rng.random() < 0.5 else bool(rng.random() < .3))
+    clone = FeatureDecoder(FS)
+    clone.set_arrays({k: np.zeros(8) for k in ("mean_", "scale_", "coef_")}
+                     | {"intercept_": np.zeros(1)})
+    restored = FeatureAdaptation(clone, mode)
+    restored.load_state_dict(json.loads(json.dumps(adapt.state_dict())))
+    probe = rng.normal(size=(5, 8))
+    assert np.array_equal(clone.decision_function(probe), decoder.decision_function(probe))
+    x, label = rng.normal(size=8), bool(rng.random() < 0.5)
+    assert adapt.update(x, label) == restored.update(x, label)
+    assert restored.state_dict() == adapt.state_dict()
+
+
+def test_only_the_paper_decoder_and_known_modes():
+    with pytest.raises(ValueError, match="paper decoder"):
+        FeatureAdaptation(XdawnTangentDecoder(), "supervised")
+    with pytest.raises(ValueError, match="adaptation 'sometimes'"):
+        FeatureAdaptation(FeatureDecoder(FS), "sometimes")
+
+
+def test_online_updates_come_after_the_decision_and_skip_lost_windows():
+    """Each decision is made with the state before its own label; learn() on a trial
+    without a decided window changes nothing; every update is published."""
+    data, stamps, onsets, labels = make_stream(120, amplitude=1.5, seed=4)
+    cut = extract_epochs(preprocess_offline(data, FS), stamps, onsets, FS, labels=labels)
+    result = calibrate(cut.epochs[:60], cut.labels[:60], FS, delays=(0.4,), decoder="paper",
+                       channel_names=MONTAGE)
+    model = result.model
+    bus, clock = EventBus(), VirtualClock()
+    adapt = FeatureAdaptation(model.decoder, "supervised", aggressiveness=0.5)
+    decoder = OnlineDecoder(model, bus, clock, MONTAGE, FS, adaptation=adapt)
+    frozen = copy.deepcopy(model.decoder)  # the state before each label
+    updates = EventLog(bus, DecoderUpdated)
+    k = 60
+    for i in range(0, len(data), 32):
+        while k < len(onsets) and onsets[k] <= stamps[i]:
+            decoder.add_onset(float(onsets[k]), k)
+            k += 1
+        for d in decoder.feed(data[i:i + 32], stamps[i:i + 32]):
+            window = np.asarray(decoder._features[d.trial])[None]
+            assert np.isclose(frozen.decision_function(window)[0], d.score, rtol=1e-12)
+            decoder.learn(d.trial, bool(labels[d.trial]))
+            frozen = copy.deepcopy(model.decoder)
+    assert decoder.learn(10_000, True) is None
+    assert [e.trial for e in updates.of_type(DecoderUpdated)] == [d.trial
+                                                                 for d in decoder.decisions]
+    assert adapt.updates == len(decoder.decisions) > 40
