@@ -27,8 +27,8 @@ run_session(parse_config({config!r}), run_dir=Path(sys.argv[1]), on_progress=pro
 """
 
 
-def _kill_during(run_dir, phase_prefix, at):
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(config=CONFIG), str(run_dir)],
+def _kill_during(run_dir, phase_prefix, at, config=CONFIG):
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(config=config), str(run_dir)],
                              stdout=subprocess.PIPE, text=True)
     try:
         for line in child.stdout:
