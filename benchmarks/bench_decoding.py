@@ -8,11 +8,13 @@ exactly as in a session.
 
 from __future__ import annotations
 
+import copy
 import functools
 import time
 
 import numpy as np
 
+from errloop.core.adaptation import FeatureAdaptation
 from errloop.core.calibration import calibrate
 from errloop.core.clock import VirtualClock
 from errloop.core.epochs import extract_epochs
@@ -39,12 +41,21 @@ def _session(n_trials: int, subject: str, seed: int):
     return data, np.arange(n) / FS, onsets / FS, labels
 
 
-def _online_latencies(model, data, stamps, onsets) -> tuple[np.ndarray, np.ndarray]:
+def _online_latencies(model, data, stamps, onsets, labels=None,
+                      mode: str = "none") -> tuple[np.ndarray, np.ndarray]:
     """Wall and CPU time of each feed() call that completed a window (one per move).
 
     Onsets are registered when the stream reaches them, as the protocol's events would be.
+    With an adaptation ``mode`` each decision is followed by the decoder's update on that
+    move (its label, as in route learning; none for "unsupervised"), timed with it.
     """
-    decoder = OnlineDecoder(model, EventBus(), VirtualClock(), PAPER_MONTAGE, FS)
+    adaptation = None
+    if mode != "none":
+        model = copy.deepcopy(model)
+        adaptation = FeatureAdaptation(model.decoder, mode)
+    decoder = OnlineDecoder(model, EventBus(), VirtualClock(), PAPER_MONTAGE, FS,
+                            adaptation=adaptation)
+    labelled = mode == "supervised"
     wall, cpu = [], []
     k = 0
     for i in range(0, len(data), CHUNK):
@@ -53,6 +64,8 @@ def _online_latencies(model, data, stamps, onsets) -> tuple[np.ndarray, np.ndarr
             k += 1
         w0, c0 = time.perf_counter(), time.thread_time()
         made = decoder.feed(data[i : i + CHUNK], stamps[i : i + CHUNK])
+        for d in made if adaptation is not None else ():
+            decoder.learn(d.trial, bool(labels[d.trial - 1]) if labelled else None)
         if made:
             wall.append((time.perf_counter() - w0) / len(made))
             cpu.append((time.thread_time() - c0) / len(made))
@@ -118,14 +131,21 @@ def main() -> None:
     ours = _online_latencies(paper, data, stamps, onsets)
     theirs = _mne_latencies(paper, data, onsets)
     xdawn = _online_latencies(runs["xdawn", 1][0].model, data, stamps, onsets)
+    adaptive = {mode: _online_latencies(paper, data, stamps, onsets, labels, mode)
+                for mode in ("supervised", "unsupervised")}
 
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start "
           "of the latency runs (wall times include waiting for a core; CPU times do not)\n")
     print("| per-move decision | wall p50 ms | wall p99 ms | CPU p50 ms | CPU p99 ms | moves |")
     print("|---|---|---|---|---|---|")
     print(_row("errloop online decoder (paper SVM)", *ours))
+    for mode, times in adaptive.items():
+        print(_row(f"errloop online decoder (paper SVM) + {mode} update", *times))
     print(_row("errloop online decoder (xDAWN)", *xdawn))
     print(_row("MNE filter_data + sklearn pipeline", *theirs))
+    for mode, times in adaptive.items():
+        r99 = np.percentile(times[1], 99) / np.percentile(ours[1], 99)
+        print(f"\n{mode} adaptive / static (CPU p99): {r99:.2f}x")
     for label, i in (("wall", 0), ("CPU", 1)):
         r50 = np.percentile(theirs[i], 50) / np.percentile(ours[i], 50)
         r99 = np.percentile(theirs[i], 99) / np.percentile(ours[i], 99)
