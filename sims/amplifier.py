@@ -16,21 +16,24 @@ import numpy as np
 from errloop.devices.base import Amplifier, DeviceContext, SampleChunk
 from errloop.devices.url import DeviceURL
 
-from .eeg import RESPONSE_START_S, ResponseInfo, SyntheticEEG
+from .eeg import RESPONSE_START_S, BackgroundModel, ResponseInfo, SyntheticEEG
 from .montage import PAPER_MONTAGE
 from .presets import CALIBRATION_SEED, PRESETS, subject_eeg
 
 __all__ = ["SimAmplifier"]
 
 _PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "channels", "max_read_s",
-           "dropout"}
+           "dropout", "errp_drift", "latency_drift", "noise_drift"}
+#: URL parameters of the slow drifts (per hour, see :mod:`errloop.sims.eeg`) -> model fields
+_DRIFTS = {"errp_drift": "amplitude_drift_per_h", "latency_drift": "latency_drift_s_per_h"}
 
 
 class SimAmplifier(Amplifier):
     scheme = "sim"
     summary = (
         "synthetic ErrP EEG (sim://?subject=S01&seed=1&rate=256&difficulty=&condition=&"
-        "lapse=&channels=Fz,FCz,...&dropout=PERIOD_S:LENGTH_S)"
+        "lapse=&channels=Fz,FCz,...&dropout=PERIOD_S:LENGTH_S&errp_drift=&latency_drift=&"
+        "noise_drift=)"
     )
 
     def __init__(
@@ -83,6 +86,15 @@ class SimAmplifier(Amplifier):
             changes["condition"] = condition
         elif session is not None:
             changes["condition"] = session.condition
+        for key, name in _DRIFTS.items():
+            if key in url.params:
+                changes[name] = url.param(key, float)
+        background = None
+        if "noise_drift" in url.params:
+            noise_drift = url.param("noise_drift", float)
+            if noise_drift < 0:
+                raise url.error(f"parameter 'noise_drift'={noise_drift}: expected >= 0")
+            background = BackgroundModel(sensor_drift_per_h=noise_drift)
         channels = PAPER_MONTAGE
         if "channels" in url.params:
             channels = tuple(c.strip() for c in url.param("channels", str).split(",") if c.strip())
@@ -101,7 +113,7 @@ class SimAmplifier(Amplifier):
             dropout = (period, length)
         try:
             generator = subject_eeg(subject, url.param("seed", int, CALIBRATION_SEED), channels,
-                                    rate, **changes)
+                                    rate, background, **changes)
         except ValueError as exc:
             raise url.error(str(exc)) from None
         return cls(context, generator, max_read_s=max_read, dropout=dropout)

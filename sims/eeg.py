@@ -8,6 +8,14 @@ negativity ~270 ms, larger negativity ~650 ms, the positivities around them, fro
 topography peaking at FCz), with trial-to-trial latency jitter and amplitude variability, a
 condition latency shift (VT vs V) and a 5-10 Hz power increase 1-1.5 s after onset.
 
+Non-stationarity over the session (all 0 by default, so the presets' numbers stay as
+calibrated): ``ResponseModel.amplitude_drift_per_h`` (ErrP amplitude, share per hour),
+``latency_drift_s_per_h`` (ErrP latency, s per hour) and
+``BackgroundModel.sensor_drift_per_h`` (sensor noise from electrode impedance, share per
+hour), each linear in session time. The simulated person's attention lapses drift too
+(:mod:`errloop.sims.person`). Realistic rates for a 40-minute session: amplitude -0.2 to
+-0.4 /h, latency +0.05 to +0.15 s/h, noise +0.5 to +1.5 /h.
+
 Generation is block-based and vectorised: blocks of fixed length are produced in order
 from per-block seeds and carried filter state, so the signal for a seed is the same
 whatever the read pattern (reading earlier samples again regenerates them identically).
@@ -76,6 +84,9 @@ class BackgroundModel:
     line_uv: float = 2.0
     line_hz: float = 50.0
     sensor_uv: float = 1.5  # independent per-channel amplifier/electrode noise
+    #: Electrode impedance rising as the gel dries: the sensor noise grows by this share of
+    #: ``sensor_uv`` per hour of recording, linearly (e.g. 1.0: twice the noise after 1 h).
+    sensor_drift_per_h: float = 0.0
     blink_rate_hz: float = 0.2
     blink_uv: float = 120.0  # peak at Fp1/Fp2; decays towards the back of the head
     muscle_rate_hz: float = 0.05
@@ -97,6 +108,11 @@ class ResponseModel:
     lapse_rate: float = 0.1  # share of error trials without ErrP (when not set per trial)
     theta_gain: float = 0.3  # relative 5-10 Hz power increase 1-1.5 s after an error (V)
     theta_vt_factor: float = 1.5  # the increase is this much stronger in VT
+    #: Slow non-stationarity of the ErrP over the session, linear in session time from the
+    #: first sample: amplitude change as a share per hour (fatigue, habituation: e.g. -0.3
+    #: is 30 % less after 1 h, never below 0) and latency shift in seconds per hour.
+    amplitude_drift_per_h: float = 0.0
+    latency_drift_s_per_h: float = 0.0
 
     def __post_init__(self) -> None:
         if self.condition not in ("V", "VT"):
@@ -119,8 +135,10 @@ class ResponseInfo:
     onset: float  # fractional sample index of the perceived stimulus
     is_error: bool
     attended: bool  # False: a lapse (no ErrP)
-    latency_s: float  # total shift of the ErrP on this trial (subject + condition + jitter)
+    latency_s: float  # total shift of the ErrP (subject + condition + jitter + drift)
     gain: float  # amplitude factor of this trial
+    drift_s: float = 0.0  # of ``latency_s``, the slow latency drift at this onset
+    drift_gain: float = 1.0  # the slow amplitude drift's factor at this onset (ErrP only)
 
 
 def _bumps(
@@ -265,7 +283,8 @@ class SyntheticEEG:
             self._drift_b, self._drift_a, rng.standard_normal((n, c)), axis=0, zi=st.drift
         )
         out += drift * self._drift_gain
-        out += rng.standard_normal((n, c)) * m.sensor_uv
+        hours = b * n / fs / 3600.0  # block-wise: the impedance drifts over minutes
+        out += rng.standard_normal((n, c)) * (m.sensor_uv * (1.0 + m.sensor_drift_per_h * hours))
         if 0 < m.line_hz < fs / 2:
             out += self._line_block(b)
         # Blinks and muscle bursts land in a buffer that spills into the next block.
@@ -346,13 +365,17 @@ class SyntheticEEG:
         lapse_draw = rng.random()
         if attended is None:
             attended = not (is_error and lapse_draw < m.lapse_rate)
+        hours = float(onset_index) / self.sampling_rate / 3600.0
+        drift_s = m.latency_drift_s_per_h * hours
         info = ResponseInfo(
             index=len(self._responses),
             onset=float(onset_index),
             is_error=bool(is_error),
             attended=bool(attended),
-            latency_s=m.shift_s + jitter,
+            latency_s=m.shift_s + jitter + drift_s,
             gain=gain,
+            drift_s=drift_s,
+            drift_gain=max(0.0, 1.0 + m.amplitude_drift_per_h * hours),
         )
         at = bisect.bisect_right(self._onsets, info.onset)
         self._onsets.insert(at, info.onset)
@@ -383,12 +406,12 @@ class SyntheticEEG:
         m, fs = self.response, self.sampling_rate
         t = (first + np.arange(n) - info.onset) / fs
         ramp = np.clip((t - RESPONSE_START_S) / 0.05, 0.0, 1.0) * (t < RESPONSE_END_S)
-        jitter = info.latency_s - m.shift_s
+        jitter = info.latency_s - m.shift_s - info.drift_s
         evoked = m.evoked_uv * _bumps(t, _EVOKED_COMPONENTS, jitter) * info.gain
         out = np.outer(evoked * ramp, self._evoked_topo)
         if not (info.is_error and info.attended):
             return out
-        amp = m.errp_uv * (1.0 - m.difficulty) * info.gain
+        amp = m.errp_uv * (1.0 - m.difficulty) * info.gain * info.drift_gain
         components = _ERRP_COMPONENTS + (_ERRP_VT_COMPONENTS if m.condition == "VT" else ())
         errp = amp * _bumps(t, components, info.latency_s)
         out += np.outer(errp * ramp, self._errp_topo)
