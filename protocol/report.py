@@ -63,6 +63,8 @@ class SessionFigures:
     target_steps: list[int]
     target_correct_share: list[float]  # per target-learning iteration
     target_correct: float | None  # share of target-learning steps on the right guess
+    #: the decoder's 1-D -> 2-D transfer (None without testing moves or model file)
+    transfer: Any = None  # errloop.protocol.transfer.Transfer
 
     @property
     def tf_diff(self) -> np.ndarray:
@@ -192,14 +194,25 @@ def analyse(run_dir: Path) -> SessionFigures:
         calibration=calibration, testing=_testing_performance(rec),
         route_steps=[int(e["steps"]) for e in route], route_truncated=cut,
         target_steps=[int(e["steps"]) for e in target], target_correct_share=shares,
-        target_correct=float(np.mean(flat)) if flat else None)
+        target_correct=float(np.mean(flat)) if flat else None,
+        transfer=_transfer(run_dir))
+
+
+def _transfer(run_dir: Path) -> Any:
+    from .transfer import measure_transfer
+
+    try:
+        return measure_transfer(run_dir)
+    except (FileNotFoundError, ValueError):  # no model (training only) or no testing moves
+        return None
 
 
 # ------------------------------------------------------------------------------- tables
 
 #: The columns of one session's row (Tables I/II plus the learning outcome).
 ROW_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e", "test_auc",
-               "test_lost", "route_iterations", "target_iterations", "correct_guess")
+               "test_lost", "static_auc", "within_auc", "route_iterations",
+               "target_iterations", "correct_guess")
 
 
 def session_row(s: SessionFigures) -> dict[str, Any]:
@@ -210,6 +223,8 @@ def session_row(s: SessionFigures) -> dict[str, Any]:
             "train_e": best.get("e", nan), "train_auc": best.get("auc", nan),
             "test_c": s.testing.get("c", nan), "test_e": s.testing.get("e", nan),
             "test_auc": s.testing.get("auc", nan), "test_lost": s.testing.get("lost", nan),
+            "static_auc": s.transfer.static_auc if s.transfer else nan,
+            "within_auc": s.transfer.within_auc if s.transfer else nan,
             "route_iterations": len(s.route_steps),
             "target_iterations": len(s.target_steps),
             "correct_guess": s.target_correct if s.target_correct is not None else nan}

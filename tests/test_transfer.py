@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from errloop.core.config import parse_config
+from errloop.protocol.report import write_report
 from errloop.protocol.session import run_session
 from errloop.protocol.transfer import measure_transfer, running_auc
 
@@ -23,6 +24,14 @@ def test_static_decoder_on_testing_moves_is_what_the_online_decoder_gave(tmp_pat
     assert 0.0 <= t.within_auc <= 1.0
     assert len(t.running_trials) == len(t.running) == 90
     assert np.isnan(t.running[:29]).all() and not math.isnan(t.running[-1])
+    # the report shows it: per-session columns and the running-AUC figure with its data
+    write_report([run], tmp_path / "report")
+    table = (tmp_path / "report" / "tables_I_II.csv").read_text().splitlines()
+    header, first = table[0].split(","), table[1].split(",")
+    assert float(first[header.index("static_auc")]) == pytest.approx(t.static_auc, abs=1e-4)
+    assert (tmp_path / "report" / "decoder_running_auc.png").stat().st_size > 0
+    curve = (tmp_path / "report" / "decoder_running_auc.csv").read_text().splitlines()
+    assert len(curve) == 1 + 90
 
 
 @pytest.mark.parametrize("seed", range(10))
