@@ -97,6 +97,16 @@ def test_only_the_paper_decoder_and_known_modes():
         FeatureAdaptation(FeatureDecoder(FS), "sometimes")
 
 
+def test_a_session_refuses_adaptation_of_another_decoder_before_it_starts(tmp_path):
+    from errloop.core.config import parse_config
+    from errloop.protocol.session import run_session
+
+    config = parse_config('[decoding]\nadaptation = "both"\n[calibration]\ndecoder = "best"\n')
+    with pytest.raises(ValueError, match='needs \\[calibration\\] decoder = "paper"'):
+        run_session(config, run_dir=tmp_path / "run")
+    assert not (tmp_path / "run" / "session.xdf").exists()
+
+
 def test_online_updates_come_after_the_decision_and_skip_lost_windows():
     """Each decision is made with the state before its own label; learn() on a trial
     without a decided window changes nothing; every update is published."""
