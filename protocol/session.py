@@ -317,11 +317,6 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              review: Callable[[CalibrationResult], bool] | None,
              control_hook: Callable[[SessionControl], None] | None,
              resume: Recording | None, ui: bool = False) -> dict[str, Any]:
-    if config.decoding.adaptation != "none" and config.calibration.decoder != "paper":
-        # checked before the session starts, not after 25 minutes of training
-        raise ValueError(f"[decoding] adaptation = {config.decoding.adaptation!r} needs "
-                         f"[calibration] decoder = \"paper\", not "
-                         f"{config.calibration.decoder!r}")
     if config.calibration.review == "operator":
         if review is None:
             raise ValueError("calibration.review = 'operator' needs a review callback "

@@ -90,21 +90,44 @@ def test_state_round_trips_exactly_through_json(mode, seed):
     assert restored.state_dict() == adapt.state_dict()
 
 
-def test_only_the_paper_decoder_and_known_modes():
-    with pytest.raises(ValueError, match="paper decoder"):
-        FeatureAdaptation(XdawnTangentDecoder(), "supervised")
+@pytest.mark.parametrize("mode", ["supervised", "both"])
+def test_xdawn_supervised_updates_follow_a_latency_shift(mode):
+    """The xDAWN decoder's tangent-space weights learn from the labels the same way."""
+    epochs, y = make_epochs(240, latency=0.4, seed=1)
+    static = XdawnTangentDecoder().fit(epochs[:, :, WINDOW], y)
+    epochs2, y2 = make_epochs(700, latency=0.55, seed=2)
+    X2 = epochs2[:, :, WINDOW]
+    adaptive = copy.deepcopy(static)
+    adapt = FeatureAdaptation(adaptive, mode)
+    for x, label in zip(X2[:500], y2[:500], strict=True):
+        adapt.update(x, bool(label))
+    before, after = _auc(static, X2[500:], y2[500:]), _auc(adaptive, X2[500:], y2[500:])
+    assert after > before + 0.05, (before, after)
+    restored = copy.deepcopy(static)
+    FeatureAdaptation(restored, mode).load_state_dict(json.loads(json.dumps(adapt.state_dict())))
+    assert np.array_equal(restored.decision_function(X2[500:]),
+                          adaptive.decision_function(X2[500:]))
+
+
+def test_riemannian_recentring_moves_the_reference_along_the_geodesic():
+    from pyriemann.geometry.distance import distance_riemann
+
+    epochs, y = make_epochs(120, latency=0.4, seed=3)
+    decoder = XdawnTangentDecoder().fit(epochs[:, :, WINDOW], y)
+    adapt = FeatureAdaptation(decoder, "unsupervised", forgetting=0.9)
+    window = 2.0 * epochs[0, :, WINDOW]  # louder: a far covariance
+    target = decoder._covariances(window[None])[0]
+    old = decoder.reference_.copy()
+    step = adapt.update(window, None)
+    total = distance_riemann(old, target)
+    assert distance_riemann(old, decoder.reference_) == pytest.approx(0.1 * total, rel=1e-6)
+    assert distance_riemann(decoder.reference_, target) == pytest.approx(0.9 * total, rel=1e-6)
+    assert step.size == pytest.approx(0.1 * total, rel=1e-6)
+
+
+def test_known_modes_only():
     with pytest.raises(ValueError, match="adaptation 'sometimes'"):
         FeatureAdaptation(FeatureDecoder(FS), "sometimes")
-
-
-def test_a_session_refuses_adaptation_of_another_decoder_before_it_starts(tmp_path):
-    from errloop.core.config import parse_config
-    from errloop.protocol.session import run_session
-
-    config = parse_config('[decoding]\nadaptation = "both"\n[calibration]\ndecoder = "best"\n')
-    with pytest.raises(ValueError, match='needs \\[calibration\\] decoder = "paper"'):
-        run_session(config, run_dir=tmp_path / "run")
-    assert not (tmp_path / "run" / "session.xdf").exists()
 
 
 def test_online_updates_come_after_the_decision_and_skip_lost_windows():
