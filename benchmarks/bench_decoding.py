@@ -133,6 +133,9 @@ def main() -> None:
     xdawn = _online_latencies(runs["xdawn", 1][0].model, data, stamps, onsets)
     adaptive = {mode: _online_latencies(paper, data, stamps, onsets, labels, mode)
                 for mode in ("supervised", "unsupervised")}
+    adaptive_xdawn = {mode: _online_latencies(runs["xdawn", 1][0].model, data, stamps, onsets,
+                                              labels, mode)
+                      for mode in ("supervised", "unsupervised")}
 
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start "
           "of the latency runs (wall times include waiting for a core; CPU times do not)\n")
@@ -142,6 +145,8 @@ def main() -> None:
     for mode, times in adaptive.items():
         print(_row(f"errloop online decoder (paper SVM) + {mode} update", *times))
     print(_row("errloop online decoder (xDAWN)", *xdawn))
+    for mode, times in adaptive_xdawn.items():
+        print(_row(f"errloop online decoder (xDAWN) + {mode} update", *times))
     print(_row("MNE filter_data + sklearn pipeline", *theirs))
     for mode, times in adaptive.items():
         r99 = np.percentile(times[1], 99) / np.percentile(ours[1], 99)
