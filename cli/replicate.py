@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.workers import check_workers
+
+from .progress import Progress
 
 __all__ = ["register"]
 
@@ -17,7 +19,7 @@ examples:
   errloop replicate                                 the eight subjects in their paper conditions
   errloop replicate --conditions both --seeds 3 --jobs 2
   errloop replicate --subjects S01,S02 --set testing.trials=100 --set testing.route_trials=80
-  errloop replicate --seeds 20 --scheduler tcp://10.0.0.5:8786
+  errloop replicate --seeds 20 --scheduler tcp://HOST:8786
 
 Each run's seed is derived from its subject, condition and base seed (--seed .. --seed +
 --seeds - 1): see errloop.protocol.replicate.run_seed. An output folder that already holds
@@ -50,38 +52,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="run on this Dask scheduler (joblib's Dask backend)")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                    help="seconds to wait for the Dask scheduler (30)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
-
-
-def _progress_bar(total: int, quiet: bool):
-    """The progress display of the runs (one place, so it can be swapped)."""
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="replicate", unit="run", disable=quiet, file=sys.stderr)
 
 
 def _run(args: argparse.Namespace) -> int:
     from errloop.protocol.replicate import plan_runs, replicate
 
-    if args.scheduler is not None and not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+",
-                                                       args.scheduler):
-        raise CliError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}",
-                       EXIT_USAGE)
-    if args.jobs == 0:
-        raise CliError("--jobs: must be a positive count or -1 (all cores)", EXIT_USAGE)
+    check_workers(args.jobs, args.scheduler)
     try:
         runs = plan_runs([s.strip() for s in args.subjects.split(",") if s.strip()],
                          args.conditions, args.seeds, args.seed)
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     out_dir = args.output or Path("runs") / time.strftime("replicate-%Y%m%d-%H%M%S")
-    bar = _progress_bar(len(runs), args.quiet)
+    bar = Progress.for_args("replicate", args)
     start = time.perf_counter()
     try:
         rows, index = replicate(runs, out_dir, args.settings, n_jobs=args.jobs,
                                 scheduler=args.scheduler, connect_timeout=args.connect_timeout,
-                                progress=lambda done, _: bar.update(done - bar.n))
+                                progress=bar.callback("runs"))
     except OSError as exc:
         if args.scheduler is None:
             raise CliError(f"{exc}") from None

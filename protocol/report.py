@@ -160,7 +160,10 @@ def analyse(run_dir: Path) -> SessionFigures:
     names = [c.upper() for c in rec.channel_names]
     ch = names.index("FCZ") if "FCZ" in names else 0
     rate = rec.sampling_rate
-    train = [m for m in rec.events if m["type"] == "MoveCommanded" and m["phase"] == "training"]
+    moves = [m for m in rec.events if m["type"] == "MoveCommanded"]
+    # a session that tested with a model calibrated before has no training moves
+    train = ([m for m in moves if m["phase"] == "training"]
+             or [m for m in moves if m["phase"] == "testing"])
     onsets = np.array([m["t"] for m in train], dtype=float)
     labels = np.array([m["is_error"] for m in train], dtype=bool)
     car = rec.eeg - rec.eeg.mean(axis=1, keepdims=True)
