@@ -429,8 +429,9 @@ class SyntheticEEG:
         amp = m.errp_uv * (1.0 - m.difficulty) * info.gain * info.drift_gain
         components = _ERRP_COMPONENTS + (_ERRP_VT_COMPONENTS if m.condition == "VT" else ())
         stretch = (_MAIN_NEGATIVITY_S + m.shift_s) / _MAIN_NEGATIVITY_S
+        # the slow latency drift moves the whole ErrP later (the evoked response stays)
         errp = amp * _bumps(t, [(lat * stretch, width * stretch, g)
-                                for lat, width, g in components], jitter)
+                                for lat, width, g in components], jitter + info.drift_s)
         out += np.outer(errp * ramp, self._errp_topo)
         gain = m.theta_gain * (m.theta_vt_factor if m.condition == "VT" else 1.0)
         if gain > 0 and self._theta_sos is not None and m.difficulty < 1.0:
