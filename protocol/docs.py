@@ -29,7 +29,9 @@ stops the robot and the cuffs and pauses (`[faults] policy = "pause"`) or aborts
 (`"abort"`); lost cuffs may continue visual-only (`cuffs_lost = "visual_only"`). When every
 faulted device reports `ok` the session resumes by itself (`recovery = "auto"`) or waits for
 the operator; a fault longer than `max_pause_s` aborts. A move cut short by a pause is
-re-issued after the resume.
+re-issued after the resume. On the wall clock a fault pauses at once and is handled (devices
+stopped, resume) on the session's own `faults` task, never on the reporting driver's I/O
+thread, which the robot's stop may need.
 
 ### A step without a decision
 
