@@ -26,6 +26,7 @@ import tomli_w
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
+    "DecodingConfig",
     "DevicesConfig",
     "FaultsConfig",
     "FeedbackConfig",
@@ -120,6 +121,18 @@ class CalibrationConfig:
         "", help="A calibrated model (a run's decoder.npz, or model.npz from 'errloop "
         "calibrate'): the session skips training and calibration and tests with it; it must "
         "match the amplifier's channels and rate. Empty: calibrate in the session")
+
+
+@dataclass
+class DecodingConfig:
+    adaptation: str = param(
+        "none", choices=("none", "supervised", "unsupervised", "both"),
+        help="Online decoder updates in testing: none (the paper), supervised (route-learning "
+             "labels), unsupervised (re-centring in target learning), both")
+    forgetting: float = param(0.98, min=0.5, max=0.9999,
+                              help="Forgetting factor per update (memory ~ 1/(1-λ) windows)")
+    aggressiveness: float = param(0.05, min=0.0, max=10.0,
+                                  help="Supervised: largest passive-aggressive step (PA-I C)")
 
 
 @dataclass
@@ -247,6 +260,7 @@ class SessionConfig:
     devices: DevicesConfig = field(default_factory=DevicesConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
     testing: TestingConfig = field(default_factory=TestingConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from errloop.core.adaptation import FeatureAdaptation
 from errloop.core.calibration import CalibrationResult
 from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
 from errloop.core.config import SessionConfig, parse_config, to_toml
@@ -277,14 +278,18 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
     cfg = s.config.testing
     seed = s.config.session.seed
     amp = s.devices.amplifier
+    d = s.config.decoding
+    adaptation = (None if d.adaptation == "none" else
+                  FeatureAdaptation(model.decoder, d.adaptation, d.forgetting, d.aggressiveness))
     decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate,
+                            adaptation=adaptation,
                             dtype=np.float32)  # the windows as the calibration epochs were
     with s.feed_lock:  # the decoder continues the session's filter: warm from the first window
         decoder.warm_start(s.signal.preprocessor, *s.signal.latest(s.signal.n))
         s.decoder = decoder
     protocol = TestingProtocol(cfg, s.config.learning, s.ctx, model,
                                rng=np.random.default_rng([seed, 2]),
-                               learner_rng=np.random.default_rng([seed, 3]))
+                               learner_rng=np.random.default_rng([seed, 3]), adaptive=decoder)
     if snap is not None:
         protocol.restore(snap)
     # no snapshot before the first step: one stamped with the time of the first command
@@ -456,6 +461,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "testing_trials": testing.state.trials_done if testing is not None else 0,
         "calibration": (json.loads(calibration.read_text())["best"] if calibration.exists()
                         else None),
+        # testing steps without a decision (EEG window lost): the learners got "no decision"
+        "windows_lost": testing.state.windows_lost if testing is not None else 0,
         # counted over the whole run: a resumed run restores the counts of the interrupted one
         "decoder_accuracy": s.decoder_hits / s.decoder_total if s.decoder_total else None,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
