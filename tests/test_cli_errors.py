@@ -84,6 +84,15 @@ def test_a_bad_dataset_is_one_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_bad_model_file_is_one_line_and_leaves_no_folder(tmp_path):
+    (tmp_path / "decoder.npz").write_bytes(b"PK\x03\x04" + os.urandom(200))
+    cfg = config(tmp_path, f'[training]\ntrials = 4\n[testing]\ntrials = 4\nroute_trials = 2\n'
+                 f'[calibration]\nmodel = "{tmp_path / "decoder.npz"}"\n')
+    assert_one_line(errloop("run", str(cfg), "-q", cwd=tmp_path), 2, "calibration.model",
+                    "decoder.npz")
+    assert_no_run_folder(tmp_path)
+
+
 def test_a_bad_recording_to_play_back_is_one_line(tmp_path):
     (tmp_path / "bad.xdf").write_bytes(b"XDF:" + os.urandom(64))
     cfg = config(tmp_path, f'[training]\ntrials = 4\n[devices]\n'
