@@ -36,6 +36,7 @@ VOCABULARY: dict[str, tuple[int, str]] = {
     "calibration/accepted": (16, "the decoder calibration was accepted"),
     "calibration/rejected": (17, "the decoder calibration was rejected"),
     "resume": (18, "the session resumed from a checkpoint"),
+    "decoder/update": (19, "the adaptive decoder learned from a decided move"),
     "phase/training": (20, "training starts"),
     "phase/calibration": (21, "calibration starts"),
     "phase/route_learning": (22, "testing: route learning starts"),
@@ -70,7 +71,7 @@ CODES: dict[str, int] = {label: code for label, (code, _) in VOCABULARY.items()}
 _SIMPLE = {"TrialStarted": "trial", "VibrationStarted": "vibration", "MovementOnset": "onset",
            "ArrivalEvent": "arrival", "ErrPWindowLost": "decision/lost",
            "StimulusPerceived": "perceived", "IterationEnded": "iteration",
-           "SessionResumed": "resume"}
+           "SessionResumed": "resume", "DecoderUpdated": "decoder/update"}
 
 
 def _known(label: str, fallback: str) -> str:

@@ -67,7 +67,7 @@ def test_vocabulary_is_small_with_unique_codes():
         "MoveCommanded", "ErrPDecision", "CursorShown", "PhaseChanged", "DeviceCondition",
         "FeedbackModeChanged", "CalibrationFinished", "TrialStarted", "VibrationStarted",
         "MovementOnset", "ArrivalEvent", "ErrPWindowLost", "StimulusPerceived",
-        "IterationEnded", "SessionResumed"}
+        "IterationEnded", "SessionResumed", "DecoderUpdated"}
 
 
 def _move(t: float, trial: int, is_error: bool) -> MoveCommanded:
