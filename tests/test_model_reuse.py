@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_session_resume import _kill_during
 
 from errloop.core.config import parse_config
 from errloop.core.model import MontageMismatchError
@@ -117,23 +118,9 @@ def test_a_model_key_with_no_testing_is_a_config_error():
         parse_config('[calibration]\nmodel = "m.npz"\n[testing]\ntrials = 0\n')
 
 
-CHILD = """
-import sys
-from pathlib import Path
-from errloop.core.config import parse_config
-from errloop.protocol.session import run_session
-def progress(p):
-    print(p.phase, p.done, flush=True)
-run_session(parse_config(Path(sys.argv[1]).read_text()), run_dir=Path(sys.argv[2]),
-            on_progress=progress)
-"""
-
-
 @pytest.mark.timeout(300)
 def test_a_resumed_session_keeps_the_model_it_started_with(day1, tmp_path):
-    import os
     import shutil
-    import signal
 
     from errloop.protocol.session import resume_session
 
@@ -141,22 +128,8 @@ def test_a_resumed_session_keeps_the_model_it_started_with(day1, tmp_path):
     model = tmp_path / "model.npz"
     shutil.copyfile(cal / "model.npz", model)
     digest = hashlib.sha256(model.read_bytes()).hexdigest()
-    config = tmp_path / "day2.toml"
-    config.write_text(_day2(model))
     run_dir = tmp_path / "day2"
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(config), str(run_dir)],
-                             stdout=subprocess.PIPE, text=True)
-    try:
-        for line in child.stdout:
-            phase, done = line.split()
-            if int(done) >= 4:
-                os.kill(child.pid, signal.SIGKILL)
-                break
-        child.wait(timeout=30)
-    finally:
-        if child.poll() is None:
-            child.kill()
-    assert child.returncode == -signal.SIGKILL
+    _kill_during(run_dir, "", 4, _day2(model))  # kill -9 four trials in
     model.rename(tmp_path / "moved.npz")  # the configured file is gone by day 3
     summary = resume_session(run_dir).summary
     assert summary["training_trials"] == 0 and summary["testing_trials"] == 12
