@@ -27,8 +27,8 @@ def _percentiles(lat: np.ndarray) -> str:
 
 
 def _driver_latency() -> tuple[np.ndarray, np.ndarray]:
-    from errloop.core.clock import WallClock
-    from errloop.core.events import EventBus
+    from errloop.core.runtime.clock import WallClock
+    from errloop.core.runtime.events import EventBus
     from errloop.devices.base import DeviceContext
     from errloop.devices.registry import create_device
 
@@ -85,10 +85,10 @@ def _brainflow_latency() -> np.ndarray:
 def _throughput(chunk: int = 25, seconds: float = 600.0) -> tuple[float, float]:
     from brainflow.board_shim import BoardIds, BoardShim
 
-    from errloop.core.clock import WallClock
-    from errloop.core.events import EventBus
+    from errloop.core.runtime.clock import WallClock
+    from errloop.core.runtime.events import EventBus
+    from errloop.devices.amplifiers.brainflow_amplifier import BrainFlowAmplifier
     from errloop.devices.base import DeviceContext
-    from errloop.devices.brainflow_amplifier import BrainFlowAmplifier
 
     descr = BoardShim.get_board_descr(BoardIds.SYNTHETIC_BOARD.value)
     amp = BrainFlowAmplifier(DeviceContext(WallClock(), EventBus()),

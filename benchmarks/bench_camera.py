@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 
-from errloop.core.clock import WallClock
-from errloop.core.events import CursorShown, EventBus, EventLog, MoveCommanded, PhaseChanged
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.events import CursorShown, EventBus, EventLog, MoveCommanded, PhaseChanged
 from errloop.devices.base import DeviceContext
 from errloop.protocol.control import SessionControl
-from errloop.sims.camera import SimCamera
+from errloop.sims.devices.camera import SimCamera
 from errloop.ui.browser import browser_context
 from errloop.ui.server import UiServer
 

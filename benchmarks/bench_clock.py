@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import time
 
-from errloop.core.clock import VirtualClock
-from errloop.core.config import parse_config
+from errloop.core.runtime.clock import VirtualClock
+from errloop.core.runtime.config import parse_config
 from errloop.protocol.session import run_session
 
 

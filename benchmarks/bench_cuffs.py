@@ -15,12 +15,12 @@ import uuid
 import numpy as np
 from tqdm import tqdm
 
-from errloop.core.clock import WallClock
-from errloop.core.events import EventBus, EventLog, VibrationStarted
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.events import EventBus, EventLog, VibrationStarted
 from errloop.devices.base import DeviceContext
 from errloop.devices.registry import create_device
-from errloop.sims.cuff_controller import CuffController
-from errloop.sims.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
+from errloop.sims.emulators.cuff_controller import CuffController
+from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
 
 N = 2000
 

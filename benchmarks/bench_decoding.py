@@ -1,7 +1,7 @@
 """ErrP decoding speed: online decision latency vs an MNE + scikit-learn path, calibration time,
 and the xDAWN decoder's gain over the paper's pipeline on synthetic subjects.
 
-Data: the synthetic subject presets of :mod:`errloop.sims.presets` (16 channels, 256 Hz,
+Data: the synthetic subject presets of :mod:`errloop.sims.subjects.presets` (16 channels, 256 Hz,
 modelled on the paper's Tables I/II), 600 trials 2.5 s apart with 25 % errors, pre-processed
 exactly as in a session.
 """
@@ -14,16 +14,16 @@ import time
 
 import numpy as np
 
-from errloop.core.adaptation import FeatureAdaptation
-from errloop.core.calibration import calibrate
-from errloop.core.clock import VirtualClock
-from errloop.core.epochs import extract_epochs
-from errloop.core.events import EventBus
-from errloop.core.features import errp_features
-from errloop.core.online_decoder import OnlineDecoder
-from errloop.core.preprocessing import preprocess_offline
-from errloop.sims.eeg import PAPER_MONTAGE
-from errloop.sims.presets import PRESETS, subject_eeg
+from errloop.core.decoding.adaptation import FeatureAdaptation
+from errloop.core.decoding.calibration import calibrate
+from errloop.core.decoding.epochs import extract_epochs
+from errloop.core.decoding.features import errp_features
+from errloop.core.decoding.online_decoder import OnlineDecoder
+from errloop.core.decoding.preprocessing import preprocess_offline
+from errloop.core.runtime.clock import VirtualClock
+from errloop.core.runtime.events import EventBus
+from errloop.sims.subjects.eeg import PAPER_MONTAGE
+from errloop.sims.subjects.presets import PRESETS, subject_eeg
 
 FS = 256.0
 CHUNK = 8  # samples per amplifier chunk (31 ms)

@@ -23,8 +23,8 @@ SESSION_S = 3000.0
 
 
 def _generator() -> list[tuple[str, str]]:
-    from errloop.sims.eeg import simulate_training
-    from errloop.sims.presets import subject_eeg
+    from errloop.sims.subjects.eeg import simulate_training
+    from errloop.sims.subjects.presets import subject_eeg
 
     rows = []
     eeg = subject_eeg("S01")
@@ -49,12 +49,12 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
     import pylsl
     from mne_lsl.stream import StreamLSL
 
-    from errloop.core.clock import WallClock
-    from errloop.core.events import EventBus
+    from errloop.core.decoding.montage import PAPER_MONTAGE
+    from errloop.core.runtime.clock import WallClock
+    from errloop.core.runtime.events import EventBus
+    from errloop.devices.amplifiers.lsl_amplifier import LSLAmplifier
     from errloop.devices.base import DeviceContext
-    from errloop.devices.lsl_amplifier import LSLAmplifier
-    from errloop.devices.lsl_outlet import EEGOutlet
-    from errloop.sims.montage import PAPER_MONTAGE
+    from errloop.devices.lsl.lsl_outlet import EEGOutlet
 
     name = f"errloop-bench-{uuid.uuid4().hex[:8]}"
     outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)

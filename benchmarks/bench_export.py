@@ -7,9 +7,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from errloop.core.config import load_config
-from errloop.core.export import EXPORT_FORMATS, export_recording, recording_raw
-from errloop.core.recording import load_recording
+from errloop.core.recording.export import EXPORT_FORMATS, export_recording, recording_raw
+from errloop.core.recording.session_recording import load_recording
+from errloop.core.runtime.config import load_config
 from errloop.protocol.session import run_session
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"

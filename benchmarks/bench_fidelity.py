@@ -17,7 +17,7 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from errloop.protocol.replicate import plan_runs, replicate
-from errloop.sims.presets import PRESETS
+from errloop.sims.subjects.presets import PRESETS
 
 SEEDS = 3
 

@@ -8,19 +8,19 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from errloop.core.clock import VirtualClock, WallClock
-from errloop.core.config import SessionConfig
-from errloop.core.events import EventBus
-from errloop.core.grids import diamond_grid
-from errloop.core.onset import OnsetDetector
-from errloop.core.task_space import session_cells
-from errloop.core.ur5_kinematics import UR5
+from errloop.core.learning.grids import diamond_grid
+from errloop.core.robot.onset import OnsetDetector
+from errloop.core.robot.task_space import session_cells
+from errloop.core.robot.ur5_kinematics import UR5
+from errloop.core.runtime.clock import VirtualClock, WallClock
+from errloop.core.runtime.config import SessionConfig
+from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext
-from errloop.devices.robot_server import RobotServer
-from errloop.devices.ur5_udp import UR5UDPManipulator
-from errloop.sims.manipulator import SimManipulator
-from errloop.sims.mujoco_ur5 import MujocoUR5Backend
-from errloop.sims.udp_proxy import LossyUDPProxy
+from errloop.devices.ur.robot_server import RobotServer
+from errloop.devices.ur.ur5_udp import UR5UDPManipulator
+from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.devices.manipulator import SimManipulator
+from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 
 KEY = b"benchmark-secret"
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from errloop.protocol.replicate import plan_runs, replicate
-from errloop.sims.presets import PRESETS
+from errloop.sims.subjects.presets import PRESETS
 
 BUDGET_S = 180.0
 

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.clock import WallClock
-from errloop.core.events import EventBus
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext
-from errloop.devices.rtde import RTDEClient
-from errloop.devices.ur5_rtde import STATE_OUTPUTS, UR5RTDE
+from errloop.devices.ur.rtde import RTDEClient
+from errloop.devices.ur.ur5_rtde import STATE_OUTPUTS, UR5RTDE
 
 HOST = "127.0.0.77"  # ur-rtde always dials port 30004, so the controller gets its own address
 DASHBOARD = 29977
@@ -118,8 +118,8 @@ def interpreter_cost(cycles: int = 3000) -> float:
     """CPU seconds per control cycle of errloop_rtde.urscript in the interpreter (arm idle)."""
     import time
 
-    from errloop.devices import ur5_program as prog
-    from errloop.sims.ur_controller import mujoco_controller
+    from errloop.devices.ur import ur5_program as prog
+    from errloop.sims.emulators.ur_controller import mujoco_controller
 
     sim = mujoco_controller(CONTROL_HOST, 0, dashboard_port=None)  # not started: no sockets
     program = sim.program
@@ -151,7 +151,7 @@ def _figures(recv: np.ndarray, stamps: np.ndarray, seconds: float) -> dict[str, 
 
 def _keep_moving(stop: threading.Event) -> None:
     """Move the arm between cells over a 50 Hz link of its own (light on this process)."""
-    from errloop.core.task_space import TaskSpace
+    from errloop.core.robot.task_space import TaskSpace
 
     arm = UR5RTDE(
         DeviceContext(WallClock(), EventBus()),

@@ -7,7 +7,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from errloop.core.config import load_config
+from errloop.core.runtime.config import load_config
 from errloop.protocol.session import Progress, run_session
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import time
 
-from errloop.sims.study import Condition, StudySettings, run_study
+from errloop.sims.study.simulation import Condition, StudySettings, run_study
 
 
 def _timed(fn, repeat: int = 1) -> float:

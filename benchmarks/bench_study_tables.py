@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.sims.study import Condition, SimResults, StudyResult, StudySettings
-from errloop.sims.study_report import route_table, target_table, write_table
+from errloop.sims.study.simulation import Condition, SimResults, StudyResult, StudySettings
+from errloop.sims.study.study_report import route_table, target_table, write_table
 
 SIMS = 1000
 

@@ -15,18 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.clock import WallClock
-from errloop.core.config import SessionConfig
-from errloop.core.events import EventBus
-from errloop.core.task_space import session_cells
+from errloop.core.robot.task_space import session_cells
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.config import SessionConfig
+from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext, DeviceError
-from errloop.devices.robot_link import MsgType, encode
-from errloop.devices.robot_server import RobotServer
-from errloop.devices.ur5_udp import UR5UDPManipulator
-from errloop.sims.mujoco_ur5 import MujocoUR5Backend
-from errloop.sims.robot_server_process import closing_counts, robot_server_process
-from errloop.sims.udp_flood import flood_datagrams
-from errloop.sims.udp_proxy import LossyUDPProxy
+from errloop.devices.ur.robot_link import MsgType, encode
+from errloop.devices.ur.robot_server import RobotServer
+from errloop.devices.ur.ur5_udp import UR5UDPManipulator
+from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.emulators.robot_server_process import closing_counts, robot_server_process
+from errloop.sims.emulators.udp_flood import flood_datagrams
+from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 
 KEY = b"benchmark-secret"
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,7 +36,7 @@ FLOOD_S = 4.0
 
 def _flood(address: tuple[str, int], seconds: float, session: int, rate: float = 0):
     return subprocess.Popen(
-        [sys.executable, "-m", "errloop.sims.udp_flood", address[0], str(address[1]),
+        [sys.executable, "-m", "errloop.sims.emulators.udp_flood", address[0], str(address[1]),
          str(seconds), str(session), str(rate)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
 
 

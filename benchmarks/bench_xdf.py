@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pyxdf
 
-from errloop.core.config import parse_config
-from errloop.core.xdf import check_xdf
+from errloop.core.recording.xdf import check_xdf
+from errloop.core.runtime.config import parse_config
 from errloop.protocol.session import run_session
 
 

@@ -14,14 +14,13 @@ import argparse
 from pathlib import Path
 
 from errloop.cli.main import EXIT_USAGE, CliError
-from errloop.core.calibration import DEFAULT_DELAYS, calibrate
-from errloop.core.calibration_report import write_calibration_report
-from errloop.core.datasets import DatasetError, load_dataset
-from errloop.core.decoding import DECODERS
-from errloop.core.model_io import save_model
-from errloop.core.recording import RECORDING_NAME
-
-from .progress import Progress
+from errloop.cli.progress import Progress
+from errloop.core.decoding.calibration import DEFAULT_DELAYS, calibrate
+from errloop.core.decoding.calibration_report import write_calibration_report
+from errloop.core.decoding.decoders import DECODERS
+from errloop.core.decoding.model_io import save_model
+from errloop.core.recording.datasets import DatasetError, load_dataset
+from errloop.core.recording.session_recording import RECORDING_NAME
 
 __all__ = ["register"]
 

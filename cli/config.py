@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from errloop.core.config import load_config
-from errloop.core.config_docs import commented_toml
+from errloop.core.runtime.config import load_config
+from errloop.core.runtime.config_docs import commented_toml
 
 __all__ = ["register"]
 

@@ -18,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.clock import WallClock
-from errloop.core.events import DeviceCondition, EventBus
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.events import DeviceCondition, EventBus
 from errloop.devices.base import DeviceContext, DeviceError, Vibrotactile
-from errloop.devices.cuff_link import CuffLink
+from errloop.devices.cuffs.cuff_link import CuffLink
 from errloop.devices.registry import create_device
-from errloop.sims.cuffs import FeltVibration
-
-from .main import EXIT_USAGE, CliError
+from errloop.sims.devices.cuffs import FeltVibration
 
 __all__ = ["register"]
 
@@ -92,8 +91,8 @@ def _report_link(cuffs: Vibrotactile, pings: int) -> None:
 
 
 def _emulate(args: argparse.Namespace) -> int:
-    from errloop.sims.cuff_controller import CuffController
-    from errloop.sims.cuff_emulator import PtyCuffEmulator
+    from errloop.sims.emulators.cuff_controller import CuffController
+    from errloop.sims.emulators.cuff_emulator import PtyCuffEmulator
 
     link: Path = args.link
     if args.plot is not None and args.plot.suffix.lower() not in (".png", ".svg", ".pdf"):

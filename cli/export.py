@@ -12,13 +12,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .main import EXIT_USAGE, CliError
+from errloop.cli.main import EXIT_USAGE, CliError
 
 __all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from errloop.core.export import EXPORT_FORMATS
+    from errloop.core.recording.export import EXPORT_FORMATS
 
     p = subparsers.add_parser(
         "export", help="export a recorded session as MNE .fif, epochs, EEG-BIDS or EDF",
@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from errloop.core.export import ExportError, export_recording
+    from errloop.core.recording.export import ExportError, export_recording
 
     for run in args.runs:
         try:

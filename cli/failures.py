@@ -4,7 +4,7 @@ An expected failure is one the user can act on: a bad config or URL (exit 2), a 
 is unreachable or refuses, a bad model or recording, a file in the way, an unwritable
 output, an abort or end of input at the operator prompt (exit 1), Ctrl-C (exit 130).
 Anything else is a bug and keeps its traceback. A failure inside a background task
-(:class:`~errloop.core.clock.TaskFailed`) is described by its cause.
+(:class:`~errloop.core.runtime.clock.TaskFailed`) is described by its cause.
 """
 
 from __future__ import annotations
@@ -31,18 +31,17 @@ def _os_error(exc: OSError) -> str:
 
 def describe(exc: BaseException) -> Failure | None:
     """The message and exit code of an expected failure; None for anything else."""
-    from errloop.core.clock import TaskFailed
-    from errloop.core.config import ConfigError
-    from errloop.core.datasets import DatasetError
-    from errloop.core.model import MontageMismatchError
-    from errloop.core.model_io import ModelFileError
-    from errloop.core.task_space import TaskSpaceError
-    from errloop.core.xdf import XdfError
+    from errloop.cli.main import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, CliError
+    from errloop.core.decoding.model import MontageMismatchError
+    from errloop.core.decoding.model_io import ModelFileError
+    from errloop.core.recording.datasets import DatasetError
+    from errloop.core.recording.xdf import XdfError
+    from errloop.core.robot.task_space import TaskSpaceError
+    from errloop.core.runtime.clock import TaskFailed
+    from errloop.core.runtime.config import ConfigError
     from errloop.devices.base import DeviceError
     from errloop.devices.url import DeviceURLError
     from errloop.protocol.control import SessionAborted
-
-    from .main import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, CliError
 
     if isinstance(exc, TaskFailed) and exc.__cause__ is not None:
         return describe(exc.__cause__)

@@ -114,7 +114,7 @@ def configure_logging(level: int) -> None:
     root.addHandler(handler)
     root.setLevel(level if level < logging.WARNING else logging.ERROR)
     logging.getLogger("errloop").setLevel(level)
-    from errloop.devices.lsl_log import set_liblsl_log_level
+    from errloop.devices.lsl.lsl_log import set_liblsl_log_level
 
     set_liblsl_log_level(verbose=level <= logging.DEBUG)
 
@@ -123,7 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging(_log_level(args))
-    from .failures import describe
+    from errloop.cli.failures import describe
 
     try:
         return int(args.func(args) or EXIT_OK)

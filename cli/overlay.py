@@ -6,14 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from errloop.core.clock import Clock, VirtualClock, WallClock
-from errloop.core.config import load_config
-from errloop.core.events import EventBus
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.core.runtime.clock import Clock, VirtualClock, WallClock
+from errloop.core.runtime.config import load_config
+from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext, DeviceError
 from errloop.protocol.devices import DeviceSet
-from errloop.sims.wiring import attach_camera
-
-from .main import EXIT_USAGE, CliError
+from errloop.sims.devices.wiring import attach_camera
 
 __all__ = ["register"]
 

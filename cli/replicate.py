@@ -8,9 +8,8 @@ import time
 from pathlib import Path
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.progress import Progress
 from errloop.cli.workers import check_workers
-
-from .progress import Progress
 
 __all__ = ["register"]
 

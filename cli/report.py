@@ -6,9 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from errloop.core.recording import RECORDING_NAME
-
-from .main import EXIT_USAGE, CliError
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.core.recording.session_recording import RECORDING_NAME
 
 __all__ = ["register"]
 

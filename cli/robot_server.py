@@ -16,12 +16,11 @@ import sys
 import threading
 from pathlib import Path
 
-from errloop.core.config import SessionConfig, load_config
-from errloop.core.task_space import TaskSpace, TaskSpaceError, session_cells
-from errloop.devices.robot_link import DEFAULT_PORT, key_from_text
-from errloop.devices.robot_server import RobotServer
-
-from .main import EXIT_USAGE, CliError
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.core.robot.task_space import TaskSpace, TaskSpaceError, session_cells
+from errloop.core.runtime.config import SessionConfig, load_config
+from errloop.devices.ur.robot_link import DEFAULT_PORT, key_from_text
+from errloop.devices.ur.robot_server import RobotServer
 
 __all__ = ["register"]
 
@@ -91,9 +90,9 @@ def _run(args: argparse.Namespace) -> int:
     if host not in ("127.0.0.1", "localhost", "::1"):
         print(f"errloop robot-server: listening on {host}, not loopback", file=sys.stderr)
 
-    from errloop.core.ur5_kinematics import UR5, UR5E
-    from errloop.sims.mujoco_ur5 import MujocoUR5Backend
-    from errloop.sims.ur5_model import MenagerieError, menagerie_ur5e_xml
+    from errloop.core.robot.ur5_kinematics import UR5, UR5E
+    from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
+    from errloop.sims.arm.ur5_model import MenagerieError, menagerie_ur5e_xml
 
     menagerie = None
     if args.backend == "menagerie":
@@ -117,7 +116,7 @@ def _run(args: argparse.Namespace) -> int:
         except MenagerieError as exc:
             raise CliError(str(exc), EXIT_USAGE) from None
     elif args.backend.startswith("rtde://"):
-        from errloop.devices.ur5_rtde import RTDERobotBackend
+        from errloop.devices.ur.ur5_rtde import RTDERobotBackend
 
         try:
             space = TaskSpace.from_config(config.robot, UR5)

@@ -11,16 +11,15 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from errloop.core.calibration import CalibrationResult
-from errloop.core.config import load_config
-from errloop.core.model import MontageMismatchError
-from errloop.core.model_io import ModelFileError
+from errloop.cli.main import CliError
+from errloop.cli.progress import Progress
+from errloop.core.decoding.calibration import CalibrationResult
+from errloop.core.decoding.model import MontageMismatchError
+from errloop.core.decoding.model_io import ModelFileError
+from errloop.core.runtime.config import load_config
 from errloop.protocol.control import SessionAborted, SessionControl, SessionInterrupted
 from errloop.protocol.session import Progress as SessionProgress
 from errloop.protocol.session import ResumeError, make_run_dir, resume_session, run_session
-
-from .main import CliError
-from .progress import Progress
 
 __all__ = ["register", "session_progress"]
 

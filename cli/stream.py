@@ -6,9 +6,8 @@ import argparse
 import sys
 import threading
 
-from errloop.sims.presets import PRESETS
-
-from .main import EXIT_USAGE, CliError
+from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.sims.subjects.presets import PRESETS
 
 __all__ = ["register"]
 
@@ -37,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from errloop.sims.lsl_stream import SimStreamer, StreamSettings
+    from errloop.sims.emulators.lsl_stream import SimStreamer, StreamSettings
 
     if args.rate < 32 or args.interval <= 0 or args.seconds < 0:
         raise CliError("need --rate >= 32, --interval > 0 and --seconds >= 0", EXIT_USAGE)

@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from errloop.cli.main import EXIT_USAGE, CliError
+from errloop.cli.progress import Progress
 from errloop.cli.workers import check_workers
-from errloop.core.config import LearningConfig, load_config, parse_config
-
-from .progress import Progress
+from errloop.core.runtime.config import LearningConfig, load_config, parse_config
 
 __all__ = ["parse_accuracies", "register"]
 
@@ -121,8 +120,8 @@ def _learning(args: argparse.Namespace) -> tuple[LearningConfig, int | None, str
 
 
 def _run(args: argparse.Namespace) -> int:
-    from errloop.sims.study import Condition, StudySettings, run_study
-    from errloop.sims.study_report import comparison_table, write_outputs
+    from errloop.sims.study.simulation import Condition, StudySettings, run_study
+    from errloop.sims.study.study_report import comparison_table, write_outputs
 
     learning, radius, targets = _learning(args)
     accuracies = parse_accuracies(args.accuracies)

@@ -47,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from errloop.sims.ur_controller import mujoco_controller
+    from errloop.sims.emulators.ur_controller import mujoco_controller
 
     if not args.host.startswith("127."):
         raise CliError(

@@ -19,10 +19,9 @@ from typing import Any, ClassVar, Self
 
 import numpy as np
 
-from errloop.core.clock import Clock
-from errloop.core.events import EventBus
-
-from .url import DeviceURL
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.events import EventBus
+from errloop.devices.url import DeviceURL
 
 __all__ = [
     "DEFAULT_DIRECTION_SITES",
@@ -57,7 +56,8 @@ class DeviceContext:
 
     clock: Clock
     bus: EventBus
-    #: The session's :class:`~errloop.core.config.SessionConfig` (task space, grids), if any.
+    #: The session's :class:`~errloop.core.runtime.config.SessionConfig` (task space, grids), if
+    #: any.
     config: Any = None
 
 
@@ -204,8 +204,8 @@ class ManipulatorState:
 class Manipulator(Device):
     """A robot arm that moves its end effector between grid cells.
 
-    Implementations publish :class:`~errloop.core.events.MovementOnset` and
-    :class:`~errloop.core.events.ArrivalEvent` with the time they really happened.
+    Implementations publish :class:`~errloop.core.runtime.events.MovementOnset` and
+    :class:`~errloop.core.runtime.events.ArrivalEvent` with the time they really happened.
     """
 
     kind = "manipulator"
@@ -279,7 +279,7 @@ class Vibrotactile(Device):
     ) -> float:
         """Vibrate ``sites`` for ``duration`` s; returns the session time it started.
 
-        Publishes :class:`~errloop.core.events.VibrationStarted`.
+        Publishes :class:`~errloop.core.runtime.events.VibrationStarted`.
         """
 
     def vibrate_direction(

@@ -15,7 +15,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
-from .cuff_protocol import unwrap_u32
+from errloop.devices.cuffs.cuff_protocol import unwrap_u32
 
 __all__ = ["ClockSample", "DeviceClockMap"]
 

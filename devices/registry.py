@@ -19,8 +19,8 @@ import importlib
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 
-from .base import Device, DeviceContext
-from .url import DeviceURL, DeviceURLError
+from errloop.devices.base import Device, DeviceContext
+from errloop.devices.url import DeviceURL, DeviceURLError
 
 __all__ = [
     "BUILTIN_DEVICES",
@@ -39,19 +39,19 @@ DEVICE_KINDS = ("amplifier", "manipulator", "vibrotactile", "camera")
 
 #: (kind, scheme) -> "module:Class" of the in-tree implementations.
 BUILTIN_DEVICES: dict[tuple[str, str], str] = {
-    ("amplifier", "sim"): "errloop.sims.amplifier:SimAmplifier",
-    ("amplifier", "lsl"): "errloop.devices.lsl_amplifier:LSLAmplifier",
-    ("amplifier", "playback"): "errloop.devices.playback:PlaybackAmplifier",
-    ("amplifier", "brainflow"): "errloop.devices.brainflow_amplifier:BrainFlowAmplifier",
-    ("manipulator", "sim"): "errloop.sims.manipulator:SimManipulator",
-    ("manipulator", "ur5+rtde"): "errloop.devices.ur5_rtde:UR5RTDE",
-    ("manipulator", "ur5+udp"): "errloop.devices.ur5_udp:UR5UDPManipulator",
-    ("vibrotactile", "sim"): "errloop.sims.cuffs:SimCuffs",
-    ("vibrotactile", "serial"): "errloop.devices.serial_cuffs:SerialCuffs",
-    ("vibrotactile", "can"): "errloop.devices.can_cuffs:CanCuffs",
-    ("camera", "genicam"): "errloop.devices.camera_genicam:GenICamCamera",
-    ("camera", "opencv"): "errloop.devices.camera_opencv:OpenCVCamera",
-    ("camera", "sim"): "errloop.sims.camera:SimCamera",
+    ("amplifier", "sim"): "errloop.sims.devices.amplifier:SimAmplifier",
+    ("amplifier", "lsl"): "errloop.devices.amplifiers.lsl_amplifier:LSLAmplifier",
+    ("amplifier", "playback"): "errloop.devices.amplifiers.playback:PlaybackAmplifier",
+    ("amplifier", "brainflow"): "errloop.devices.amplifiers.brainflow_amplifier:BrainFlowAmplifier",
+    ("manipulator", "sim"): "errloop.sims.devices.manipulator:SimManipulator",
+    ("manipulator", "ur5+rtde"): "errloop.devices.ur.ur5_rtde:UR5RTDE",
+    ("manipulator", "ur5+udp"): "errloop.devices.ur.ur5_udp:UR5UDPManipulator",
+    ("vibrotactile", "sim"): "errloop.sims.devices.cuffs:SimCuffs",
+    ("vibrotactile", "serial"): "errloop.devices.cuffs.serial_cuffs:SerialCuffs",
+    ("vibrotactile", "can"): "errloop.devices.cuffs.can_cuffs:CanCuffs",
+    ("camera", "genicam"): "errloop.devices.cameras.camera_genicam:GenICamCamera",
+    ("camera", "opencv"): "errloop.devices.cameras.camera_opencv:OpenCVCamera",
+    ("camera", "sim"): "errloop.sims.devices.camera:SimCamera",
 }
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 __all__ = ["GYM_ENVS"]
 
 #: Gymnasium id -> entry point of each environment the package provides.
-GYM_ENVS = {"errloop/GridReach-v0": "errloop.sims.grid_env:GridReachEnv"}
+GYM_ENVS = {"errloop/GridReach-v0": "errloop.sims.study.grid_env:GridReachEnv"}
 
 
 def _register_gym_envs() -> None:

@@ -2,7 +2,7 @@
 
 This one file is both the board's protocol engine and the host emulator's: the board's
 ``main.py`` runs it against real pins and the USB serial line, and
-``errloop.sims.cuff_controller`` runs the very same code against a felt log, so what the
+``errloop.sims.emulators.cuff_controller`` runs the very same code against a felt log, so what the
 tests check is what the board does. It is therefore written in the subset MicroPython
 and CPython share: no imports, no dataclasses, enums, typing or f-strings, bytes sliced
 rather than edited in place.

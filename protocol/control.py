@@ -11,8 +11,8 @@ from __future__ import annotations
 import enum
 import threading
 
-from errloop.core.clock import Clock
-from errloop.core.events import EventBus, PhaseChanged
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.events import EventBus, PhaseChanged
 
 __all__ = ["ControlState", "SessionAborted", "SessionControl", "SessionInterrupted"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from errloop.core.config import DevicesConfig
+from errloop.core.runtime.config import DevicesConfig
 from errloop.devices.base import Amplifier, Camera, Device, DeviceContext, Manipulator, Vibrotactile
 from errloop.devices.registry import create_device
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .machine import Transition
-from .testing import TESTING_TRANSITIONS
-from .training import TRAINING_TRANSITIONS
+from errloop.protocol.machine import Transition
+from errloop.protocol.testing import TESTING_TRANSITIONS
+from errloop.protocol.training import TRAINING_TRANSITIONS
 
 __all__ = ["CALIBRATION_TRANSITIONS", "render"]
 

@@ -12,10 +12,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from errloop.core.calibration import CalibrationResult, calibrate
-from errloop.core.epochs import extract_epochs
-from errloop.core.features import window_length, window_start
-from errloop.core.preprocessing import StreamingPreprocessor
+from errloop.core.decoding.calibration import CalibrationResult, calibrate
+from errloop.core.decoding.epochs import extract_epochs
+from errloop.core.decoding.features import window_length, window_start
+from errloop.core.decoding.preprocessing import StreamingPreprocessor
 
 __all__ = ["FilteredSignal", "calibrate_session"]
 

@@ -21,11 +21,10 @@ import collections
 import logging
 import threading
 
-from errloop.core.config import FaultsConfig
-from errloop.core.events import DeviceCondition
+from errloop.core.runtime.config import FaultsConfig
+from errloop.core.runtime.events import DeviceCondition
 from errloop.devices.base import DeviceError
-
-from .steps import StepContext
+from errloop.protocol.steps import StepContext
 
 __all__ = ["FaultMonitor"]
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from errloop.core.clock import Clock
-from errloop.core.events import EventBus, PhaseChanged
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.events import EventBus, PhaseChanged
 
 __all__ = ["InvalidTransition", "StateMachine", "Transition"]
 

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from errloop.core.config import SessionConfig
-from errloop.core.model import ErrPModel
-from errloop.core.model_io import load_model
-from errloop.core.recording import write_json_atomic
+from errloop.core.decoding.model import ErrPModel
+from errloop.core.decoding.model_io import load_model
+from errloop.core.recording.session_recording import write_json_atomic
+from errloop.core.runtime.config import SessionConfig
 from errloop.devices.base import Amplifier
 
 __all__ = ["GivenModel", "install_given_model", "load_given_model"]
@@ -40,8 +40,8 @@ def load_given_model(config: SessionConfig, amplifier: Amplifier,
     ``run_copy``, when it exists, is read instead: a resumed run keeps the very model it
     started with, wherever the configured file went since.
 
-    Raises :class:`~errloop.core.model.MontageMismatchError` naming the channels or the
-    rate that differ, :class:`~errloop.core.model_io.ModelFileError` for a bad file.
+    Raises :class:`~errloop.core.decoding.model.MontageMismatchError` naming the channels or the
+    rate that differ, :class:`~errloop.core.decoding.model_io.ModelFileError` for a bad file.
     """
     if not config.calibration.model:
         return None

@@ -22,12 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.config import ConfigError, parse_config, to_toml
-from errloop.core.recording import RECORDING_NAME
-
-from .report import SessionFigures, analyse, report_sessions, session_row
-from .report_tables import PAPER_COLUMNS, paper_values, write_csv
-from .session import resume_session, run_session
+from errloop.core.recording.session_recording import RECORDING_NAME
+from errloop.core.runtime.config import ConfigError, parse_config, to_toml
+from errloop.protocol.report import SessionFigures, analyse, report_sessions, session_row
+from errloop.protocol.report_tables import PAPER_COLUMNS, paper_values, write_csv
+from errloop.protocol.session import resume_session, run_session
 
 __all__ = ["CONDITION_CHOICES", "RunSpec", "apply_settings", "plan_runs", "replicate",
            "run_config", "run_seed", "table_row"]
@@ -67,7 +66,7 @@ def plan_runs(subjects: Sequence[str], conditions: str, seeds: int, base_seed: i
 
     ``conditions``: "paper" (each subject in its condition of the paper), "V", "VT" or
     "both" (each subject in both)."""
-    from errloop.sims.presets import PRESETS
+    from errloop.sims.subjects.presets import PRESETS
 
     if conditions not in CONDITION_CHOICES:
         raise ValueError(f"conditions must be one of {', '.join(CONDITION_CHOICES)}, "

@@ -22,7 +22,7 @@ import numpy as np
 from scipy import signal
 from sklearn.metrics import roc_auc_score
 
-from errloop.core.recording import RECORDING_NAME, Recording, load_recording
+from errloop.core.recording.session_recording import RECORDING_NAME, Recording, load_recording
 
 __all__ = ["EPOCH_S", "TF_BASELINE_S", "SessionFigures", "analyse", "report_sessions",
            "session_row", "write_report"]
@@ -202,7 +202,7 @@ def analyse(run_dir: Path) -> SessionFigures:
 
 
 def _transfer(run_dir: Path) -> Any:
-    from .transfer import measure_transfer
+    from errloop.protocol.transfer import measure_transfer
 
     try:
         return measure_transfer(run_dir)
@@ -241,8 +241,8 @@ def _write_text(path: Path, text: str) -> None:
 
 def report_sessions(sessions: Sequence[SessionFigures], out_dir: Path) -> Path:
     """Write ``out_dir/index.html`` with its PNGs and CSVs for analysed sessions."""
-    from .report_figures import write_figures
-    from .report_tables import html_tables
+    from errloop.protocol.report_figures import write_figures
+    from errloop.protocol.report_tables import html_tables
 
     if not sessions:
         raise ValueError("a report needs at least one session")

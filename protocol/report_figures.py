@@ -21,8 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from .report import BAND_HZ, TF_BASELINE_S, SessionFigures  # noqa: E402
-from .report_tables import write_csv  # noqa: E402
+from errloop.protocol.report import BAND_HZ, TF_BASELINE_S, SessionFigures  # noqa: E402
+from errloop.protocol.report_tables import write_csv  # noqa: E402
 
 __all__ = ["CLUSTER_ALPHA", "significant_samples", "write_figures"]
 

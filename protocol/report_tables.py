@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .report import ROW_COLUMNS, SessionFigures, _write_text, session_row
+from errloop.protocol.report import ROW_COLUMNS, SessionFigures, _write_text, session_row
 
 __all__ = ["PAPER_COLUMNS", "comparison_rows", "html_tables", "paper_values", "write_csv"]
 
@@ -23,7 +23,7 @@ PAPER_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e",
 
 def paper_values(subject: str) -> tuple[str, dict[str, float]] | None:
     """The paper's condition and row for ``subject`` (None for a subject not in the paper)."""
-    from errloop.sims.presets import PRESETS
+    from errloop.sims.subjects.presets import PRESETS
 
     p = PRESETS.get(subject.upper())
     if p is None:

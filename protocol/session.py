@@ -20,11 +20,21 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.adaptation import FeatureAdaptation
-from errloop.core.calibration import CalibrationResult
-from errloop.core.clock import Clock, ClockEvent, VirtualClock, WallClock
-from errloop.core.config import SessionConfig, parse_config, to_toml
-from errloop.core.events import (
+from errloop.core.decoding.adaptation import FeatureAdaptation
+from errloop.core.decoding.calibration import CalibrationResult
+from errloop.core.decoding.model import ErrPModel
+from errloop.core.decoding.model_io import load_model, save_model
+from errloop.core.decoding.online_decoder import OnlineDecoder
+from errloop.core.recording.session_recording import (
+    RECORDING_NAME,
+    Recording,
+    SessionRecorder,
+    load_recording,
+    write_json_atomic,
+)
+from errloop.core.runtime.clock import Clock, ClockEvent, VirtualClock, WallClock
+from errloop.core.runtime.config import SessionConfig, parse_config, to_toml
+from errloop.core.runtime.events import (
     CalibrationFinished,
     DeviceCondition,
     Event,
@@ -34,29 +44,18 @@ from errloop.core.events import (
     PhaseChanged,
     SessionResumed,
 )
-from errloop.core.model import ErrPModel
-from errloop.core.model_io import load_model, save_model
-from errloop.core.online_decoder import OnlineDecoder
-from errloop.core.recording import (
-    RECORDING_NAME,
-    Recording,
-    SessionRecorder,
-    load_recording,
-    write_json_atomic,
-)
 from errloop.devices.base import Amplifier, DeviceContext, SampleChunk, StreamState
-from errloop.devices.lsl_outlet import EventMarkerOutlet
-
-from .control import SessionControl
-from .devices import DeviceSet
-from .errp import FilteredSignal, calibrate_session
-from .faults import FaultMonitor
-from .model_reuse import GivenModel, install_given_model, load_given_model
-from .simlink import SimulationLink
-from .steps import StepContext, reposition
-from .tactile import TactileFeedback
-from .testing import TestingProtocol, TestingStep
-from .training import TrainingProtocol, TrainingState, TrainingTrial
+from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
+from errloop.protocol.control import SessionControl
+from errloop.protocol.devices import DeviceSet
+from errloop.protocol.errp import FilteredSignal, calibrate_session
+from errloop.protocol.faults import FaultMonitor
+from errloop.protocol.model_reuse import GivenModel, install_given_model, load_given_model
+from errloop.protocol.simlink import SimulationLink
+from errloop.protocol.steps import StepContext, reposition
+from errloop.protocol.tactile import TactileFeedback
+from errloop.protocol.testing import TestingProtocol, TestingStep
+from errloop.protocol.training import TrainingProtocol, TrainingState, TrainingTrial
 
 __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "resume_session",
            "run_session"]
@@ -408,7 +407,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         markers = (EventMarkerOutlet(bus, f"errloop-{config.session.name}-markers")
                    if realtime else None)
         if ui:
-            from errloop.sims.wiring import attach_camera
+            from errloop.sims.devices.wiring import attach_camera
             from errloop.ui.server import UiServer
 
             attach_camera(devices.camera, devices.manipulator)

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from errloop.core.events import (
+from errloop.core.runtime.events import (
     CursorShown,
     Event,
     EventBus,
@@ -21,7 +21,7 @@ from errloop.core.events import (
     event_from_dict,
 )
 from errloop.devices.base import Amplifier
-from errloop.sims.wiring import attach_simulations
+from errloop.sims.devices.wiring import attach_simulations
 
 __all__ = ["STIMULI", "SimulationLink"]
 

@@ -9,16 +9,21 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from errloop.core.clock import Clock
-from errloop.core.config import FeedbackConfig
-from errloop.core.events import CursorShown, DeviceCondition, EventBus, MoveCommanded, TrialStarted
-from errloop.core.grids import Cell, Grid
+from errloop.core.learning.grids import Cell, Grid
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.config import FeedbackConfig
+from errloop.core.runtime.events import (
+    CursorShown,
+    DeviceCondition,
+    EventBus,
+    MoveCommanded,
+    TrialStarted,
+)
 from errloop.devices.base import DeviceError
-
-from .control import ControlState, SessionControl
-from .devices import DeviceSet
-from .machine import StateMachine
-from .tactile import TactileFeedback
+from errloop.protocol.control import ControlState, SessionControl
+from errloop.protocol.devices import DeviceSet
+from errloop.protocol.machine import StateMachine
+from errloop.protocol.tactile import TactileFeedback
 
 __all__ = ["PhaseProgress", "StepContext", "execute_move", "reposition", "return_to_start"]
 

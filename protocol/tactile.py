@@ -1,14 +1,14 @@
 """Vibrotactile feedback at command time, and the session's policy for lost cuffs.
 
 The VT condition vibrates the cuffs of the commanded direction when a move is commanded.
-If the cuffs' link is lost (a :class:`~errloop.core.events.DeviceCondition` ``link_lost``
+If the cuffs' link is lost (a :class:`~errloop.core.runtime.events.DeviceCondition` ``link_lost``
 from the driver, or a vibration that fails), ``feedback.on_cuffs_lost`` decides:
 
 - ``"pause"``: pause the session (:class:`~errloop.protocol.control.SessionControl`); it
   resumes when the driver reports the link ``ok`` again. The protocol calls
   ``control.checkpoint()`` before each trial, so no trial runs without its vibration.
 - ``"visual_only"``: go on without vibrations; a
-  :class:`~errloop.core.events.FeedbackModeChanged` event marks in the recording from when
+  :class:`~errloop.core.runtime.events.FeedbackModeChanged` event marks in the recording from when
   to when the feedback was visual only.
 """
 
@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import threading
 
-from errloop.core.clock import Clock
-from errloop.core.config import FeedbackConfig
-from errloop.core.events import DeviceCondition, EventBus, FeedbackModeChanged
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.config import FeedbackConfig
+from errloop.core.runtime.events import DeviceCondition, EventBus, FeedbackModeChanged
 from errloop.devices.base import DeviceError, Vibrotactile
-
-from .control import SessionControl
+from errloop.protocol.control import SessionControl
 
 __all__ = ["TactileFeedback"]
 

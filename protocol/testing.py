@@ -14,16 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.config import LearningConfig, TestingConfig
-from errloop.core.events import ErrPDecision, ErrPWindowLost, IterationEnded, PhaseChanged
-from errloop.core.grids import Cell, diamond_grid
-from errloop.core.model import ErrPModel
-from errloop.core.online_decoder import OnlineDecoder
-from errloop.core.route_learning import RouteLearner
-from errloop.core.target_learning import TargetLearner
-
-from .machine import StateMachine, Transition
-from .steps import StepContext, execute_move, return_to_start
+from errloop.core.decoding.model import ErrPModel
+from errloop.core.decoding.online_decoder import OnlineDecoder
+from errloop.core.learning.grids import Cell, diamond_grid
+from errloop.core.learning.route_learning import RouteLearner
+from errloop.core.learning.target_learning import TargetLearner
+from errloop.core.runtime.config import LearningConfig, TestingConfig
+from errloop.core.runtime.events import ErrPDecision, ErrPWindowLost, IterationEnded, PhaseChanged
+from errloop.protocol.machine import StateMachine, Transition
+from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TESTING_TRANSITIONS", "TestingProtocol", "TestingState", "TestingStep"]
 

@@ -17,12 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.config import TrainingConfig
-from errloop.core.events import IterationEnded
-from errloop.core.grids import Cell, Grid, line_grid
-
-from .machine import StateMachine, Transition
-from .steps import StepContext, execute_move, return_to_start
+from errloop.core.learning.grids import Cell, Grid, line_grid
+from errloop.core.runtime.config import TrainingConfig
+from errloop.core.runtime.events import IterationEnded
+from errloop.protocol.machine import StateMachine, Transition
+from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial",
            "plan_move"]

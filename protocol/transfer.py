@@ -22,13 +22,12 @@ from pathlib import Path
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from errloop.core.calibration import calibrate
-from errloop.core.epochs import extract_epochs
-from errloop.core.model_io import load_model
-from errloop.core.recording import RECORDING_NAME, load_recording
-
-from .errp import FilteredSignal
-from .session import MODEL_NAME
+from errloop.core.decoding.calibration import calibrate
+from errloop.core.decoding.epochs import extract_epochs
+from errloop.core.decoding.model_io import load_model
+from errloop.core.recording.session_recording import RECORDING_NAME, load_recording
+from errloop.protocol.errp import FilteredSignal
+from errloop.protocol.session import MODEL_NAME
 
 __all__ = ["Transfer", "measure_transfer", "running_auc"]
 

@@ -9,13 +9,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from errloop.core.clock import WallClock
-from errloop.core.events import DeviceCondition, EventBus, EventLog
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.events import DeviceCondition, EventBus, EventLog
 from errloop.devices.base import DeviceContext
-from errloop.devices.cuff_link import CuffLink
+from errloop.devices.cuffs.cuff_link import CuffLink
 from errloop.devices.registry import create_device
-from errloop.sims.cuff_controller import CuffController
-from errloop.sims.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
+from errloop.sims.emulators.cuff_controller import CuffController
+from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
 
 #: Short timeouts so that loss and recovery happen within a test's patience.
 FAST = "timeout_s=0.1&retries=3&keepalive_s=0.05&reconnect_s=0.05"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
-from errloop.core.preprocessing import preprocess_offline
+from errloop.core.decoding.preprocessing import preprocess_offline
 
 MONTAGE = (
     "Fz", "FC3", "FC1", "FCz", "FC2", "FC4", "C3", "C1",

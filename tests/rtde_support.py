@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.task_space import TaskSpace
-from errloop.sims.ur_controller import SimURController, mujoco_controller
+from errloop.core.robot.task_space import TaskSpace
+from errloop.sims.emulators.ur_controller import SimURController, mujoco_controller
 
 _hosts = itertools.count((os.getpid() * 7) % 252)
 

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.clock import Clock
-from errloop.core.config import SessionConfig
-from errloop.core.grids import Cell
-from errloop.core.overlay import Homography, default_homography
-from errloop.core.tracking import detect_marker
+from errloop.core.learning.grids import Cell
+from errloop.core.robot.overlay import Homography, default_homography
+from errloop.core.robot.tracking import detect_marker
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.config import SessionConfig
 from errloop.devices.base import Camera, DeviceError, Frame, Manipulator
 
 __all__ = ["CalibrationResult", "calibrate_overlay", "reference_cells", "session_overlay"]

@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.buffer import SampleRingBuffer
-from errloop.core.events import (
+from errloop.core.decoding.buffer import SampleRingBuffer
+from errloop.core.learning.grids import Cell, Grid
+from errloop.core.runtime.events import (
     CursorShown,
     DeviceCondition,
     ErrPDecision,
@@ -27,9 +28,7 @@ from errloop.core.events import (
     TrialStarted,
     VibrationStarted,
 )
-from errloop.core.grids import Cell, Grid
-
-from .scene import phase_of
+from errloop.ui.scene import phase_of
 
 __all__ = ["Dashboard", "RunningAverages"]
 

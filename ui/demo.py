@@ -17,18 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.clock import Clock, WallClock
-from errloop.core.config import SessionConfig, load_config
-from errloop.core.events import EventBus
+from errloop.core.runtime.clock import Clock, WallClock
+from errloop.core.runtime.config import SessionConfig, load_config
+from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext
 from errloop.protocol.control import SessionAborted, SessionControl
 from errloop.protocol.devices import DeviceSet
 from errloop.protocol.steps import StepContext
 from errloop.protocol.tactile import TactileFeedback
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
-from errloop.sims.wiring import attach_camera, attach_simulations
-
-from .server import UiServer
+from errloop.sims.devices.wiring import attach_camera, attach_simulations
+from errloop.ui.server import UiServer
 
 __all__ = ["feed_eeg", "main", "run_demo"]
 

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.grids import Cell
-from errloop.core.overlay import Homography
-from errloop.core.tracking import MarkerTracker, detect_marker
+from errloop.core.learning.grids import Cell
+from errloop.core.robot.overlay import Homography
+from errloop.core.robot.tracking import MarkerTracker, detect_marker
 from errloop.devices.base import Frame
 
 __all__ = ["OverlayCheck"]

@@ -13,15 +13,15 @@ import threading
 from dataclasses import dataclass, replace
 from typing import Any
 
-from errloop.core.events import (
+from errloop.core.learning.grids import Cell, Grid, diamond_grid, line_grid
+from errloop.core.robot.overlay import Homography
+from errloop.core.runtime.events import (
     CursorShown,
     Event,
     MoveCommanded,
     MovementOnset,
     PhaseChanged,
 )
-from errloop.core.grids import Cell, Grid, diamond_grid, line_grid
-from errloop.core.overlay import Homography
 
 __all__ = ["PersonScene", "SceneState", "grid_layout", "phase_of"]
 

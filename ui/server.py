@@ -1,7 +1,7 @@
 """The session's web GUI: the person's view and the operator's view, over HTTP + WebSocket.
 
 :class:`UiServer` runs an aiohttp server on its own thread and event loop. It listens on
-the session's :class:`~errloop.core.events.EventBus` (the person's scene and the operator's
+the session's :class:`~errloop.core.runtime.events.EventBus` (the person's scene and the operator's
 dashboard follow the events) and takes pushed data the bus does not carry: EEG chunks
 (:meth:`UiServer.push_eeg`), Q-maps (:meth:`UiServer.push_qmaps`), device figures
 (:meth:`UiServer.set_health`) and camera frames (a :class:`~errloop.devices.base.Camera`).
@@ -46,18 +46,17 @@ from urllib.parse import urlsplit
 import numpy as np
 from aiohttp import WSMsgType, web
 
-from errloop.core.clock import Clock
-from errloop.core.config import SessionConfig
-from errloop.core.events import ArrivalEvent, CursorShown, Event, EventBus, MovementOnset
-from errloop.core.grids import Cell, Grid
-from errloop.core.overlay import Homography, default_homography
+from errloop.core.learning.grids import Cell, Grid
+from errloop.core.robot.overlay import Homography, default_homography
+from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.config import SessionConfig
+from errloop.core.runtime.events import ArrivalEvent, CursorShown, Event, EventBus, MovementOnset
 from errloop.devices.base import Camera, Frame
 from errloop.protocol.control import ControlState, SessionControl
 from errloop.protocol.devices import DeviceSet
-
-from .dashboard import Dashboard
-from .overlay_check import OverlayCheck
-from .scene import PersonScene, SceneState, grid_layout
+from errloop.ui.dashboard import Dashboard
+from errloop.ui.overlay_check import OverlayCheck
+from errloop.ui.scene import PersonScene, SceneState, grid_layout
 
 __all__ = ["FRAME_HEADER", "UiServer", "is_loopback"]
 
@@ -188,7 +187,7 @@ class UiServer:
         """The GUI as the config's ``[gui]`` section describes it, on the session's devices
         (overlay: ``gui.overlay``, else the simulated camera's projection, else a plain
         layout). ``kwargs`` override (``token=``, ``announce=``...)."""
-        from .calibrate import session_overlay
+        from errloop.ui.calibrate import session_overlay
 
         options: dict[str, Any] = {
             "camera": devices.camera,

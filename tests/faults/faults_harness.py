@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.config import SessionConfig
-from errloop.core.recording import load_recording
+from errloop.core.recording.session_recording import load_recording
+from errloop.core.runtime.config import SessionConfig
 from errloop.devices.base import DeviceError
 from errloop.protocol.control import SessionControl
 from errloop.protocol.session import resume_session, run_session
-from errloop.sims.amplifier import SimAmplifier
-from errloop.sims.manipulator import SimManipulator
+from errloop.sims.devices.amplifier import SimAmplifier
+from errloop.sims.devices.manipulator import SimManipulator
 
 KINDS = ("kill", "signal", "abort", "amplifier", "robot")
 #: Protocol events compared one by one (the state machines' PhaseChanged and the resume

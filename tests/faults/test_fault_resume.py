@@ -24,9 +24,9 @@ from faults_harness import (
     run_until_stopped,
 )
 
-from errloop.core.config import load_config, parse_config
-from errloop.core.recording import load_recording
-from errloop.core.xdf import TAG_STREAM_FOOTER, scan_chunks
+from errloop.core.recording.session_recording import load_recording
+from errloop.core.recording.xdf import TAG_STREAM_FOOTER, scan_chunks
+from errloop.core.runtime.config import load_config, parse_config
 from errloop.protocol.session import ResumeError, resume_session, run_session
 
 CONFIG = ("[session]\nseed = 11\n[training]\ntrials = 40\n"

@@ -11,8 +11,8 @@ import sys
 import pytest
 from faults_harness import differences, outcome
 
-from errloop.core.config import parse_config
-from errloop.core.xdf import TAG_STREAM_FOOTER, scan_chunks
+from errloop.core.recording.xdf import TAG_STREAM_FOOTER, scan_chunks
+from errloop.core.runtime.config import parse_config
 from errloop.protocol.session import run_session
 
 CONFIG = ("[session]\nseed = 5\n[training]\ntrials = 40\n"

@@ -1,0 +1,367 @@
+"""LSL amplifier: any EEG stream on the lab network behind the ``Amplifier`` interface.
+
+``lsl://?name=gUSBamp&type=EEG&source_id=...`` resolves the stream (within the open
+timeout), checks it against the configured montage (channel count, labels, rate, format)
+and pulls small chunks on its own thread into a bounded ring buffer. Timestamps are
+mapped to the session clock with ``time_correction()`` (offsets refreshed and kept in
+:attr:`LSLAmplifier.clock_offsets`). A stream that stalls or vanishes is reported within
+``stall_s`` as a ``stream_lost`` :class:`DeviceCondition` and :attr:`stream_state` LOST;
+the driver keeps looking for it, reconnects when it is back (``ok``) and marks the gap
+(``SampleChunk.gap_before``). A stream found but refused (another montage under the same
+name) is asked again only every ``retry_s`` (URL parameter, default 2 s), so the refusal —
+a ``montage_mismatch`` condition — comes at most once per period. Non-finite samples are
+delivered as NaN and reported as a ``bad_samples`` condition, never silently.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Self
+
+import numpy as np
+import pylsl
+from pylsl.util import LostError
+from pylsl.util import TimeoutError as LSLTimeoutError
+
+from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.runtime.events import DeviceCondition
+from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
+from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
+from errloop.devices.url import DeviceURL
+
+__all__ = ["ClockOffset", "LSLAmplifier", "MontageMismatch"]
+
+_UNIT_SCALE = {"": 1.0, "uv": 1.0, "µv": 1.0, "microvolts": 1.0, "microvolt": 1.0,
+               "mv": 1e3, "millivolts": 1e3, "v": 1e6, "volts": 1e6, "volt": 1e6}
+_FORMATS = {pylsl.cf_float32: "float32", pylsl.cf_double64: "double64",
+            pylsl.cf_int32: "int32", pylsl.cf_int16: "int16", pylsl.cf_int8: "int8",
+            pylsl.cf_int64: "int64", pylsl.cf_string: "string"}
+
+
+class MontageMismatch(DeviceError):
+    """The stream does not carry what the configured montage says."""
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """``time_correction()`` measured at local time ``t``: remote + offset = local."""
+
+    t: float
+    offset: float
+
+
+def _stream_labels(info: pylsl.StreamInfo) -> list[str]:
+    labels = []
+    ch = info.desc().child("channels").child("channel")
+    while not ch.empty():
+        labels.append(ch.child_value("label"))
+        ch = ch.next_sibling("channel")
+    return labels
+
+
+def _stream_units(info: pylsl.StreamInfo) -> set[str]:
+    units = set()
+    ch = info.desc().child("channels").child("channel")
+    while not ch.empty():
+        units.add(ch.child_value("unit").strip().lower())
+        ch = ch.next_sibling("channel")
+    return units
+
+
+class LSLAmplifier(Amplifier):
+    scheme = "lsl"
+    summary = ("EEG from a Lab Streaming Layer stream "
+               "(lsl://?name=...&type=EEG&source_id=...&channels=Fz,...&rate=256)")
+
+    def __init__(
+        self,
+        context: DeviceContext,
+        stream_name: str = "",
+        stream_type: str = "EEG",
+        source_id: str = "",
+        channels: Sequence[str] = PAPER_MONTAGE,
+        rate: float = 256.0,
+        check_labels: bool = True,
+        stall_s: float = 0.5,
+        buffer_s: float = 30.0,
+        name: str = "",
+        retry_s: float = 2.0,
+    ) -> None:
+        super().__init__(context, name or f"lsl:{stream_name or source_id or stream_type}")
+        if not (stream_name or stream_type or source_id):
+            raise ValueError("an LSL amplifier needs a stream name, type or source_id")
+        self.stream_name, self.stream_type, self.source_id = stream_name, stream_type, source_id
+        self._channels = tuple(channels)
+        self._rate = float(rate)
+        self.check_labels = check_labels
+        self.stall_s = stall_s
+        self.buffer_s = buffer_s
+        self.retry_s = retry_s
+        self._retry_at = 0.0  # monotonic time before which a refused stream is not re-asked
+        self._queue = self._new_queue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._inlet: pylsl.StreamInlet | None = None
+        self._uid = ""
+        self._scale = 1.0
+        self._state = StreamState.OK
+        self._last_stamp: float | None = None
+        self._in_bad_run = False
+        self.bad_samples = 0
+        self.clock_offsets: list[ClockOffset] = []
+        self.stream_info: pylsl.StreamInfo | None = None
+
+    @classmethod
+    def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
+        url.check_params({"name", "type", "source_id", "channels", "rate", "check_labels",
+                          "stall_s", "buffer_s", "retry_s"})
+        stream_name = url.param("name", str, "")
+        stream_type = url.param("type", str, "EEG" if not stream_name else "")
+        source_id = url.param("source_id", str, "")
+        if not (stream_name or stream_type or source_id):
+            raise url.error("give the stream's name, type or source_id, e.g. lsl://?name=gUSBamp")
+        channels = PAPER_MONTAGE
+        if "channels" in url.params:
+            channels = tuple(c.strip() for c in url.param("channels", str).split(",") if c.strip())
+            if not channels:
+                raise url.error("parameter 'channels' is empty")
+        rate = url.param("rate", float, 256.0)
+        if rate <= 0:
+            raise url.error(f"parameter 'rate'={rate}: expected > 0 Hz")
+        stall, buffer_s = stream_params(url, stall_default=0.5)
+        retry = url.param("retry_s", float, 2.0)
+        if not 0.05 <= retry <= 600:
+            raise url.error(f"parameter 'retry_s'={retry}: expected 0.05-600 s")
+        return cls(context, stream_name, stream_type, source_id, channels, rate,
+                   url.param("check_labels", bool, True), stall, buffer_s, retry_s=retry)
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return self._channels
+
+    @property
+    def sampling_rate(self) -> float:
+        return self._rate
+
+    @property
+    def source_header_xml(self) -> str | None:
+        return self.stream_info.as_xml() if self.stream_info is not None else None
+
+    @property
+    def stream_state(self) -> StreamState:
+        return self._state
+
+    @property
+    def lost_samples(self) -> int:
+        """Samples overwritten in the buffer before they were read."""
+        return self._queue.lost_samples
+
+    def _new_queue(self) -> SampleQueue:
+        return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._channels),
+                           on_overflow=lambda lost: self._condition(
+                               "overflow", f"{lost} samples overwritten before they were read"),
+                           thread="pull")
+
+    @property
+    def predicate(self) -> str:
+        """The XPath predicate the stream is resolved by."""
+        parts = [f"{key}='{value}'" for key, value in (
+            ("name", self.stream_name), ("type", self.stream_type),
+            ("source_id", self.source_id)) if value]
+        return " and ".join(parts)
+
+    # -------------------------------------------------------------------- lifecycle
+
+    def _open(self, timeout: float) -> None:
+        if not self.context.clock.realtime:
+            raise DeviceError(f"{self.name}: an LSL stream runs in real time; use the wall clock")
+        found = pylsl.resolve_bypred(self.predicate, 1, timeout)
+        if not found:
+            raise DeviceError(f"{self.name}: no LSL stream matching {self.predicate} "
+                              f"within {timeout} s")
+        self._connect(found[0], timeout)
+        self._stop.clear()
+        if self._queue.failed:
+            self._queue = self._new_queue()
+        self._thread = threading.Thread(target=self._run, name=f"{self.name}-pull", daemon=True)
+        self._thread.start()
+
+    def _connect(self, found: pylsl.StreamInfo, timeout: float) -> None:
+        # liblsl buffers at least 10 s, so a slow pull loop never drops samples unseen
+        inlet = pylsl.StreamInlet(found, max_buflen=max(10, int(np.ceil(self.buffer_s))),
+                                  recover=False)
+        try:
+            info = inlet.info(timeout)
+            self._scale = self.check_montage(info)
+            inlet.open_stream(timeout)
+            self._measure_offset(inlet, timeout=min(timeout, 1.0))
+        except BaseException:
+            del inlet
+            raise
+        self.stream_info = info
+        self._uid = info.uid()
+        self._inlet = inlet
+
+    def check_montage(self, info: pylsl.StreamInfo) -> float:
+        """Raise :class:`MontageMismatch` listing every difference; return the unit scale."""
+        problems = []
+        if info.channel_count() != len(self._channels):
+            problems.append(f"{info.channel_count()} channels, configured "
+                            f"{len(self._channels)}")
+        labels = _stream_labels(info)
+        if self.check_labels and info.channel_count() == len(self._channels):
+            if not labels:
+                problems.append("the stream has no channel labels (desc/channels)")
+            else:
+                wrong = [f"#{i + 1} {got!r} (expected {want!r})" for i, (got, want) in
+                         enumerate(zip(labels, self._channels, strict=False))
+                         if got.lower() != want.lower()]
+                if len(labels) != len(self._channels):
+                    wrong.append(f"{len(labels)} labels for {len(self._channels)} channels")
+                if wrong:
+                    problems.append("channel labels differ: " + ", ".join(wrong))
+        if abs(info.nominal_srate() - self._rate) > 1e-6 * self._rate:
+            problems.append(f"rate {info.nominal_srate():g} Hz, configured {self._rate:g} Hz")
+        fmt = info.channel_format()
+        if fmt not in (pylsl.cf_float32, pylsl.cf_double64):
+            problems.append(f"format {_FORMATS.get(fmt, fmt)}, expected float32 or double64")
+        units = _stream_units(info)
+        unknown = sorted(u for u in units if u not in _UNIT_SCALE)
+        if unknown or len({_UNIT_SCALE.get(u) for u in units}) > 1:
+            problems.append(f"channel units {sorted(units)}: expected one of microvolts, "
+                            "millivolts, volts")
+        if problems:
+            raise MontageMismatch(f"{self.name}: stream {info.name()!r} "
+                                  f"({info.source_id() or 'no source_id'}) does not match "
+                                  "the configured montage: " + "; ".join(problems))
+        return _UNIT_SCALE[next(iter(units))] if units else 1.0
+
+    def _measure_offset(self, inlet: pylsl.StreamInlet, timeout: float) -> None:
+        try:
+            offset = inlet.time_correction(timeout)
+        except (LSLTimeoutError, LostError):
+            return
+        self.clock_offsets.append(ClockOffset(pylsl.local_clock(), float(offset)))
+
+    @property
+    def clock_offset(self) -> float:
+        """The latest ``time_correction()``, seconds (0 before the first measurement)."""
+        return self.clock_offsets[-1].offset if self.clock_offsets else 0.0
+
+    def _close(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=5.0)
+            if thread.is_alive():
+                raise DeviceError(f"{self.name}: the pull thread did not stop within 5 s")
+        self._inlet = None  # inlets go before any outlet of the same process
+
+    # ----------------------------------------------------------------- pull thread
+
+    def _condition(self, condition: str, detail: str) -> None:
+        self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
+                                                 condition=condition, detail=detail))
+
+    def _run(self) -> None:
+        try:
+            self._pull_loop()
+        except BaseException as exc:  # noqa: BLE001 - surfaced to the reader by read()
+            self._queue.fail(exc)
+
+    def _pull_loop(self) -> None:
+        n_ch = len(self._channels)
+        max_chunk = max(1, int(self._rate * 0.1))
+        last_data = time.monotonic()
+        next_offset = last_data + 5.0
+        next_search = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._inlet is None or (self._state is StreamState.LOST and now >= next_search):
+                if now >= next_search:
+                    next_search = now + 0.25
+                    if self._search(allow_same=self._inlet is None):
+                        last_data = time.monotonic()
+                    next_search = max(next_search, self._retry_at)
+                if self._inlet is None:  # nothing to pull: wait for the next search
+                    self._stop.wait(max(0.0, min(next_search - time.monotonic(), 0.05)))
+                    continue
+            try:
+                data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=max_chunk,
+                                                      min_samples=1, as_numpy=True)
+            except LostError:
+                self._inlet = None
+                self._lost("the stream vanished (LSL connection lost)")
+                continue
+            if len(stamps):
+                last_data = now
+                self._ingest(np.asarray(data, dtype=float).reshape(-1, n_ch),
+                             np.asarray(stamps, dtype=float))
+            elif now - last_data > self.stall_s and self._state is StreamState.OK:
+                self._lost(f"no samples for {self.stall_s:g} s")
+            if now >= next_offset and self._inlet is not None:
+                next_offset = now + 5.0
+                self._measure_offset(self._inlet, timeout=0.2)
+
+    def _lost(self, detail: str) -> None:
+        if self._state is StreamState.LOST:
+            return
+        self._state = StreamState.LOST
+        self._condition(StreamState.LOST.value, detail)
+
+    def _search(self, allow_same: bool) -> bool:
+        """Look for the stream again; connect to a new instance of it (True if so)."""
+        found = pylsl.resolve_bypred(self.predicate, 1, 0.2)
+        fresh = [f for f in found if allow_same or f.uid() != self._uid]
+        if not fresh:
+            return False
+        try:
+            self._inlet = None
+            self._connect(fresh[0], timeout=1.0)
+        except MontageMismatch as exc:
+            self._retry_at = time.monotonic() + self.retry_s  # not again before
+            self._condition("montage_mismatch", str(exc))
+            return False
+        except (LSLTimeoutError, LostError):
+            return False
+        self._queue.mark_gap()
+        self._last_stamp = None
+        self._state = StreamState.OK
+        self._condition(StreamState.OK.value, f"reconnected to {self.predicate}")
+        return True
+
+    def _ingest(self, data: np.ndarray, stamps: np.ndarray) -> None:
+        stamps = stamps + self.clock_offset
+        if self._scale != 1.0:
+            data = data * self._scale
+        finite = np.isfinite(data).all(axis=1)
+        if not finite.all():
+            data = np.where(np.isfinite(data), data, np.nan)
+            self.bad_samples += int((~finite).sum())
+            if not self._in_bad_run:
+                self._in_bad_run = True
+                bad_channels = [self._channels[i] for i in
+                                np.flatnonzero(~np.isfinite(data).all(axis=0))]
+                self._condition("bad_samples", f"NaN/inf samples on {bad_channels} "
+                                f"(delivered as NaN; {self.bad_samples} so far)")
+        elif self._in_bad_run:
+            self._in_bad_run = False
+            self._condition("ok", "finite samples again")
+        skipped = (self._last_stamp is not None
+                   and stamps[0] - self._last_stamp > 2.5 / self._rate)  # the source skipped
+        self._last_stamp = float(stamps[-1])
+        if self._state is StreamState.LOST:
+            self._state = StreamState.OK
+            self._condition("ok", "samples flow again")
+        self._queue.put(data, stamps, gap_before=skipped)
+
+    # ------------------------------------------------------------------------- read
+
+    def read(self, timeout: float) -> SampleChunk:
+        self._require_open()
+        return self._queue.read(timeout)

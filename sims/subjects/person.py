@@ -1,0 +1,119 @@
+"""Simulated person: watches the task through events and produces brain responses.
+
+The person learns of each move from :class:`MoveCommanded` (from, to, their own target),
+judges it against that target, and when the first stimulus of the trial reaches them
+(the cursor jump or the vibration, whichever comes first) the EEG source gets a response
+time-locked to that perception: an ErrP when the move is judged wrong and attended, the
+smaller evoked response otherwise. Each perception is published as
+:class:`StimulusPerceived`, so an oracle decoder can use the judgement directly.
+
+Options (:class:`PersonModel`):
+
+* ``accuracy=None`` - "as the EEG allows": the judgement is the truth; what a decoder
+  gets out of it depends on the synthetic EEG (preset difficulty, lapses).
+* ``accuracy=p`` - a fixed detection accuracy (the simulation study's 1.0 / 0.8 / 0.6):
+  the judgement is flipped with probability ``1 - p`` on every move, independently;
+  lapses are then off unless set explicitly.
+* Attention lapses (no ErrP on an error) stay at ``lapse_start`` (default: the preset's
+  rate, which the presets were calibrated with) during ``steady_phases`` (training) and
+  then drift linearly to ``lapse_end`` over ``drift_s`` seconds: the paper's drop from
+  training to testing AUC (mean 0.71 -> 0.60). ``steady_phases=()`` drifts from the first
+  move; ``lapse_end=None`` keeps the rate constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from errloop.core.learning.grids import manhattan
+from errloop.core.runtime.events import (
+    CursorShown,
+    EventBus,
+    MoveCommanded,
+    StimulusPerceived,
+    VibrationStarted,
+)
+from errloop.sims.devices.amplifier import SimAmplifier
+
+__all__ = ["PersonModel", "SimulatedPerson"]
+
+
+@dataclass(frozen=True)
+class PersonModel:
+    accuracy: float | None = None  # None: as the EEG allows
+    lapse_start: float | None = None  # None: the EEG preset's lapse rate (0 with accuracy)
+    lapse_end: float | None = 0.8  # None: no drift
+    drift_s: float = 1500.0  # session time over which the lapse rate drifts
+    steady_phases: tuple[str, ...] = ("training",)  # no drift during these phases
+    perception_delay_s: float = 0.0  # from the stimulus to the brain's time zero
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.accuracy is not None and not 0.0 <= self.accuracy <= 1.0:
+            raise ValueError(f"accuracy must be within 0-1 or None, got {self.accuracy}")
+        for name in ("lapse_start", "lapse_end"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be within 0-1 or None, got {value}")
+        if self.drift_s <= 0 or self.perception_delay_s < 0:
+            raise ValueError("need drift_s > 0 and perception_delay_s >= 0")
+
+
+class SimulatedPerson:
+    def __init__(
+        self, bus: EventBus, amplifier: SimAmplifier, model: PersonModel | None = None
+    ) -> None:
+        self.bus = bus
+        self.amplifier = amplifier
+        self.model = model or PersonModel()
+        m = self.model
+        if m.accuracy is not None and m.lapse_start is None:
+            self._lapse0 = self._lapse1 = 0.0  # a fixed accuracy already says it all
+        else:
+            preset_rate = amplifier.generator.response.lapse_rate
+            self._lapse0 = preset_rate if m.lapse_start is None else m.lapse_start
+            self._lapse1 = self._lapse0 if m.lapse_end is None else m.lapse_end
+        self._rng = np.random.default_rng([m.seed, 11])
+        self._t_first: float | None = None
+        self._pending: dict[int, MoveCommanded] = {}
+        self.perceived: list[StimulusPerceived] = []
+        self._unsubscribe = [
+            bus.subscribe(MoveCommanded, self._on_move),
+            bus.subscribe(CursorShown, self._on_stimulus),
+            bus.subscribe(VibrationStarted, self._on_stimulus),
+        ]
+
+    def lapse_rate(self, t: float) -> float:
+        """The attention-lapse probability at session time ``t``."""
+        if self._t_first is None:
+            return self._lapse0
+        progress = min(1.0, max(0.0, (t - self._t_first) / self.model.drift_s))
+        return self._lapse0 + (self._lapse1 - self._lapse0) * progress
+
+    def _on_move(self, event: MoveCommanded) -> None:
+        self._pending[event.trial] = event
+
+    def _on_stimulus(self, event: CursorShown | VibrationStarted) -> None:
+        move = self._pending.pop(event.trial, None)
+        if move is None:  # not a trial, or this trial was already perceived
+            return
+        t = event.t + self.model.perception_delay_s
+        if self._t_first is None and move.phase not in self.model.steady_phases:
+            self._t_first = t  # the drift starts here
+        is_error = manhattan(move.to_cell, move.target) > manhattan(move.from_cell, move.target)
+        flip, lapse = self._rng.random(2)
+        judged = is_error
+        if self.model.accuracy is not None and flip >= self.model.accuracy:
+            judged = not is_error
+        attended = not (judged and lapse < self.lapse_rate(t))
+        self.amplifier.add_response(t, judged, attended)
+        perceived = StimulusPerceived(t=t, trial=event.trial, is_error=is_error,
+                                      judged_error=judged, attended=attended)
+        self.perceived.append(perceived)
+        self.bus.publish(perceived)
+
+    def close(self) -> None:
+        for unsubscribe in self._unsubscribe:
+            unsubscribe()

@@ -1,0 +1,92 @@
+"""Eight synthetic subjects modelled on the paper's Tables I/II (spec §3).
+
+Each preset sets the ErrP's latency and difficulty so that the paper's decoding pipeline,
+run on a simulated 600-trial training phase (seed :data:`CALIBRATION_SEED`), lands
+within ±0.05 of the subject's published 10-fold CV AUC and within ±0.1 s of its best
+delay. ``python -m errloop.sims.subjects.calibrate_presets`` re-derives the values. The latencies
+stay within ±0.1 s (the ErrP stretches with them, see ``ResponseModel.latency_s``) so that
+the eight subjects still average into the paper's grand average (~270 and ~650 ms).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.sims.subjects.eeg import BackgroundModel, ResponseModel, SyntheticEEG
+
+__all__ = ["CALIBRATION_SEED", "PRESETS", "Published", "SubjectPreset", "preset", "subject_eeg"]
+
+#: The seed the presets were calibrated on (training labels and EEG).
+CALIBRATION_SEED = 1
+
+
+@dataclass(frozen=True)
+class Published:
+    """The subject's row of the paper's results table."""
+
+    delay_s: float
+    train_c: float
+    train_e: float
+    train_auc: float
+    test_c: float
+    test_e: float
+    test_auc: float
+
+
+@dataclass(frozen=True)
+class SubjectPreset:
+    name: str
+    condition: str  # "V" or "VT"
+    latency_s: float  # ErrP latency shift of this subject
+    difficulty: float  # 0 = full ErrP ... 1 = none
+    published: Published
+    lapse_rate: float = 0.1
+
+    def response_model(self) -> ResponseModel:
+        return ResponseModel(condition=self.condition, latency_s=self.latency_s,
+                             difficulty=self.difficulty, lapse_rate=self.lapse_rate)
+
+
+def _p(delay: float, *row: float) -> Published:
+    return Published(delay, *row)
+
+
+PRESETS: dict[str, SubjectPreset] = {
+    p.name: p
+    for p in (
+        SubjectPreset("S01", "V", 0.00, 0.059, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
+        SubjectPreset("S03", "V", 0.10, 0.713, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
+        SubjectPreset("S05", "V", 0.00, 0.594, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
+        SubjectPreset("S07", "V", 0.10, 0.475, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
+        SubjectPreset("S02", "VT", 0.10, 0.475, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
+        SubjectPreset("S04", "VT", -0.10, 0.653, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
+        SubjectPreset("S06", "VT", -0.05, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
+        SubjectPreset("S08", "VT", 0.00, 0.594, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
+    )
+}
+
+
+def preset(name: str) -> SubjectPreset:
+    try:
+        return PRESETS[name.upper()]
+    except KeyError:
+        raise ValueError(f"unknown subject preset {name!r}; presets: {sorted(PRESETS)}") from None
+
+
+def subject_eeg(
+    name: str,
+    seed: int = CALIBRATION_SEED,
+    channel_names: Sequence[str] = PAPER_MONTAGE,
+    sampling_rate: float = 256.0,
+    background: BackgroundModel | None = None,
+    **response_changes: object,
+) -> SyntheticEEG:
+    """A generator for preset ``name`` (optionally with some response parameters changed)."""
+    model = preset(name).response_model()
+    if response_changes:
+        model = dataclasses.replace(model, **response_changes)
+    return SyntheticEEG(channel_names, sampling_rate, seed, background, model,
+                        subject=preset(name).name)

@@ -1,0 +1,154 @@
+import itertools
+import math
+import signal
+import threading
+import time
+
+import pytest
+
+from errloop.core.runtime.clock import DeadlockError, TaskFailed, VirtualClock, WallClock
+
+
+def test_virtual_time_advances_only_when_waiting_and_fast():
+    clock = VirtualClock()
+    with clock.participant():
+        assert clock.now() == 0.0
+        started = time.perf_counter()
+        clock.sleep(3600.0)
+        assert clock.now() == 3600.0
+    assert time.perf_counter() - started < 1.0  # an hour of session time takes no real time
+
+
+def _interleaving(seed_offset: float) -> list[tuple[float, str]]:
+    clock = VirtualClock(start=seed_offset)
+    log: list[tuple[float, str]] = []
+
+    def worker(name: str, period: float) -> None:
+        for _ in range(5):
+            clock.sleep(period)
+            log.append((clock.now() - seed_offset, name))
+
+    with clock.participant():
+        tasks = [clock.spawn(lambda n=n, p=p: worker(n, p), n) for n, p in
+                 (("a", 0.3), ("b", 0.2), ("c", 0.3))]
+        for task in tasks:
+            clock.join(task, timeout=10.0)
+    return log
+
+
+def test_virtual_clock_is_deterministic():
+    runs = [_interleaving(0.0) for _ in range(5)]
+    assert all(run == runs[0] for run in runs)
+    times = [t for t, _ in runs[0]]
+    assert times == sorted(times)
+    # equal deadlines resolve in the order the participants started waiting
+    assert runs[0][:3] == [(pytest.approx(0.2), "b"), (pytest.approx(0.3), "a"),
+                           (pytest.approx(0.3), "c")]
+
+
+def test_virtual_wait_on_event_and_timeout():
+    clock = VirtualClock()
+    with clock.participant():
+        event = clock.new_event()
+        clock.call_at(5.0, event.set)
+        assert clock.wait(event, timeout=10.0) is True
+        assert clock.now() == 5.0
+        other = clock.new_event()
+        assert clock.wait(other, timeout=2.0) is False
+        assert clock.now() == 7.0
+
+
+def test_long_timeouts_jump_and_deadlock_is_reported_not_hung():
+    clock = VirtualClock()
+    with clock.participant():
+        event = clock.new_event()
+        task = clock.spawn(lambda: clock.wait(event, timeout=1e9), "waits-long")
+        assert clock.join(task, timeout=2e9) is False
+        assert clock.now() == pytest.approx(1e9)
+
+    clock2 = VirtualClock()
+    errors = []
+
+    def waiter() -> None:
+        with clock2.participant("lonely"):
+            try:
+                clock2.wait(clock2.new_event(), timeout=math.inf)  # nobody can ever set it
+            except DeadlockError as exc:
+                errors.append(exc)
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    t.join(5.0)
+    assert not t.is_alive()
+    assert errors and "lonely" in str(errors[0])
+
+
+def test_task_failure_surfaces():
+    clock = VirtualClock()
+
+    def boom() -> None:
+        clock.sleep(1.0)
+        raise ValueError("sensor on fire")
+
+    with clock.participant():
+        task = clock.spawn(boom, "boom")
+        with pytest.raises(TaskFailed, match="sensor on fire"):
+            clock.join(task, timeout=5.0)
+
+
+def test_timer_failure_surfaces():
+    clock = VirtualClock()
+    with clock.participant():
+        clock.call_at(1.0, lambda: 1 / 0)
+        with pytest.raises(TaskFailed, match="ZeroDivisionError"):
+            clock.sleep(2.0)
+
+
+def test_non_participant_cannot_sleep_on_virtual_clock():
+    with pytest.raises(RuntimeError, match="not a participant"):
+        VirtualClock().sleep(1.0)
+
+
+def test_wall_clock_is_monotonic_and_on_lsl_time():
+    import pylsl
+
+    clock = WallClock()
+    samples = [clock.now() for _ in range(1000)]
+    assert all(b >= a for a, b in itertools.pairwise(samples))
+    assert abs(clock.now() - pylsl.local_clock()) < 0.01
+
+
+def test_wall_clock_sleep_wait_and_timers():
+    clock = WallClock()
+    t0 = clock.now()
+    clock.sleep(0.02)
+    assert clock.now() - t0 >= 0.02
+    event = clock.new_event()
+    clock.call_later(0.01, event.set)
+    assert clock.wait(event, timeout=5.0)
+    task = clock.spawn(lambda: 42, "answer")
+    assert clock.join(task, timeout=5.0) == 42
+
+
+def test_ctrl_c_while_waiting_unwinds_holding_the_baton():
+    """SIGINT lands in the main participant while another runs: its clean-up still works."""
+    clock = VirtualClock()
+    stop = clock.new_event()
+    main_thread = threading.main_thread().ident
+    ticks = []
+
+    def worker():
+        clock.sleep(1.0)
+        signal.pthread_kill(main_thread, signal.SIGINT)
+        while not clock.wait(stop, 0.1):
+            ticks.append(clock.now())
+
+    with pytest.raises(KeyboardInterrupt) as info, clock.participant():
+        task = clock.spawn(worker, "worker")
+        try:
+            clock.sleep(1000.0)
+        finally:
+            stop.set()
+            clock.join(task, timeout=10.0)  # raised "runs without holding the baton" before
+    assert info.value.__context__ is None and task.done and task.error is None
+    assert clock.now() < 1000.0

@@ -1,0 +1,101 @@
+"""Calibration: per-delay CV of the paper's pipeline and of xDAWN, decoder selection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from errp_synth import FS, MONTAGE, make_epochs
+
+from errloop.core.decoding.calibration import DEFAULT_DELAYS, balanced_indices, calibrate
+
+
+@pytest.mark.parametrize("latency", [0.3, 0.6])
+def test_best_delay_recovered(latency):
+    X, y = make_epochs(300, latency=latency, amplitude=2.0, seed=3)
+    result = calibrate(X, y, FS, channel_names=MONTAGE)
+    assert abs(result.best_delay - latency) <= 0.1 + 1e-9
+    assert result.auc > 0.75
+    assert len(result.auc_per_delay) == len(DEFAULT_DELAYS) == 11
+    assert 0.5 < result.c <= 1 and 0.5 < result.e <= 1
+    assert result.model.delay == result.best_delay
+    assert result.model.channel_names == MONTAGE
+
+
+@pytest.mark.parametrize("decoder", ["paper", "xdawn"])
+def test_no_errp_gives_chance_auc(decoder):
+    # downsampling and scaling are fitted inside the training folds only, so pure noise
+    # must not look decodable
+    X, y = make_epochs(300, amplitude=0.0, seed=5)
+    result = calibrate(X, y, FS, delays=(0.0, 0.5, 1.0), decoder=decoder)
+    auc = result.auc_per_delay
+    assert abs(auc.mean() - 0.5) < 0.07
+    assert auc.max() < 0.65
+
+
+def test_best_selects_the_better_decoder_and_reports_both():
+    X, y = make_epochs(300, latency=0.4, amplitude=1.0, seed=1)
+    result = calibrate(X, y, FS, delays=(0.2, 0.4, 0.6), decoder="best")
+    assert set(result.scores) == {"paper", "xdawn"}
+    best = max(result.scores.values(), key=lambda s: s.best_auc)
+    assert result.selected == best.decoder == result.model.decoder_name
+    assert result.auc == best.best_auc
+    report = result.to_dict()
+    assert set(report["decoders"]) == {"paper", "xdawn"}
+    assert len(report["decoders"]["xdawn"]["per_delay"]) == 3
+
+
+def test_final_model_scores_epochs_like_the_cv():
+    X, y = make_epochs(300, latency=0.4, amplitude=2.0, seed=7)
+    result = calibrate(X, y, FS, delays=(0.4,))
+    Xt, yt = make_epochs(200, latency=0.4, amplitude=2.0, seed=8)
+    from sklearn.metrics import roc_auc_score
+
+    assert roc_auc_score(yt, result.model.score_epochs(Xt)) > 0.75
+
+
+def test_calibration_is_deterministic_for_a_seed():
+    X, y = make_epochs(120, latency=0.4, amplitude=2.0, seed=2)
+    a = calibrate(X, y, FS, delays=(0.2, 0.4), folds=5, seed=4)
+    b = calibrate(X, y, FS, delays=(0.2, 0.4), folds=5, seed=4, n_jobs=2)
+    np.testing.assert_array_equal(a.auc_per_delay, b.auc_per_delay)
+    np.testing.assert_array_equal(a.model.decoder.coef_, b.model.decoder.coef_)
+
+
+def test_balanced_indices_downsample_the_majority():
+    y = np.array([1] * 10 + [0] * 30)
+    idx = balanced_indices(y, np.random.default_rng(0))
+    assert (y[idx] == 1).sum() == (y[idx] == 0).sum() == 10
+    assert set(np.flatnonzero(y == 1)) <= set(idx)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"epochs": np.zeros((40, 4, 300))}, "needs 460"),
+        ({"labels": np.full(40, 2)}, "labels must be 1"),
+        ({"labels": np.zeros(39)}, "labels of shape"),
+        ({"labels": np.r_[np.ones(3), np.zeros(37)]}, "10-fold CV needs"),
+        ({"decoder": "cnn"}, "unknown decoder"),
+        ({"channel_names": ["Cz"]}, "1 channel names for 4"),
+    ],
+)
+def test_bad_input_is_named(kwargs, message):
+    args = {
+        "epochs": np.random.default_rng(0).standard_normal((40, 4, 461)),
+        "labels": np.r_[np.ones(12), np.zeros(28)],
+        "sampling_rate": FS,
+    }
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        calibrate(**args)
+
+
+def test_session_config_offers_every_decoder():
+    import dataclasses
+
+    from errloop.core.decoding.decoders import DECODERS
+    from errloop.core.runtime.config import CalibrationConfig
+
+    field = {f.name: f for f in dataclasses.fields(CalibrationConfig)}["decoder"]
+    assert set(field.metadata["choices"]) == {*DECODERS, "best"}
+    assert CalibrationConfig().decoder == "paper"
