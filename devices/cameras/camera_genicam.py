@@ -261,7 +261,7 @@ class GenICamCamera(Camera):
                     component = buffer.payload.components[0]
                     image = to_rgb(component.data, component.width, component.height,
                                    str(component.data_format))
-                    device_t = float(getattr(buffer, "timestamp_ns", 0)) * 1e-9
+                    device_t = _device_time(buffer)
                 t = self.clock_map.update(device_t, host_t) if device_t > 0 else host_t
                 self._queue.put(Frame(image=image, t=t, index=index,
                                       meta={"device_t": device_t, "received_t": host_t}))
@@ -272,3 +272,14 @@ class GenICamCamera(Camera):
     def read(self, timeout: float) -> Frame:
         self._require_open()
         return self._queue.get(timeout)
+
+
+def _device_time(buffer: Any) -> float:
+    """The buffer's device timestamp in s; 0 when the producer has none (then: arrival time).
+
+    Producers without timestamps raise GenTL's NotAvailable on reading it, not AttributeError.
+    """
+    try:
+        return float(buffer.timestamp_ns) * 1e-9
+    except Exception:  # noqa: BLE001 - the producer's exception types vary
+        return 0.0
