@@ -171,16 +171,6 @@ def test_stop_all_on_close(transport, tmp_path):
             r.cuffs.vibrate(["left_wrist"], 1.0)
 
 
-def test_open_close_many_times(transport, tmp_path):
-    with rig(transport, tmp_path, open_driver=False) as r:
-        for _ in range(5):
-            r.cuffs.open(timeout=5.0)
-            r.cuffs.vibrate(["left_wrist"], 0.01)
-            r.cuffs.close()
-        assert r.controller.stats.vibrations == 5
-        assert [c.condition for c in r.log.of_type(DeviceCondition)] == ["ok"] * 5
-
-
 def test_reader_failure_surfaces(transport, tmp_path):
     """A failure in the reader thread is raised by the next call and by close()."""
     with rig(transport, tmp_path) as r:

@@ -436,24 +436,6 @@ def test_a_realtime_session_publishes_its_events_as_lsl_markers(tmp_path):
     assert all(t == pytest.approx(by_trial[m["trial"]], abs=1e-9) for m, t in moves)
 
 
-def test_open_close_many_times(ctx):
-    context, _ = ctx
-    name = _name()
-    outlet = EEGOutlet(name, PAPER_MONTAGE, FS)
-    try:
-        for k in range(5):
-            amp = LSLAmplifier(context, stream_name=name)
-            amp.open(5.0)
-            assert outlet.wait_for_consumers(5.0)
-            outlet.push(*_block(100 * k, 4))
-            assert sum(len(c) for c in _read_until(amp, 4)) == 4
-            amp.close()
-            amp.close()  # idempotent
-            assert amp._thread is None
-    finally:
-        outlet.close()
-
-
 def test_a_rejected_stream_is_retried_once_per_period_not_in_a_busy_loop(ctx):
     context, log = ctx
     name = _name()

@@ -333,27 +333,6 @@ def test_watchdog_stops_the_arm_when_the_link_goes_quiet(server, backend):
             driver.close()
 
 
-def test_protective_stop_is_reported_and_needs_rearm(server, backend):
-    driver, log = make_driver(server.address, move_duration=2.0)
-    driver.open(3.0)
-    try:
-        driver.move_to_cell((2, 0), 1)
-        assert wait_for(lambda: backend.is_moving())
-        backend.protective_stop("joint torque limit")
-        assert not driver.wait_until_arrived(2.0)
-        assert wait_for(lambda: driver.state().safety is SafetyState.PROTECTIVE_STOP)
-        conditions = [e.condition for e in log.of_type(DeviceCondition)]
-        assert "protective_stop" in conditions
-        with pytest.raises(DeviceError, match="protective_stop.*REARM"):
-            driver.move_to_cell((0, 0), 2)
-        driver.rearm()
-        assert wait_for(lambda: driver.state().safety is SafetyState.NORMAL)
-        driver.move_to_cell((0, 0), 2)
-        assert driver.wait_until_arrived(5.0)
-    finally:
-        driver.close()
-
-
 def test_lost_feedback_is_reported(server, backend):
     driver, log = make_driver(server.address)
     driver.open(3.0)

@@ -65,17 +65,6 @@ def test_bad_parameters(context):
         resolve("toaster", "sim://")
 
 
-def test_device_lifecycle_is_idempotent(context):
-    device = create_device("vibrotactile", "sim://", context)
-    with pytest.raises(RuntimeError, match="not open"):
-        device.vibrate(["left_wrist"], 1.0)
-    with device:
-        assert device.is_open
-    device.close()
-    device.close()
-    assert not device.is_open
-
-
 def test_out_of_tree_plugin_is_discovered(tmp_path, monkeypatch, context):
     """A package that only declares an entry point in errloop.devices is picked up."""
     pkg = tmp_path / "acme_amp.py"

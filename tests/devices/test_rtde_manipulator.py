@@ -103,14 +103,13 @@ def test_watchdog_stops_the_arm_when_heartbeats_stop(sim):
         arm.close()
 
 
-def test_protective_stop_is_surfaced_and_must_be_unlocked(sim):
-    arm, log = _arm(sim, move_s=2.0)
+def test_protective_stop_pauses_the_program_and_unlock_waits_its_delay(sim):
+    """What the kit's protective-stop check leaves to the UR: the dashboard and the program."""
+    arm, _ = _arm(sim, move_s=2.0)
     try:
         arm.move_to_cell((1, 0))
         sim.protective_stop()
         arm.link.client.wait_for(lambda v: v["safety_mode"] == 3, 2)
-        assert arm.state().safety is SafetyState.PROTECTIVE_STOP
-        assert arm.wait_until_arrived(1)
         # the stop paused the program: like a real controller, it takes no command now
         arm.link.timeout = 0.5
         with pytest.raises(DeviceError, match="did not take command"):
@@ -123,15 +122,9 @@ def test_protective_stop_is_surfaced_and_must_be_unlocked(sim):
             arm.rearm()
         sim.unlock_delay = 0.0
         arm.rearm()  # unlocks, supersedes the command sent while paused, plays again
-        assert arm.state().safety is SafetyState.NORMAL
         assert arm.link.dashboard("programState").startswith("PLAYING")
-        arm.move_duration = 0.05
-        arm.move_to_cell((0, 1))
-        assert arm.wait_until_arrived(3)
     finally:
         arm.close()
-    conditions = [e.condition for e in log.of_type(DeviceCondition)]
-    assert conditions[:2] == ["protective_stop", "ok"]
 
 
 def test_emergency_stop_bits_are_the_emergency_state(sim):

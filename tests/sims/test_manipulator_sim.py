@@ -8,7 +8,6 @@ from errloop.core.runtime.clock import VirtualClock, WallClock
 from errloop.core.runtime.config import parse_config
 from errloop.core.runtime.events import (
     ArrivalEvent,
-    DeviceCondition,
     EventBus,
     EventLog,
     MovementOnset,
@@ -68,27 +67,6 @@ def test_config_grids_define_the_cells():
         assert device.wait_until_arrived(5.0)
         with pytest.raises(DeviceError, match="not a configured grid cell"):
             device.move_to_cell((1, 2))  # |x|+|y| = 3: not in a radius-2 diamond
-
-
-def test_protective_stop_needs_rearm():
-    device, clock, log = make()
-    with clock.participant():
-        device.open()
-        device.move_to_cell((2, 0), 1)
-        clock.sleep(0.5)
-        device.protective_stop("collision")
-        t = clock.now()
-        assert not device.wait_until_arrived(3.0)
-        assert clock.now() == t  # the waiter hears at once that this move is over
-        assert device.state().safety is SafetyState.PROTECTIVE_STOP
-        with pytest.raises(DeviceError, match="protective_stop.*rearm"):
-            device.move_to_cell((0, 0), 2)
-        device.rearm()
-        device.move_to_cell((0, 0), 2)
-        assert device.wait_until_arrived(5.0)
-    conditions = [e.condition for e in log.of_type(DeviceCondition)]
-    assert conditions == ["protective_stop", "ok"]
-    assert [e.trial for e in log.of_type(ArrivalEvent)] == [2]
 
 
 def test_lagging_joint_fault_delays_arrival():
