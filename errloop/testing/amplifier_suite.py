@@ -100,9 +100,7 @@ class AmplifierSuite(DeviceSuite):
         lost = bench.wait_for_condition(healthy=False, since=mark)
         bench.assert_near_now(lost.t, "the loss condition")
         self.drain(bench)  # samples that arrived before the loss
-        bench.rig.restore(amp)
+        self.restore_far_side(bench, lost)
         first = self.read_samples(bench, 1)[0]
         assert first.gap_before, "the first samples after a loss must say gap_before"
-        restored = bench.wait_for_condition(healthy=True, since=mark)
-        assert restored.t >= lost.t
         assert amp.stream_state is StreamState.OK

@@ -11,8 +11,10 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
+import pytest
+
 from errloop.core.runtime.events import DeviceCondition, Event, EventBus, EventLog
-from errloop.devices.base import Device
+from errloop.devices.base import Device, DeviceError
 from errloop.testing.rig import Rig
 
 __all__ = ["Bench", "condition_name"]
@@ -55,6 +57,12 @@ class Bench:
             took = self.clock.now() - t0
             bound = limit + self.rig.slack_s
             assert took <= bound, f"{what} took {took:.3f} s, more than its {bound:.3f} s"
+
+    @contextmanager
+    def refuses(self, limit: float, what: str) -> Iterator[None]:
+        """Assert that the block raises ``DeviceError`` within ``limit`` + the rig's slack."""
+        with self.timed(limit, what), pytest.raises(DeviceError):
+            yield
 
     def assert_near_now(self, t: float, what: str) -> None:
         now, tol = self.clock.now(), self.rig.clock_tolerance_s

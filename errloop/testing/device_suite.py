@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 
 import pytest
 
+from errloop.core.runtime.events import DeviceCondition
 from errloop.devices.base import DeviceClosedError, DeviceError
 from errloop.testing.bench import Bench
 from errloop.testing.rig import Rig
@@ -50,6 +51,22 @@ class DeviceSuite:
     def use(self, bench: Bench) -> Any:
         """One ordinary call of the device (a read, a move, a vibration)."""
         raise NotImplementedError
+
+    def lose_far_side(self, bench: Bench) -> DeviceCondition:
+        """Take the far side away; the loss condition the device publishes, on the clock."""
+        self.need(bench.rig, "lose", "restore")
+        mark = bench.mark()
+        bench.rig.lose(bench.device)
+        lost = bench.wait_for_condition(healthy=False, since=mark)
+        bench.assert_near_now(lost.t, "the loss condition")
+        return lost
+
+    def restore_far_side(self, bench: Bench, lost: DeviceCondition) -> DeviceCondition:
+        """Bring the far side back; the "ok" the device publishes after ``lost``."""
+        bench.rig.restore(bench.device)
+        restored = bench.wait_for_condition(healthy=True, since=bench.after(lost))
+        assert restored.t >= lost.t
+        return restored
 
     def opened(self, bench: Bench) -> Bench:
         with bench.timed(bench.rig.open_timeout_s, "open"):

@@ -79,8 +79,7 @@ class ManipulatorSuite(DeviceSuite):
         with bench.timed(SHORT_WAIT_S, "wait_until_arrived after a protective stop"):
             arm.wait_until_arrived(SHORT_WAIT_S)
         assert not bench.events(ArrivalEvent, since=mark), "a stopped move must not arrive"
-        with bench.timed(bench.rig.call_timeout_s, "a move while protective-stopped"), \
-                pytest.raises(DeviceError):
+        with bench.refuses(bench.rig.call_timeout_s, "a move while protective-stopped"):
             arm.move_to_cell(other, 2)
         arm.rearm()
         bench.poll_until(lambda: arm.state().safety is SafetyState.NORMAL,
@@ -92,17 +91,12 @@ class ManipulatorSuite(DeviceSuite):
         bench = errloop_bench
         self.need(bench.rig, "lose", "restore")
         arm: Manipulator = self.opened(bench).device  # type: ignore[assignment]
-        mark = bench.mark()
-        bench.rig.lose(arm)
-        lost = bench.wait_for_condition(healthy=False, since=mark)
-        bench.assert_near_now(lost.t, "the loss condition")
+        lost = self.lose_far_side(bench)
         bench.poll_until(lambda: arm.state().safety is SafetyState.LINK_LOST,
                          "state().safety is LINK_LOST while the link is down")
         with bench.timed(SHORT_WAIT_S, "wait_until_arrived on a lost link"):
             arm.wait_until_arrived(SHORT_WAIT_S)
-        bench.rig.restore(arm)
-        restored = bench.wait_for_condition(healthy=True, since=bench.after(lost))
-        assert restored.t >= lost.t
+        self.restore_far_side(bench, lost)
         bench.poll_until(lambda: arm.state().safety is SafetyState.NORMAL,
                          "state().safety is NORMAL after the link came back")
         self.move(bench, bench.rig.cells[0], 1)

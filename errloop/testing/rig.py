@@ -104,7 +104,7 @@ class Rig:
         if not absent:
             return None
         wanted = "; ".join(f"{h}(): {FAULT_HOOKS[h]}" for h in absent)
-        return f"{type(self).__name__} does not provide {wanted}"
+        return f"{self!r} does not provide {wanted}"
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.kind})"

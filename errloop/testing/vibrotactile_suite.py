@@ -73,8 +73,7 @@ class VibrotactileSuite(DeviceSuite):
         cuffs = self.opened(bench).device
         mark = bench.mark()
         bench.rig.silence(cuffs)
-        with bench.timed(bench.rig.call_timeout_s, "vibrate to a silent controller"), \
-                pytest.raises(DeviceError):
+        with bench.refuses(bench.rig.call_timeout_s, "vibrate to a silent controller"):
             cuffs.vibrate([cuffs.sites[0]], DURATIONS_S[0])
         bench.rig.resume(cuffs)
         lost = bench.find(DeviceCondition, lambda e: condition_name(e) != "ok", since=mark)
@@ -94,16 +93,10 @@ class VibrotactileSuite(DeviceSuite):
         bench = errloop_bench
         self.need(bench.rig, "lose", "restore")
         cuffs = self.opened(bench).device
-        mark = bench.mark()
-        bench.rig.lose(cuffs)
-        lost = bench.wait_for_condition(healthy=False, since=mark)
-        bench.assert_near_now(lost.t, "the loss condition")
-        with bench.timed(bench.rig.call_timeout_s, "vibrate on a lost link"), \
-                pytest.raises(DeviceError):
+        lost = self.lose_far_side(bench)
+        with bench.refuses(bench.rig.call_timeout_s, "vibrate on a lost link"):
             cuffs.vibrate([cuffs.sites[0]], DURATIONS_S[0])
-        bench.rig.restore(cuffs)
-        restored = bench.wait_for_condition(healthy=True, since=bench.after(lost))
-        assert restored.t >= lost.t
+        self.restore_far_side(bench, lost)
         mark = bench.mark()
         cuffs.vibrate([cuffs.sites[0]], DURATIONS_S[0], trial=7)
         self.started(bench, 7, mark)

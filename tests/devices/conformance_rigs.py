@@ -196,6 +196,14 @@ class URControllerRig(Rig):
     def protective_stop(self, device: Device) -> None:
         self.sim.protective_stop()
 
+    def lose(self, device: Device) -> None:
+        self._ports = (self.sim.host, self.sim.port, self.sim.dashboard_port)
+        self.sim.close()
+
+    def restore(self, device: Device) -> None:
+        host, port, dashboard = self._ports
+        self.sim = controller(host, port, dashboard_port=dashboard, unlock_delay=0.0)
+
 
 class CuffRig(Rig):
     """serial:// over a pty or can:// on python-can's virtual bus, against the emulator."""
