@@ -347,6 +347,9 @@ class UR5RTDE(Manipulator):
             log.warning("%s: stop on close not taken: %s", self.name, exc)
         finally:
             self.link.close()
+            with self._lock:  # the STOP ended a pending move: a reopened arm may move again
+                self._pending = None
+            self._arrived.set()
 
     # ----------------------------------------------------------------- motion
 

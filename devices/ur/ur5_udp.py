@@ -216,6 +216,7 @@ class UR5UDPManipulator(Manipulator):
             log.warning("%s: stop on close failed: %s", self.name, exc)
         finally:
             self._shutdown()
+            self._abort_move()  # the STOP (or the server's watchdog) ends a pending move
 
     def _shutdown(self) -> None:
         self._stopping.set()

@@ -96,6 +96,8 @@ class ManipulatorSuite(DeviceSuite):
                          "state().safety is LINK_LOST while the link is down")
         with bench.timed(SHORT_WAIT_S, "wait_until_arrived on a lost link"):
             arm.wait_until_arrived(SHORT_WAIT_S)
+        with bench.refuses(bench.rig.call_timeout_s, "a move on a lost link"):
+            arm.move_to_cell(bench.rig.cells[0], 1)
         self.restore_far_side(bench, lost)
         bench.poll_until(lambda: arm.state().safety is SafetyState.NORMAL,
                          "state().safety is NORMAL after the link came back")

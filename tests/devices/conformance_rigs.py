@@ -156,7 +156,9 @@ class RobotServerRig(Rig):
 
     def url(self) -> str:
         host, port = self.proxy.address
-        return f"ur5+udp://{host}:{port}?key={self.key}&move_s=0.4"
+        # heartbeats every 20 ms: a loaded machine must starve the link for 250 ms (12 in a
+        # row) before the server's watchdog stops the arm
+        return f"ur5+udp://{host}:{port}?key={self.key}&move_s=0.4&heartbeat_ms=20"
 
     def stop(self) -> None:
         self.proxy.close()

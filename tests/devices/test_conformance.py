@@ -1,6 +1,6 @@
 """The conformance kit (errloop.testing) over every registered scheme, each against its emulator.
 
-A check a driver does not pass yet is marked xfail here with the reason.
+Checks a rig cannot provoke (no fault hook) skip, naming the hook.
 """
 
 from __future__ import annotations
@@ -54,23 +54,8 @@ def rig_params(kind: str) -> list:
             for (k, scheme) in RIGS if k == kind]
 
 
-#: (scheme of a kind, check) -> why the driver fails it today; strict unless it is a race.
-XFAIL: dict[tuple[tuple[str, str], str], tuple[str, bool]] = {
-    (("manipulator", "ur5+udp"), "test_reopens_after_close"): (
-        "ur5+udp: close() during a move keeps the move pending, so after open() again "
-        "move_to_cell raises 'commanded while still moving'", True),
-    (("manipulator", "ur5+udp"), "test_link_loss_and_recovery_are_published"): (
-        "ur5+udp: after the link comes back the server's late watchdog-stop report "
-        "(link_lost 'the robot server's watchdog stopped the arm', then ok) aborts the first "
-        "move commanded after the first 'ok'", False),
-}
-
-
 @pytest.fixture
 def errloop_rig(request, tmp_path):
-    known = XFAIL.get((request.param, request.node.originalname))
-    if known:
-        request.applymarker(pytest.mark.xfail(reason=known[0], strict=known[1]))
     return RIGS[request.param](tmp_path)
 
 
