@@ -45,7 +45,8 @@ READ_S = 0.02
 
 class BoardAmplifier(Amplifier):
     scheme = "boardamp"
-    summary = "BoardAmp-8 serial EEG board (example plugin)"
+    summary = ("BoardAmp-8 serial EEG board, example plugin "
+               "(boardamp:///dev/ttyUSB0?baud=115200&stall_s=0.5&retry_s=0.2)")
 
     def __init__(self, context: DeviceContext, port: str, baud: int = 115200,
                  stall_s: float = 0.5, retry_s: float = 0.2) -> None:
