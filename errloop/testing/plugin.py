@@ -3,7 +3,7 @@
 It adds ``--errloop-device [KIND=]URL`` — the suite of that device's kind runs against a
 device whose far side is already there (hardware, an emulator started by hand) — and the
 ``errloop_rig`` fixture that option fills. A test module that defines its own ``errloop_rig``
-fixture overrides it (see :mod:`errloop.testing`).
+fixture overrides it (see :mod:`errloop.testing`). ``pytest -p no:errloop`` leaves it out.
 """
 
 from __future__ import annotations
