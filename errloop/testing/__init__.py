@@ -17,7 +17,8 @@ One suite per device kind, each a test class to subclass:
   map to their sites; unknown sites refused before sending; a silent controller or a lost
   link makes ``vibrate`` raise within its timeout, and the recovery is published.
 - :class:`CameraSuite`: RGB ``uint8`` frames of the stated resolution, index and time
-  increasing, stamped near ``clock.now()``; ``read`` on a silent camera raises
+  increasing, stamped on the session clock (never ahead of ``clock.now()``, at most the rig's
+  ``frame_age_s`` behind: the driver's queue); ``read`` on a silent camera raises
   ``TimeoutError`` within its timeout.
 
 A suite takes its device from an ``errloop_rig`` fixture: a :class:`Rig` saying how to build

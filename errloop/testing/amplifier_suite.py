@@ -42,9 +42,9 @@ class AmplifierSuite(DeviceSuite):
 
     @staticmethod
     def drain(bench: Bench) -> None:
-        """Read what is buffered until a read comes back empty."""
-        deadline = bench.clock.now() + bench.rig.detect_s
-        while len(bench.device.read(0.05)):
+        """Read what is still in flight until nothing came for the rig's ``call_timeout_s``."""
+        deadline = bench.clock.now() + bench.rig.detect_s + bench.rig.call_timeout_s
+        while len(bench.device.read(bench.rig.call_timeout_s)):
             assert bench.clock.now() < deadline, "the amplifier kept delivering samples"
 
     def test_names_its_channels_and_rate(self, errloop_bench):
@@ -81,7 +81,7 @@ class AmplifierSuite(DeviceSuite):
         for timeout in SILENT_READS_S:
             with bench.timed(timeout, f"read(timeout={timeout}) on a silent stream"):
                 chunk = bench.device.read(timeout)
-            assert len(chunk) == 0
+            assert len(chunk) == 0, f"a silent stream gave {len(chunk)} samples"
         bench.rig.resume(bench.device)
         self.read_samples(bench, 1)
 

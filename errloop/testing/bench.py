@@ -64,10 +64,12 @@ class Bench:
         with self.timed(limit, what), pytest.raises(DeviceError):
             yield
 
-    def assert_near_now(self, t: float, what: str) -> None:
+    def assert_near_now(self, t: float, what: str, age: float = 0.0) -> None:
+        """``t`` is on the session clock: within the tolerance of now, or ``age`` older."""
         now, tol = self.clock.now(), self.rig.clock_tolerance_s
-        assert now - tol <= t <= now + tol, (
-            f"{what} at {t:.4f} is not on the session clock (now {now:.4f}, tolerance {tol} s)")
+        assert now - tol - age <= t <= now + tol, (
+            f"{what} at {t:.4f} is not on the session clock (now {now:.4f}, tolerance {tol} s"
+            f"{f', {age} s old at most' if age else ''})")
 
     # ----------------------------------------------------------------------- waiting
 

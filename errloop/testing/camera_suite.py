@@ -33,7 +33,8 @@ class CameraSuite(DeviceSuite):
         for _ in range(bench.rig.frames):
             with bench.timed(bench.rig.call_timeout_s, "read"):
                 frames.append(cam.read(bench.rig.call_timeout_s))
-            bench.assert_near_now(frames[-1].t, f"frame {frames[-1].index}")
+            bench.assert_near_now(frames[-1].t, f"frame {frames[-1].index}",
+                                  age=bench.rig.frame_age_s)
         for frame in frames:
             assert frame.image.shape == (height, width, 3) and frame.image.dtype == np.uint8
             assert frame.t >= opened_at - bench.rig.clock_tolerance_s

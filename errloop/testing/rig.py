@@ -59,6 +59,8 @@ class Rig:
     max_ack_latency_s: float = 0.25
     #: Cameras: how many frames the frame checks read.
     frames: int = 5
+    #: Cameras: how old a frame may be when read (the driver's queue depth over its rate).
+    frame_age_s: float = 1.0
 
     def url(self) -> str:
         """The device URL (called after :meth:`start`, so it may name a port just opened)."""

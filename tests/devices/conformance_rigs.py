@@ -61,6 +61,7 @@ class LSLRig(Rig):
     """An LSL outlet on loopback fed in real time by a thread; lost = outlet closed."""
 
     kind = "amplifier"
+    call_timeout_s = 0.5  # the URL's stall_s
 
     def start(self) -> None:
         self.name = f"errloop-kit-{uuid.uuid4().hex[:10]}"
