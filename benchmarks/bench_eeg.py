@@ -1,8 +1,13 @@
 """Synthetic EEG throughput and LSL end-to-end latency (ours next to mne-lsl's StreamLSL).
 
-Latency: a sample's LSL timestamp is the local_clock time it was pushed; it counts as
-available when a reader's ``read``/``get_data`` returns it. Both readers read the same
-stream at the same time.
+Latency: the outlet pushes 8-sample chunks stamped as an amplifier would, each sample at its
+acquisition time, so a chunk's first sample is 7/256 s older than the push. "Push ->
+available" is measured per sample, from the push of its chunk to the moment a reader's
+``read``/``get_data`` returned it. The age of the newest sample at each read (now - its
+stamp) is shown too: it adds the 27 ms of acquisition age whenever a read ends on the first
+sample of a chunk, which a reader that wakes on the first sample does (ours), and one that
+polls every millisecond seldom does (mne-lsl). Both readers read the same stream at the same
+time.
 """
 
 from __future__ import annotations
@@ -60,8 +65,9 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
     outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
     ours = LSLAmplifier(DeviceContext(WallClock(), EventBus()), stream_name=name)
     theirs = StreamLSL(bufsize=5, name=name, source_id=name)
-    ours_lat: list[float] = []
-    theirs_lat: list[float] = []
+    pushed: list[float] = []  # each chunk's push time = its last sample's stamp
+    ours_seen: list[tuple[float, np.ndarray]] = []  # (when read returned, stamps it returned)
+    theirs_seen: list[tuple[float, np.ndarray]] = []
     stop = threading.Event()
     try:
         ours.open(5.0)
@@ -72,7 +78,7 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
             while not stop.is_set():
                 c = ours.read(0.2)
                 if len(c):
-                    ours_lat.append(pylsl.local_clock() - (c.timestamps[-1] - ours.clock_offset))
+                    ours_seen.append((pylsl.local_clock(), c.timestamps - ours.clock_offset))
 
         def push() -> None:
             data = np.zeros((chunk, 16), dtype=np.float32)
@@ -81,6 +87,7 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
                 next_t += chunk / FS
                 stop.wait(max(0.0, next_t - time.monotonic()))
                 now = pylsl.local_clock()
+                pushed.append(now)
                 outlet.push(data, now - (chunk - 1 - np.arange(chunk)) / FS)
 
         threads = [threading.Thread(target=f, daemon=True) for f in (read_ours, push)]
@@ -93,8 +100,8 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
                 _, ts = theirs.get_data(winsize=0.2)
                 seen = pylsl.local_clock()
                 if len(ts) and ts[-1] > last:
+                    theirs_seen.append((seen, ts[ts > last]))
                     last = ts[-1]
-                    theirs_lat.append(seen - ts[-1])
             time.sleep(0.0005)
         stop.set()
         for t in threads:
@@ -103,15 +110,29 @@ def _latency(seconds: float = 10.0, chunk: int = 8) -> list[tuple[str, str]]:
         ours.close()
         theirs.disconnect()
         outlet.close()
+    push_times = np.asarray(pushed)
 
-    def fmt(x: list[float]) -> str:
-        ms = np.asarray(x) * 1e3
+    def per_sample(seen: list[tuple[float, np.ndarray]]) -> np.ndarray:
+        """Available minus pushed, for every sample read (its chunk was pushed at the
+        first push time at or after its stamp)."""
+        lat = [t - push_times[np.searchsorted(push_times, stamps - 1e-3)] for t, stamps in seen]
+        return np.concatenate(lat)
+
+    def newest_age(seen: list[tuple[float, np.ndarray]]) -> np.ndarray:
+        return np.asarray([t - stamps[-1] for t, stamps in seen])
+
+    def fmt(x: np.ndarray) -> str:
+        ms = x * 1e3
         return f"{np.percentile(ms, 50):.2f} / {np.percentile(ms, 99):.2f} ms (n={len(ms)})"
 
-    return [(f"LSL push -> available, p50 / p99, errloop LSLAmplifier ({chunk}-sample chunks)",
-             fmt(ours_lat)),
-            ("LSL push -> available, p50 / p99, mne-lsl StreamLSL (acquisition_delay 1 ms)",
-             fmt(theirs_lat))]
+    return [(f"LSL push -> available per sample, p50 / p99, errloop LSLAmplifier "
+             f"({chunk}-sample chunks)", fmt(per_sample(ours_seen))),
+            ("LSL push -> available per sample, p50 / p99, mne-lsl StreamLSL "
+             "(acquisition_delay 1 ms)", fmt(per_sample(theirs_seen))),
+            ("age of the newest sample at each read, p50 / p99, errloop LSLAmplifier",
+             fmt(newest_age(ours_seen))),
+            ("age of the newest sample at each read, p50 / p99, mne-lsl StreamLSL",
+             fmt(newest_age(theirs_seen)))]
 
 
 def main() -> None:

@@ -73,6 +73,8 @@ def _stream_units(info: pylsl.StreamInfo) -> set[str]:
 
 class LSLAmplifier(Amplifier):
     scheme = "lsl"
+    #: How often the pull thread records liblsl's current clock offset estimate, seconds.
+    offset_refresh_s = 5.0
     summary = ("EEG from a Lab Streaming Layer stream "
                "(lsl://?name=...&type=EEG&source_id=...&channels=Fz,...&rate=256)")
 
@@ -278,7 +280,7 @@ class LSLAmplifier(Amplifier):
         n_ch = len(self._channels)
         max_chunk = max(1, int(self._rate * 0.1))
         last_data = time.monotonic()
-        next_offset = last_data + 5.0
+        next_offset = last_data + self.offset_refresh_s
         next_search = 0.0
         while not self._stop.is_set():
             now = time.monotonic()
@@ -305,8 +307,10 @@ class LSLAmplifier(Amplifier):
             elif now - last_data > self.stall_s and self._state is StreamState.OK:
                 self._lost(f"no samples for {self.stall_s:g} s")
             if now >= next_offset and self._inlet is not None:
-                next_offset = now + 5.0
-                self._measure_offset(self._inlet, timeout=0.2)
+                next_offset = now + self.offset_refresh_s
+                # liblsl refreshes the estimate on its own thread: read it, never wait for it
+                # here, where a wait would hold back the samples behind it
+                self._measure_offset(self._inlet, timeout=0.0)
 
     def _lost(self, detail: str) -> None:
         if self._state is StreamState.LOST:

@@ -79,6 +79,31 @@ def test_round_trip_loses_and_duplicates_nothing_and_keeps_timestamps(ctx):
         outlet.close()
 
 
+def test_the_clock_offset_is_refreshed_while_samples_flow(ctx):
+    context, _ = ctx
+    name = _name()
+    outlet = EEGOutlet(name, PAPER_MONTAGE, FS, source_id=name)
+    amp = LSLAmplifier(context, stream_name=name, source_id=name)
+    amp.offset_refresh_s = 0.1
+    stop = threading.Event()
+    try:
+        amp.open(5.0)
+        assert outlet.wait_for_consumers(5.0)
+        pusher = _pusher(outlet, 0, stop)
+        deadline = time.monotonic() + 10.0
+        while len(amp.clock_offsets) < 4 and time.monotonic() < deadline:
+            amp.read(0.1)
+        offsets = amp.clock_offsets
+        assert len(offsets) >= 4, offsets
+        assert all(b.t > a.t for a, b in zip(offsets, offsets[1:], strict=False))
+        assert all(abs(o.offset) < 0.01 for o in offsets)  # same host: ~0
+    finally:
+        stop.set()
+        amp.close()
+        outlet.close()
+    pusher.join(2)
+
+
 def test_wrong_montage_is_a_clear_error(ctx):
     context, _ = ctx
     name = _name()
