@@ -210,6 +210,18 @@ class Manipulator(Device):
 
     kind = "manipulator"
 
+    @staticmethod
+    def move_duration_param(url: DeviceURL, context: DeviceContext) -> float:
+        """Seconds per move: the URL's ``move_s``, by default the session's
+        ``feedback.move_duration_s`` (1 s without a session), so one setting moves every
+        driver alike."""
+        config = context.config
+        default = config.feedback.move_duration_s if config is not None else 1.0
+        move = url.param("move_s", float, default)
+        if not 0.05 <= move <= 10:
+            raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
+        return move
+
     @abstractmethod
     def move_to_cell(self, cell: tuple[int, int], trial: int = 0) -> None:
         """Start moving to a configured grid cell; returns once the command is accepted."""

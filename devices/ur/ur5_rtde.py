@@ -313,9 +313,7 @@ class UR5RTDE(Manipulator):
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
         url.check_params({"move_s", "frequency", "dashboard_port", "timeout"})
         host, port = url.require_host(30004)
-        move = url.param("move_s", float, 1.0)
-        if not 0.05 <= move <= 10:
-            raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
+        move = cls.move_duration_param(url, context)
         frequency = url.param("frequency", float, 0.0) or None
         if frequency is not None and not MIN_FREQUENCY <= frequency <= 500:
             raise url.error(

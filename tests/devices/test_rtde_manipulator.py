@@ -321,3 +321,34 @@ def test_cb_series_controller_at_125_hz_moves_and_stamps_events_on_the_session_c
             arm.close()
     finally:
         sim.close()
+
+
+def test_the_session_move_duration_sets_how_long_a_move_takes():
+    from errloop.core.runtime.config import parse_config
+
+    rng = random.Random(13)
+    for duration in sorted(rng.uniform(0.2, 1.2) for _ in range(3)):
+        config = parse_config(f"[feedback]\nmove_duration_s = {duration}\n")
+        context = DeviceContext(WallClock(), EventBus(), config=config)
+        sim = controller()  # a fresh program each time: no watchdog stop left by the last arm
+        try:
+            url = f"ur5+rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}"
+            arm = create_device("manipulator", url, context)
+            assert arm.move_duration == duration
+            arm.space = sim.backend.space
+            log = EventLog(context.bus)
+            arm.open(timeout=5)
+            try:
+                for cell in ((1, 0), (0, 0)):
+                    arm.move_to_cell(cell)
+                    assert arm.wait_until_arrived(5)
+            finally:
+                arm.close()
+        finally:
+            sim.close()
+        onsets, arrivals = log.of_type(MovementOnset), log.of_type(ArrivalEvent)
+        assert len(onsets) == len(arrivals) == 2
+        for onset, arrival in zip(onsets, arrivals, strict=True):
+            # on the controller's own clock: the move runs its planned time, less the slow
+            # first milliseconds before the joints pass the onset speed
+            assert duration * 0.85 < arrival.t - onset.t < duration * 1.05 + 0.01
