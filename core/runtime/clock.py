@@ -252,11 +252,11 @@ class _VirtualEvent:
         self._flag = False
 
     def set(self) -> None:
-        with self._clock._cond:
+        with self._clock._lock:
             self._flag = True
 
     def clear(self) -> None:
-        with self._clock._cond:
+        with self._clock._lock:
             self._flag = False
 
     def is_set(self) -> bool:
@@ -267,6 +267,7 @@ class _VirtualEvent:
 class _Participant:
     name: str
     order: int
+    wake: threading.Condition  # notified when it gets the baton or is aborted, never else
     deadline: float | None = None  # None: not waiting on time
     event: _VirtualEvent | None = None
     waiting: bool = False
@@ -282,13 +283,18 @@ class VirtualClock(Clock):
     scheduler hands the baton to the participant whose event is set (first to wait
     first), else runs due timers and advances time to the earliest deadline. If nobody
     can ever wake up, every participant gets a :class:`DeadlockError`.
+
+    The scheduler runs on the thread that gives the baton up, timers included, and wakes
+    only the thread that receives it (each participant waits on a condition of its own):
+    a participant whose own deadline comes first keeps running without a thread switch,
+    and the others sleep through it.
     """
 
     realtime = False
 
     def __init__(self, start: float = 0.0) -> None:
         self._now = float(start)
-        self._cond = threading.Condition(threading.RLock())
+        self._lock = threading.RLock()  # re-entrant: timer callbacks set events
         self._participants: dict[int, _Participant] = {}  # by thread ident
         self._pending: dict[str, _Participant] = {}  # spawned, thread not yet started
         self._active: _Participant | None = None
@@ -320,7 +326,7 @@ class VirtualClock(Clock):
         return self._block(deadline=deadline, event=event)
 
     def call_at(self, t: float, callback: Callable[[], None]) -> None:
-        with self._cond:
+        with self._lock:
             heapq.heappush(self._timers, (max(t, self._now), next(self._seq), callback))
 
     def check(self) -> None:
@@ -331,18 +337,18 @@ class VirtualClock(Clock):
 
     def spawn(self, target: Callable[[], Any], name: str) -> Task:
         task = Task(name, self.new_event())
-        with self._cond:
-            p = _Participant(name=name, order=next(self._order))
+        with self._lock:
+            p = self._new_participant(name)
             self._enqueue_runnable(p)
             self._pending[name + f"#{p.order}"] = p
         key = name + f"#{p.order}"
 
         def run() -> None:
-            with self._cond:
+            with self._lock:
                 p = self._pending.pop(key)
                 self._participants[threading.get_ident()] = p
             try:
-                with self._cond:
+                with self._lock:
                     if self._active is None:
                         self._schedule()
                     self._await_baton(p)
@@ -358,22 +364,26 @@ class VirtualClock(Clock):
     @contextmanager
     def participant(self, name: str = "main") -> Iterator[None]:
         ident = threading.get_ident()
-        with self._cond:
+        with self._lock:
             if ident in self._participants:
                 raise RuntimeError("this thread is already a participant of the clock")
-            p = _Participant(name=name, order=next(self._order))
+            p = self._new_participant(name)
             self._participants[ident] = p
             self._enqueue_runnable(p)
             if self._active is None:
                 self._schedule()
         try:
-            with self._cond:
+            with self._lock:
                 self._await_baton(p)
             yield
         finally:
             self._leave()
 
     # -- scheduling -------------------------------------------------------------------
+
+    def _new_participant(self, name: str) -> _Participant:
+        return _Participant(name=name, order=next(self._order),
+                            wake=threading.Condition(self._lock))
 
     def _me(self) -> _Participant:
         p = self._participants.get(threading.get_ident())
@@ -391,7 +401,7 @@ class VirtualClock(Clock):
         p.waiting, p.deadline, p.event, p.ticket = True, self._now, None, next(self._seq)
 
     def _block(self, deadline: float | None, event: _VirtualEvent | None) -> bool:
-        with self._cond:
+        with self._lock:
             me = self._me()
             if self._active is not me:
                 raise RuntimeError(f"participant {me.name!r} runs without holding the baton")
@@ -409,7 +419,7 @@ class VirtualClock(Clock):
     def _await_baton(self, me: _Participant) -> None:
         try:
             while self._active is not me and me.aborted is None:
-                self._cond.wait()
+                me.wake.wait()
         except BaseException:  # Ctrl-C while waiting: take the baton back, then raise
             self._reclaim_baton(me)
             raise
@@ -428,12 +438,12 @@ class VirtualClock(Clock):
             me.deadline, me.event, me.ticket = self._now, None, -1
         if self._active is None:
             self._schedule()
-        self._cond.notify_all()  # in case the interrupt cut a hand-over short
+        self._wake_all()  # in case the interrupt cut a hand-over short
         while self._active is not me and me.aborted is None:
-            self._cond.wait()
+            me.wake.wait()
 
     def _leave(self) -> None:
-        with self._cond:
+        with self._lock:
             me = self._participants.pop(threading.get_ident(), None)
             if me is not None and self._active is me:
                 self._active = None
@@ -474,11 +484,15 @@ class VirtualClock(Clock):
     def _hand_to(self, p: _Participant) -> None:
         p.waiting, p.deadline, p.event = False, None, None
         self._active = p
-        self._cond.notify_all()
+        p.wake.notify()
 
     def _abort_all(self, error: BaseException) -> None:
         for p in self._all():
             if p.waiting:
                 p.aborted = error
                 p.waiting = False
-        self._cond.notify_all()
+        self._wake_all()
+
+    def _wake_all(self) -> None:
+        for p in self._all():
+            p.wake.notify()
