@@ -1,12 +1,15 @@
-"""Shared pieces of the RTDE tests: per-test loopback addresses and a fast MuJoCo controller."""
+"""Shared pieces of the RTDE tests: per-test loopback addresses, a fast MuJoCo controller and
+the ``sim`` fixture (import it into a test module to use it)."""
 
 from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import pytest
 
 from errloop.core.robot.task_space import TaskSpace
 from errloop.sims.emulators.ur_controller import SimURController, mujoco_controller
@@ -31,3 +34,11 @@ def controller(host: str | None = None, port: int = 0, **options: Any) -> SimURC
     options.setdefault("unlock_delay", 0.2)
     options.setdefault("space", fast_space())
     return mujoco_controller(host or loopback_host(), port, **options).start()
+
+
+@pytest.fixture
+def sim() -> Iterator[SimURController]:
+    """A started controller on a loopback address of its own, closed after the test."""
+    ctrl = controller()
+    yield ctrl
+    ctrl.close()

@@ -10,6 +10,10 @@ by another client ``IN_USE``, a name list may end with a comma, recipes are numb
 in setup order, each request gets exactly one reply, input data packages apply with or
 without a start, the output rate is capped by the controller series, and a client that stops
 reading is dropped instead of buffered forever.
+
+This module holds the controller itself: lifecycle, control loop, robot state, safety and the
+sockets. Its jobs live next to it: the RTDE sessions (:mod:`.ur_rtde_sessions`), the programs
+and the scripts clients send (:mod:`.ur_programs`), the dashboard server (:mod:`.ur_dashboard`).
 """
 
 from __future__ import annotations
@@ -18,7 +22,6 @@ import logging
 import selectors
 import socket
 import threading
-from dataclasses import dataclass, field
 from typing import Any, Self
 
 import numpy as np
@@ -31,39 +34,24 @@ from errloop.devices.ur import ur5_program as prog
 from errloop.devices.ur.rtde_protocol import (
     INPUT_VARIABLES,
     OUTPUT_VARIABLES,
-    PROTOCOL_VERSION,
-    FrameReader,
-    Packet,
     PacketType,
-    Recipe,
-    RTDEProtocolError,
     SafetyMode,
-    decode_protocol_request,
-    decode_setup_inputs_request,
-    decode_setup_outputs_request,
-    decode_text_message,
-    encode_accepted,
     encode_packet,
-    encode_setup_reply,
     encode_text_message,
-    encode_version_reply,
-    expect_size,
-    types_for,
 )
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
-from errloop.sims.emulators.ur_dashboard import BUILD_DATES, ROBOT_MODES, dashboard_reply
+from errloop.sims.emulators.ur_connections import ClientConn, unregister
+from errloop.sims.emulators.ur_dashboard import BUILD_DATES, ROBOT_MODES, DashboardServer
 from errloop.sims.emulators.ur_primary import (
     PRIMARY_RATE,
     RobotSnapshot,
     realtime_package,
     robot_state_package,
-    runtime_exception_message,
-    script_complete,
     version_message,
 )
-from errloop.sims.emulators.ur_primary import text_message as primary_text_message
+from errloop.sims.emulators.ur_programs import SCRIPT_QUIET_S, ProgramHost
+from errloop.sims.emulators.ur_rtde_sessions import RTDESessions, default_value
 from errloop.sims.emulators.ur_script_program import ProgramState, ScriptProgram
-from errloop.sims.emulators.urscript import ScriptSyntaxError
 
 __all__ = ["SERIES_VERSIONS", "SimURController", "mujoco_controller"]
 
@@ -77,10 +65,6 @@ SERIES_VERSIONS: dict[str, tuple[tuple[int, int, int, int], float]] = {
 
 _JOINT_MODE_RUNNING = 253
 _RUNTIME_STATE = {ProgramState.STOPPED: 1, ProgramState.PLAYING: 2, ProgramState.PAUSED: 4}
-_REQUEST_LIMIT = 8192  # no client request is longer than a full variable list
-#: A program sent to a client interface runs when it is complete and no bytes came for this long.
-SCRIPT_QUIET_S = 0.02
-MAX_SCRIPT_BYTES = 1 << 20
 
 _SAFETY = {
     SafetyState.NORMAL: (SafetyMode.NORMAL, 1 << SafetyMode.BIT_NORMAL),
@@ -97,40 +81,7 @@ _SAFETY = {
 }
 
 
-def _default(kind: str) -> Any:
-    return {"VECTOR3D": (0.0,) * 3, "VECTOR6D": (0.0,) * 6}.get(
-        kind, (0,) * 6 if kind.startswith("VECTOR6") else (0.0 if kind == "DOUBLE" else 0)
-    )
-
-
-@dataclass
-class _OutputStream:
-    recipe: Recipe
-    frequency: float
-    credit: float = 0.0
-
-
-@dataclass(eq=False)
-class _Conn:
-    sock: socket.socket
-    peer: str
-    reader: FrameReader = field(default_factory=lambda: FrameReader(_REQUEST_LIMIT))
-    outputs: dict[int, _OutputStream] = field(default_factory=dict)
-    inputs: dict[int, Recipe] = field(default_factory=dict)
-    next_output_id: int = 1
-    next_input_id: int = 1
-    version_ok: bool = False
-    started: bool = False
-    pending: bytearray = field(default_factory=bytearray)
-    closed: bool = False
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    #: "rtde", or the client interface ("primary", "secondary", "realtime") it came in on.
-    kind: str = "rtde"
-    script: bytearray = field(default_factory=bytearray)  # program text being received
-    script_at: float = 0.0  # clock time of its last bytes
-
-
-class SimURController:
+class SimURController(RTDESessions, ProgramHost, DashboardServer):
     """RTDE server (``host:port``, 30004 by default) plus dashboard server on a MuJoCo arm.
 
     ``program_running=True`` starts with ``errloop_rtde.urscript`` loaded and playing;
@@ -178,11 +129,11 @@ class SimURController:
             "primary": primary_port, "secondary": secondary_port, "realtime": realtime_port
         }  # fmt: skip
         self._lock = threading.RLock()
-        self._conns: list[_Conn] = []
-        self._input_owner: dict[str, _Conn] = {}
-        self.inputs: dict[str, Any] = {n: _default(k) for n, k in INPUT_VARIABLES.items()}
+        self._conns: list[ClientConn] = []
+        self._input_owner: dict[str, ClientConn] = {}
+        self.inputs: dict[str, Any] = {n: default_value(k) for n, k in INPUT_VARIABLES.items()}
         self.registers: dict[str, Any] = {
-            n: _default(k) for n, k in OUTPUT_VARIABLES.items() if n.startswith("output_")
+            n: default_value(k) for n, k in OUTPUT_VARIABLES.items() if n.startswith("output_")
         }
         self._written_at: dict[str, float] = {}
         self._next_primary = 0.0
@@ -295,43 +246,7 @@ class SimURController:
         with self._lock:
             return len(self._conns)
 
-    # -------------------------------------------------------------------- programs
-
-    @property
-    def program_running(self) -> bool:
-        program = self.program
-        return program is not None and program.state is ProgramState.PLAYING
-
-    def load_program(self, source: str, name: str) -> ScriptProgram:
-        """Replace the running program and play the new one (raises on a syntax error)."""
-        program = ScriptProgram(
-            source,
-            name,
-            self.backend,
-            self.inputs,
-            self.registers,
-            1.0 / self.rate,
-            written_at=lambda n: self._written_at.get(n, 0.0),
-            on_message=self._program_message,
-        )
-        with self._lock:
-            if self.program is not None:
-                self.program.stop()
-            self.program = program
-        return program
-
-    def load_named_program(self, name: str) -> ScriptProgram:
-        """The dashboard's ``load``: a program of :attr:`programs` (FileNotFoundError)."""
-        if name not in self.programs:
-            raise FileNotFoundError(name)
-        program = self.load_program(self.programs[name], name.rsplit(".", 1)[0])
-        program.pause()  # loaded, not yet playing
-        return program
-
-    def reload_program(self) -> ScriptProgram:
-        """``play`` after a program ended starts it again from the top."""
-        assert self.program is not None
-        return self.load_program(self.program.source, self.program.name)
+    # ---------------------------------------------------------------- robot modes
 
     def set_robot_mode(self, mode: str) -> None:
         """Power and brakes (``power on/off``, ``brake release``); power off stops the program."""
@@ -348,22 +263,6 @@ class SimURController:
         with self._lock:
             self._forced = None
             self.backend.rearm()
-
-    def _program_message(self, text: str, source: str, line: int | None = None) -> None:
-        """Log a program message and send it to the primary/secondary clients."""
-        t = float(self.backend.now())
-        log.info("program %s: %s", source, text)
-        self.program_log.append((t, source, text))
-        if source == "runtime":
-            if line is None:
-                error = None if self.program is None else self.program.error
-                line = 0 if error is None else error.line
-            package = runtime_exception_message(t, line, 0, text)
-        else:
-            package = primary_text_message(t, text)
-        for conn in self._script_conns():
-            if conn.kind in ("primary", "secondary"):
-                self._send(conn, package)
 
     # -------------------------------------------------------------- safety controls
 
@@ -506,19 +405,9 @@ class SimURController:
             emergency_stopped=safety is SafetyState.EMERGENCY_STOP,
         )
 
-    def _stream(self, conn: _Conn, values: dict[str, Any]) -> None:
-        if not conn.started:
-            return
-        for stream in conn.outputs.values():
-            stream.credit += min(stream.frequency, self.rate) / self.rate
-            if stream.credit >= 1.0 - 1e-9:
-                stream.credit -= 1.0
-                full = {n: values.get(n, _DEFAULTS[n]) for n in stream.recipe.names}
-                self._send(conn, encode_packet(PacketType.DATA_PACKAGE, stream.recipe.pack(full)))
-
     # ------------------------------------------------------------------- sockets
 
-    def _send(self, conn: _Conn, data: bytes) -> None:
+    def _send(self, conn: ClientConn, data: bytes) -> None:
         """Queue and flush without blocking; an RTDE client whose queue overflows is dropped.
 
         A client interface (30001-30003) keeps its connection when it does not read (ur_rtde
@@ -547,7 +436,7 @@ class SimURController:
                 self._dropped.set()
                 log.warning("dropped RTDE client %s: it stopped reading", conn.peer)
 
-    def _drop(self, conn: _Conn, reason: str | None) -> None:
+    def _drop(self, conn: ClientConn, reason: str | None) -> None:
         if reason is not None:
             self._send(
                 conn, encode_packet(PacketType.TEXT_MESSAGE, encode_text_message(reason, "RTDE", 0))
@@ -576,9 +465,9 @@ class SimURController:
                     tag = key.data
                     if isinstance(tag, str) and tag != "dash-conn":
                         self._accept(key.fileobj, tag, sel, dashboards)  # type: ignore[arg-type]
-                    elif isinstance(tag, _Conn) and tag.kind == "rtde":
+                    elif isinstance(tag, ClientConn) and tag.kind == "rtde":
                         self._read_rtde(tag, sel)
-                    elif isinstance(tag, _Conn):
+                    elif isinstance(tag, ClientConn):
                         self._read_script(tag, sel)
                     else:
                         self._read_dashboard(key.fileobj, dashboards, sel)  # type: ignore[arg-type]
@@ -586,9 +475,9 @@ class SimURController:
                     self._take_script(conn)
                 for key in list(sel.get_map().values()):  # retry queued output, forget dropped
                     conn = key.data
-                    if isinstance(conn, _Conn):
+                    if isinstance(conn, ClientConn):
                         if conn.closed:
-                            _unregister(sel, key.fileobj)
+                            unregister(sel, key.fileobj)
                         elif conn.pending:
                             self._send(conn, b"")
         finally:
@@ -605,16 +494,10 @@ class SimURController:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         peer = f"{addr[0]}:{addr[1]}"
         if tag == "dashboard":
-            try:
-                sock.send(b"Connected: Universal Robots Dashboard Server\n")
-            except OSError:
-                sock.close()
-                return
-            dashboards[sock] = bytearray()
-            sel.register(sock, selectors.EVENT_READ, "dash-conn")
+            self._greet_dashboard(sock, sel, dashboards)
             return
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.max_pending)
-        conn = _Conn(sock, peer, kind=tag)
+        conn = ClientConn(sock, peer, kind=tag)
         log.debug("%s client %s connected", tag, peer)
         with self._lock:
             self._conns.append(conn)
@@ -622,209 +505,6 @@ class SimURController:
         if tag in ("primary", "secondary"):
             date = BUILD_DATES[self.version[0]]
             self._send(conn, version_message(self.version, float(self.backend.now()), date))
-
-    def _script_conns(self) -> list[_Conn]:
-        with self._lock:
-            return [c for c in self._conns if c.kind != "rtde"]
-
-    def _read_script(self, conn: _Conn, sel: Any) -> None:
-        """Program text on a client interface; it runs once complete and the sender paused."""
-        data = _receive(conn.sock)
-        if data is None:
-            return
-        if not data:
-            _unregister(sel, conn.sock)
-            self._take_script(conn, closing=True)
-            with self._lock:
-                self._drop(conn, None)
-            return
-        conn.script += data
-        conn.script_at = self.clock.now()
-        if len(conn.script) > MAX_SCRIPT_BYTES:
-            log.warning("script from %s longer than %d bytes: dropped", conn.peer, MAX_SCRIPT_BYTES)
-            conn.script.clear()
-
-    def _take_script(self, conn: _Conn, closing: bool = False) -> None:
-        if not conn.script:
-            return
-        text = conn.script.decode("utf-8", "replace")
-        quiet = self.clock.now() - conn.script_at >= SCRIPT_QUIET_S
-        if not (closing or (quiet and script_complete(text))):
-            return
-        conn.script.clear()
-        log.debug("%d bytes of script from %s client %s", len(text), conn.kind, conn.peer)
-        self.run_script(text)
-
-    def run_script(self, text: str) -> ScriptProgram | None:
-        """Script text from a client interface replaces the running program, as on the robot.
-
-        A program that is not URScript stops the running one and is reported as the robot
-        reports it (a runtime exception message naming the line); it returns None.
-        """
-        with self._lock:
-            try:
-                program = self.load_program(text, _program_name(text))
-            except ScriptSyntaxError as exc:
-                if self.program is not None:
-                    self.program.stop()
-                self._program_message(f"syntax error: {exc}", "runtime", exc.line)
-                return None
-            if self.robot_mode != "RUNNING" or not self.safe():
-                program.stop()
-                self._program_message("the robot cannot run a program now", "runtime", 0)
-            return program
-
-    def _read_rtde(self, conn: _Conn, sel: Any) -> None:
-        data = _receive(conn.sock)
-        if data is None:
-            return
-        if not data:
-            _unregister(sel, conn.sock)
-            with self._lock:
-                self._drop(conn, None)
-            return
-        try:
-            for packet in conn.reader.feed(data):
-                with self._lock:
-                    self._handle(conn, packet)
-        except RTDEProtocolError as exc:
-            log.info("dropping RTDE client %s: %s", conn.peer, exc)
-            _unregister(sel, conn.sock)
-            with self._lock:
-                self._drop(conn, f"protocol error: {exc}")
-        except Exception as exc:  # one client's request must not take the controller down
-            log.exception("request from RTDE client %s failed", conn.peer)
-            _unregister(sel, conn.sock)
-            with self._lock:
-                self._drop(conn, f"internal error: {exc}")
-
-    # ------------------------------------------------------------- RTDE requests
-
-    def _handle(self, conn: _Conn, packet: Packet) -> None:
-        t = packet.type
-        if t == PacketType.REQUEST_PROTOCOL_VERSION:
-            conn.version_ok = decode_protocol_request(packet) == PROTOCOL_VERSION
-            self._send(conn, encode_accepted(t, conn.version_ok))
-            return
-        if t == PacketType.GET_URCONTROL_VERSION:
-            expect_size(packet, 0)
-            self._send(conn, encode_version_reply(self.version))
-            return
-        if t == PacketType.TEXT_MESSAGE:
-            self.text_messages.append(decode_text_message(packet.payload))
-            return
-        if not conn.version_ok:
-            raise RTDEProtocolError(
-                f"{packet.type_name!r} before protocol version {PROTOCOL_VERSION} was accepted"
-            )
-        if t == PacketType.SETUP_OUTPUTS:
-            frequency, names = decode_setup_outputs_request(packet)
-            types = types_for(names, OUTPUT_VARIABLES)
-            recipe_id = 0
-            if "NOT_FOUND" not in types and conn.next_output_id < 256:
-                recipe_id = conn.next_output_id
-                conn.next_output_id += 1
-                conn.outputs[recipe_id] = _OutputStream(
-                    Recipe(recipe_id, tuple(names), tuple(types)), frequency
-                )
-            self._send(conn, encode_setup_reply(t, recipe_id, types))
-        elif t == PacketType.SETUP_INPUTS:
-            names = decode_setup_inputs_request(packet)
-            types = types_for(names, INPUT_VARIABLES)
-            types = [
-                "IN_USE" if self._input_owner.get(n, conn) is not conn and k != "NOT_FOUND" else k
-                for n, k in zip(names, types, strict=True)
-            ]
-            recipe_id = 0
-            if not {"NOT_FOUND", "IN_USE"} & set(types) and conn.next_input_id < 256:
-                recipe_id = conn.next_input_id
-                conn.next_input_id += 1
-                conn.inputs[recipe_id] = Recipe(recipe_id, tuple(names), tuple(types))
-                for name in names:
-                    self._input_owner[name] = conn
-            self._send(conn, encode_setup_reply(t, recipe_id, types))
-        elif t == PacketType.START:
-            expect_size(packet, 0)
-            conn.started = bool(conn.outputs or conn.inputs)
-            self._send(conn, encode_accepted(t, conn.started))
-        elif t == PacketType.PAUSE:
-            expect_size(packet, 0)
-            conn.started = False
-            self._send(conn, encode_accepted(t, True))
-        elif t == PacketType.DATA_PACKAGE:
-            if not packet.payload or packet.payload[0] not in conn.inputs:
-                rid = packet.payload[0] if packet.payload else None
-                raise RTDEProtocolError(f"data package for unknown input recipe {rid}")
-            # like a real controller, inputs apply whether or not outputs are started
-            # (ur-rtde's RTDEIOInterface never sends a start)
-            values = conn.inputs[packet.payload[0]].unpack(packet.payload)
-            self.inputs.update(values)
-            now = float(self.backend.now())
-            for name in values:
-                self._written_at[name] = now
-        else:
-            raise RTDEProtocolError(f"{packet.type_name!r} is a reply, not a request")
-
-    # ----------------------------------------------------------------- dashboard
-
-    def _read_dashboard(self, sock: socket.socket, buffers: dict, sel: Any) -> None:
-        data = _receive(sock)
-        if data is None:
-            return
-        buf = buffers[sock]
-        buf += data
-        if not data or len(buf) > 4096:
-            _unregister(sel, sock)
-            del buffers[sock]
-            sock.close()
-            return
-        while b"\n" in buf:
-            line, _, rest = bytes(buf).partition(b"\n")
-            buf[:] = rest
-            reply, close = self._dashboard(line.decode("ascii", "replace").strip())
-            try:
-                sock.send(reply.encode() + b"\n")
-            except OSError:
-                close = True
-            if close:
-                _unregister(sel, sock)
-                del buffers[sock]
-                sock.close()
-                return
-
-    def _dashboard(self, command: str) -> tuple[str, bool]:
-        with self._lock:
-            return dashboard_reply(self, command)
-
-
-_DEFAULTS = {n: _default(k) for n, k in OUTPUT_VARIABLES.items()}
-
-
-def _receive(sock: socket.socket) -> bytes | None:
-    """What arrived (b"" when the peer closed or the link broke; None: nothing yet)."""
-    try:
-        return sock.recv(65536)
-    except (BlockingIOError, InterruptedError):
-        return None
-    except OSError:
-        return b""
-
-
-def _program_name(text: str) -> str:
-    """What ``programState`` calls a script: its first ``def``, as the controller does."""
-    for line in text.splitlines():
-        words = line.split()
-        if len(words) > 1 and words[0] == "def":
-            return words[1].split("(", 1)[0]
-    return "script"
-
-
-def _unregister(sel: Any, sock: socket.socket) -> None:
-    try:
-        sel.unregister(sock)
-    except (KeyError, ValueError):
-        pass
-
 
 def mujoco_controller(
     host: str = "127.0.0.1",

@@ -11,17 +11,21 @@ An unknown command answers ``could not understand: '...'``, as the real server d
 from __future__ import annotations
 
 import logging
+import selectors
+import socket
+import threading
 from collections.abc import Callable
 from pathlib import PurePosixPath
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from errloop.devices.base import SafetyState
+from errloop.sims.emulators.ur_connections import receive, unregister
 from errloop.sims.emulators.ur_script_program import ProgramState
 
 if TYPE_CHECKING:
     from errloop.sims.emulators.ur_controller import SimURController
 
-__all__ = ["BUILD_DATES", "ROBOT_MODES", "dashboard_reply"]
+__all__ = ["BUILD_DATES", "ROBOT_MODES", "DashboardServer", "dashboard_reply"]
 
 log = logging.getLogger(__name__)
 
@@ -167,3 +171,49 @@ def dashboard_reply(ctrl: SimURController, line: str) -> tuple[str, bool]:
     if handler is None or (key in _E_SERIES_ONLY and ctrl.version[0] < 5):
         return f"could not understand: '{command}'", False
     return handler(ctrl), False
+
+
+class DashboardServer:
+    """The dashboard sockets of the simulated controller (a mixin of ``SimURController``):
+    greet, read lines, answer each with :func:`dashboard_reply`."""
+
+    # provided by the controller
+    _lock: threading.RLock
+
+    def _greet_dashboard(self, sock: socket.socket, sel: Any, dashboards: dict) -> None:
+        try:
+            sock.send(b"Connected: Universal Robots Dashboard Server\n")
+        except OSError:
+            sock.close()
+            return
+        dashboards[sock] = bytearray()
+        sel.register(sock, selectors.EVENT_READ, "dash-conn")
+
+    def _read_dashboard(self, sock: socket.socket, buffers: dict, sel: Any) -> None:
+        data = receive(sock)
+        if data is None:
+            return
+        buf = buffers[sock]
+        buf += data
+        if not data or len(buf) > 4096:
+            unregister(sel, sock)
+            del buffers[sock]
+            sock.close()
+            return
+        while b"\n" in buf:
+            line, _, rest = bytes(buf).partition(b"\n")
+            buf[:] = rest
+            reply, close = self._dashboard(line.decode("ascii", "replace").strip())
+            try:
+                sock.send(reply.encode() + b"\n")
+            except OSError:
+                close = True
+            if close:
+                unregister(sel, sock)
+                del buffers[sock]
+                sock.close()
+                return
+
+    def _dashboard(self, command: str) -> tuple[str, bool]:
+        with self._lock:
+            return dashboard_reply(self, command)

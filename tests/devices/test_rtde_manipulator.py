@@ -8,6 +8,7 @@ import socket
 
 import numpy as np
 import pytest
+import rtde_support
 from rtde_support import controller, loopback_host
 
 from errloop.core.learning.grids import diamond_grid
@@ -26,13 +27,7 @@ from errloop.devices.ur.ur5_rtde import UR5RTDE, RTDERobotBackend
 from errloop.sims.emulators.ur_controller import SimURController
 
 pytestmark = pytest.mark.timeout(120)
-
-
-@pytest.fixture
-def sim():
-    ctrl = controller()
-    yield ctrl
-    ctrl.close()
+sim = rtde_support.sim  # the shared fixture: a started controller
 
 
 def _arm(sim: SimURController, move_s: float = 0.02) -> tuple[UR5RTDE, EventLog]:

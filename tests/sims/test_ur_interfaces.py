@@ -9,18 +9,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rtde_support
 from rtde_support import controller
 
 from errloop.sims.emulators.ur_controller import SimURController
 
 pytestmark = pytest.mark.timeout(120)
-
-
-@pytest.fixture
-def sim():
-    ctrl = controller()
-    yield ctrl
-    ctrl.close()
+sim = rtde_support.sim  # the shared fixture: a started controller
 
 
 class Dashboard:
