@@ -18,13 +18,13 @@ from typing import Any
 import numpy as np
 
 from errloop.core.learning.grids import Cell, Grid, line_grid
+from errloop.core.learning.move_plan import plan_move
 from errloop.core.runtime.config import TrainingConfig
 from errloop.core.runtime.events import IterationEnded
 from errloop.protocol.machine import StateMachine, Transition
 from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
-__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial",
-           "plan_move"]
+__all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial"]
 
 PHASE = "training"
 
@@ -76,20 +76,6 @@ class TrainingState:
         d["cell"] = tuple(d["cell"])
         d["target"] = tuple(d["target"]) if d["target"] is not None else None
         return cls(**d)
-
-
-def plan_move(
-    grid: Grid, cell: Cell, target: Cell, error_rate: float, rng: np.random.Generator
-) -> Cell:
-    """The pre-programmed next cell: away from the target with ``error_rate``, else towards.
-
-    An error that would leave the grid is drawn again as a correct move (spec resolution).
-    """
-    towards = [n for n in grid.neighbours(cell) if not grid.is_error(cell, n, target)]
-    away = [n for n in grid.neighbours(cell) if grid.is_error(cell, n, target)]
-    if rng.random() < error_rate and away:
-        return away[int(rng.integers(len(away)))]
-    return towards[int(rng.integers(len(towards)))]
 
 
 class TrainingProtocol:

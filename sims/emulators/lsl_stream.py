@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from errloop.core.learning.grids import line_grid
+from errloop.core.learning.move_plan import plan_move
 from errloop.core.runtime.clock import WallClock
 from errloop.core.runtime.events import CursorShown, EventBus, MoveCommanded, TrialStarted
 from errloop.devices.base import DeviceContext
 from errloop.devices.lsl.lsl_outlet import EEGOutlet, EventMarkerOutlet
-from errloop.protocol.training import plan_move
 from errloop.sims.devices.amplifier import SimAmplifier
 from errloop.sims.subjects.person import PersonModel, SimulatedPerson
 from errloop.sims.subjects.presets import subject_eeg
