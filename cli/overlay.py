@@ -7,12 +7,9 @@ import sys
 from pathlib import Path
 
 from errloop.cli.main import EXIT_USAGE, CliError
-from errloop.core.runtime.clock import Clock, VirtualClock, WallClock
 from errloop.core.runtime.config import load_config
-from errloop.core.runtime.events import EventBus
-from errloop.devices.base import DeviceContext, DeviceError
-from errloop.protocol.devices import DeviceSet
-from errloop.sims.devices.wiring import attach_camera
+from errloop.devices.base import DeviceError
+from errloop.protocol.assembly import assemble
 
 __all__ = ["register"]
 
@@ -52,10 +49,8 @@ def _run(args: argparse.Namespace) -> int:
                        "calibrate against", EXIT_USAGE)
     if not args.output.parent.is_dir():
         raise CliError(f"--output: folder {args.output.parent} does not exist", EXIT_USAGE)
-    clock: Clock = WallClock() if args.realtime else VirtualClock()
-    devices = DeviceSet.from_config(config.devices,
-                                    DeviceContext(clock=clock, bus=EventBus(), config=config))
-    attach_camera(devices.camera, devices.manipulator)
+    rig = assemble(config, realtime=args.realtime)
+    clock, devices = rig.clock, rig.devices  # a simulated camera films the session's arm
     with clock.participant():
         devices.open()
         try:

@@ -18,6 +18,7 @@ from errloop.core.decoding.model import MontageMismatchError
 from errloop.core.decoding.model_io import ModelFileError
 from errloop.core.runtime.config import load_config
 from errloop.protocol.control import SessionAborted, SessionControl, SessionInterrupted
+from errloop.protocol.observer import SessionObserver
 from errloop.protocol.session import Progress as SessionProgress
 from errloop.protocol.session import ResumeError, make_run_dir, resume_session, run_session
 
@@ -127,6 +128,15 @@ class StopOnSignal:
             signal.signal(sig, handler)
 
 
+def _gui(args: argparse.Namespace) -> SessionObserver | None:
+    """``--ui``: the GUI watches the session."""
+    if not args.ui:
+        return None
+    from errloop.ui.session_gui import SessionGui
+
+    return SessionGui()
+
+
 def _run(args: argparse.Namespace) -> int:
     if (args.config is None) == (args.resume is None):
         raise CliError("give either a CONFIG or --resume RUN_DIR", code=2)
@@ -141,7 +151,8 @@ def _run(args: argparse.Namespace) -> int:
                     run_dir = args.resume
                     try:
                         result = resume_session(run_dir, realtime=realtime,
-                                                on_progress=on_progress, ui=args.ui,
+                                                on_progress=on_progress,
+                                                observer=_gui(args),
                                                 review=review, control_hook=stop.hook)
                     except ResumeError as exc:
                         raise CliError(str(exc), code=2) from None
@@ -150,7 +161,7 @@ def _run(args: argparse.Namespace) -> int:
                     run_dir = args.output or make_run_dir(config)
                     try:
                         result = run_session(config, realtime=realtime, run_dir=run_dir,
-                                             on_progress=on_progress, ui=args.ui,
+                                             on_progress=on_progress, observer=_gui(args),
                                              review=review, control_hook=stop.hook)
                     except (MontageMismatchError, ModelFileError) as exc:  # calibration.model
                         raise CliError(f"calibration.model: {exc}", code=2) from None

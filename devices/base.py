@@ -3,7 +3,8 @@
 Every device has the same lifecycle: construct (cheap, no I/O), :meth:`Device.open`,
 use, :meth:`Device.close` (idempotent, also on ``with`` exit). Every blocking call takes
 a timeout. Devices get a :class:`DeviceContext` with the session clock and event bus so
-that what they report is timestamped on the EEG's clock.
+that what they report is timestamped on the EEG's clock, and the
+:class:`~errloop.devices.settings.DeviceSettings` they need of the session.
 
 To add a device: subclass one of the four kinds, set ``scheme``, implement
 ``from_url`` and the abstract methods, and register it (see :mod:`.registry`).
@@ -21,6 +22,7 @@ import numpy as np
 
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.events import EventBus
+from errloop.devices.settings import DeviceSettings
 from errloop.devices.url import DeviceURL
 
 __all__ = [
@@ -52,13 +54,13 @@ class DeviceClosedError(DeviceError):
 
 @dataclass
 class DeviceContext:
-    """What every device gets: the session clock and the event bus."""
+    """What every device gets: the session clock, the event bus and its explicit settings."""
 
     clock: Clock
     bus: EventBus
-    #: The session's :class:`~errloop.core.runtime.config.SessionConfig` (task space, grids), if
-    #: any.
-    config: Any = None
+    settings: DeviceSettings = field(default_factory=DeviceSettings)
+    #: The session's arm, for devices that watch it (a simulated camera films it).
+    arm: Manipulator | None = None
 
 
 class Device(ABC):

@@ -1,8 +1,12 @@
-"""The session's device set, built from the config's URLs through the registry."""
+"""The session's device set, built from the config's URLs through the registry.
+
+Every device gets the same context (clock, bus, explicit settings); a camera's also names
+the session's arm, so a device that films it (a simulated camera) follows it by itself.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from errloop.core.runtime.config import DevicesConfig
 from errloop.devices.base import Amplifier, Camera, Device, DeviceContext, Manipulator, Vibrotactile
@@ -20,8 +24,8 @@ class DeviceSet:
 
     @classmethod
     def from_config(cls, config: DevicesConfig, context: DeviceContext) -> DeviceSet:
-        def build(kind: str, url: str) -> Device | None:
-            return create_device(kind, url, context) if url else None
+        def build(kind: str, url: str, ctx: DeviceContext = context) -> Device | None:
+            return create_device(kind, url, ctx) if url else None
 
         amplifier = build("amplifier", config.amplifier)
         manipulator = build("manipulator", config.manipulator)
@@ -31,7 +35,8 @@ class DeviceSet:
             amplifier=amplifier,  # type: ignore[arg-type]
             manipulator=manipulator,  # type: ignore[arg-type]
             vibrotactile=build("vibrotactile", config.vibrotactile),  # type: ignore[arg-type]
-            camera=build("camera", config.camera),  # type: ignore[arg-type]
+            camera=build("camera", config.camera,  # type: ignore[arg-type]
+                         replace(context, arm=manipulator)),
         )
 
     def all(self) -> list[Device]:

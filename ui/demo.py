@@ -4,7 +4,7 @@ Runs the training phase of the config on the wall clock with the GUI attached: t
 view shows the grid and cursor (over the simulated camera's video when the config or
 ``--camera`` names one), the operator's view shows the EEG, averages at FCz, device health
 and the learning curve, and its controls pause, resume or abort the protocol. It is also
-the reference for wiring :class:`~errloop.ui.server.UiServer` into a session runner.
+the reference for serving :class:`~errloop.ui.server.UiServer` from a runner of its own.
 """
 
 from __future__ import annotations
@@ -17,16 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from errloop.core.runtime.clock import Clock, WallClock
+from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig, load_config
-from errloop.core.runtime.events import EventBus
-from errloop.devices.base import DeviceContext
-from errloop.protocol.control import SessionAborted, SessionControl
+from errloop.protocol.assembly import assemble
+from errloop.protocol.control import SessionAborted
 from errloop.protocol.devices import DeviceSet
-from errloop.protocol.steps import StepContext
-from errloop.protocol.tactile import TactileFeedback
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
-from errloop.sims.devices.wiring import attach_camera, attach_simulations
 from errloop.ui.server import UiServer
 
 __all__ = ["feed_eeg", "main", "run_demo"]
@@ -62,12 +58,10 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
     """
     if camera is not None:
         config = replace(config, devices=replace(config.devices, camera=camera))
-    clock, bus = WallClock(), EventBus()
-    control = SessionControl(clock, bus)
-    devices = DeviceSet.from_config(config.devices,
-                                    DeviceContext(clock=clock, bus=bus, config=config))
-    devices.open()
-    detach = attach_simulations(devices.amplifier, bus)
+    rig = assemble(config, realtime=True)
+    clock, bus, control, devices = rig.clock, rig.bus, rig.control, rig.devices
+    devices.open()  # a simulated amplifier brings its person, a simulated camera films the arm
+    ctx = None
     stop = threading.Event()
     feeder_errors: list[BaseException] = []
     trials: list[TrainingTrial] = []
@@ -82,7 +76,6 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
 
     feeder = threading.Thread(target=feed, name="ui-eeg", daemon=True)
     try:
-        attach_camera(devices.camera, devices.manipulator)
         ui = UiServer.for_session(config, bus, control, clock, devices,
                                   host=host or config.gui.host,
                                   port=config.gui.port if port is None else port)
@@ -94,11 +87,7 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
             ready.set()
         if wait_start and not ui.wait_for_start(timeout=3600.0):
             raise SessionAborted("nobody pressed Start within an hour")
-        ctx = StepContext(devices, clock, bus, control, config.feedback,
-                          config.session.condition)
-        if config.session.condition == "VT" and devices.vibrotactile is not None:
-            ctx.tactile = TactileFeedback(devices.vibrotactile, config.feedback, clock, bus,
-                                          control)
+        ctx = rig.step_context()
         protocol = TrainingProtocol(config.training, ctx,
                                     np.random.default_rng(config.session.seed))
         trials = protocol.run()
@@ -110,8 +99,8 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
             feeder.join(5.0)
         if ui is not None:
             ui.stop()
-        for d in detach:
-            d()
+        if ctx is not None and ctx.tactile is not None:
+            ctx.tactile.close()
         devices.close()
     if feeder_errors:
         raise RuntimeError(f"EEG to the GUI failed: {feeder_errors[0]!r}") from feeder_errors[0]

@@ -287,8 +287,7 @@ class UR5RTDE(Manipulator):
         name: str = "ur5-rtde",
     ) -> None:
         super().__init__(context, name)
-        robot = getattr(context.config, "robot", None)
-        self.space = space or (TaskSpace.from_config(robot) if robot else TaskSpace())
+        self.space = space or context.settings.space
         self.move_duration = move_duration
         self._offset: float | None = None  # session time - controller time (smallest seen)
         self._cell: Cell | None = None

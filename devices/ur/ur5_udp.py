@@ -155,10 +155,7 @@ class UR5UDPManipulator(Manipulator):
             key = key_from_text(url.param("key", str))
         except ValueError as exc:
             raise url.error(f"parameter 'key': {exc}") from None
-        config = context.config
-        move = url.param(
-            "move_s", float, config.feedback.move_duration_s if config is not None else 1.0
-        )
+        move = url.param("move_s", float, context.settings.move_duration_s)
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         rto = url.param("rto_ms", float, 20.0) / 1e3

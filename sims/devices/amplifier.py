@@ -3,21 +3,31 @@
 Samples are generated lazily up to the clock's ``now`` (sample ``i`` exists from session
 time ``t0 + i / rate`` on), in virtual or in real time; the signal for a seed is the same
 whatever the read pattern. Stimulus-locked responses are added by the simulated person
-through :meth:`SimAmplifier.add_response`.
+through :meth:`SimAmplifier.add_response`. The person comes with the amplifier (``person``;
+a ``sim://`` URL always brings one): from :meth:`~SimAmplifier.open` on it watches the
+session's stimuli on the amplifier's own :class:`~errloop.sims.devices.stimuli.StimulusLink`,
+and a resumed session replays the recorded stimuli to it (:class:`ReplaysHistory`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Self
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Self
 
 import numpy as np
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.runtime.events import Event
 from errloop.devices.base import Amplifier, DeviceContext, SampleChunk
+from errloop.devices.hooks import ReplaysHistory
 from errloop.devices.url import DeviceURL
+from errloop.sims.devices.stimuli import STIMULI, StimulusLink
 from errloop.sims.subjects.eeg import RESPONSE_START_S, BackgroundModel, ResponseInfo, SyntheticEEG
 from errloop.sims.subjects.presets import CALIBRATION_SEED, PRESETS, subject_eeg
+
+if TYPE_CHECKING:  # the person module imports this one
+    from errloop.sims.subjects.person import PersonModel, SimulatedPerson
 
 __all__ = ["SimAmplifier"]
 
@@ -28,7 +38,7 @@ _PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "chann
 _DRIFTS = {"errp_drift": "amplitude_drift_per_h", "latency_drift": "latency_drift_s_per_h"}
 
 
-class SimAmplifier(Amplifier):
+class SimAmplifier(Amplifier, ReplaysHistory):
     scheme = "sim"
     summary = (
         "synthetic ErrP EEG (sim://?subject=S01&seed=1&rate=256&difficulty=&condition=&"
@@ -43,9 +53,15 @@ class SimAmplifier(Amplifier):
         name: str = "sim-amplifier",
         max_read_s: float = 60.0,
         dropout: tuple[float, float] | None = None,
+        person: PersonModel | None = None,
     ) -> None:
         super().__init__(context, name)
         self.generator = generator
+        #: The simulated person who watches the session from :meth:`open` on (None: nobody;
+        #: the caller adds responses itself).
+        self.person_model = person
+        self.person: SimulatedPerson | None = None
+        self._link: StimulusLink | None = None
         self.max_read_s = max_read_s
         #: (period, length) in seconds: the last ``length`` s of every ``period`` s of the
         #: stream never arrive (a lossy wireless link); the chunk after a hole has gap_before.
@@ -62,10 +78,10 @@ class SimAmplifier(Amplifier):
         rate = url.param("rate", float, 256.0)
         if not 32 <= rate <= 4096:
             raise url.error(f"parameter 'rate'={rate}: expected 32-4096 Hz")
-        # Unset in the URL, subject and condition follow the session config: the simulated
-        # brain then responds to the feedback the session really gives.
-        session = getattr(context.config, "session", None)
-        subject = url.param("subject", str, session.subject if session else "S01").upper()
+        # Unset in the URL, subject and condition follow the session's settings: the
+        # simulated brain then responds to the feedback the session really gives.
+        settings = context.settings
+        subject = url.param("subject", str, settings.subject).upper()
         if subject not in PRESETS:
             raise url.error(f"parameter 'subject'={subject!r}: presets are {sorted(PRESETS)}")
         changes: dict[str, object] = {}
@@ -84,8 +100,8 @@ class SimAmplifier(Amplifier):
             if condition not in ("V", "VT"):
                 raise url.error(f"parameter 'condition'={condition!r}: expected V or VT")
             changes["condition"] = condition
-        elif session is not None:
-            changes["condition"] = session.condition
+        elif settings.condition is not None:
+            changes["condition"] = settings.condition
         for key, name in _DRIFTS.items():
             if key in url.params:
                 changes[name] = url.param(key, float)
@@ -116,7 +132,10 @@ class SimAmplifier(Amplifier):
                                     rate, background, **changes)
         except ValueError as exc:
             raise url.error(str(exc)) from None
-        return cls(context, generator, max_read_s=max_read, dropout=dropout)
+        from errloop.sims.subjects.person import PersonModel
+
+        return cls(context, generator, max_read_s=max_read, dropout=dropout,
+                   person=PersonModel())
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -134,9 +153,25 @@ class SimAmplifier(Amplifier):
     def _open(self, timeout: float) -> None:
         self._t0 = self.context.clock.now()
         self._next_index = 0
+        if self.person_model is not None:
+            from errloop.sims.subjects.person import SimulatedPerson
+
+            self._link = StimulusLink(self.context.bus)
+            self.person = SimulatedPerson(self._link.bus, self, self.person_model)
+            self._link.connect()
 
     def _close(self) -> None:
-        pass
+        if self.person is not None:
+            self.person.close()
+        if self._link is not None:
+            self._link.close()
+        self.person = self._link = None
+
+    replayed_events = STIMULI
+
+    def replay(self, events: Iterable[Event]) -> int:
+        """The recorded stimuli to the person only (nothing reaches the session)."""
+        return self._link.replay(events) if self._link is not None else 0
 
     def sample_time(self, index: int) -> float:
         return self._t0 + index / self.sampling_rate

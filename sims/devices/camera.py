@@ -1,9 +1,9 @@
 """Simulated camera: offscreen MuJoCo rendering of the lab scene, on the session clock.
 
 Renders the UR5 scene of :mod:`errloop.sims.arm.ur5_model` (table, grid, red end-effector
-marker; task space and cells from the session config) from its ``scene`` camera at a
-fixed frame rate. The arm follows a manipulator
-(:meth:`SimCamera.follow`): its joint angles when it reports them, otherwise inverse
+marker; task space and cells from the device settings) from its ``scene`` camera at a
+fixed frame rate. The arm follows a manipulator (the session's arm from the device
+context, or :meth:`SimCamera.follow`): its joint angles when it reports them, otherwise inverse
 kinematics of its tool position. Each frame is stamped with the session time at which the
 arm pose was sampled (the "exposure"); rendering happens after, as a camera's readout does.
 Needs an offscreen GL: ``MUJOCO_GL=egl`` (default here) or ``osmesa``; no GPU required.
@@ -26,8 +26,7 @@ import numpy as np
 
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.overlay import Homography
-from errloop.core.robot.task_space import TaskSpace, TaskSpaceError, session_cells
-from errloop.core.runtime.config import SessionConfig
+from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
 from errloop.devices.base import Camera, DeviceContext, DeviceError, Frame, Manipulator
 from errloop.devices.url import DeviceURL
 
@@ -81,9 +80,8 @@ class SimCamera(Camera):
         from errloop.sims.arm.ur5_model import load_model
 
         self.size, self.fps, self.camera_name, self.shadows = size, float(fps), camera, shadows
-        config = context.config or SessionConfig()
-        self.space = space or TaskSpace.from_config(config.robot)
-        self.cells = tuple(cells) if cells is not None else tuple(session_cells(config))
+        self.space = space or context.settings.space
+        self.cells = tuple(cells) if cells is not None else context.settings.cells
         self.model = load_model(self.space.kinematics, self.space, self.cells)
         self._tune_model(antialias)
         try:
@@ -96,6 +94,8 @@ class SimCamera(Camera):
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._marker = self.model.geom("ee_marker").id
         self._pose_source: Callable[[], np.ndarray] = self._home_pose
+        if context.arm is not None:
+            self.follow(context.arm)
         self._frames: deque[Frame] = deque(maxlen=queue)
         self._lock = threading.Lock()
         self._available = context.clock.new_event()

@@ -22,8 +22,7 @@ from typing import Self
 import numpy as np
 
 from errloop.core.learning.grids import Cell
-from errloop.core.robot.task_space import TaskSpace, TaskSpaceError, session_cells
-from errloop.core.runtime.config import SessionConfig
+from errloop.core.robot.task_space import TaskSpaceError
 from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
 from errloop.devices.base import (
     DeviceContext,
@@ -50,20 +49,19 @@ class SimManipulator(Manipulator):
         context: DeviceContext,
         move_duration: float | None = None,
         onset_latency: float = 0.05,
-        config: SessionConfig | None = None,
         lag_joint: int = -1,
         lag_factor: float = 0.05,
         physics: bool = False,
         name: str = "sim-manipulator",
     ) -> None:
         super().__init__(context, name)
-        config = config or context.config or SessionConfig()
+        settings = context.settings
         #: Seconds per move (default: the session's feedback.move_duration_s).
-        self.move_duration = move_duration or config.feedback.move_duration_s
+        self.move_duration = move_duration or settings.move_duration_s
         self.onset_latency = onset_latency
-        self.space = TaskSpace.from_config(config.robot)
+        self.space = settings.space
         #: The only cells a move may go to: those of the session's grids.
-        self.cells: frozenset[Cell] = frozenset(session_cells(config))
+        self.cells: frozenset[Cell] = frozenset(settings.cells)
         # kinematic by default (a session of 1200 moves must take seconds); with physics,
         # 4 ms steps under the 125 Hz servo are as accurate as 2 ms here at half the cost
         self.backend = MujocoUR5Backend(

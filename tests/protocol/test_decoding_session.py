@@ -14,8 +14,8 @@ from errloop.core.runtime.clock import VirtualClock
 from errloop.core.runtime.events import CursorShown, ErrPDecision, EventBus, EventLog, MoveCommanded
 from errloop.devices.base import DeviceContext
 from errloop.sims.devices.amplifier import SimAmplifier
-from errloop.sims.devices.wiring import attach_simulations
 from errloop.sims.subjects.eeg import SyntheticEEG
+from errloop.sims.subjects.person import PersonModel
 
 
 def _moves(clock, bus, first_trial, n, rng, labels):
@@ -37,8 +37,7 @@ def _moves(clock, bus, first_trial, n, rng, labels):
 @pytest.mark.timeout(240)
 def test_calibrate_then_decode_online_in_virtual_time():
     clock, bus = VirtualClock(), EventBus()
-    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3))
-    detach = attach_simulations(amp, bus)
+    amp = SimAmplifier(DeviceContext(clock, bus), SyntheticEEG(seed=3), person=PersonModel())
     rng = np.random.default_rng(0)
     onsets = EventLog(bus, MoveCommanded)
     decisions = EventLog(bus, ErrPDecision)
@@ -70,8 +69,6 @@ def test_calibrate_then_decode_online_in_virtual_time():
         clock.join(task, timeout=10)
         decoder.close()
         amp.close()
-    for d in detach:
-        d()
     made = decisions.of_type(ErrPDecision)
     assert [d.trial for d in made] == list(range(1001, 1041))
     assert not decoder.lost

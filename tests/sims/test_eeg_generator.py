@@ -181,15 +181,17 @@ def test_simulated_training_labels_and_onsets():
     assert np.all(np.diff(rec.onsets) == int(2.5 * FS))
 
 
-def test_sim_amplifier_follows_the_session_config_unless_the_url_says_otherwise():
+def test_sim_amplifier_follows_the_session_settings_unless_the_url_says_otherwise():
     from errloop.core.runtime.clock import VirtualClock
     from errloop.core.runtime.config import parse_config
     from errloop.core.runtime.events import EventBus
     from errloop.devices.base import DeviceContext
     from errloop.devices.registry import create_device
+    from errloop.devices.settings import DeviceSettings
 
     config = parse_config('[session]\nsubject = "S05"\ncondition = "VT"\n')
-    context = DeviceContext(clock=VirtualClock(), bus=EventBus(), config=config)
+    context = DeviceContext(clock=VirtualClock(), bus=EventBus(),
+                            settings=DeviceSettings.from_config(config))
     amp = create_device("amplifier", "sim://", context)
     assert amp.generator.subject == "S05" and amp.generator.response.condition == "VT"
     amp = create_device("amplifier", "sim://?subject=S02&condition=V", context)

@@ -20,14 +20,15 @@ from errloop.devices.base import DeviceContext
 from errloop.devices.registry import create_device
 from errloop.devices.url import DeviceURLError
 from errloop.sims.devices.amplifier import SimAmplifier
-from errloop.sims.devices.wiring import attach_simulations
 from errloop.sims.subjects.person import PersonModel, SimulatedPerson
 
 
-def _amp(url: str = "sim://?subject=S02&seed=4"):
+def _amp(url: str = "sim://?subject=S02&seed=4", person: PersonModel | None = None):
+    """A sim:// amplifier watched by ``person`` (None: by nobody; the test adds its own)."""
     clock, bus = VirtualClock(), EventBus()
     amp = create_device("amplifier", url, DeviceContext(clock, bus))
-    assert isinstance(amp, SimAmplifier)
+    assert isinstance(amp, SimAmplifier) and amp.person_model == PersonModel()
+    amp.person_model = person
     return clock, bus, amp
 
 
@@ -95,20 +96,18 @@ def test_person_judges_against_their_target_and_locks_to_the_first_stimulus():
 
 
 def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training"):
-    clock, bus, amp = _amp()
+    clock, bus, amp = _amp(person=model)
     log = EventLog(bus, StimulusPerceived)
     rng = np.random.default_rng(1)
     with clock.participant():
         amp.open()
-        detach = attach_simulations(amp, bus, model)
         for k in range(1, n + 1):
             t = k * interval
             error = bool(rng.random() < 0.5)
             move = _move(k, t, (0, 0), (-1, 0) if error else (1, 0))
             bus.publish(dataclasses.replace(move, phase=phase))
             bus.publish(CursorShown(t=t, trial=k, cell=(0, 0)))
-        for d in detach:
-            d()
+        amp.close()
     return log.of_type(StimulusPerceived)
 
 
@@ -132,8 +131,29 @@ def test_attention_lapses_drift_after_training():
     assert np.mean([not p.attended for p in steady if p.t > 2200]) == pytest.approx(0.1, abs=0.05)
 
 
-def test_real_amplifiers_get_no_person():
-    assert attach_simulations(object(), EventBus()) == []  # type: ignore[arg-type]
+def test_the_person_comes_with_the_amplifier_and_replayed_stimuli_stay_with_it():
+    clock, bus, amp = _amp(person=PersonModel())
+    perceived = EventLog(bus, StimulusPerceived)
+    with clock.participant():
+        amp.open()
+        # a resume replays the recorded history: the person re-lives it, the session hears
+        # nothing of it (it is on record already)
+        history = [_move(1, 1.0, (0, 0), (-1, 0)), CursorShown(t=1.0, trial=1, cell=(-1, 0)),
+                   StimulusPerceived(t=1.0, trial=1, is_error=True, judged_error=True,
+                                     attended=True)]
+        assert amp.replay(history) == 2  # the stimuli only
+        assert perceived.events == [] and len(amp.generator.responses) == 1
+        clock.sleep_until(3.0)
+        bus.publish(_move(2, 3.0, (-1, 0), (0, 0)))
+        bus.publish(CursorShown(t=3.0, trial=2, cell=(0, 0)))
+        assert [p.trial for p in perceived.of_type(StimulusPerceived)] == [2]
+        amp.close()
+    bus.publish(_move(3, 5.0, (0, 0), (1, 0)))  # a closed amplifier's person watches no more
+    bus.publish(CursorShown(t=5.0, trial=3, cell=(1, 0)))
+    assert len(perceived.events) == 1 and len(amp.generator.responses) == 2
+
+
+def test_person_options_are_checked():
     with pytest.raises(ValueError, match="accuracy"):
         PersonModel(accuracy=1.5)
 

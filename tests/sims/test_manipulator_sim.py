@@ -15,13 +15,15 @@ from errloop.core.runtime.events import (
 )
 from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.registry import create_device
+from errloop.devices.settings import DeviceSettings
 from errloop.protocol.session import run_session
 
 
 def make(url="sim://", config=None):
     clock, bus = VirtualClock(), EventBus()
     log = EventLog(bus)
-    device = create_device("manipulator", url, DeviceContext(clock, bus, config))
+    settings = DeviceSettings.from_config(config) if config is not None else DeviceSettings()
+    device = create_device("manipulator", url, DeviceContext(clock, bus, settings))
     return device, clock, log
 
 
