@@ -22,6 +22,7 @@ from errloop.core.runtime.config import SessionConfig, load_config
 from errloop.protocol.assembly import assemble
 from errloop.protocol.control import SessionAborted
 from errloop.protocol.devices import DeviceSet
+from errloop.protocol.steps import StepContext
 from errloop.protocol.training import TrainingProtocol, TrainingTrial
 from errloop.ui.server import UiServer
 
@@ -61,7 +62,7 @@ def run_demo(config: SessionConfig, host: str | None = None, port: int | None = 
     rig = assemble(config, realtime=True)
     clock, bus, control, devices = rig.clock, rig.bus, rig.control, rig.devices
     devices.open()  # a simulated amplifier brings its person, a simulated camera films the arm
-    ctx = None
+    ctx: StepContext | None = None
     stop = threading.Event()
     feeder_errors: list[BaseException] = []
     trials: list[TrainingTrial] = []
