@@ -217,9 +217,7 @@ class Manipulator(Device):
         """Seconds per move: the URL's ``move_s``, by default the session's
         ``feedback.move_duration_s`` (1 s without a session), so one setting moves every
         driver alike."""
-        config = context.config
-        default = config.feedback.move_duration_s if config is not None else 1.0
-        move = url.param("move_s", float, default)
+        move = url.param("move_s", float, context.settings.move_duration_s)
         if not 0.05 <= move <= 10:
             raise url.error(f"parameter 'move_s'={move}: expected 0.05-10 s")
         return move

@@ -313,11 +313,13 @@ def test_cb_series_controller_at_125_hz_moves_and_stamps_events_on_the_session_c
 
 def test_the_session_move_duration_sets_how_long_a_move_takes():
     from errloop.core.runtime.config import parse_config
+    from errloop.devices.settings import DeviceSettings
 
     rng = random.Random(13)
     for duration in sorted(rng.uniform(0.2, 1.2) for _ in range(3)):
         config = parse_config(f"[feedback]\nmove_duration_s = {duration}\n")
-        context = DeviceContext(WallClock(), EventBus(), config=config)
+        settings = DeviceSettings.from_config(config)
+        context = DeviceContext(WallClock(), EventBus(), settings=settings)
         sim = controller()  # a fresh program each time: no watchdog stop left by the last arm
         try:
             url = f"ur5+rtde://{sim.host}:{sim.port}?dashboard_port={sim.dashboard_port}"
