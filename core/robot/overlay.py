@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from errloop.core.learning.grids import Cell
+
 __all__ = ["Homography", "default_homography"]
 
-Cell = tuple[int, int]
 
 
 def _normaliser(points: np.ndarray) -> np.ndarray:

@@ -13,6 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from errloop.core.learning.grids import Cell
+
 __all__ = [
     "ArrivalEvent",
     "CursorShown",
@@ -36,7 +38,6 @@ __all__ = [
     "event_from_dict",
 ]
 
-Cell = tuple[int, int]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,6 +16,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
 from errloop.core.runtime.clock import Clock, WallClock
 from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
@@ -34,7 +35,6 @@ from errloop.devices.url import DeviceURL
 
 __all__ = ["UR5RTDE", "RTDERobotBackend", "URProgramLink", "safety_from_bits"]
 
-Cell = tuple[int, int]
 log = logging.getLogger(__name__)
 
 #: The robot-state part of the output recipe (what any RTDE client of the arm reads).
