@@ -15,6 +15,8 @@ import sys
 import traceback
 from collections.abc import Sequence
 
+from errloop.core.runtime.errors import ErrloopError
+
 __all__ = ["EXIT_FAILURE", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "CliError",
            "build_parser", "leaf_parsers", "main"]
 
@@ -41,7 +43,7 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 _LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
-class CliError(Exception):
+class CliError(ErrloopError):
     """A failure to report on stderr without a traceback; ``code`` is the exit code."""
 
     def __init__(self, message: str, code: int = EXIT_FAILURE) -> None:
@@ -83,9 +85,13 @@ def _add_common_options(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from errloop.cli.failures import exit_code_table
+
     parser = argparse.ArgumentParser(
         prog="errloop",
         description="Closed-loop robot learning from EEG error-related potentials.",
+        epilog=exit_code_table(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"errloop {_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

@@ -20,6 +20,7 @@ from typing import Any, ClassVar, Self
 import numpy as np
 
 from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.errors import DeviceError
 from errloop.core.runtime.events import EventBus
 from errloop.devices.url import DeviceURL
 
@@ -40,10 +41,6 @@ __all__ = [
     "StreamState",
     "Vibrotactile",
 ]
-
-
-class DeviceError(RuntimeError):
-    """A device failed in a way the caller should hear about."""
 
 
 class DeviceClosedError(DeviceError):

@@ -12,13 +12,15 @@ from dataclasses import dataclass, field
 from typing import TypeVar
 from urllib.parse import parse_qsl, urlsplit
 
+from errloop.core.runtime.errors import ConfigError
+
 __all__ = ["DeviceURL", "DeviceURLError"]
 
 T = TypeVar("T")
 _MISSING = object()
 
 
-class DeviceURLError(ValueError):
+class DeviceURLError(ConfigError):
     """A device URL that cannot be used; the message names the URL and what was expected."""
 
 

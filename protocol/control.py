@@ -12,12 +12,13 @@ import enum
 import threading
 
 from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import EventBus, PhaseChanged
 
 __all__ = ["ControlState", "SessionAborted", "SessionControl", "SessionInterrupted"]
 
 
-class SessionAborted(RuntimeError):
+class SessionAborted(SessionError):
     """The operator (or a fault policy) aborted the session."""
 
 

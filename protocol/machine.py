@@ -10,12 +10,13 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import EventBus, PhaseChanged
 
 __all__ = ["InvalidTransition", "StateMachine", "Transition"]
 
 
-class InvalidTransition(RuntimeError):
+class InvalidTransition(SessionError):
     """A trigger that the current state does not accept."""
 
 

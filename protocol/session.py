@@ -34,6 +34,7 @@ from errloop.core.recording.session_recording import (
 )
 from errloop.core.runtime.clock import Clock, ClockEvent, VirtualClock, WallClock
 from errloop.core.runtime.config import SessionConfig, parse_config, to_toml
+from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import (
     CalibrationFinished,
     DeviceCondition,
@@ -66,7 +67,7 @@ MODEL_NAME = "decoder.npz"
 MAX_AUTO_RERUNS = 1
 
 
-class ResumeError(RuntimeError):
+class ResumeError(SessionError):
     """The run folder cannot be resumed (finished, or not a session recording)."""
 
 

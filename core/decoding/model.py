@@ -21,12 +21,9 @@ from errloop.core.decoding.decoders import (
     make_decoder,
 )
 from errloop.core.decoding.features import window_length, window_start
+from errloop.core.runtime.errors import MontageMismatchError
 
 __all__ = ["ErrPModel", "MontageMismatchError"]
-
-
-class MontageMismatchError(ValueError):
-    """The live stream's channels or sampling rate differ from the model's."""
 
 
 def _finite_number(value: Any, what: str, positive: bool = False) -> float:

@@ -25,14 +25,11 @@ import numpy as np
 
 from errloop.core.decoding.decoders import DECODERS, decoder_settings, make_decoder
 from errloop.core.decoding.model import ErrPModel
+from errloop.core.runtime.errors import ModelFileError
 
 __all__ = ["MODEL_FORMAT", "ModelFileError", "load_model", "save_model"]
 
 MODEL_FORMAT = "errloop-errp-model/1"
-
-
-class ModelFileError(ValueError):
-    """The file is not a readable errloop ErrP model; the message says why."""
 
 
 def save_model(model: ErrPModel, path: str | os.PathLike[str]) -> Path:

@@ -34,6 +34,7 @@ from errloop.core.decoding.preprocessing import (
     EpochBandPass,
     preprocess_offline,
 )
+from errloop.core.runtime.errors import RecordingError
 
 __all__ = [
     "DatasetError",
@@ -48,7 +49,7 @@ __all__ = [
 ]
 
 
-class DatasetError(ValueError):
+class DatasetError(RecordingError, ValueError):
     """External data that cannot be used for calibration; the message says why."""
 
 

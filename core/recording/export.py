@@ -25,6 +25,7 @@ import numpy as np
 from errloop.core.recording.eeg_header import standard_fiducials_mm, standard_position_mm
 from errloop.core.recording.session_recording import RECORDING_NAME, Recording, load_recording
 from errloop.core.recording.xdf import XdfError
+from errloop.core.runtime.errors import RecordingError
 from errloop.core.runtime.event_labels import CODES, event_label
 
 if TYPE_CHECKING:
@@ -42,7 +43,7 @@ EPOCH_TMIN_S = -0.2
 _BOUNDARY = ("BAD boundary", "EDGE boundary")
 
 
-class ExportError(ValueError):
+class ExportError(RecordingError, ValueError):
     """The recording cannot be exported as asked (named in the message)."""
 
 

@@ -28,6 +28,8 @@ from xml.sax.saxutils import escape, unescape
 
 import numpy as np
 
+from errloop.core.runtime.errors import RecordingError
+
 __all__ = ["BOUNDARY_UUID", "StreamSpec", "XdfCheck", "XdfError", "XdfWriter", "check_xdf",
            "load_xdf", "scan_chunks", "valid_length"]
 
@@ -41,7 +43,7 @@ _NUMERIC = {"float32": "<f4", "double64": "<f8", "int8": "<i1", "int16": "<i2",
             "int32": "<i4", "int64": "<i8"}
 
 
-class XdfError(RuntimeError):
+class XdfError(RecordingError, RuntimeError):
     """A malformed recording or a misuse of the writer."""
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell, diamond_grid, line_grid
 from errloop.core.robot.trajectory import min_duration
 from errloop.core.robot.ur5_kinematics import UR5, DHParameters, pose_to_matrix
+from errloop.core.runtime.errors import ConfigError
 
 __all__ = [
     "MIN_ELBOW_SIN",
@@ -34,7 +35,7 @@ MIN_ELBOW_SIN = 0.1
 MIN_SHOULDER_M = 0.05
 
 
-class TaskSpaceError(ValueError):
+class TaskSpaceError(ConfigError):
     """A cell or pose the arm cannot (or must not) go to; the message names it."""
 
 

@@ -21,6 +21,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from errloop.core.runtime.errors import ErrloopError
+
 __all__ = [
     "Clock",
     "ClockEvent",
@@ -33,11 +35,11 @@ __all__ = [
 ]
 
 
-class DeadlockError(RuntimeError):
+class DeadlockError(ErrloopError, RuntimeError):
     """Every participant of a virtual clock waits for an event that nobody can set."""
 
 
-class TaskFailed(RuntimeError):
+class TaskFailed(ErrloopError, RuntimeError):
     """A background task raised; the original exception is the ``__cause__``."""
 
 

@@ -23,6 +23,8 @@ from typing import Any, TypeVar, get_args, get_origin
 
 import tomli_w
 
+from errloop.core.runtime.errors import ConfigError
+
 __all__ = [
     "CalibrationConfig",
     "ConfigError",
@@ -45,14 +47,6 @@ __all__ = [
 ]
 
 T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """One or more problems in a session config; ``problems`` lists them one per line."""
-
-    def __init__(self, problems: list[str]) -> None:
-        self.problems = problems
-        super().__init__("\n".join(problems))
 
 
 def param(

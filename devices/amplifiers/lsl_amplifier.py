@@ -27,22 +27,19 @@ from pylsl.util import LostError
 from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.runtime.errors import MontageMismatchError
 from errloop.core.runtime.events import DeviceCondition
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
 from errloop.devices.url import DeviceURL
 
-__all__ = ["ClockOffset", "LSLAmplifier", "MontageMismatch"]
+__all__ = ["ClockOffset", "LSLAmplifier"]
 
 _UNIT_SCALE = {"": 1.0, "uv": 1.0, "µv": 1.0, "microvolts": 1.0, "microvolt": 1.0,
                "mv": 1e3, "millivolts": 1e3, "v": 1e6, "volts": 1e6, "volt": 1e6}
 _FORMATS = {pylsl.cf_float32: "float32", pylsl.cf_double64: "double64",
             pylsl.cf_int32: "int32", pylsl.cf_int16: "int16", pylsl.cf_int8: "int8",
             pylsl.cf_int64: "int64", pylsl.cf_string: "string"}
-
-
-class MontageMismatch(DeviceError):
-    """The stream does not carry what the configured montage says."""
 
 
 @dataclass(frozen=True)
@@ -208,7 +205,7 @@ class LSLAmplifier(Amplifier):
         self._inlet = inlet
 
     def check_montage(self, info: pylsl.StreamInfo) -> float:
-        """Raise :class:`MontageMismatch` listing every difference; return the unit scale."""
+        """Raise :class:`MontageMismatchError` listing every difference; return the unit scale."""
         problems = []
         if info.channel_count() != len(self._channels):
             problems.append(f"{info.channel_count()} channels, configured "
@@ -236,7 +233,7 @@ class LSLAmplifier(Amplifier):
             problems.append(f"channel units {sorted(units)}: expected one of microvolts, "
                             "millivolts, volts")
         if problems:
-            raise MontageMismatch(f"{self.name}: stream {info.name()!r} "
+            raise MontageMismatchError(f"{self.name}: stream {info.name()!r} "
                                   f"({info.source_id() or 'no source_id'}) does not match "
                                   "the configured montage: " + "; ".join(problems))
         return _UNIT_SCALE[next(iter(units))] if units else 1.0
@@ -323,7 +320,7 @@ class LSLAmplifier(Amplifier):
         try:
             self._inlet = None
             self._connect(fresh[0], timeout=1.0)
-        except MontageMismatch as exc:
+        except MontageMismatchError as exc:
             self._retry_at = time.monotonic() + self.retry_s  # not again before
             self._condition("montage_mismatch", str(exc))
             return False

@@ -22,6 +22,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from errloop.core.runtime.errors import DeviceError
 from errloop.firmware import cuff_core as core
 
 __all__ = [
@@ -62,7 +63,7 @@ CAN_REPLY_BASE = 0x380
 U32 = 1 << 32
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DeviceError, ValueError):
     """Bytes or a payload that do not follow the cuff protocol."""
 
 

@@ -26,6 +26,8 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
+from errloop.core.runtime.errors import DeviceError
+
 __all__ = [
     "DEFAULT_PORT",
     "HEADER",
@@ -102,7 +104,7 @@ SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lo
 SAFETY_NAMES = {v: k for k, v in SAFETY_CODES.items()}
 
 
-class LinkRejected(ValueError):
+class LinkRejected(DeviceError, ValueError):
     """A datagram that must not be acted on; ``reason`` is a short counter name."""
 
     def __init__(self, reason: str, detail: str = "") -> None:

@@ -14,6 +14,8 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from errloop.core.runtime.errors import DeviceError
+
 __all__ = [
     "HEADER",
     "INPUT_VARIABLES",
@@ -39,7 +41,7 @@ PROTOCOL_VERSION = 2
 MAX_PACKET = 0xFFFF
 
 
-class RTDEProtocolError(ValueError):
+class RTDEProtocolError(DeviceError, ValueError):
     """A packet that violates the RTDE protocol (bad size, type, payload, or sequence)."""
 
 

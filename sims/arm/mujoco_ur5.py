@@ -45,6 +45,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace
 from errloop.core.robot.trajectory import PEAK_ACCELERATION, PEAK_VELOCITY, Quintic
+from errloop.core.runtime.errors import DeviceError
 from errloop.devices.base import SafetyState
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.sims.arm.ur5_model import (
@@ -73,7 +74,7 @@ class Trajectory(Protocol):
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
-class BackendError(ValueError):
+class BackendError(DeviceError, ValueError):
     """A motion command the backend refuses (limits, shape)."""
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace
 from errloop.core.robot.ur5_kinematics import UR5, DHParameters
+from errloop.core.runtime.errors import ConfigError
 
 __all__ = [
     "JOINT_NAMES",
@@ -52,7 +53,7 @@ _KP = (20000.0, 20000.0, 10000.0, 3000.0, 3000.0, 3000.0)
 _KV = (1000.0, 1000.0, 500.0, 100.0, 100.0, 100.0)
 
 
-class MenagerieError(FileNotFoundError):
+class MenagerieError(ConfigError, FileNotFoundError):
     """``MENAGERIE_ROOT`` is set but does not hold the expected model."""
 
 

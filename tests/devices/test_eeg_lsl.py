@@ -16,8 +16,9 @@ from pylsl.util import LostError
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime.clock import VirtualClock, WallClock
+from errloop.core.runtime.errors import MontageMismatchError
 from errloop.core.runtime.events import DeviceCondition, EventBus, EventLog, MoveCommanded
-from errloop.devices.amplifiers.lsl_amplifier import LSLAmplifier, MontageMismatch
+from errloop.devices.amplifiers.lsl_amplifier import LSLAmplifier
 from errloop.devices.base import DeviceContext, DeviceError, StreamState
 from errloop.devices.lsl.lsl_outlet import EEGOutlet, EventMarkerOutlet
 from errloop.devices.registry import create_device
@@ -103,7 +104,7 @@ def test_wrong_montage_is_a_clear_error(ctx):
     outlet = EEGOutlet(name, wrong, 512.0)
     try:
         amp = LSLAmplifier(context, stream_name=name)
-        with pytest.raises(MontageMismatch) as info:
+        with pytest.raises(MontageMismatchError) as info:
             amp.open(5.0)
         message = str(info.value)
         assert (
@@ -111,7 +112,7 @@ def test_wrong_montage_is_a_clear_error(ctx):
         )
         assert not amp.is_open
         amp8 = LSLAmplifier(context, stream_name=name, channels=PAPER_MONTAGE[:8], rate=512.0)
-        with pytest.raises(MontageMismatch, match="16 channels, configured 8"):
+        with pytest.raises(MontageMismatchError, match="16 channels, configured 8"):
             amp8.open(5.0)
     finally:
         outlet.close()
@@ -355,9 +356,9 @@ def test_montage_check_units_and_formats(ctx):
     amp = LSLAmplifier(context, stream_name="x")
     assert amp.check_montage(_info(PAPER_MONTAGE)) == 1.0
     assert amp.check_montage(_info(PAPER_MONTAGE, unit="volts")) == 1e6
-    with pytest.raises(MontageMismatch, match="format int16"):
+    with pytest.raises(MontageMismatchError, match="format int16"):
         amp.check_montage(_info(PAPER_MONTAGE, fmt=pylsl.cf_int16))
-    with pytest.raises(MontageMismatch, match="channel units \\['furlongs'\\]"):
+    with pytest.raises(MontageMismatchError, match="channel units \\['furlongs'\\]"):
         amp.check_montage(_info(PAPER_MONTAGE, unit="furlongs"))
     relaxed = LSLAmplifier(context, stream_name="x", check_labels=False)
     assert relaxed.check_montage(_info([f"ch{i}" for i in range(16)])) == 1.0

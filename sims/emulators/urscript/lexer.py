@@ -9,6 +9,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from errloop.core.runtime.errors import DeviceError
+
 __all__ = ["KEYWORDS", "ScriptSyntaxError", "Token", "tokenize"]
 
 KEYWORDS = frozenset(
@@ -20,7 +22,7 @@ KEYWORDS = frozenset(
 )  # fmt: skip
 
 
-class ScriptSyntaxError(ValueError):
+class ScriptSyntaxError(DeviceError, ValueError):
     """The program text is not URScript; the message names the line."""
 
     def __init__(self, line: int, message: str) -> None:

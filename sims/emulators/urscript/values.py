@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from errloop.core.runtime.errors import DeviceError
+
 __all__ = ["Pose", "ScriptRuntimeError", "binary", "copy_value", "render", "truth"]
 
 
-class ScriptRuntimeError(RuntimeError):
+class ScriptRuntimeError(DeviceError):
     """A runtime exception of the program: the controller stops it and reports the line."""
 
     def __init__(self, line: int, message: str) -> None:
