@@ -21,7 +21,7 @@ import numpy as np
 
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.errors import DeviceError
-from errloop.core.runtime.events import EventBus
+from errloop.core.runtime.events import Condition, EventBus
 from errloop.devices.url import DeviceURL
 
 __all__ = [
@@ -118,8 +118,8 @@ class Device(ABC):
 
 
 class StreamState(enum.Enum):
-    OK = "ok"
-    LOST = "stream_lost"  # no data within the stall timeout; the driver tries to reconnect
+    OK = Condition.OK
+    LOST = Condition.STREAM_LOST  # no data within the stall timeout; the driver reconnects
 
 
 @dataclass(frozen=True)
@@ -186,6 +186,11 @@ class SafetyState(enum.Enum):
     PROTECTIVE_STOP = "protective_stop"
     EMERGENCY_STOP = "emergency_stop"
     LINK_LOST = "link_lost"
+
+    @property
+    def condition(self) -> Condition:
+        """The device condition a manipulator in this state reports (``ok`` when normal)."""
+        return Condition.OK if self is SafetyState.NORMAL else Condition(self.value)
 
 
 @dataclass(frozen=True)

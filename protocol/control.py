@@ -8,12 +8,12 @@ steps, which returns at once while running, waits while paused, and raises
 
 from __future__ import annotations
 
-import enum
 import threading
 
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import EventBus, PhaseChanged
+from errloop.core.runtime.phases import ControlState
 
 __all__ = ["ControlState", "SessionAborted", "SessionControl", "SessionInterrupted"]
 
@@ -28,12 +28,6 @@ class SessionInterrupted(SessionAborted):
     def __init__(self, reason: str) -> None:
         super().__init__(f"session stopped by {reason}")
         self.reason = reason
-
-
-class ControlState(enum.Enum):
-    RUNNING = "running"
-    PAUSED = "paused"
-    ABORTED = "aborted"
 
 
 class SessionControl:
@@ -64,8 +58,7 @@ class SessionControl:
                 return
             previous, self._state, self.reason = self._state, state, reason
         self._bus.publish(
-            PhaseChanged(t=self._clock.now(), phase=f"control.{state.value}",
-                         previous=f"control.{previous.value}")
+            PhaseChanged(t=self._clock.now(), phase=state, previous=previous)
         )
 
     def pause(self, reason: str = "operator") -> None:

@@ -22,7 +22,7 @@ import logging
 import threading
 
 from errloop.core.runtime.config import FaultsConfig
-from errloop.core.runtime.events import DeviceCondition
+from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.base import DeviceError
 from errloop.protocol.steps import StepContext
 
@@ -36,7 +36,7 @@ _IDLE_WAIT_S = 1.0  # how long the faults task waits for work before looking aga
 class FaultMonitor:
     def __init__(self, config: FaultsConfig, ctx: StepContext) -> None:
         self.config, self.ctx = config, ctx
-        self.faulted: dict[str, str] = {}
+        self.faulted: dict[str, Condition] = {}
         self.history: list[DeviceCondition] = []
         self._pending: collections.deque[DeviceCondition] = collections.deque()
         self._lock = threading.Lock()
@@ -58,7 +58,7 @@ class FaultMonitor:
             return
         if self._task.done:
             self._task.join(0.0)  # the faults task failed: say so here, not never
-        if event.condition != "ok" and self.config.policy != "abort":
+        if event.condition is not Condition.OK and self.config.policy != "abort":
             self.ctx.control.pause(self._reason(event))  # no new command starts meanwhile
         with self._lock:
             self._pending.append(event)
@@ -85,7 +85,7 @@ class FaultMonitor:
 
     def _handle(self, event: DeviceCondition) -> None:
         ctx = self.ctx
-        if event.condition == "ok":
+        if event.condition is Condition.OK:
             if self.faulted.pop(event.device, None) is None:
                 return
             if not self.faulted and self.config.recovery == "auto":

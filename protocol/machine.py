@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import EventBus, PhaseChanged
+from errloop.core.runtime.phases import Machine, MachineState
 
 __all__ = ["InvalidTransition", "StateMachine", "Transition"]
 
@@ -31,7 +32,7 @@ class Transition:
 class StateMachine:
     def __init__(
         self,
-        name: str,
+        name: Machine,
         transitions: Iterable[Transition],
         initial: str,
         clock: Clock,
@@ -68,9 +69,8 @@ class StateMachine:
         self.history.append((now, self.state))
         if previous != self.state:
             self._bus.publish(
-                PhaseChanged(
-                    t=now, phase=f"{self.name}.{self.state}", previous=f"{self.name}.{previous}"
-                )
+                PhaseChanged(t=now, phase=MachineState(self.name, self.state),
+                             previous=MachineState(self.name, previous))
             )
         return self.state
 

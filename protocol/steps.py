@@ -13,6 +13,7 @@ from errloop.core.learning.grids import Cell, Grid
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import FeedbackConfig
 from errloop.core.runtime.events import (
+    Condition,
     CursorShown,
     DeviceCondition,
     EventBus,
@@ -53,7 +54,7 @@ def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> 
             continue
         manipulator.stop()
         ctx.bus.publish(DeviceCondition(t=ctx.clock.now(), device=manipulator.name,
-                                        condition="move_timeout",
+                                        condition=Condition.MOVE_TIMEOUT,
                                         detail=f"did not reach {cell} within {timeout} s"))
         raise DeviceError(f"{manipulator.name} did not reach {cell} within {timeout} s")
 

@@ -18,7 +18,7 @@ import threading
 
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import FeedbackConfig
-from errloop.core.runtime.events import DeviceCondition, EventBus, FeedbackModeChanged
+from errloop.core.runtime.events import Condition, DeviceCondition, EventBus, FeedbackModeChanged
 from errloop.devices.base import DeviceError, Vibrotactile
 from errloop.protocol.control import SessionControl
 
@@ -64,9 +64,9 @@ class TactileFeedback:
     def _on_condition(self, event: DeviceCondition) -> None:
         if event.device != self.cuffs.name:
             return
-        if event.condition == "link_lost":
+        if event.condition is Condition.LINK_LOST:
             self._degrade(event.detail)
-        elif event.condition == "ok":
+        elif event.condition is Condition.OK:
             self._restore(event.detail)
 
     def _degrade(self, reason: str) -> None:

@@ -21,12 +21,15 @@ from errloop.core.learning.route_learning import RouteLearner
 from errloop.core.learning.target_learning import TargetLearner
 from errloop.core.runtime.config import LearningConfig, TestingConfig
 from errloop.core.runtime.events import ErrPDecision, ErrPWindowLost, IterationEnded, PhaseChanged
+from errloop.core.runtime.phases import Machine, SessionPhase
 from errloop.protocol.machine import StateMachine, Transition
 from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TESTING_TRANSITIONS", "TestingProtocol", "TestingState", "TestingStep"]
 
 PHASE = "testing"
+#: Testing mode -> the session phase it is.
+LEARNING_PHASES = {"route": SessionPhase.ROUTE_LEARNING, "target": SessionPhase.TARGET_LEARNING}
 
 TESTING_TRANSITIONS = (
     Transition("idle", "start", "ready", "route learning begins (or resume)"),
@@ -118,7 +121,8 @@ class TestingProtocol:
         self.route = RouteLearner(self.grid, self.targets, learning, learner_rng)
         self.target_learner = TargetLearner(self.route)
         self.state = state or TestingState(next_t=ctx.clock.now())
-        self.machine = StateMachine(PHASE, TESTING_TRANSITIONS, "idle", ctx.clock, ctx.bus)
+        self.machine = StateMachine(Machine.TESTING, TESTING_TRANSITIONS, "idle", ctx.clock,
+                                    ctx.bus)
         self.steps: list[TestingStep] = []
 
     # -- snapshots ------------------------------------------------------------------------
@@ -185,8 +189,8 @@ class TestingProtocol:
         mode = self.state.mode(self.config)
         if self.state.trials_done < self.config.trials:
             self.ctx.bus.publish(PhaseChanged(
-                t=self.ctx.clock.now(), phase=f"{mode}_learning",
-                previous=f"{previous}_learning" if previous else None))
+                t=self.ctx.clock.now(), phase=LEARNING_PHASES[mode],
+                previous=LEARNING_PHASES[previous] if previous else None))
 
     def _step(self, timeout: float) -> None:
         st, clock = self.state, self.ctx.clock

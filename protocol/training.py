@@ -20,6 +20,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell, Grid, line_grid
 from errloop.core.runtime.config import TrainingConfig
 from errloop.core.runtime.events import IterationEnded
+from errloop.core.runtime.phases import Machine
 from errloop.protocol.machine import StateMachine, Transition
 from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
@@ -106,7 +107,8 @@ class TrainingProtocol:
         self.config, self.ctx, self.rng = config, ctx, rng
         self.state = state or TrainingState(next_t=ctx.clock.now())
         self.on_trial = on_trial
-        self.machine = StateMachine(PHASE, TRAINING_TRANSITIONS, "idle", ctx.clock, ctx.bus)
+        self.machine = StateMachine(Machine.TRAINING, TRAINING_TRANSITIONS, "idle", ctx.clock,
+                                    ctx.bus)
         self.trials: list[TrainingTrial] = []
 
     def subsession_sizes(self) -> list[int]:

@@ -28,7 +28,7 @@ from errloop.core.runtime.events import (
     TrialStarted,
     VibrationStarted,
 )
-from errloop.ui.scene import phase_of
+from errloop.core.runtime.phases import ControlState, phase_label
 
 __all__ = ["Dashboard", "RunningAverages"]
 
@@ -112,11 +112,10 @@ class Dashboard:
         """Fold an event in; returns the names of the messages that changed."""
         with self._lock:
             if isinstance(event, PhaseChanged):
-                phase = phase_of(event)
-                if phase is None:
-                    self.control = event.phase.split(".", 1)[1]
+                if isinstance(event.phase, ControlState):
+                    self.control = event.phase.value
                 else:
-                    self.phase = event.phase
+                    self.phase = phase_label(event.phase)
                 return {"state"}
             if isinstance(event, TrialStarted):
                 self.trial, self.iteration = event.trial, event.iteration

@@ -22,6 +22,7 @@ from errloop.core.runtime.events import (
     MovementOnset,
     PhaseChanged,
 )
+from errloop.core.runtime.phases import ControlState, MachineState
 
 __all__ = ["PersonScene", "SceneState", "grid_layout", "phase_of"]
 
@@ -31,10 +32,12 @@ DIAMOND_PHASES = frozenset({"route_learning", "target_learning", "testing"})
 
 
 def phase_of(event: PhaseChanged) -> str | None:
-    """The protocol phase of a ``PhaseChanged`` ("training.ready" -> "training"); None for
-    control-state changes ("control.paused")."""
-    head = event.phase.split(".", 1)[0]
-    return None if head == "control" else head
+    """The protocol phase of a ``PhaseChanged`` (a machine's state counts as its machine's
+    name: training.ready -> "training"); None for control-state changes."""
+    phase = event.phase
+    if isinstance(phase, ControlState):
+        return None
+    return phase.machine.value if isinstance(phase, MachineState) else phase.value
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from errloop.core.runtime.phases import MachineState, parse_phase
+
 __all__ = ["CODES", "VOCABULARY", "event_label"]
 
 #: label -> (code, meaning). Codes are stable: recordings and live consumers rely on them.
@@ -90,10 +92,13 @@ def event_label(data: Mapping[str, Any]) -> str:
     if kind == "CursorShown":
         return "cursor/display" if data.get("source") == "display" else "cursor"
     if kind == "PhaseChanged":  # session phases, pause/resume, and the machines' states
-        machine, _, state = str(data["phase"]).rpartition(".")
-        if machine and machine != "control":
-            return _known(f"state/{state}", "state/other")
-        return _known(f"phase/{state}", "phase/other")
+        try:
+            phase = parse_phase(data["phase"])
+        except ValueError:
+            return "phase/other"
+        if isinstance(phase, MachineState):
+            return _known(f"state/{phase.state}", "state/other")
+        return _known(f"phase/{phase.value}", "phase/other")
     if kind == "DeviceCondition":
         return _known(f"device/{data['condition']}", "device/fault")
     if kind == "FeedbackModeChanged":

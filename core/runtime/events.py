@@ -8,15 +8,18 @@ person all listen on the same :class:`EventBus`.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from errloop.core.learning.grids import Cell
+from errloop.core.runtime.phases import Phase, parse_phase, phase_label
 
 __all__ = [
     "ArrivalEvent",
+    "Condition",
     "CursorShown",
     "DecoderUpdated",
     "DeviceCondition",
@@ -57,8 +60,22 @@ class Event:
 
 @dataclass(frozen=True, kw_only=True)
 class PhaseChanged(Event):
-    phase: str  # e.g. "training", "calibration", "route_learning", "target_learning", "done"
-    previous: str | None = None
+    """The session entered a phase, a protocol machine a state, or the control a state.
+
+    Recorded as its words ("training", "testing.listening", "control.paused"); given as a
+    word (an event read back from a recording) it is held as its typed :data:`Phase`."""
+
+    phase: Phase
+    previous: Phase | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "phase", parse_phase(self.phase))
+        if self.previous is not None:
+            object.__setattr__(self, "previous", parse_phase(self.previous))
+
+    def to_dict(self) -> dict[str, Any]:
+        previous = None if self.previous is None else phase_label(self.previous)
+        return {**super().to_dict(), "phase": phase_label(self.phase), "previous": previous}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -146,13 +163,42 @@ class IterationEnded(Event):
     target: Cell
 
 
+class Condition(enum.StrEnum):
+    """A device's health as it reports it; the values are the recorded vocabulary."""
+
+    OK = "ok"
+    STREAM_LOST = "stream_lost"  # the EEG stream stalled or vanished
+    LINK_LOST = "link_lost"
+    FEEDBACK_LOST = "feedback_lost"  # the robot's state feedback stopped
+    PROTECTIVE_STOP = "protective_stop"
+    EMERGENCY_STOP = "emergency_stop"
+    COMMAND_REJECTED = "command_rejected"
+    MOVE_TIMEOUT = "move_timeout"
+    MOTOR_FAULT = "motor_fault"
+    MONTAGE_MISMATCH = "montage_mismatch"
+    BAD_SAMPLES = "bad_samples"  # non-finite samples
+    ENDED = "ended"  # a played-back recording reached its end
+    FAILED = "failed"  # the driver's own thread failed
+
+
 @dataclass(frozen=True, kw_only=True)
 class DeviceCondition(Event):
-    """A device reports a change of health (stream lost/restored, link lost, ...)."""
+    """A device reports a change of health (stream lost/restored, link lost, ...).
+
+    ``condition`` may be given as its recorded string; it is held as a :class:`Condition`
+    (an unknown one is a ``ValueError`` naming it)."""
 
     device: str
-    condition: str  # "ok", "stream_lost", "link_lost", "disconnected", "protective_stop", ...
+    condition: Condition
     detail: str = ""
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "condition", Condition(self.condition))
+        except ValueError:
+            known = ", ".join(c.value for c in Condition)
+            raise ValueError(f"{self.device}: unknown device condition {self.condition!r} "
+                             f"(one of {known})") from None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -29,7 +29,7 @@ import numpy as np
 
 from errloop.core.recording.session_recording import EEG_STREAM_KEY, RECORDING_NAME, eeg_stream
 from errloop.core.recording.xdf import XdfError, load_xdf
-from errloop.core.runtime.events import DeviceCondition
+from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -240,7 +240,7 @@ class PlaybackAmplifier(Amplifier):
             if not self.ended:
                 self.ended = True
                 self.context.bus.publish(DeviceCondition(
-                    t=clock.now(), device=self.name, condition="ended",
+                    t=clock.now(), device=self.name, condition=Condition.ENDED,
                     detail="the recording has been played to its end"))
             return SampleChunk(np.empty((0, len(rec.channel_names))), np.empty(0))
         if self._due(clock.now()) <= self._next and timeout > 0:

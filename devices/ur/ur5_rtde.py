@@ -19,7 +19,12 @@ import numpy as np
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
 from errloop.core.runtime.clock import Clock, WallClock
-from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.runtime.events import (
+    ArrivalEvent,
+    Condition,
+    DeviceCondition,
+    MovementOnset,
+)
 from errloop.devices.base import (
     DeviceContext,
     DeviceError,
@@ -435,7 +440,7 @@ class UR5RTDE(Manipulator):
                 DeviceCondition(
                     t=self._session_time(values["timestamp"]),
                     device=self.name,
-                    condition="ok" if safety is SafetyState.NORMAL else safety.value,
+                    condition=safety.condition,
                 )
             )
         events: list[MovementOnset | ArrivalEvent] = []
@@ -474,7 +479,7 @@ class UR5RTDE(Manipulator):
             DeviceCondition(
                 t=self.context.clock.now(),
                 device=self.name,
-                condition="ok" if up else "link_lost",
+                condition=Condition.OK if up else Condition.LINK_LOST,
                 detail=detail,
             )
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import time
 import typing
@@ -18,6 +19,7 @@ from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime import events as ev
 from errloop.core.runtime.event_labels import CODES, VOCABULARY, event_label
 from errloop.core.runtime.events import EventBus, MoveCommanded
+from errloop.core.runtime.phases import ControlState, Machine, MachineState, Phase, SessionPhase
 from errloop.devices.lsl.lsl_outlet import EEGOutlet, EventMarkerOutlet
 
 FS = 256.0
@@ -25,6 +27,11 @@ EVENT_TYPES = [c for c in vars(ev).values()
                if isinstance(c, type) and issubclass(c, ev.Event) and c is not ev.Event]
 _WORDS = st.sampled_from(["ok", "stream_lost", "link_lost", "training", "done", "visual",
                           "control.paused", "weird", "", "route_learning", "display"])
+
+_PHASES = st.one_of(
+    st.sampled_from([*SessionPhase, *ControlState]),
+    st.builds(MachineState, st.sampled_from(list(Machine)),
+              st.sampled_from(["idle", "ready", "listening", "done", "weird"])))
 
 
 def _value(tp: typing.Any) -> st.SearchStrategy:
@@ -36,6 +43,10 @@ def _value(tp: typing.Any) -> st.SearchStrategy:
         return st.floats(0, 1e4)
     if tp is str or tp == (str | None):
         return _WORDS
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return st.sampled_from(list(tp))
+    if tp in (Phase, Phase | None):
+        return _PHASES
     return st.tuples(st.integers(0, 6), st.integers(0, 6))  # cells and site tuples
 
 
@@ -215,3 +226,28 @@ def test_mne_lsl_epochs_error_moves_of_errloop_stream():
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
     assert proc.returncode == 0
+
+
+@given(st.sampled_from(list(ev.Condition)))
+def test_a_device_condition_is_recorded_as_its_plain_word(condition):
+    event = ev.DeviceCondition(t=1.0, device="amp", condition=condition.value)
+    assert event.condition is condition
+    recorded = json.loads(json.dumps(event.to_dict()))
+    assert recorded["condition"] == condition.value
+    assert ev.event_from_dict(recorded) == event
+    own = f"device/{condition.value}"
+    assert event_label(recorded) == (own if own in VOCABULARY else "device/fault")
+
+
+def test_an_unknown_device_condition_is_named():
+    with pytest.raises(ValueError, match="amp: unknown device condition 'on_fire'"):
+        ev.DeviceCondition(t=0.0, device="amp", condition="on_fire")
+
+
+def test_safety_states_report_their_condition():
+    from errloop.devices.base import SafetyState, StreamState
+
+    assert SafetyState.NORMAL.condition is ev.Condition.OK
+    assert {s.condition for s in SafetyState if s is not SafetyState.NORMAL} == {
+        ev.Condition.PROTECTIVE_STOP, ev.Condition.EMERGENCY_STOP, ev.Condition.LINK_LOST}
+    assert {s.value for s in StreamState} == {ev.Condition.OK, ev.Condition.STREAM_LOST}

@@ -23,4 +23,5 @@ def test_pause_resume_abort():
         with pytest.raises(SessionAborted, match="cap off"):
             control.checkpoint()
     phases = [e.phase for e in log.of_type(PhaseChanged)]
-    assert phases == ["control.paused", "control.running", "control.paused", "control.aborted"]
+    assert phases == [ControlState.PAUSED, ControlState.RUNNING, ControlState.PAUSED,
+                      ControlState.ABORTED]

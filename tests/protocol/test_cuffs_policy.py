@@ -60,7 +60,7 @@ def test_pause_policy_pauses_until_the_cuffs_return(tmp_path):
         control.checkpoint(max_wait=0.0)
         assert tactile.on_command("down", trial=1) is not None
         phases = [e.phase for e in r.log.of_type(PhaseChanged)]
-        assert phases == ["control.paused", "control.running"]
+        assert phases == [ControlState.PAUSED, ControlState.RUNNING]
         tactile.close()
 
 

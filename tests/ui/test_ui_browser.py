@@ -25,7 +25,8 @@ from errloop.core.runtime.events import (
     PhaseChanged,
     TrialStarted,
 )
-from errloop.protocol.control import ControlState, SessionControl
+from errloop.core.runtime.phases import ControlState, Machine, MachineState, SessionPhase
+from errloop.protocol.control import SessionControl
 from errloop.ui.browser import browser_context
 from errloop.ui.demo import run_demo
 from errloop.ui.server import UiServer
@@ -81,7 +82,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
     page.on("pageerror", errors.append)
     page.goto(ui.person_url())
     page.wait_for_function("document.body.dataset.cursor === '0,0'", timeout=10_000)
-    bus.publish(PhaseChanged(t=clock.now(), phase="training.ready"))
+    bus.publish(PhaseChanged(t=clock.now(), phase=MachineState(Machine.TRAINING, "ready")))
     reports = []
     for trial, (frm, to) in enumerate([((0, 0), (1, 0)), ((1, 0), (2, 0)), ((2, 0), (3, 0))], 1):
         t_cmd = _command(clock, bus, trial, frm, to, target=(3, 0))
@@ -100,7 +101,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
     pixels = {tuple(c): p for c, p in zip(layout["cells"], layout["pixels"], strict=True)}
     r, g, b = _canvas_rgb(page, *map(round, pixels[(3, 0)]))
     assert r > 200 and g < 60 and b < 60  # cursor on the target cell, drawn over the green
-    bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))
+    bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.ROUTE_LEARNING))
     _command(clock, bus, 4, (0, 0), (0, 1), target=(0, 3), phase="route_learning")
     page.wait_for_function("document.body.dataset.recordedSeq === '4'", timeout=10_000)
     assert page.evaluate("document.body.dataset.grid") == "diamond3"
@@ -109,7 +110,7 @@ def test_person_view_shows_cursor_and_reports_its_draw_time(session, browser):
     r, g, b = _canvas_rgb(page, *map(round, pixels[(0, 3)]))
     assert g > 180 and r < 60  # the target in green
     page.screenshot(path=artifact("person_route_learning.png"))
-    bus.publish(PhaseChanged(t=clock.now(), phase="target_learning.ready"))
+    bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.TARGET_LEARNING))
     _command(clock, bus, 5, (0, 1), (0, 2), target=(0, 3), phase="target_learning")
     page.wait_for_function("document.body.dataset.recordedSeq === '5'", timeout=10_000)
     assert page.evaluate("document.body.dataset.target") == ""  # hidden in target learning
@@ -286,7 +287,7 @@ def test_overlay_over_the_simulated_video_matches_the_end_effector(browser):
         page = browser.new_page()
         page.goto(ui.person_url())
         page.wait_for_function("Number(document.body.dataset.frames) > 2", timeout=20_000)
-        bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))
+        bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.ROUTE_LEARNING))
         errors = []
         for trial, (frm, to) in enumerate([((0, 0), (1, 0)), ((1, 0), (1, 1)),
                                            ((1, 1), (0, 1))], 1):

@@ -20,7 +20,8 @@ from errloop.core.runtime.events import (
     MovementOnset,
     PhaseChanged,
 )
-from errloop.protocol.control import ControlState, SessionControl
+from errloop.core.runtime.phases import ControlState, Machine, MachineState, SessionPhase
+from errloop.protocol.control import SessionControl
 from errloop.ui.dashboard import Dashboard, RunningAverages
 from errloop.ui.scene import PersonScene, grid_layout
 from errloop.ui.server import UiServer, is_loopback
@@ -36,7 +37,7 @@ def _move(t, trial, frm, to, target, phase, direction):
 def test_scene_follows_the_protocol():
     scene = PersonScene()
     assert scene.state.grid.name == "line7-horizontal" and scene.state.cursor == (0, 0)
-    scene.apply(PhaseChanged(t=0.0, phase="training.ready"))
+    scene.apply(PhaseChanged(t=0.0, phase=MachineState(Machine.TRAINING, "ready")))
     scene.apply(_move(1.0, 1, (0, 0), (0, 1), (0, 3), "training", "up"))
     assert scene.state.grid.name == "line7-vertical" and scene.state.target == (0, 3)
     state = scene.apply(CursorShown(t=1.0, trial=1, cell=(0, 1)))
@@ -44,11 +45,11 @@ def test_scene_follows_the_protocol():
     assert scene.apply(CursorShown(t=1.1, trial=1, cell=(0, 1), source="display")) is None
     back = scene.apply(MovementOnset(t=2.0, trial=0, cell=(0, 0)))  # the return: not a trial
     assert back.cursor == (0, 0) and back.cursor_seq == 1
-    scene.apply(PhaseChanged(t=3.0, phase="route_learning.ready"))
+    scene.apply(PhaseChanged(t=3.0, phase=SessionPhase.ROUTE_LEARNING))
     assert scene.state.grid.name == "diamond3" and scene.state.target_visible
-    scene.apply(PhaseChanged(t=4.0, phase="control.paused"))  # control states: no change
+    scene.apply(PhaseChanged(t=4.0, phase=ControlState.PAUSED))  # control states: no change
     assert scene.state.phase == "route_learning"
-    scene.apply(PhaseChanged(t=5.0, phase="target_learning.ready"))
+    scene.apply(PhaseChanged(t=5.0, phase=SessionPhase.TARGET_LEARNING))
     msg = scene.state.to_message()
     assert msg["target"] is None and scene.state.target == (0, 3)  # hidden, not forgotten
 
