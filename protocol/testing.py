@@ -175,11 +175,11 @@ class TestingProtocol:
                                 self.config.inter_move_s, timeout)
             elif self.machine.state == "waiting":
                 self.machine.fire("interval_elapsed")
-            previous_mode = st.mode(self.config) if st.trials_done else None
+            previous_mode = st.mode(self.config)
             if st.target is None:
                 self._new_iteration()
             self._step(timeout)
-            if st.mode(self.config) != previous_mode and previous_mode is not None:
+            if st.mode(self.config) != previous_mode:
                 self._announce(previous_mode)
         clock.sleep_until(st.next_t)
         self.machine.fire("trials_done")
