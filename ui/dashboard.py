@@ -255,6 +255,11 @@ class Dashboard:
         with self._lock:
             return None if self.qmaps is None else dict(self.qmaps)
 
+    def message(self, name: str) -> dict[str, Any] | None:
+        """The message :meth:`apply` names as changed (``"state"``, ``"health"``, ...)."""
+        return {"state": self.state_message, "health": self.health_message,
+                "decisions": self.decisions_message, "curves": self.curves_message}[name]()
+
     def all_messages(self) -> list[dict[str, Any]]:
         out = [self.state_message(), self.health_message(), self.decisions_message(),
                self.curves_message()]
