@@ -158,8 +158,7 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         server.close()
-        if hasattr(backend, "close"):
-            backend.close()
+        backend.close()
     accepted = ", ".join(f"{k} {v}" for k, v in sorted(server.accepted.items())) or "none"
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(server.rejected.items())) or "none"
     print(f"executed {len(server.executed)} commands; watchdog stops {server.watchdog_stops}; "

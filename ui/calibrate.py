@@ -21,6 +21,7 @@ from errloop.core.robot.tracking import detect_marker
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig
 from errloop.devices.base import Camera, DeviceError, Frame, Manipulator
+from errloop.devices.capabilities import CalibratesOverlay
 
 __all__ = ["CalibrationResult", "calibrate_overlay", "reference_cells", "session_overlay"]
 
@@ -112,9 +113,8 @@ def session_overlay(config: SessionConfig, camera: Camera | None,
             raise ValueError(f"gui.overlay {path} was calibrated for {homography.size}, the "
                              f"camera delivers {camera.resolution}; calibrate again")
         return homography
-    own = getattr(camera, "overlay_homography", None)
-    if own is not None:
-        return own(manipulator)
+    if isinstance(camera, CalibratesOverlay):
+        return camera.overlay_homography(manipulator)
     size = camera.resolution if camera is not None else (640, 480)
     return default_homography(size, config.testing.grid_radius)
 

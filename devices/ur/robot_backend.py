@@ -18,6 +18,10 @@ __all__ = ["RobotBackend"]
 
 
 class RobotBackend(ABC):
+    #: True while the backend's readings are frozen (a simulator's injected fault); the
+    #: server reports it in every state datagram.
+    feedback_lost: bool = False
+
     @abstractmethod
     def now(self) -> float:
         """Backend time in seconds (simulation time, or the controller's timestamp)."""
@@ -52,3 +56,11 @@ class RobotBackend(ABC):
 
     def advance(self, dt: float) -> None:
         """Simulators step their physics by ``dt``; real backends ignore it (time is real)."""
+
+    def settled_at(self) -> float | None:
+        """Backend time the last move settled, when the backend knows it (a simulator knows
+        the tick); None: the caller takes the moment it noticed."""
+        return None
+
+    def close(self) -> None:
+        """Release what the backend holds (a connection); nothing by default."""

@@ -342,8 +342,8 @@ class RobotServer:
         moving = self.backend.is_moving()
         if self._was_moving and not moving:
             # a simulator knows the tick it settled at; a real arm: this tick
-            settled = getattr(self.backend, "arrivals", None)
-            self._arrived_time = self._t0 + (settled[-1] if settled else self.backend.now())
+            settled = self.backend.settled_at()
+            self._arrived_time = self._t0 + (settled if settled is not None else self.backend.now())
             self._arrived_seq = self._move_seq
             self._cell = self._move_cell
         self._was_moving = moving
@@ -521,7 +521,7 @@ class RobotServer:
         safety = b.safety_state().value
         if self.link_lost and safety == "normal":
             safety = SafetyState.LINK_LOST.value
-        feedback_ok = not getattr(b, "feedback_lost", False)
+        feedback_ok = not b.feedback_lost
         fields = state_fields(
             self._t0 + b.now(),
             b.joint_positions(),

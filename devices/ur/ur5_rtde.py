@@ -338,7 +338,7 @@ class UR5RTDE(Manipulator):
         )
 
     def _open(self, timeout: float) -> None:
-        if not getattr(self.context.clock, "realtime", False):
+        if not self.context.clock.realtime:
             raise DeviceError(f"{self.name} talks to a real controller: it needs a wall clock")
         self.link.timeout = self.link.client.timeout = min(self.link.timeout, timeout)
         self.link.open()

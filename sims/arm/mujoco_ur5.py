@@ -176,6 +176,9 @@ class MujocoUR5Backend(RobotBackend):
             pose[:3] += self._rng.normal(0.0, self.tool_noise_m, 3)
         return pose
 
+    def settled_at(self) -> float | None:
+        return self.arrivals[-1] if self.arrivals else None
+
     def is_moving(self) -> bool:
         with self._lock:
             return not self._settled

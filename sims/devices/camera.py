@@ -29,6 +29,7 @@ from errloop.core.robot.overlay import Homography
 from errloop.core.robot.task_space import TaskSpace, TaskSpaceError, session_cells
 from errloop.core.runtime.config import SessionConfig
 from errloop.devices.base import Camera, DeviceContext, DeviceError, Frame, Manipulator
+from errloop.devices.capabilities import MapsCells
 from errloop.devices.url import DeviceURL
 
 __all__ = ["SimCamera", "marker_colour"]
@@ -170,11 +171,8 @@ class SimCamera(Camera):
         self, manipulator: Manipulator | None, cells: Iterable[Cell]
     ) -> dict[Cell, np.ndarray]:
         """Where the tool is at each cell: the manipulator's own map, else the task space."""
-        own = getattr(manipulator, "cell_position", None)
-        return {
-            c: np.asarray(own(c) if own else self.space.cell_position(c), dtype=float)
-            for c in cells
-        }
+        own = manipulator if isinstance(manipulator, MapsCells) else self.space
+        return {c: np.asarray(own.cell_position(c), dtype=float) for c in cells}
 
     # ------------------------------------------------------------------ projection
 
