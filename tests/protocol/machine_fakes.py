@@ -41,10 +41,24 @@ from errloop.protocol.steps import StepContext
 T = TypeVar("T")
 
 
-class FakeArm(Manipulator):
-    """Arrives ``move_s`` after each command; never arrives at a cell in ``stall_on``."""
+class _NoLink:
+    """A fake's lifecycle: nothing to connect to."""
 
     scheme = "fake"
+
+    @classmethod
+    def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
+        return cls(context)  # type: ignore[call-arg]
+
+    def _open(self, timeout: float) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+
+class FakeArm(_NoLink, Manipulator):
+    """Arrives ``move_s`` after each command; never arrives at a cell in ``stall_on``."""
 
     def __init__(self, context: DeviceContext, move_s: float = 0.5,
                  stall_on: Iterable[Cell] = ()) -> None:
@@ -56,16 +70,6 @@ class FakeArm(Manipulator):
         self._arrived = context.clock.new_event()
         self._arrived.set()
         self._move = 0
-
-    @classmethod
-    def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        return cls(context)
-
-    def _open(self, timeout: float) -> None:
-        pass
-
-    def _close(self) -> None:
-        pass
 
     def move_to_cell(self, cell: Cell, trial: int = 0) -> None:
         clock = self.context.clock
@@ -96,20 +100,8 @@ class FakeArm(Manipulator):
         return self.context.clock.wait(self._arrived, timeout)
 
 
-class IdleAmplifier(Amplifier):
+class IdleAmplifier(_NoLink, Amplifier):
     """An amplifier the state machines never read (the decoder fake stands in for the EEG)."""
-
-    scheme = "fake"
-
-    @classmethod
-    def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
-        return cls(context)
-
-    def _open(self, timeout: float) -> None:
-        pass
-
-    def _close(self) -> None:
-        pass
 
     @property
     def channel_names(self) -> tuple[str, ...]:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -16,8 +19,15 @@ from tests.protocol.machine_fakes import Rig
 DEVICES = ("arm", "amp")
 
 
-def _monitor(rig: Rig, **config) -> FaultMonitor:
-    return FaultMonitor(FaultsConfig(**config), rig.ctx)
+@contextmanager
+def _watching(**config) -> Iterator[tuple[Rig, FaultMonitor]]:
+    """A fresh rig and its fault monitor (closed afterwards)."""
+    rig = Rig.build()
+    monitor = FaultMonitor(FaultsConfig(**config), rig.ctx)
+    try:
+        yield rig, monitor
+    finally:
+        monitor.close()
 
 
 def _report(rig: Rig, device: str, condition: Condition, detail: str = "") -> None:
@@ -29,84 +39,70 @@ def _report(rig: Rig, device: str, condition: Condition, detail: str = "") -> No
 @given(st.lists(st.tuples(st.sampled_from(DEVICES), st.sampled_from(list(Condition))),
                 max_size=25))
 def test_paused_exactly_while_a_device_is_faulted(reports):
-    rig = Rig.build()
-    monitor = _monitor(rig)
-    faulted: dict[str, Condition] = {}
-    for device, condition in reports:
-        _report(rig, device, condition)
-        if condition is Condition.OK:
-            faulted.pop(device, None)
-        else:
-            faulted[device] = condition
-        assert monitor.faulted == faulted
-        assert (rig.control.state is ControlState.RUNNING) == (not faulted)
-    stops = sum(c is not Condition.OK for _, c in reports)
-    assert rig.arm.stops == stops  # every fault puts the arm in its safe state
-    monitor.close()
+    with _watching() as (rig, monitor):
+        faulted: dict[str, Condition] = {}
+        for device, condition in reports:
+            _report(rig, device, condition)
+            if condition is Condition.OK:
+                faulted.pop(device, None)
+            else:
+                faulted[device] = condition
+            assert monitor.faulted == faulted
+            assert (rig.control.state is ControlState.RUNNING) == (not faulted)
+        stops = sum(c is not Condition.OK for _, c in reports)
+        assert rig.arm.stops == stops  # every fault puts the arm in its safe state
 
 
 def test_a_fault_pauses_with_its_reason_and_recovery_resumes():
-    rig = Rig.build()
-    monitor = _monitor(rig)
-    _report(rig, "amp", Condition.STREAM_LOST, "no samples for 1 s")
-    assert rig.control.state is ControlState.PAUSED
-    assert rig.control.reason == "amp: stream_lost (no samples for 1 s)"
-    _report(rig, "arm", Condition.OK)  # a device that was never faulted changes nothing
-    assert rig.control.state is ControlState.PAUSED
-    _report(rig, "amp", Condition.OK)
-    assert rig.control.state is ControlState.RUNNING and monitor.faulted == {}
-    monitor.close()
+    with _watching() as (rig, monitor):
+        _report(rig, "amp", Condition.STREAM_LOST, "no samples for 1 s")
+        assert rig.control.state is ControlState.PAUSED
+        assert rig.control.reason == "amp: stream_lost (no samples for 1 s)"
+        _report(rig, "arm", Condition.OK)  # a device that was never faulted changes nothing
+        assert rig.control.state is ControlState.PAUSED
+        _report(rig, "amp", Condition.OK)
+        assert rig.control.state is ControlState.RUNNING and monitor.faulted == {}
 
 
 def test_operator_recovery_waits_for_the_operator():
-    rig = Rig.build()
-    monitor = _monitor(rig, recovery="operator")
-    _report(rig, "arm", Condition.PROTECTIVE_STOP)
-    _report(rig, "arm", Condition.OK)
-    assert rig.control.state is ControlState.PAUSED and monitor.faulted == {}
-    monitor.close()
+    with _watching(recovery="operator") as (rig, monitor):
+        _report(rig, "arm", Condition.PROTECTIVE_STOP)
+        _report(rig, "arm", Condition.OK)
+        assert rig.control.state is ControlState.PAUSED and monitor.faulted == {}
 
 
 def test_the_abort_policy_aborts_on_the_first_fault():
-    rig = Rig.build()
-    monitor = _monitor(rig, policy="abort")
-    _report(rig, "arm", Condition.LINK_LOST, "no datagram for 0.5 s")
-    assert rig.control.state is ControlState.ABORTED
-    assert "arm: link_lost" in rig.control.reason and rig.arm.stops == 1
-    monitor.close()
+    with _watching(policy="abort") as (rig, monitor):
+        _report(rig, "arm", Condition.LINK_LOST, "no datagram for 0.5 s")
+        assert rig.control.state is ControlState.ABORTED
+        assert "arm: link_lost" in rig.control.reason and rig.arm.stops == 1
 
 
 def test_a_fault_longer_than_the_pause_limit_aborts():
-    rig = Rig.build()
-    monitor = _monitor(rig, max_pause_s=30.0)
-    _report(rig, "amp", Condition.STREAM_LOST)
-    rig.run(lambda: rig.clock.sleep(29.0))
-    assert rig.control.state is ControlState.PAUSED
-    rig.run(lambda: rig.clock.sleep(2.0))
-    assert rig.control.state is ControlState.ABORTED
-    assert rig.control.reason == "amp still faulted (stream_lost) after 30.0 s"
-    monitor.close()
+    with _watching(max_pause_s=30.0) as (rig, monitor):
+        _report(rig, "amp", Condition.STREAM_LOST)
+        rig.run(lambda: rig.clock.sleep(29.0))
+        assert rig.control.state is ControlState.PAUSED
+        rig.run(lambda: rig.clock.sleep(2.0))
+        assert rig.control.state is ControlState.ABORTED
+        assert rig.control.reason == "amp still faulted (stream_lost) after 30.0 s"
 
 
 def test_a_recovered_fault_does_not_abort_later():
-    rig = Rig.build()
-    monitor = _monitor(rig, max_pause_s=30.0)
-    _report(rig, "amp", Condition.STREAM_LOST)
-    rig.run(lambda: rig.clock.sleep(10.0))
-    _report(rig, "amp", Condition.OK)
-    rig.run(lambda: rig.clock.sleep(60.0))
-    assert rig.control.state is ControlState.RUNNING
-    monitor.close()
+    with _watching(max_pause_s=30.0) as (rig, monitor):
+        _report(rig, "amp", Condition.STREAM_LOST)
+        rig.run(lambda: rig.clock.sleep(10.0))
+        _report(rig, "amp", Condition.OK)
+        rig.run(lambda: rig.clock.sleep(60.0))
+        assert rig.control.state is ControlState.RUNNING
 
 
 def test_a_failing_safe_state_reaches_the_publisher_in_virtual_time():
-    rig = Rig.build()
-    monitor = _monitor(rig)
+    with _watching() as (rig, monitor):
 
-    def refuse() -> None:
-        raise DeviceError("arm: stop refused")
+        def refuse() -> None:
+            raise DeviceError("arm: stop refused")
 
-    rig.arm.stop = refuse  # type: ignore[method-assign]
-    with pytest.raises(DeviceError, match="stop refused"):
-        _report(rig, "arm", Condition.FEEDBACK_LOST)
-    monitor.close()
+        rig.arm.stop = refuse  # type: ignore[method-assign]
+        with pytest.raises(DeviceError, match="stop refused"):
+            _report(rig, "arm", Condition.FEEDBACK_LOST)
