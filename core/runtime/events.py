@@ -177,6 +177,7 @@ class Condition(enum.StrEnum):
     MOTOR_FAULT = "motor_fault"
     MONTAGE_MISMATCH = "montage_mismatch"
     BAD_SAMPLES = "bad_samples"  # non-finite samples
+    OVERFLOW = "overflow"  # samples overwritten before they were read
     ENDED = "ended"  # a played-back recording reached its end
     FAILED = "failed"  # the driver's own thread failed
 
