@@ -17,6 +17,7 @@ import numpy as np
 
 from errloop.core.recording.session_recording import RECORDING_NAME, Recording, load_recording
 from errloop.core.runtime.config import SessionConfig, parse_config, to_toml
+from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import Event, SessionResumed, event_from_dict
 from errloop.devices.hooks import ReplaysHistory
 from errloop.protocol.run_state import RunState
@@ -26,7 +27,7 @@ from errloop.protocol.training import TrainingState
 __all__ = ["ResumeError", "load_resumable", "parse_config_dict", "prepare_resume"]
 
 
-class ResumeError(RuntimeError):
+class ResumeError(SessionError):
     """The run folder cannot be resumed (finished, or not a session recording)."""
 
 

@@ -41,6 +41,7 @@ from errloop.core.runtime.events import (
     MoveCommanded,
     PhaseChanged,
 )
+from errloop.core.runtime.phases import SessionPhase
 from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
 from errloop.protocol.acquisition import ACQUISITION_PERIOD_S, acquire
 from errloop.protocol.assembly import assemble
@@ -99,7 +100,7 @@ def _snapshot(s: RunState, phase: str, training: TrainingState | None,
 
 def _run_training(s: RunState, state: TrainingState | None) -> list[TrainingTrial]:
     cfg = s.config.training
-    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="training"))
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.TRAINING))
 
     def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
         _snapshot(s, "training", st, None)
@@ -114,7 +115,8 @@ def _run_training(s: RunState, state: TrainingState | None) -> list[TrainingTria
 def _run_calibration(s: RunState) -> CalibrationResult | None:
     """Train the decoder on the training moves; None when the review asks for a re-run."""
     c = s.config.calibration
-    s.bus.publish(PhaseChanged(t=s.clock.now(), phase="calibration", previous="training"))
+    s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.CALIBRATION,
+                               previous=SessionPhase.TRAINING))
     # the last epoch must be complete before calibrating
     s.clock.sleep(c.window_s + max(c.delays_s) + 2 * ACQUISITION_PERIOD_S)
     onsets = np.array([t for t, _ in s.training_moves])
@@ -316,7 +318,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
             acquisition = clock.spawn(lambda: acquire(s, stop), "acquisition")
             testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)
-            bus.publish(PhaseChanged(t=clock.now(), phase="done"))
+            bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.DONE))
             finished = True
         finally:
             stop.set()

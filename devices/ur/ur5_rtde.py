@@ -16,9 +16,15 @@ from typing import Any, Self
 
 import numpy as np
 
+from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
 from errloop.core.runtime.clock import Clock, WallClock
-from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.runtime.events import (
+    ArrivalEvent,
+    Condition,
+    DeviceCondition,
+    MovementOnset,
+)
 from errloop.devices.base import (
     DeviceContext,
     DeviceError,
@@ -34,7 +40,6 @@ from errloop.devices.url import DeviceURL
 
 __all__ = ["UR5RTDE", "RTDERobotBackend", "URProgramLink", "safety_from_bits"]
 
-Cell = tuple[int, int]
 log = logging.getLogger(__name__)
 
 #: The robot-state part of the output recipe (what any RTDE client of the arm reads).
@@ -330,7 +335,7 @@ class UR5RTDE(Manipulator):
         )
 
     def _open(self, timeout: float) -> None:
-        if not getattr(self.context.clock, "realtime", False):
+        if not self.context.clock.realtime:
             raise DeviceError(f"{self.name} talks to a real controller: it needs a wall clock")
         self.link.timeout = self.link.client.timeout = min(self.link.timeout, timeout)
         self.link.open()
@@ -435,7 +440,7 @@ class UR5RTDE(Manipulator):
                 DeviceCondition(
                     t=self._session_time(values["timestamp"]),
                     device=self.name,
-                    condition="ok" if safety is SafetyState.NORMAL else safety.value,
+                    condition=safety.condition,
                 )
             )
         events: list[MovementOnset | ArrivalEvent] = []
@@ -474,7 +479,7 @@ class UR5RTDE(Manipulator):
             DeviceCondition(
                 t=self.context.clock.now(),
                 device=self.name,
-                condition="ok" if up else "link_lost",
+                condition=Condition.OK if up else Condition.LINK_LOST,
                 detail=detail,
             )
         )

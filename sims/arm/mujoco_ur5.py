@@ -45,6 +45,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace
 from errloop.core.robot.trajectory import PEAK_ACCELERATION, PEAK_VELOCITY, Quintic
+from errloop.core.runtime.errors import DeviceError
 from errloop.devices.base import SafetyState
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.sims.arm.ur5_model import (
@@ -73,7 +74,7 @@ class Trajectory(Protocol):
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
-class BackendError(ValueError):
+class BackendError(DeviceError, ValueError):
     """A motion command the backend refuses (limits, shape)."""
 
 
@@ -174,6 +175,9 @@ class MujocoUR5Backend(RobotBackend):
         if self.tool_noise_m > 0:
             pose[:3] += self._rng.normal(0.0, self.tool_noise_m, 3)
         return pose
+
+    def settled_at(self) -> float | None:
+        return self.arrivals[-1] if self.arrivals else None
 
     def is_moving(self) -> bool:
         with self._lock:
