@@ -15,13 +15,16 @@ import enum
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.events import EventBus
 from errloop.devices.url import DeviceURL
+
+if TYPE_CHECKING:
+    from errloop.devices.transport import Network
 
 __all__ = [
     "DEFAULT_DIRECTION_SITES",
@@ -50,15 +53,24 @@ class DeviceClosedError(DeviceError):
     """The device is not open."""
 
 
+def _real_network() -> Network:
+    from errloop.devices.transport import RealNetwork  # it builds on this module
+
+    return RealNetwork()
+
+
 @dataclass
 class DeviceContext:
-    """What every device gets: the session clock and the event bus."""
+    """What every device gets: the session clock, the event bus, the network."""
 
     clock: Clock
     bus: EventBus
     #: The session's :class:`~errloop.core.runtime.config.SessionConfig` (task space, grids), if
     #: any.
     config: Any = None
+    #: Where drivers get their sockets, serial ports and CAN buses
+    #: (:mod:`errloop.devices.transport`): the real ones, or emulators' in memory.
+    network: Network = field(default_factory=_real_network)
 
 
 class Device(ABC):
