@@ -11,8 +11,9 @@ producers listed in ``GENICAM_GENTL64_PATH`` are used, as GenTL specifies. ``ser
 ``height`` and ``fps`` are written to the camera's node map when given.
 
 Timestamps: the camera stamps each frame with its own clock (``timestamp_ns``); the
-driver maps it onto the session clock with :class:`DeviceClockMap` (the smallest
-host-minus-device offset seen, i.e. the least-delayed frame), so a frame's time is its
+driver maps it onto the session clock with the one device-clock mapper
+(:class:`~errloop.devices.clock_sync.DeviceClockMap`, from arrivals: the least-delayed
+recent frame), so a frame's time is its
 exposure, not its arrival after the network and the producer's queue.
 
 Needs the ``genicam`` extra (``pip install 'errloop[genicam]'``, which installs
@@ -30,9 +31,10 @@ import numpy as np
 
 from errloop.devices.base import Camera, DeviceContext, DeviceError, Frame
 from errloop.devices.cameras.frame_queue import FrameQueue, start_grabber, stop_grabber
+from errloop.devices.clock_sync import DeviceClockMap
 from errloop.devices.url import DeviceURL
 
-__all__ = ["DeviceClockMap", "GenICamCamera", "to_rgb"]
+__all__ = ["GenICamCamera", "to_rgb"]
 
 GENTL_PATH_VARIABLE = "GENICAM_GENTL64_PATH"
 #: Bayer layouts: position of (red, blue) in the 2x2 tile as (row, col).
@@ -86,26 +88,6 @@ def _bayer_tiles(raw: np.ndarray, pixel_format: str) -> np.ndarray:
     return np.repeat(np.repeat(tiles, 2, axis=0), 2, axis=1)
 
 
-class DeviceClockMap:
-    """Maps a camera's clock onto the session clock.
-
-    Every frame gives ``host_t - device_t`` = true offset + transfer delay (>= 0). The
-    smallest value over the last ``window`` frames is the best offset estimate; the window
-    lets it follow a slow drift between the two oscillators.
-    """
-
-    def __init__(self, window: int = 300) -> None:
-        self.window = window
-        self._offsets: list[float] = []
-
-    def update(self, device_t: float, host_t: float) -> float:
-        """Session time of the frame stamped ``device_t`` (seconds) and received at ``host_t``."""
-        self._offsets.append(host_t - device_t)
-        if len(self._offsets) > self.window:
-            del self._offsets[0]
-        return device_t + min(self._offsets)
-
-
 def _harvester_class() -> Any:
     try:
         from harvesters.core import Harvester
@@ -156,7 +138,8 @@ class GenICamCamera(Camera):
         self._acquirer: Any = None
         self._resolution = (0, 0)
         self._rate = 0.0
-        self.clock_map = DeviceClockMap()
+        #: frames are stamped by the camera; the transfer delay drops out (one-way map)
+        self.clock_map = DeviceClockMap(window=300)
 
     @classmethod
     def from_url(cls, url: DeviceURL, context: DeviceContext) -> Self:
@@ -262,7 +245,7 @@ class GenICamCamera(Camera):
                     image = to_rgb(component.data, component.width, component.height,
                                    str(component.data_format))
                     device_t = float(getattr(buffer, "timestamp_ns", 0)) * 1e-9
-                t = self.clock_map.update(device_t, host_t) if device_t > 0 else host_t
+                t = self.clock_map.add_arrival(device_t, host_t) if device_t > 0 else host_t
                 self._queue.put(Frame(image=image, t=t, index=index,
                                       meta={"device_t": device_t, "received_t": host_t}))
                 index += 1

@@ -26,6 +26,7 @@ from errloop.devices.base import (
     ManipulatorState,
     SafetyState,
 )
+from errloop.devices.clock_sync import DeviceClockMap
 from errloop.devices.ur import ur5_program as prog
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.devices.ur.rtde import RTDEClient, RTDEError
@@ -290,7 +291,8 @@ class UR5RTDE(Manipulator):
         robot = getattr(context.config, "robot", None)
         self.space = space or (TaskSpace.from_config(robot) if robot else TaskSpace())
         self.move_duration = move_duration
-        self._offset: float | None = None  # session time - controller time (smallest seen)
+        #: the controller's clock on the session clock, from its state stream's stamps
+        self.clock_map = DeviceClockMap(window=250)
         self._cell: Cell | None = None
         self._pending: tuple[int, Cell, int] | None = None  # (seq, cell, trial)
         self._onset_seen = False
@@ -421,12 +423,10 @@ class UR5RTDE(Manipulator):
     # --------------------------------------------------- receive-thread callbacks
 
     def _session_time(self, controller_t: float) -> float:
-        return controller_t + (self._offset or 0.0)
+        return controller_t - self.clock_map.offset
 
     def _on_state(self, values: dict[str, Any], t: float) -> None:
-        offset = t - values["timestamp"]
-        if self._offset is None or offset < self._offset:
-            self._offset = offset
+        self.clock_map.add_arrival(values["timestamp"], t)
         bus = self.context.bus
         safety = safety_from_bits(values["safety_status_bits"])
         if safety is not self._safety:
@@ -469,7 +469,7 @@ class UR5RTDE(Manipulator):
             self._arrived.set()
 
     def _on_link(self, up: bool, detail: str) -> None:
-        self._offset = None
+        self.clock_map.reset()
         self.context.bus.publish(
             DeviceCondition(
                 t=self.context.clock.now(),

@@ -44,6 +44,7 @@ from errloop.devices.base import (
     ManipulatorState,
     SafetyState,
 )
+from errloop.devices.clock_sync import DeviceClockMap
 from errloop.devices.ur.robot_link import (
     ACK_OK,
     DEFAULT_PORT,
@@ -108,8 +109,8 @@ class UR5UDPManipulator(Manipulator):
         #: datagrams sent, by message type (retransmissions included)
         self.sent: collections.Counter[str] = collections.Counter()
         self.retransmissions = 0
-        self.clock_offset = 0.0  # server time - session time
-        self._best_rtt = float("inf")
+        #: the robot server's clock on the session clock, from the ACKs' four timestamps
+        self.clock_map = DeviceClockMap()
         self.last_rtt = float("nan")
         self._seq = 0
         self._lock = threading.Lock()
@@ -382,12 +383,9 @@ class UR5UDPManipulator(Manipulator):
 
     def _on_ack(self, dg: Datagram, t_recv: float) -> None:
         seq, sent, status, planned, received = dg.fields
-        # NTP's estimate: the server's own processing time is not part of the round trip
-        rtt = (t_recv - sent) - (dg.time - received)
-        self.last_rtt = rtt
-        if rtt <= 1.2 * self._best_rtt:  # near-minimal round trips bound the offset best
-            self._best_rtt = min(self._best_rtt, rtt)
-            self.clock_offset = ((received - sent) + (dg.time - t_recv)) / 2
+        if sent <= t_recv:  # (a command sent in an earlier run of this driver: no sample)
+            # NTP's estimate: the server's own processing time is not part of the round trip
+            self.last_rtt = self.clock_map.add_exchange(sent, t_recv, received, dg.time).rtt
         move = self._move
         if move is not None and move.seq == seq and status == ACK_OK:
             with self._det_lock:
@@ -398,8 +396,13 @@ class UR5UDPManipulator(Manipulator):
             waiter[1].append(dg)
             waiter[0].set()
 
+    @property
+    def clock_offset(self) -> float:
+        """Server time minus session time."""
+        return self.clock_map.offset
+
     def _session(self, server_t: float) -> float:
-        return server_t - self.clock_offset
+        return server_t - self.clock_map.offset
 
     def _on_state(self, state: State, t_recv: float) -> None:
         bus = self.context.bus

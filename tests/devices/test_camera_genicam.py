@@ -12,11 +12,11 @@ from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.cameras.camera_genicam import (
     GENTL_PATH_VARIABLE,
-    DeviceClockMap,
     GenICamCamera,
     producer_files,
     to_rgb,
 )
+from errloop.devices.clock_sync import DeviceClockMap
 from errloop.devices.registry import create_device
 from errloop.devices.url import DeviceURLError
 
@@ -70,7 +70,7 @@ def test_device_clock_map_recovers_exposure_times():
     device_t = np.arange(200) / 30.0
     delay = 0.004 + rng.exponential(0.003, 200)  # transfer + producer queue
     mapping = DeviceClockMap(window=100)
-    mapped = np.array([mapping.update(d, d + offset + dl)
+    mapped = np.array([mapping.add_arrival(d, d + offset + dl)
                        for d, dl in zip(device_t, delay, strict=True)])
     truth = device_t + offset
     # after a few frames the error is the smallest delay seen, not the frame's own delay
