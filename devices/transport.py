@@ -42,6 +42,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import socket
+import termios
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -285,7 +286,7 @@ class _SocketListener(StreamListener):
         self._sock.close()
 
 
-_SERIAL_ERRORS = (serial.SerialException, OSError, ValueError, TypeError)
+_SERIAL_ERRORS = (serial.SerialException, OSError, termios.error, ValueError, TypeError)
 
 
 class _SerialStream(ByteStream):

@@ -8,7 +8,6 @@ there is no framing layer; a reply with malformed data is counted and dropped.
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any, Self
 
 import can
@@ -29,43 +28,35 @@ from errloop.devices.cuffs.cuff_protocol import (
     can_data,
     message_from_can,
 )
+from errloop.devices.transport import FrameChannel, Network
 from errloop.devices.url import DeviceURL
 
 __all__ = ["CanCuffs", "CanTransport"]
 
-_BUS_ERRORS = (can.CanError, OSError, ValueError)
-
 
 class CanTransport(CuffTransport):
-    """Cuff messages as CAN frames of one controller node."""
+    """Cuff messages as CAN frames of one controller node, on a bus from the network."""
 
-    def __init__(self, interface: str, channel: str, node: int, bitrate: int | None = None):
+    def __init__(self, network: Network, interface: str, channel: str, node: int,
+                 bitrate: int | None = None) -> None:
         if not 0 <= node <= 0x7F:
             raise ValueError(f"CAN node {node} outside 0-127")
+        self.network = network
         self.interface, self.channel, self.node, self.bitrate = interface, channel, node, bitrate
         self.description = f"{interface}:{channel} node {node}"
         self.malformed = 0
-        self._bus: can.BusABC | None = None
+        self._bus: FrameChannel | None = None
 
     def open(self, timeout: float) -> None:
-        kwargs = {"bitrate": self.bitrate} if self.bitrate else {}
-        reply_id = CAN_REPLY_BASE + self.node
-        try:
-            self._bus = can.Bus(
-                interface=self.interface, channel=self.channel,
-                can_filters=[{"can_id": reply_id, "can_mask": 0x7FF, "extended": False}],
-                **kwargs,
-            )
-        except (*_BUS_ERRORS, ImportError) as exc:
-            raise TransportError(f"cannot open CAN {self.description}: {exc}") from exc
+        self._bus = self.network.can_bus(self.interface, self.channel,
+                                         [CAN_REPLY_BASE + self.node], self.bitrate)
 
     def close(self) -> None:
         bus, self._bus = self._bus, None
         if bus is not None:
-            with contextlib.suppress(*_BUS_ERRORS):  # already gone: nothing left to release
-                bus.shutdown()
+            bus.close()
 
-    def _get_bus(self) -> can.BusABC:
+    def _get_bus(self) -> FrameChannel:
         if self._bus is None:
             raise TransportError(f"CAN {self.description} is not open")
         return self._bus
@@ -75,25 +66,19 @@ class CanTransport(CuffTransport):
             arbitration_id=CAN_COMMAND_BASE + self.node, data=can_data(message),
             is_extended_id=False,
         )
-        try:
-            self._get_bus().send(frame, timeout=timeout)
-        except _BUS_ERRORS as exc:
-            raise TransportError(f"CAN {self.description}: {exc}") from exc
+        self._get_bus().send(frame, timeout)
 
     def receive(self, timeout: float) -> list[Message]:
         bus = self._get_bus()
         out: list[Message] = []
-        try:
-            frame = bus.recv(timeout)
-            while frame is not None:
-                if frame.arbitration_id == CAN_REPLY_BASE + self.node and not frame.is_error_frame:
-                    try:
-                        out.append(message_from_can(frame.data))
-                    except ProtocolError:
-                        self.malformed += 1
-                frame = bus.recv(0.0)
-        except _BUS_ERRORS as exc:
-            raise TransportError(f"CAN {self.description}: {exc}") from exc
+        frame = bus.recv(timeout)
+        while frame is not None:
+            if frame.arbitration_id == CAN_REPLY_BASE + self.node and not frame.is_error_frame:
+                try:
+                    out.append(message_from_can(frame.data))
+                except ProtocolError:
+                    self.malformed += 1
+            frame = bus.recv(0.0)
         return out
 
 
@@ -105,7 +90,7 @@ class CanCuffs(CuffLink):
         self, context: DeviceContext, interface: str, channel: str, node: int = 1,
         bitrate: int | None = None, **options: Any,
     ) -> None:
-        transport = CanTransport(interface, channel, node, bitrate)
+        transport = CanTransport(context.network, interface, channel, node, bitrate)
         super().__init__(context, transport, name=f"cuffs:can:{channel}:{node}", **options)
 
     @classmethod

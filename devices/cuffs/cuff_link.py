@@ -2,9 +2,13 @@
 
 A driver is a :class:`CuffLink` (a :class:`~errloop.devices.base.Vibrotactile`) on a
 :class:`CuffTransport` that moves :class:`~errloop.devices.cuffs.cuff_protocol.Message` s.
-One reader thread receives every reply and matches it to its request by sequence number.
-A request that is not acknowledged within ``ack_timeout`` is sent again with the *same*
-sequence number, so the controller recognises the retry and answers without acting twice.
+One reader task (on the session clock) receives every reply and matches it to its request
+by sequence number, through the reliable-request engine the robot link uses too
+(:mod:`errloop.devices.reliable`): a request that is not acknowledged within ``ack_timeout``
+is sent again, identical (same sequence number, same bytes), so the controller recognises
+the retry and answers without acting twice. The port or bus comes from the context's
+:class:`~errloop.devices.transport.Network`: real hardware, or an emulator in memory (then
+the driver runs in virtual time too).
 
 The reader also keeps the link alive: when the line is quiet it pings the controller,
 which refreshes the controller-clock -> session-clock map and detects a silent
@@ -18,13 +22,12 @@ once with :class:`CuffsUnavailable` and the session's policy decides what to do.
 from __future__ import annotations
 
 import contextlib
-import itertools
-import threading
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from errloop.core.runtime.clock import Task
 from errloop.core.runtime.events import DeviceCondition, VibrationStarted
 from errloop.devices.base import (
     DEFAULT_DIRECTION_SITES,
@@ -46,6 +49,8 @@ from errloop.devices.cuffs.cuff_protocol import (
     mask_to_sites,
     sites_to_mask,
 )
+from errloop.devices.reliable import Pending, RequestEngine, RequestTimeout, counter
+from errloop.devices.transport import TransportError
 from errloop.devices.url import DeviceURL
 
 __all__ = [
@@ -63,10 +68,6 @@ LINK_OPTIONS = frozenset(
     {"timeout_s", "retries", "keepalive_s", "reconnect_s", "sites", "directions"}
 )
 _READ_SLICE_S = 0.02  # how long one reader iteration waits for bytes
-
-
-class TransportError(DeviceError):
-    """The port or bus failed (unplugged, closed, bus error)."""
 
 
 class CuffsUnavailable(DeviceError):
@@ -117,19 +118,6 @@ class LinkStats:
     unmatched_replies: int = 0  # late duplicates of an answered request, or noise
     link_losses: int = 0
     reconnects: int = 0
-
-
-@dataclass
-class _Pending:
-    seq: int
-    command: int
-    done: threading.Event
-    sent: float = 0.0
-    attempts: int = 0
-    reply: Message | None = None
-    received: float = 0.0
-    error: BaseException | None = None
-    on_reply: Callable[[_Pending], None] | None = None  # for pings the reader sends itself
 
 
 def link_options_from_url(url: DeviceURL) -> dict[str, Any]:
@@ -190,8 +178,9 @@ class CuffLink(Vibrotactile):
         keepalive_s: float = 0.5,
         reconnect_s: float = 0.2,
     ) -> None:
-        if not context.clock.realtime:
-            raise DeviceError(f"{name}: a hardware driver needs the wall clock (WallClock)")
+        if context.network.wall_clock_only and not context.clock.realtime:
+            raise DeviceError(f"{name}: a hardware driver needs the wall clock (WallClock); "
+                              "in virtual time, give the context an in-memory network")
         if not 1 <= len(sites) <= 8:
             raise ValueError(f"{name}: the controller drives 1-8 sites, got {len(sites)}")
         super().__init__(context, name, sites, direction_sites)
@@ -201,12 +190,10 @@ class CuffLink(Vibrotactile):
         self.clock_map = DeviceClockMap()
         self.stats = LinkStats()
         self.firmware_version: tuple[int, int] | None = None
-        self._lock = threading.Lock()
-        self._send_lock = threading.Lock()
-        self._seq = itertools.cycle(range(1, 256))
-        self._pending: dict[int, _Pending] = {}
-        self._stop = threading.Event()
-        self._reader: threading.Thread | None = None
+        self.requests = RequestEngine(context.clock, ack_timeout, counter(1, wrap=256),
+                                      attempts=retries + 1)
+        self._stop = context.clock.new_event()
+        self._reader: Task | None = None
         self._reader_error: BaseException | None = None
         self._link = "closed"  # "ok" | "link_lost" | "closed"
         self._port_open = False
@@ -234,8 +221,7 @@ class CuffLink(Vibrotactile):
         self.clock_map.reset()  # the controller may have rebooted since the last open
         self._link = "ok"
         self._last_traffic = self.context.clock.now()
-        self._reader = threading.Thread(target=self._run, name=f"{self.name}-reader", daemon=True)
-        self._reader.start()
+        self._reader = self.context.clock.spawn(self._run, f"{self.name}-reader")
         try:
             for _ in range(self.sync_pings):
                 self._request(Command.PING)
@@ -275,10 +261,11 @@ class CuffLink(Vibrotactile):
         self._stop.set()
         reader, self._reader = self._reader, None
         if reader is not None:
-            reader.join(timeout=2.0)
-            if reader.is_alive():
-                raise DeviceError(f"{self.name}: the reader thread did not stop within 2 s")
-        self._fail_pending(CuffsUnavailable(f"{self.name} is closing"))
+            try:
+                self.context.clock.join(reader, timeout=2.0)
+            except TimeoutError:
+                raise DeviceError(f"{self.name}: the reader did not stop within 2 s") from None
+        self.requests.fail_all(CuffsUnavailable(f"{self.name} is closing"))
         self._link = "closed"
         if self._port_open:
             self._port_open = False
@@ -360,45 +347,26 @@ class CuffLink(Vibrotactile):
         if self._link != "ok":
             raise CuffsUnavailable(f"{self.name}: link to the controller lost, nothing sent")
 
-    def _register(self, command: int, on_reply: Callable[[_Pending], None] | None) -> _Pending:
-        with self._lock:
-            seq = next(self._seq)
-            while seq in self._pending:
-                seq = next(self._seq)
-            pending = _Pending(seq, command, threading.Event(), on_reply=on_reply)
-            self._pending[seq] = pending
-        return pending
-
     def _request(
         self, command: Command, payload: bytes = b"", retries: int | None = None
     ) -> tuple[Message, float, float]:
         """Send until acknowledged; returns (reply, first send time, reply arrival time)."""
         self._check_link()
-        retries = self.retries if retries is None else retries
-        pending = self._register(command, None)
+        attempts = (self.retries if retries is None else retries) + 1
+        pending = self.requests.register(command)
         message = Message(pending.seq, command, payload)
         self.stats.requests += 1
-        first_sent = None
         try:
-            for attempt in range(retries + 1):
-                if attempt:
-                    self.stats.retries += 1
-                pending.sent = self._send(message)
-                pending.attempts += 1
-                first_sent = pending.sent if first_sent is None else first_sent
-                if pending.done.wait(self.ack_timeout):
-                    break
-            else:
-                self.stats.timeouts += 1
-                raise DeviceError(
-                    f"{self.name}: {command.name} (seq {pending.seq}) not acknowledged after "
-                    f"{retries + 1} attempts of {self.ack_timeout} s"
-                )
+            self.requests.call(pending, lambda _: self._send(message), attempts)
+        except RequestTimeout as exc:
+            self.stats.timeouts += 1
+            raise DeviceError(
+                f"{self.name}: {command.name} (seq {pending.seq}) not acknowledged after "
+                f"{exc.sends} attempts of {self.ack_timeout} s"
+            ) from None
         finally:
-            with self._lock:
-                self._pending.pop(pending.seq, None)
-        if pending.error is not None:
-            raise pending.error
+            self.stats.retries += max(0, pending.attempts - 1)
+        first_sent = pending.first_sent
         reply = pending.reply
         assert reply is not None
         if reply.command == Command.ERROR:
@@ -413,21 +381,13 @@ class CuffLink(Vibrotactile):
 
     def _send(self, message: Message) -> float:
         """Write one message; returns the session time it left. Transport failure -> lost."""
-        with self._send_lock:
-            sent = self.context.clock.now()
-            try:
-                self.transport.send(message, self.ack_timeout)
-            except TransportError as exc:
-                self._lose_link(f"write failed: {exc}", port_failed=True)
-                raise CuffsUnavailable(f"{self.name}: link lost while sending: {exc}") from exc
+        sent = self.context.clock.now()
+        try:
+            self.transport.send(message, self.ack_timeout)
+        except TransportError as exc:
+            self._lose_link(f"write failed: {exc}", port_failed=True)
+            raise CuffsUnavailable(f"{self.name}: link lost while sending: {exc}") from exc
         return sent
-
-    def _fail_pending(self, error: BaseException) -> None:
-        with self._lock:
-            pendings = list(self._pending.values())
-        for p in pendings:
-            p.error = p.error or error
-            p.done.set()
 
     # --------------------------------------------------------------------- reader
 
@@ -451,12 +411,12 @@ class CuffLink(Vibrotactile):
                 self._keep_alive(now)
         except BaseException as exc:  # stored; every call and close() re-raise it
             self._reader_error = exc
-            self._fail_pending(DeviceError(f"{self.name}: the reader thread failed: {exc!r}"))
+            self.requests.fail_all(DeviceError(f"{self.name}: the reader thread failed: {exc!r}"))
             with contextlib.suppress(Exception):  # the original failure is what gets raised
                 self._publish_condition("failed", f"reader thread: {exc!r}")
 
     def _reopen(self) -> None:
-        if self._stop.wait(self.reconnect_s):
+        if self.context.clock.wait(self._stop, self.reconnect_s):
             return
         try:
             self.transport.open(self.reconnect_s)
@@ -467,33 +427,18 @@ class CuffLink(Vibrotactile):
         self._last_traffic = 0.0  # ping at once
 
     def _dispatch(self, message: Message, now: float) -> None:
-        with self._lock:
-            pending = self._pending.get(message.seq)
-            matches = pending is not None and pending.reply is None and (
-                message.command in (pending.command | ACK_FLAG, Command.ERROR)
-            )
-        if not matches:
+        pending = self.requests.deliver(
+            message.seq, message, now,
+            lambda p, m: m.command in (p.command | ACK_FLAG, Command.ERROR))
+        if pending is None:
             self.stats.unmatched_replies += 1
             return
-        assert pending is not None
         self._last_traffic = now
         self._missed_pings = 0
-        pending.reply, pending.received = message, now
-        if pending.on_reply is not None:
-            with self._lock:
-                self._pending.pop(pending.seq, None)
-            pending.on_reply(pending)
-        pending.done.set()
 
     def _keep_alive(self, now: float) -> None:
         """Expire unanswered keep-alive pings; ping when the line has been quiet."""
-        with self._lock:
-            expired = [
-                p for p in self._pending.values()
-                if p.on_reply is not None and now - p.sent > self.ack_timeout
-            ]
-            for p in expired:
-                del self._pending[p.seq]
+        expired = self.requests.expire(now)
         if expired:
             self._missed_pings += len(expired)
             if self._link == "ok" and self._missed_pings >= self.lost_after:
@@ -501,15 +446,14 @@ class CuffLink(Vibrotactile):
         interval = self.keepalive_s if self._link == "ok" else min(self.keepalive_s, 0.1)
         if now - self._last_traffic < interval:
             return
-        pending = self._register(Command.PING, self._keepalive_reply)
+        pending = self.requests.register(Command.PING, on_reply=self._keepalive_reply)
         self._last_traffic = now
         try:
             pending.sent = self._send(Message(pending.seq, Command.PING))
         except CuffsUnavailable:
-            with self._lock:
-                self._pending.pop(pending.seq, None)
+            self.requests.discard(pending)
 
-    def _keepalive_reply(self, pending: _Pending) -> None:
+    def _keepalive_reply(self, pending: Pending) -> None:
         assert pending.reply is not None
         if pending.reply.command != (Command.PING | ACK_FLAG):
             return
@@ -525,13 +469,12 @@ class CuffLink(Vibrotactile):
             )
 
     def _lose_link(self, reason: str, port_failed: bool) -> None:
-        with self._lock:
-            was_ok = self._link == "ok"
-            if was_ok:
-                self._link = "link_lost"
+        was_ok = self._link == "ok"
+        if was_ok:
+            self._link = "link_lost"
         if port_failed:
             self._port_broken = True  # the reader closes and reopens it
-        self._fail_pending(CuffsUnavailable(f"{self.name}: link lost: {reason}"))
+        self.requests.fail_all(CuffsUnavailable(f"{self.name}: link lost: {reason}"))
         if was_ok:
             self.stats.link_losses += 1
             self._publish_condition("link_lost", f"{self.transport.description}: {reason}")
