@@ -1,15 +1,21 @@
 """Control-side driver of the UDP robot link: ``ur5+udp://HOST:PORT?key=...``.
 
-The driver first learns the server's run and a session id (HELLO -> WELCOME, signed with
-the shared key); everything else is signed with that run's key. Commands (move to a cell
-or pose, stop, re-arm) are sent with a fresh sequence number and retransmitted every
-``rto_ms`` until the robot server acknowledges them (it executes each once, however many
-copies arrive). A heartbeat every ``heartbeat_ms`` keeps the server's watchdog quiet; while
-the link is lost, or the server reports it does not hear us, a HELLO goes with it, so a
-restarted server (or a dropped session) is found again by itself. The server streams STATE
+The driver talks through a datagram endpoint of the context's
+:class:`~errloop.devices.transport.Network` (a UDP socket on hardware; in memory against the
+robot server in simulation), and its link task, waits and timers go through the session
+clock, so the same code runs on the wall clock and in virtual time. It first learns the
+server's run and a session id (HELLO -> WELCOME, signed with the shared key); everything
+else is signed with that run's key. Commands (move to a cell or pose, stop, re-arm) are
+sent with a fresh sequence number and retransmitted every ``rto_ms`` until the robot
+server acknowledges them (it executes each once, however many copies arrive), one at a
+time, through the reliable-request engine the cuff link uses too
+(:mod:`errloop.devices.reliable`); each copy carries a fresh send time. A heartbeat every
+``heartbeat_ms`` keeps the server's watchdog quiet; while the link is lost, or the server
+reports it does not hear us, a HELLO goes with it, so a restarted server (or a dropped
+session) is found again by itself. The server streams STATE
 reports; from them the driver
 
-* estimates the robot side's clock offset (minimum round trip of the acknowledgements), so
+* maps the robot side's clock (the ACKs' four timestamps, :mod:`errloop.devices.clock_sync`), so
   every event is on the session clock;
 * runs an :class:`~errloop.core.robot.onset.OnsetDetector` (Kalman filter) on the tool position
   and publishes :class:`MovementOnset` at the time the arm really started moving;
@@ -36,6 +42,7 @@ import numpy as np
 
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.onset import OnsetDetector
+from errloop.core.runtime.clock import Task
 from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
 from errloop.devices.base import (
     DeviceContext,
@@ -45,6 +52,8 @@ from errloop.devices.base import (
     SafetyState,
 )
 from errloop.devices.clock_sync import DeviceClockMap
+from errloop.devices.reliable import Pending, RequestEngine, RequestTimeout, counter
+from errloop.devices.transport import DatagramEndpoint, TransportError
 from errloop.devices.ur.robot_link import (
     ACK_OK,
     DEFAULT_PORT,
@@ -108,24 +117,22 @@ class UR5UDPManipulator(Manipulator):
         self.rejected: collections.Counter[str] = collections.Counter()
         #: datagrams sent, by message type (retransmissions included)
         self.sent: collections.Counter[str] = collections.Counter()
-        self.retransmissions = 0
         #: the robot server's clock on the session clock, from the ACKs' four timestamps
         self.clock_map = DeviceClockMap()
         self.last_rtt = float("nan")
-        self._seq = 0
-        self._lock = threading.Lock()
-        self._cmd_lock = threading.Lock()
+        clock = context.clock
+        self.requests = RequestEngine(clock, rto_s, counter(1), deadline_s=ack_timeout_s,
+                                      serialize=True)
         self._det_lock = threading.Lock()
-        self._acks: dict[int, tuple[threading.Event, list[Datagram]]] = {}
         self._window = ReplayWindow()
         self._server_id: int | None = None
         self._run_key: bytes | None = None
         #: session time of the first STATE saying the server does not hear us (None: it does)
         self._unheard_since: float | None = None
-        self._sock: socket.socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stopping = threading.Event()
-        self._first_state = threading.Event()
+        self._endpoint: DatagramEndpoint | None = None
+        self._task: Task | None = None
+        self._stopping = clock.new_event()
+        self._first_state = clock.new_event()
         self._error: BaseException | None = None
         self._state: State | None = None
         self._state_t = 0.0  # session time of the last STATE
@@ -181,22 +188,32 @@ class UR5UDPManipulator(Manipulator):
 
     # -- lifecycle ----------------------------------------------------------------------
 
+    @property
+    def retransmissions(self) -> int:
+        return self.requests.retransmissions
+
     def _open(self, timeout: float) -> None:
-        if not self.context.clock.realtime:
-            raise DeviceError(f"{self.name}: a network robot needs a real-time session clock")
+        network, clock = self.context.network, self.context.clock
+        if network.wall_clock_only and not clock.realtime:
+            raise DeviceError(f"{self.name}: a network robot needs a real-time session clock "
+                              "(in virtual time, give the context an in-memory network)")
+        bind = "0.0.0.0"
+        if network.wall_clock_only:
+            try:
+                host = socket.gethostbyname(self.server[0])
+            except OSError as exc:
+                raise DeviceError(
+                    f"{self.name}: cannot resolve {self.server[0]!r}: {exc}") from exc
+            bind = "127.0.0.1" if ipaddress.ip_address(host).is_loopback else bind
         try:
-            loopback = ipaddress.ip_address(socket.gethostbyname(self.server[0])).is_loopback
-        except OSError as exc:
-            raise DeviceError(f"{self.name}: cannot resolve {self.server[0]!r}: {exc}") from exc
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind(("127.0.0.1" if loopback else "0.0.0.0", 0))
-        self._sock = sock
+            self._endpoint = network.datagram((bind, 0))
+        except TransportError as exc:
+            raise DeviceError(f"{self.name}: {exc}") from exc
         self._stopping.clear()
-        self._thread = threading.Thread(target=self._run, name=f"{self.name}-link", daemon=True)
-        self._thread.start()
+        self._task = clock.spawn(self._run, f"{self.name}-link")
         self._hello()
-        deadline = self.context.clock.now() + timeout
-        while not self._first_state.wait(min(0.1, max(0.0, deadline - self.context.clock.now()))):
+        deadline = clock.now() + timeout
+        while not clock.wait(self._first_state, min(0.1, max(0.0, deadline - clock.now()))):
             if self.context.clock.now() >= deadline:
                 self._shutdown()
                 raise DeviceError(
@@ -220,12 +237,15 @@ class UR5UDPManipulator(Manipulator):
 
     def _shutdown(self) -> None:
         self._stopping.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-            self._thread = None
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        if self._task is not None:
+            task, self._task = self._task, None
+            try:
+                self.context.clock.join(task, 2.0)
+            except TimeoutError:
+                log.warning("%s: the link task did not stop within 2 s", self.name)
+        if self._endpoint is not None:
+            self._endpoint.close()
+            self._endpoint = None
 
     def _check(self) -> None:
         self._require_open()
@@ -235,9 +255,14 @@ class UR5UDPManipulator(Manipulator):
     # -- sending ------------------------------------------------------------------------
 
     def _next_seq(self) -> int:
-        with self._lock:
-            self._seq += 1
-            return self._seq
+        return self.requests.next_seq()
+
+    def _sendto(self, data: bytes) -> bool:
+        endpoint = self._endpoint
+        if endpoint is None:
+            return False
+        endpoint.send(data, self.server)
+        return True
 
     def _hello(self) -> None:
         """Ask the server for its run and a session (answered by WELCOME)."""
@@ -245,8 +270,7 @@ class UR5UDPManipulator(Manipulator):
         self._nonces.append(nonce)
         data = encode(self._key, MsgType.HELLO, 0, self._next_seq(), self.context.clock.now(),
                       (nonce,))
-        if self._sock is not None:
-            self._sock.sendto(data, self.server)
+        self._sendto(data)
 
     def _send(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> int:
         key = self._run_key
@@ -254,59 +278,48 @@ class UR5UDPManipulator(Manipulator):
             return 0
         seq = self._next_seq() if seq is None else seq
         data = encode(key, msg_type, self.sender, seq, self.context.clock.now(), fields)
-        if self._sock is not None:
-            self._sock.sendto(data, self.server)
+        if self._sendto(data):
             self.sent[msg_type.name] += 1
         return seq
 
     def _request(self, msg_type: MsgType, fields: tuple = (), seq: int | None = None) -> Datagram:
         """Send a command until acknowledged; raises DeviceError if rejected or unanswered."""
-        with self._cmd_lock:
-            seq = self._next_seq() if seq is None else seq
-            event, box = threading.Event(), []
-            with self._lock:
-                self._acks[seq] = (event, box)
-            key, session = self._run_key, self.sender
-            if key is None:
-                raise DeviceError(f"{self.name}: no session with the robot server")
-            clock = self.context.clock
-            deadline = clock.now() + self.ack_timeout_s
-            try:
-                sends = 0
-                while True:
-                    if self._sock is None:
-                        raise DeviceError(f"{self.name} is closed")
-                    if self.sender != session:  # never re-sent in another session (or run)
-                        raise DeviceError(f"{self.name}: robot link lost during "
-                                          f"{msg_type.name} (seq {seq})")
-                    # same seq, fresh send time: the server drops datagrams that are not fresh
-                    self._sock.sendto(encode(key, msg_type, session, seq, clock.now(), fields),
-                                      self.server)
-                    self.sent[msg_type.name] += 1
-                    sends += 1
-                    if event.wait(min(self.rto_s, max(0.0, deadline - clock.now()))):
-                        break
-                    if clock.now() >= deadline:
-                        raise DeviceError(
-                            f"{self.name}: no ACK for {msg_type.name} (seq {seq}) within "
-                            f"{self.ack_timeout_s} s after {sends} sends: robot link lost?"
-                        )
-                self.retransmissions += sends - 1
-            finally:
-                with self._lock:
-                    self._acks.pop(seq, None)
-            ack = box[0]
-            if ack.fields[2] != ACK_OK:
-                raise DeviceError(
-                    f"{self.name}: robot server rejected {msg_type.name}: {ack.reason}"
-                )
-            return ack
+        key, session = self._run_key, self.sender
+        if key is None:
+            raise DeviceError(f"{self.name}: no session with the robot server")
+        clock = self.context.clock
+
+        def transmit(pending: Pending) -> float:
+            if self._endpoint is None:
+                raise DeviceError(f"{self.name} is closed")
+            if self.sender != session:  # never re-sent in another session (or run)
+                raise DeviceError(f"{self.name}: robot link lost during "
+                                  f"{msg_type.name} (seq {pending.seq})")
+            # same seq, fresh send time: the server drops datagrams that are not fresh
+            now = clock.now()
+            self._sendto(encode(key, msg_type, session, pending.seq, now, fields))
+            self.sent[msg_type.name] += 1
+            return now
+
+        pending = self.requests.register(msg_type, seq)
+        try:
+            ack: Datagram = self.requests.call(pending, transmit).reply
+        except RequestTimeout as exc:
+            raise DeviceError(
+                f"{self.name}: no ACK for {msg_type.name} (seq {pending.seq}) within "
+                f"{self.ack_timeout_s} s after {exc.sends} sends: robot link lost?"
+            ) from None
+        if ack.fields[2] != ACK_OK:
+            raise DeviceError(
+                f"{self.name}: robot server rejected {msg_type.name}: {ack.reason}"
+            )
+        return ack
 
     # -- receiving ----------------------------------------------------------------------
 
     def _run(self) -> None:
-        sock = self._sock
-        assert sock is not None
+        endpoint = self._endpoint
+        assert endpoint is not None
         next_heartbeat = self.context.clock.now()
         try:
             while not self._stopping.is_set():
@@ -317,16 +330,16 @@ class UR5UDPManipulator(Manipulator):
                         self._hello()
                     next_heartbeat = now + self.heartbeat_s
                 self._watch_link(now)
-                sock.settimeout(max(0.001, next_heartbeat - now))
                 try:
-                    data, _ = sock.recvfrom(MAX_DATAGRAM + 1)
-                except (TimeoutError, ConnectionRefusedError):  # refused: server not up yet
-                    continue
-                except OSError:
+                    got = endpoint.recv(max(0.001, next_heartbeat - now))
+                except TransportError:
                     if self._stopping.is_set():
                         return
                     raise
-                self._receive(data)
+                if got is not None and len(got[0]) <= MAX_DATAGRAM:
+                    self._receive(got[0])
+                elif got is not None:
+                    self.rejected["too_long"] += 1
         except BaseException as exc:  # re-raised to the caller by _check()
             self._error = exc
             log.exception("%s: link thread failed", self.name)
@@ -390,11 +403,7 @@ class UR5UDPManipulator(Manipulator):
         if move is not None and move.seq == seq and status == ACK_OK:
             with self._det_lock:
                 self.detector.set_duration(float(planned))
-        with self._lock:
-            waiter = self._acks.get(seq)
-        if waiter is not None:
-            waiter[1].append(dg)
-            waiter[0].set()
+        self.requests.deliver(seq, dg, t_recv)
 
     @property
     def clock_offset(self) -> float:
