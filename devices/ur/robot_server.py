@@ -25,6 +25,12 @@ server's port, connected to the session's address, so the kernel queues its data
 apart from everything else and the loop serves them first; the shared socket is drained
 in batches, junk refused by its header before any HMAC work, and the control tick keeps
 its pace.
+
+The loop is a task of the server's session clock. On a :class:`~errloop.devices.transport.
+MemoryNetwork` (simulation, rehearsal) the server binds the same address in memory and
+serves from one endpoint (no kernel queues to keep apart there), in virtual time or on the
+wall clock; the duplicate cache is the reliable-request engine's
+(:class:`~errloop.devices.reliable.ReplyCache`).
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Self
 
@@ -47,8 +53,10 @@ import numpy as np
 
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
-from errloop.core.runtime.clock import Clock, WallClock
+from errloop.core.runtime.clock import Clock, Task, WallClock
 from errloop.devices.base import SafetyState
+from errloop.devices.reliable import ReplyCache
+from errloop.devices.transport import DatagramEndpoint, Network, RealNetwork, TransportError
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.devices.ur.robot_link import (
     ACK_OK,
@@ -112,7 +120,7 @@ class ExecutedCommand:
 @dataclass
 class _Peer:
     window: ReplayWindow = field(default_factory=ReplayWindow)
-    acks: collections.OrderedDict = field(default_factory=collections.OrderedDict)
+    acks: ReplyCache = field(default_factory=lambda: ReplyCache(ACK_CACHE))
     last_heard: float = 0.0
     addr: tuple[str, int] | None = None
     last_seq: int = 0
@@ -166,6 +174,7 @@ class RobotServer:
         period_s: float = 0.008,
         move_duration: float = 1.0,
         clock: Clock | None = None,
+        network: Network | None = None,
     ) -> None:
         self.backend = backend
         self.space = space
@@ -176,6 +185,7 @@ class RobotServer:
         self.period_s = period_s
         self.move_duration = move_duration
         self.clock = clock or WallClock()
+        self.network = network or RealNetwork()
         self.rejected: collections.Counter[str] = collections.Counter()
         self.accepted: collections.Counter[str] = collections.Counter()
         self.executed: list[ExecutedCommand] = []
@@ -196,7 +206,9 @@ class RobotServer:
         self._arrived_seq = 0
         self._arrived_time = 0.0
         self._sock: socket.socket | None = None
-        self._thread: threading.Thread | None = None
+        self._endpoint: DatagramEndpoint | None = None  # a network other than sockets
+        self._task: Task | None = None
+        self._stalled_until = -math.inf
         self._stopping = threading.Event()
         self._error: BaseException | None = None
         self._t0 = 0.0
@@ -216,11 +228,21 @@ class RobotServer:
 
     @property
     def address(self) -> tuple[str, int]:
+        if self._endpoint is not None:
+            return self._endpoint.address
         if self._sock is None:
             raise RuntimeError("robot server is not started")
         return self._sock.getsockname()[:2]
 
     def start(self) -> None:
+        if not self.network.wall_clock_only:
+            try:
+                self._endpoint = self.network.datagram(self._bind)
+            except TransportError as exc:
+                raise OSError(f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: "
+                              f"{exc}") from exc
+            self._begin(self._run_endpoint)
+            return
         try:
             if self._bind[1]:  # a busy port must fail, even though we bind it shared
                 with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
@@ -236,11 +258,21 @@ class RobotServer:
                 f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: {exc}"
             ) from exc
         self._sock = sock
+        self._begin(self._run)
+
+    def _begin(self, loop: Callable[[], None]) -> None:
+        self._stopping.clear()
         self._advanced = self.backend.now()  # a restarted server goes on from where it is
         self._t0 = self.clock.now() - self._advanced
-        self._thread = threading.Thread(target=self._run, name="errloop-robot-server", daemon=True)
-        self._thread.start()
+        self._task = self.clock.spawn(loop, "errloop-robot-server")
         log.info("robot server listening on %s:%d", *self.address)
+
+    def stall(self, seconds: float) -> None:
+        """Freeze the loop for ``seconds`` as a stopped process would (SIGSTOP, then
+        SIGCONT): nothing is read, ticked or sent meanwhile. In-memory networks only."""
+        if self._endpoint is None:
+            raise RuntimeError("stall() needs the server on an in-memory network")
+        self._stalled_until = self.clock.now() + seconds
 
     def check(self) -> None:
         """Re-raise a failure of the server thread (it never fails on bad input)."""
@@ -249,16 +281,20 @@ class RobotServer:
 
     def close(self, timeout: float = 2.0) -> None:
         self._stopping.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise TimeoutError(f"robot server thread did not stop within {timeout} s")
-            self._thread = None
+        if self._task is not None:
+            task, self._task = self._task, None
+            try:
+                self.clock.join(task, timeout)
+            except TimeoutError:
+                raise TimeoutError(f"robot server did not stop within {timeout} s") from None
         for peer in self._peers.values():
             peer.close()
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        if self._endpoint is not None:
+            self._endpoint.close()
+            self._endpoint = None
         self.check()
 
     def __enter__(self) -> Self:
@@ -286,6 +322,32 @@ class RobotServer:
                         self._drain_session(session)
                 if sock in ready:
                     self._drain(sock)
+                now = self.clock.now()
+                if now >= next_tick:
+                    self._tick(now)
+                    next_tick += self.period_s
+                    if now - next_tick > 10 * self.period_s:  # fell behind: do not burst
+                        next_tick = now + self.period_s
+        except BaseException as exc:  # surfaced by check()/close()
+            self._error = exc
+            log.exception("robot server loop failed")
+            self.backend.stop()
+
+    def _run_endpoint(self) -> None:
+        """The loop on an endpoint of another network: receive until the next tick, tick."""
+        endpoint = self._endpoint
+        assert endpoint is not None
+        next_tick = self.clock.now()
+        try:
+            while not self._stopping.is_set():
+                if self._stalled_until > self.clock.now():  # frozen: datagrams queue up
+                    self.clock.sleep_until(self._stalled_until)
+                got = endpoint.recv(max(0.0, min(next_tick - self.clock.now(), 0.05)))
+                for _ in range(_BATCH):
+                    if got is None:
+                        break
+                    self.handle(*got)
+                    got = endpoint.recv(0.0)
                 now = self.clock.now()
                 if now >= next_tick:
                     self._tick(now)
@@ -440,9 +502,7 @@ class RobotServer:
                 peer.last_seq = max(peer.last_seq, dg.seq)
                 self.executed.append(ExecutedCommand(now, dg.sender, dg.seq, dg.type, dg.fields))
             ack = self._encode(MsgType.ACK, (dg.seq, dg.time, status, self._planned, now), reason)
-            peer.acks[dg.seq] = ack
-            while len(peer.acks) > ACK_CACHE:
-                peer.acks.popitem(last=False)
+            peer.acks.put(dg.seq, ack)
             self._send(ack, addr, peer)
 
     def _welcome(self, hello: Datagram, addr: tuple[str, int]) -> None:
@@ -539,6 +599,12 @@ class RobotServer:
         return self._encode(MsgType.STATE, fields)
 
     def _send(self, data: bytes, addr: tuple[str, int], peer: _Peer | None = None) -> None:
+        if self._endpoint is not None:
+            try:
+                self._endpoint.send(data, addr)
+            except TransportError:
+                self.rejected["send_failed"] += 1
+            return
         if self._sock is None:
             return
         try:

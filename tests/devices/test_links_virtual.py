@@ -1,0 +1,92 @@
+"""The real link drivers in virtual time: ur5+udp against the robot server, the cuff links
+against the controller firmware, all over the in-memory network at a lab's addresses."""
+
+from __future__ import annotations
+
+import pytest
+
+from errloop.core.robot.task_space import session_cells
+from errloop.core.runtime.clock import VirtualClock
+from errloop.core.runtime.config import SessionConfig
+from errloop.core.runtime.events import (
+    ArrivalEvent,
+    DeviceCondition,
+    EventBus,
+    EventLog,
+    MovementOnset,
+)
+from errloop.devices.base import DeviceContext, DeviceError
+from errloop.devices.registry import create_device
+from errloop.devices.transport import MemoryNetwork
+from errloop.devices.ur.robot_server import RobotServer
+from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
+
+pytestmark = pytest.mark.timeout(120)
+KEY = "lab-shared-secret"
+CELLS = [(1, 0), (2, 0), (2, 1), (1, 1), (0, 1), (0, 0)]
+
+
+def robot_session(loss: float = 0.0, stall: float | None = None):
+    """Moves through ur5+udp://192.168.1.10 served in memory; (events, server, driver)."""
+    clock, bus = VirtualClock(), EventBus()
+    log = EventLog(bus)
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0004, loss=loss, seed=5)
+        backend = MujocoUR5Backend(tool_noise_m=1e-5, seed=3)
+        server = RobotServer(backend, backend.space, session_cells(SessionConfig()),
+                             KEY.encode(), host="192.168.1.10", port=30010, clock=clock,
+                             network=net)
+        server.start()
+        driver = create_device("manipulator", f"ur5+udp://192.168.1.10:30010?key={KEY}"
+                               "&move_s=0.3", DeviceContext(clock, bus, network=net))
+        driver.open(3.0)
+        try:
+            for trial, cell in enumerate(CELLS, start=1):
+                driver.move_to_cell(cell, trial)
+                if stall is not None and trial == 3:
+                    server.stall(stall)  # the server process freezes, then carries on
+                arrived = driver.wait_until_arrived(5.0)
+                assert arrived or stall is not None, cell
+                if not arrived:
+                    clock.sleep(0.5)
+                    driver.rearm()
+                    driver.move_to_cell(cell, trial)
+                    assert driver.wait_until_arrived(5.0), cell
+        finally:
+            driver.close()
+            server.close()
+    return log.events, server, driver
+
+
+def test_ur5_udp_against_the_robot_server_in_virtual_time():
+    events, server, driver = robot_session()
+    arrivals = [e for e in events if isinstance(e, ArrivalEvent)]
+    onsets = [e for e in events if isinstance(e, MovementOnset)]
+    assert [a.cell for a in arrivals] == CELLS and len(onsets) == len(CELLS)
+    assert all(o.t < a.t for o, a in zip(onsets, arrivals, strict=True))
+    assert server.watchdog_stops == 0 and driver.retransmissions == 0
+    assert abs(driver.clock_offset) < 1e-9  # one clock: the map finds offset 0
+    assert not [e for e in events if isinstance(e, DeviceCondition) and e.condition != "ok"]
+
+
+def test_same_seed_same_link_events_even_through_loss():
+    first, server, driver = robot_session(loss=0.2)
+    second, _, _ = robot_session(loss=0.2)
+    assert first == second  # deterministic per seed, retransmissions and all
+    assert driver.retransmissions > 0 and server.accepted["duplicate"] >= 0
+    assert [e.cell for e in first if isinstance(e, ArrivalEvent)] == CELLS
+
+
+def test_a_stalled_server_is_link_lost_then_restored():
+    events, server, _ = robot_session(stall=0.8)
+    conditions = [e.condition for e in events if isinstance(e, DeviceCondition)]
+    assert "link_lost" in conditions and conditions[-1] == "ok"
+    assert [e.cell for e in events if isinstance(e, ArrivalEvent)][-1] == CELLS[-1]
+
+
+def test_a_real_network_driver_refuses_virtual_time():
+    clock = VirtualClock()
+    driver = create_device("manipulator", f"ur5+udp://127.0.0.1:30010?key={KEY}",
+                           DeviceContext(clock, EventBus()))
+    with clock.participant(), pytest.raises(DeviceError, match="in-memory network"):
+        driver.open(1.0)
