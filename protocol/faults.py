@@ -8,11 +8,11 @@ pause, or continue visual-only). When every faulted device reports ``ok`` again,
 session resumes by itself (``recovery = "auto"``) or waits for the operator; a fault that
 lasts longer than ``max_pause_s`` aborts.
 
-On the wall clock a condition usually comes from a driver's own I/O thread, and the safe
-state needs that very thread (``stop()`` waits for an acknowledgement it reads): so the
-protocol is paused at once, from any thread, and the rest — stopping the devices, resuming —
-runs in order on the session's ``faults`` task. In virtual time every publisher is a
-participant of the clock and the handling stays inline, deterministic per seed.
+A condition usually comes from a driver's own I/O task, and the safe state needs that very
+task (``stop()`` waits for an acknowledgement it reads): so the protocol is paused at once,
+from any task, and the rest — stopping the devices, resuming — runs in order on the
+session's ``faults`` task, on either clock (the real drivers run in virtual time too; there
+the faults task is one more participant, deterministic per seed).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import collections
 import logging
 import threading
 
+from errloop.core.runtime.clock import Task
 from errloop.core.runtime.config import FaultsConfig
 from errloop.core.runtime.events import DeviceCondition
 from errloop.devices.base import DeviceError
@@ -42,7 +43,7 @@ class FaultMonitor:
         self._lock = threading.Lock()
         self._wake = ctx.clock.new_event()
         self._closing = False
-        self._task = ctx.clock.spawn(self._work, "faults") if ctx.clock.realtime else None
+        self._task: Task | None = ctx.clock.spawn(self._work, "faults")
         self._unsubscribe = ctx.bus.subscribe(DeviceCondition, self._on_condition)
 
     def _is_cuffs(self, device: str) -> bool:

@@ -9,6 +9,11 @@ under the same name. :class:`CanCuffEmulator` is a node on a CAN bus. Both run t
 side also frames with the firmware's parser and CRC) in their own thread, which does
 every I/O on its transport and lets the firmware check its timers between reads; its
 failure is re-raised by :meth:`check` and ``close``.
+
+:class:`MemorySerialCuffEmulator` and :class:`MemoryCanCuffEmulator` are the same board on
+an in-memory serial line or CAN bus (:class:`~errloop.devices.transport.MemoryNetwork`), at
+the port or bus a lab config names: the loop is a task of the controller's session clock,
+so the real drivers and the board run together in virtual time, deterministic per seed.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import Self
 import can
 import numpy as np
 
+from errloop.core.runtime.clock import Task
 from errloop.devices.cuffs.cuff_protocol import (
     CAN_COMMAND_BASE,
     CAN_REPLY_BASE,
@@ -35,10 +41,12 @@ from errloop.devices.cuffs.cuff_protocol import (
     can_data,
     message_from_can,
 )
+from errloop.devices.transport import ByteStream, FrameChannel, MemoryNetwork, TransportError
 from errloop.firmware import cuff_core
 from errloop.sims.emulators.cuff_controller import CuffController
 
-__all__ = ["CanCuffEmulator", "CuffEmulator", "PtyCuffEmulator"]
+__all__ = ["CanCuffEmulator", "CuffEmulator", "MemoryCanCuffEmulator",
+           "MemorySerialCuffEmulator", "PtyCuffEmulator"]
 
 _POLL_S = 0.05  # upper bound on how long the thread sleeps before checking its requests
 
@@ -52,7 +60,7 @@ class CuffEmulator(ABC):
         self.connected = False
         self._requests: queue.Queue[tuple[Callable[[], None], threading.Event]] = queue.Queue()
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._task: Task | None = None
         self._error: BaseException | None = None
 
     # -- lifecycle --------------------------------------------------------------------
@@ -60,17 +68,18 @@ class CuffEmulator(ABC):
     def start(self) -> None:
         self._attach()
         self.connected = True
-        self._thread = threading.Thread(target=self._run, name=type(self).__name__, daemon=True)
-        self._thread.start()
+        self._stop.clear()
+        self._task = self.controller.clock.spawn(self._run, type(self).__name__)
 
     def close(self) -> None:
         self._stop.set()
         self._wake()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            if self._thread.is_alive():
-                raise RuntimeError(f"{type(self).__name__} thread did not stop within 2 s")
-            self._thread = None
+        if self._task is not None:
+            task, self._task = self._task, None
+            try:
+                self.controller.clock.join(task, timeout=2.0)
+            except TimeoutError:
+                raise RuntimeError(f"{type(self).__name__} did not stop within 2 s") from None
         if self.connected:
             self.connected = False
             self._detach()
@@ -92,6 +101,9 @@ class CuffEmulator(ABC):
 
     def _call(self, fn: Callable[[], None], timeout: float = 2.0) -> None:
         self.check()
+        if not self.controller.clock.realtime:  # the caller holds the clock: the loop waits
+            fn()
+            return
         done = threading.Event()
         self._requests.put((fn, done))
         self._wake()
@@ -229,11 +241,7 @@ class PtyCuffEmulator(CuffEmulator):
         return [Message(*m) for m in self.decoder.feed(os.read(self._master, 4096))]
 
     def _send(self, reply: Message, corrupt: bool) -> None:
-        data = bytearray(cuff_core.encode_frame(reply.seq, reply.command, reply.payload))
-        if corrupt:
-            i = int(self.rng.integers(1, len(data)))
-            data[i] ^= 1 << int(self.rng.integers(8))
-        self._write(bytes(data))
+        self._write(_frame(reply, self.rng if corrupt else None))
 
     def _write(self, data: bytes) -> None:
         if self._master is None:
@@ -260,7 +268,7 @@ class CanCuffEmulator(CuffEmulator):
         super().__init__(controller, seed)
         self.channel, self.node, self.interface = channel, node, interface
         self.malformed = 0
-        self._bus: can.BusABC | None = None
+        self._bus: can.BusABC | FrameChannel | None = None
 
     def send_raw(self, *frames: bytes) -> None:
         """Put arbitrary frames with the reply id on the bus (malformed-input tests)."""
@@ -306,3 +314,88 @@ class CanCuffEmulator(CuffEmulator):
         assert self._bus is not None
         self._bus.send(can.Message(arbitration_id=CAN_REPLY_BASE + self.node,
                                    data=can_data(reply), is_extended_id=False), timeout=1.0)
+
+
+def _frame(reply: Message, corrupt_with: np.random.Generator | None) -> bytes:
+    """The reply's serial frame; with a generator, one bit flipped (a line error)."""
+    data = bytearray(cuff_core.encode_frame(reply.seq, reply.command, reply.payload))
+    if corrupt_with is not None:
+        i = int(corrupt_with.integers(1, len(data)))
+        data[i] ^= 1 << int(corrupt_with.integers(8))
+    return bytes(data)
+
+
+class MemorySerialCuffEmulator(CuffEmulator):
+    """The board on the in-memory serial line ``port`` (e.g. ``/dev/ttyUSB0``);
+    :meth:`disconnect` unplugs it."""
+
+    def __init__(self, controller: CuffController, network: MemoryNetwork, port: str,
+                 seed: int = 0) -> None:
+        super().__init__(controller, seed)
+        self.network, self.port = network, port
+        self.decoder = cuff_core.FrameParser()
+        self._line: ByteStream | None = None
+
+    def inject(self, data: bytes) -> None:
+        """Write raw bytes onto the driver's line (noise, a half frame, garbage)."""
+        self._call(lambda: self._line.write(data, 1.0) if self._line else None)
+
+    def _attach(self) -> None:
+        self._line = self.network.serve_serial(self.port)
+        self.decoder.reset()
+
+    def _detach(self) -> None:
+        line, self._line = self._line, None
+        if line is not None:
+            line.close()
+
+    def _wake(self) -> None:
+        pass  # the loop waits at most _POLL_S
+
+    def _idle(self) -> None:
+        self.controller.clock.sleep(_POLL_S)
+
+    def _receive(self) -> list[Message]:
+        line = self._line
+        assert line is not None
+        try:
+            data = line.read(4096, _POLL_S)
+        except TransportError:
+            if getattr(line, "closed", False):  # unplugged while the loop waited for bytes
+                return []
+            raise
+        return [Message(*m) for m in self.decoder.feed(data)] if data else []
+
+    def _send(self, reply: Message, corrupt: bool) -> None:
+        if self._line is not None:
+            self._line.write(_frame(reply, self.rng if corrupt else None), 1.0)
+
+
+class MemoryCanCuffEmulator(CanCuffEmulator):
+    """The board as node ``node`` of the in-memory CAN bus ``interface:channel``."""
+
+    def __init__(self, controller: CuffController, network: MemoryNetwork, channel: str,
+                 node: int = 1, interface: str = "virtual", seed: int = 0) -> None:
+        super().__init__(controller, channel, node, interface, seed)
+        self.network = network
+
+    def _attach(self) -> None:
+        self._bus = self.network.can_bus(self.interface, self.channel,
+                                         [CAN_COMMAND_BASE + self.node])
+
+    def _detach(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.close()  # type: ignore[union-attr]
+
+    def _receive(self) -> list[Message]:
+        bus = self._bus
+        try:
+            return super()._receive()
+        except TransportError:
+            if bus is None or getattr(bus, "closed", False):  # unplugged while it waited
+                return []
+            raise
+
+    def _idle(self) -> None:
+        self.controller.clock.sleep(_POLL_S)

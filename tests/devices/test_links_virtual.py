@@ -14,12 +14,16 @@ from errloop.core.runtime.events import (
     EventBus,
     EventLog,
     MovementOnset,
+    VibrationStarted,
 )
 from errloop.devices.base import DeviceContext, DeviceError
+from errloop.devices.cuffs.cuff_link import CuffsUnavailable
 from errloop.devices.registry import create_device
 from errloop.devices.transport import MemoryNetwork
 from errloop.devices.ur.robot_server import RobotServer
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
+from errloop.sims.emulators.cuff_controller import CuffController
+from errloop.sims.emulators.cuff_emulator import MemoryCanCuffEmulator, MemorySerialCuffEmulator
 
 pytestmark = pytest.mark.timeout(120)
 KEY = "lab-shared-secret"
@@ -90,3 +94,66 @@ def test_a_real_network_driver_refuses_virtual_time():
                            DeviceContext(clock, EventBus()))
     with clock.participant(), pytest.raises(DeviceError, match="in-memory network"):
         driver.open(1.0)
+
+
+def cuff_session(transport: str, unplug: bool = False):
+    """A few commands through serial:// or can:// to the firmware in memory; (events,
+    felt vibrations, link stats)."""
+    clock, bus = VirtualClock(), EventBus()
+    log = EventLog(bus)
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0002)
+        controller = CuffController(clock, clock_offset_s=4294.9, drift_ppm=80.0,
+                                    start_latency_s=0.003)
+        if transport == "serial":
+            board = MemorySerialCuffEmulator(controller, net, "/dev/ttyUSB0")
+            url = "serial:///dev/serial/by-id/usb-cuffs?port=/dev/ttyUSB0"
+        else:
+            board = MemoryCanCuffEmulator(controller, net, "can0", node=3,
+                                          interface="socketcan")
+            url = "can://socketcan/can0?node=3"
+        board.start()
+        cuffs = create_device("vibrotactile", url, DeviceContext(clock, bus, network=net))
+        cuffs.open(2.0)
+        try:
+            for trial in range(1, 6):
+                clock.sleep(0.5)
+                cuffs.vibrate_direction("right", 0.2, trial=trial)
+            if unplug:
+                board.disconnect()
+                clock.sleep(3.0)
+                with pytest.raises(CuffsUnavailable):
+                    cuffs.vibrate_direction("left", 0.2, trial=6)
+                board.reconnect()
+                clock.sleep(3.0)
+                cuffs.vibrate_direction("right", 0.2, trial=7)
+            clock.sleep(0.05)
+            assert cuffs.status().active_sites  # the last one runs
+            cuffs.stop_all()
+        finally:
+            cuffs.close()
+            board.close()
+    return log.events, controller.felt.entries, cuffs.stats
+
+
+@pytest.mark.parametrize("transport", ["serial", "can"])
+def test_cuff_links_against_the_firmware_in_virtual_time(transport):
+    events, felt, stats = cuff_session(transport)
+    started = [e for e in events if isinstance(e, VibrationStarted)]
+    assert [e.trial for e in started] == [1, 2, 3, 4, 5]
+    # the controller's drifting, wrapping clock is mapped onto the session clock
+    right = [f for f in felt if f.site == "right_wrist"]
+    assert len(right) == 5
+    for event, f in zip(started, right, strict=True):
+        assert abs(event.t - f.t) < 0.001 and event.t - event.sent_t > 0.0029
+    assert stats.timeouts == stats.retries == 0
+    assert cuff_session(transport) == (events, felt, stats)  # deterministic
+
+
+@pytest.mark.parametrize("transport", ["serial", "can"])
+def test_an_unplugged_cuff_board_is_link_lost_then_restored(transport):
+    events, _, stats = cuff_session(transport, unplug=True)
+    conditions = [e.condition for e in events if isinstance(e, DeviceCondition)]
+    assert conditions.count("link_lost") == 1 and conditions[-1] == "ok"
+    assert [e.trial for e in events if isinstance(e, VibrationStarted)][-1] == 7
+    assert stats.link_losses == 1
