@@ -45,7 +45,7 @@ import socket
 import termios
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
@@ -183,6 +183,9 @@ class Network(ABC):
     ) -> FrameChannel:
         """Join CAN bus ``interface:channel``; only frames with ``receive_ids`` (None:
         all) are received."""
+
+    def close(self) -> None:  # noqa: B027 - nothing to release by default
+        """The session is over (after its devices closed): stop what serves it."""
 
 
 # ---------------------------------------------------------------------- real network
@@ -570,6 +573,28 @@ class MemoryNetwork(Network):
         self._next_port = 40000
         #: datagrams sent to an address nobody is bound to, or dropped by ``loss``
         self.lost_datagrams = 0
+        self._on_first_use: list[Callable[[], None]] = []
+        self._on_close: list[Callable[[], None]] = []
+
+    def on_first_use(self, start: Callable[[], None]) -> None:
+        """Run ``start`` (e.g. start the emulators) when the first transport is asked for.
+
+        A session opens its devices as a participant of its clock, which is where an
+        emulator's task must be spawned in virtual time.
+        """
+        self._on_first_use.append(start)
+
+    def on_close(self, stop: Callable[[], None]) -> None:
+        """Run ``stop`` (e.g. stop the emulators) at :meth:`close`."""
+        self._on_close.append(stop)
+
+    def close(self) -> None:
+        while self._on_close:
+            self._on_close.pop()()
+
+    def _first_use(self) -> None:
+        while self._on_first_use:
+            self._on_first_use.pop(0)()
 
     # -- delivery ----------------------------------------------------------------------
 
@@ -601,6 +626,7 @@ class MemoryNetwork(Network):
     # -- the Network API ---------------------------------------------------------------
 
     def datagram(self, bind: Peer) -> DatagramEndpoint:
+        self._first_use()
         host = "127.0.0.1" if bind[0] in _WILDCARD and not bind[1] else bind[0] or "0.0.0.0"
         address = (host, bind[1]) if bind[1] else self._free_port(host, self._datagrams)
         if address in self._datagrams:
@@ -609,6 +635,7 @@ class MemoryNetwork(Network):
         return endpoint
 
     def connect(self, peer: Peer, timeout: float) -> ByteStream:
+        self._first_use()
         listener = self._listeners.get(peer)
         if listener is None:
             raise TransportError(f"cannot connect to memory tcp {peer[0]}:{peer[1]}: "
@@ -620,6 +647,7 @@ class MemoryNetwork(Network):
         return client
 
     def listen(self, bind: Peer) -> StreamListener:
+        self._first_use()
         address = bind if bind[1] else self._free_port(bind[0], self._listeners)
         if address in self._listeners:
             raise TransportError(f"memory tcp {address[0]}:{address[1]} is already listening")
@@ -627,6 +655,7 @@ class MemoryNetwork(Network):
         return listener
 
     def serial(self, port: str, baudrate: int = 115200) -> ByteStream:
+        self._first_use()
         device = self._serial.get(port)
         if device is None or device.closed:
             raise TransportError(f"cannot open {port}: no such device (nothing plugged in)")
@@ -652,6 +681,7 @@ class MemoryNetwork(Network):
 
     def can_bus(self, interface: str, channel: str, receive_ids: Sequence[int] | None = None,
                 bitrate: int | None = None) -> FrameChannel:
+        self._first_use()
         member = _MemoryCan(self, (interface, channel), receive_ids)
         self._can_buses.setdefault((interface, channel), []).append(member)
         return member

@@ -46,6 +46,7 @@ from errloop.core.runtime.events import (
 )
 from errloop.devices.base import Amplifier, DeviceContext, SampleChunk, StreamState
 from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
+from errloop.devices.transport import Network
 from errloop.protocol.control import SessionControl
 from errloop.protocol.devices import DeviceSet
 from errloop.protocol.errp import FilteredSignal, calibrate_session
@@ -354,7 +355,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              on_progress: Callable[[Progress], None] | None,
              review: Callable[[CalibrationResult], bool] | None,
              control_hook: Callable[[SessionControl], None] | None,
-             resume: Recording | None, ui: bool = False) -> dict[str, Any]:
+             resume: Recording | None, ui: bool = False,
+             network: Callable[[Clock], Network] | None = None) -> dict[str, Any]:
     if config.calibration.review == "operator":
         if review is None:
             raise ValueError("calibration.review = 'operator' needs a review callback "
@@ -363,8 +365,10 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         review = None
     clock: Clock = WallClock() if realtime else VirtualClock()
     bus = EventBus()
-    devices = DeviceSet.from_config(config.devices,
-                                    DeviceContext(clock=clock, bus=bus, config=config))
+    context = DeviceContext(clock=clock, bus=bus, config=config)
+    if network is not None:  # the drivers' transports (e.g. emulators in memory)
+        context.network = network(clock)
+    devices = DeviceSet.from_config(config.devices, context)
     control = SessionControl(clock, bus)
     if control_hook is not None:
         control_hook(control)
@@ -450,7 +454,10 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     # only a finished session gets the stream footers: any stop before
                     # (signal, abort, device failure) leaves a file to resume
                     s.recorder.close(finished=finished)
-                devices.close()
+                try:
+                    devices.close()
+                finally:
+                    context.network.close()
     calibration = run_dir / "calibration.json"
     summary = {
         "run_dir": str(run_dir),
@@ -527,10 +534,13 @@ def run_session(
     review: Callable[[CalibrationResult], bool] | None = None,
     control_hook: Callable[[SessionControl], None] | None = None,
     ui: bool = False,
+    network: Callable[[Clock], Network] | None = None,
 ) -> RunResult:
     """Run the session the config describes; everything lands in ``run_dir``.
 
     ``ui`` serves the GUI (person's and operator's views, see ``[gui]``) while it runs.
+    ``network`` gives the drivers their transports on the session's clock (default: the
+    real ones), e.g. a :class:`~errloop.devices.transport.MemoryNetwork` with emulators.
     """
     run_dir = run_dir or make_run_dir(config)
     if (run_dir / RECORDING_NAME).exists():
@@ -540,7 +550,8 @@ def run_session(
     write_json_atomic(run_dir / "config.json", config.to_dict())
     try:
         summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
-                           review=review, control_hook=control_hook, resume=None, ui=ui)
+                           review=review, control_hook=control_hook, resume=None, ui=ui,
+                           network=network)
     except BaseException:
         if not (run_dir / RECORDING_NAME).exists():  # it never started: leave nothing behind
             (run_dir / "config.json").unlink(missing_ok=True)
