@@ -425,11 +425,28 @@ class _Inbox:
 
 
 class _Closable:
+    """An in-memory end: its inbox, whether it is closed."""
+
     closed = False
+    inbox: _Inbox
 
     def _check_open(self, description: str) -> None:
         if self.closed:
             raise TransportError(f"{description} is closed")
+
+    def _next(self, description: str, timeout: float) -> Any:
+        """The next item of the inbox, or None within ``timeout``."""
+        self._check_open(description)
+        got = self.inbox.get(timeout)
+        return got[0] if got else None
+
+    def _shut(self, description: str) -> bool:
+        """Close the inbox; True the first time."""
+        if self.closed:
+            return False
+        self.closed = True
+        self.inbox.break_(f"{description} is closed")
+        return True
 
 
 class _MemoryDatagram(DatagramEndpoint, _Closable):
@@ -447,15 +464,11 @@ class _MemoryDatagram(DatagramEndpoint, _Closable):
         self._net._route_datagram(bytes(data), self._address, peer)
 
     def recv(self, timeout: float) -> tuple[bytes, Peer] | None:
-        self._check_open(self.description)
-        got = self.inbox.get(timeout)
-        return got[0] if got else None
+        return self._next(self.description, timeout)
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
+        if self._shut(self.description):
             self._net._datagrams.pop(self._address, None)
-            self.inbox.break_(f"{self.description} is closed")
 
 
 class _MemoryStream(ByteStream, _Closable):
@@ -491,12 +504,9 @@ class _MemoryStream(ByteStream, _Closable):
         return data
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            self.inbox.break_(f"{self.description} is closed")
-            if self.peer is not None and not self.quiet_close:
-                self._net._deliver_break(self.peer.inbox, f"{self.peer.description}: "
-                                                          "closed by the peer")
+        if self._shut(self.description) and self.peer is not None and not self.quiet_close:
+            self._net._deliver_break(self.peer.inbox, f"{self.peer.description}: "
+                                                      "closed by the peer")
 
 
 class _MemoryListener(StreamListener, _Closable):
@@ -509,15 +519,11 @@ class _MemoryListener(StreamListener, _Closable):
         return self._address
 
     def accept(self, timeout: float) -> ByteStream | None:
-        self._check_open(f"memory tcp listener {self._address}")
-        got = self.inbox.get(timeout)
-        return got[0] if got else None
+        return self._next(f"memory tcp listener {self._address}", timeout)
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
+        if self._shut(f"memory tcp listener {self._address}"):
             self._net._listeners.pop(self._address, None)
-            self.inbox.break_("listener closed")
 
 
 class _MemoryCan(FrameChannel, _Closable):
@@ -539,17 +545,13 @@ class _MemoryCan(FrameChannel, _Closable):
                 self._net._deliver(member.inbox, copy)
 
     def recv(self, timeout: float) -> can.Message | None:
-        self._check_open(self.description)
-        got = self.inbox.get(timeout)
-        return got[0] if got else None
+        return self._next(self.description, timeout)
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
+        if self._shut(self.description):
             members = self._net._can_buses.get(self._bus, [])
             if self in members:
                 members.remove(self)
-            self.inbox.break_(f"{self.description} is closed")
 
 
 class MemoryNetwork(Network):
