@@ -16,7 +16,7 @@ import enum
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from errloop.core.runtime.errors import DeviceError
 from errloop.core.runtime.events import Condition, EventBus
 from errloop.devices.settings import DeviceSettings
 from errloop.devices.url import DeviceURL
+
+if TYPE_CHECKING:
+    from errloop.devices.transport import Network
 
 __all__ = [
     "DEFAULT_DIRECTION_SITES",
@@ -49,15 +52,25 @@ class DeviceClosedError(DeviceError):
     """The device is not open."""
 
 
+def _real_network() -> Network:
+    from errloop.devices.transport import RealNetwork  # it builds on this module
+
+    return RealNetwork()
+
+
 @dataclass
 class DeviceContext:
-    """What every device gets: the session clock, the event bus and its explicit settings."""
+    """What every device gets: the session clock, the event bus, its explicit settings and
+    the network its transports come from."""
 
     clock: Clock
     bus: EventBus
     settings: DeviceSettings = field(default_factory=DeviceSettings)
     #: The session's arm, for devices that watch it (a simulated camera films it).
     arm: Manipulator | None = None
+    #: Where drivers get their sockets, serial ports and CAN buses
+    #: (:mod:`errloop.devices.transport`): the real ones, or emulators' in memory.
+    network: Network = field(default_factory=_real_network)
 
 
 class Device(ABC):

@@ -33,6 +33,7 @@ from errloop.core.recording.session_recording import (
     SessionRecorder,
     write_json_atomic,
 )
+from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import (
     CalibrationFinished,
@@ -43,6 +44,7 @@ from errloop.core.runtime.events import (
 )
 from errloop.core.runtime.phases import SessionPhase
 from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
+from errloop.devices.transport import Network
 from errloop.protocol.acquisition import ACQUISITION_PERIOD_S, acquire
 from errloop.protocol.assembly import assemble
 from errloop.protocol.control import SessionControl
@@ -249,14 +251,15 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
              review: Callable[[CalibrationResult], bool] | None,
              control_hook: Callable[[SessionControl], None] | None,
              resume: Recording | None,
-             observer: SessionObserver | None = None) -> dict[str, Any]:
+             observer: SessionObserver | None = None,
+             network: Callable[[Clock], Network] | None = None) -> dict[str, Any]:
     if config.calibration.review == "operator":
         if review is None:
             raise ValueError("calibration.review = 'operator' needs a review callback "
                              "(errloop run asks on the terminal)")
     else:
         review = None
-    rig = assemble(config, realtime=realtime)
+    rig = assemble(config, realtime=realtime, network=network)
     clock, bus, devices = rig.clock, rig.bus, rig.devices
     if control_hook is not None:
         control_hook(rig.control)
@@ -338,7 +341,10 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     # only a finished session gets the stream footers: any stop before
                     # (signal, abort, device failure) leaves a file to resume
                     s.recorder.close(finished=finished)
-                devices.close()
+                try:
+                    devices.close()
+                finally:
+                    rig.network.close()
     calibration = run_dir / "calibration.json"
     summary = {
         "run_dir": str(run_dir),
@@ -369,10 +375,13 @@ def run_session(
     review: Callable[[CalibrationResult], bool] | None = None,
     control_hook: Callable[[SessionControl], None] | None = None,
     observer: SessionObserver | None = None,
+    network: Callable[[Clock], Network] | None = None,
 ) -> RunResult:
     """Run the session the config describes; everything lands in ``run_dir``.
 
     ``observer`` watches it run (the GUI: :class:`errloop.ui.session_gui.SessionGui`).
+    ``network`` gives the drivers their transports on the session's clock (default: the
+    real ones), e.g. a :class:`~errloop.devices.transport.MemoryNetwork` with emulators.
     """
     run_dir = run_dir or make_run_dir(config)
     if (run_dir / RECORDING_NAME).exists():
@@ -383,7 +392,7 @@ def run_session(
     try:
         summary = _execute(config, run_dir, realtime=realtime, on_progress=on_progress,
                            review=review, control_hook=control_hook, resume=None,
-                           observer=observer)
+                           observer=observer, network=network)
     except BaseException:
         if not (run_dir / RECORDING_NAME).exists():  # it never started: leave nothing behind
             (run_dir / "config.json").unlink(missing_ok=True)
