@@ -34,11 +34,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from errloop.core.runtime.clock import Clock, ClockEvent
+from errloop.core.runtime.errors import DeviceError
 
 __all__ = ["ClockLock", "Pending", "ReplyCache", "RequestEngine", "RequestTimeout", "counter"]
 
 
-class RequestTimeout(Exception):
+class RequestTimeout(DeviceError, TimeoutError):
     """No acknowledgement: ``sends`` copies went out over ``elapsed`` seconds."""
 
     def __init__(self, pending: Pending, elapsed: float) -> None:

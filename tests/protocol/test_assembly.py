@@ -33,7 +33,7 @@ def _config(length: int, radius: int, move_s: float, subject: str = "S03",
 
 def test_a_device_context_has_no_session_config():
     fields = {f.name for f in dataclasses.fields(DeviceContext)}
-    assert fields == {"clock", "bus", "settings", "arm"}
+    assert fields == {"clock", "bus", "settings", "arm", "network"}
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
