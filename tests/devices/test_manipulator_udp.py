@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from udp_support import KEY
 
 from errloop.core.robot.task_space import session_cells
 from errloop.core.runtime.clock import VirtualClock, WallClock
@@ -28,7 +29,6 @@ from errloop.devices.ur.ur5_udp import UR5UDPManipulator
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
 from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 
-KEY = b"lab-shared-secret"
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,14 +1,14 @@
 """Attacks on the UDP robot link over real loopback sockets: replays across a server restart,
 captures from many senders, stale traffic, floods, and the driver after a watchdog stop."""
 
-import contextlib
 import subprocess
 import sys
 import threading
 
 import numpy as np
 import pytest
-from test_manipulator_udp import KEY, ROOT, make_driver, open_session, raw_socket, wait_for
+from test_manipulator_udp import ROOT, make_driver, open_session, raw_socket, wait_for
+from udp_support import KEY, robot_server
 
 from errloop.core.robot.task_space import session_cells
 from errloop.core.runtime.clock import WallClock
@@ -17,7 +17,7 @@ from errloop.core.runtime.events import DeviceCondition
 from errloop.devices.ur.robot_link import MsgType, decode, encode, session_key
 from errloop.devices.ur.robot_server import MAX_PEERS, RobotServer
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
-from errloop.sims.emulators.robot_server_process import closing_counts, robot_server_process
+from errloop.sims.emulators.robot_server_process import closing_counts
 from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 
 pytestmark = pytest.mark.timeout(180)
@@ -175,15 +175,6 @@ def flood_process(address, seconds, session, rate=0):
         [sys.executable, "-m", "errloop.sims.emulators.udp_flood", address[0], str(address[1]),
          str(seconds), str(session), str(rate)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-@contextlib.contextmanager
-def robot_server(tmp_path, *args):
-    """``errloop robot-server`` in its own process (as on the robot PC): (process, port)."""
-    key_file = tmp_path / "key"
-    key_file.write_text(KEY.decode())
-    with robot_server_process(key_file, *args) as running:
-        yield running
 
 
 @pytest.mark.parametrize("run", range(3))

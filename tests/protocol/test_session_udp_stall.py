@@ -9,7 +9,7 @@ import signal
 import threading
 
 import pytest
-from test_udp_attacks import KEY, robot_server
+from udp_support import KEY, robot_server
 
 from errloop.core.recording.session_recording import load_recording
 from errloop.core.runtime.config import parse_config
