@@ -23,6 +23,7 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 #: Modules that each add one subcommand.
 SUBCOMMANDS = (
     "errloop.cli.run",
+    "errloop.cli.rehearse",
     "errloop.cli.devices",
     "errloop.cli.report",
     "errloop.cli.study",

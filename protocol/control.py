@@ -54,6 +54,11 @@ class SessionControl:
         return self._clock
 
     @property
+    def bus(self) -> EventBus:
+        """The session's event bus (what the session's stimuli and conditions go through)."""
+        return self._bus
+
+    @property
     def state(self) -> ControlState:
         return self._state
 

@@ -8,6 +8,7 @@ continues an interrupted run from its last completed trial, appending to the sam
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -50,6 +51,7 @@ from errloop.protocol.control import SessionControl
 from errloop.protocol.devices import DeviceSet
 from errloop.protocol.errp import FilteredSignal, calibrate_session
 from errloop.protocol.faults import FaultMonitor
+from errloop.protocol.link_stats import LinkMonitor
 from errloop.protocol.model_reuse import GivenModel, install_given_model, load_given_model
 from errloop.protocol.simlink import SimulationLink
 from errloop.protocol.steps import StepContext, reposition
@@ -365,6 +367,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
     bus = EventBus()
     devices = DeviceSet.from_config(config.devices,
                                     DeviceContext(clock=clock, bus=bus, config=config))
+    links = LinkMonitor(bus, devices)
     control = SessionControl(clock, bus)
     if control_hook is not None:
         control_hook(control)
@@ -446,6 +449,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     ctx.tactile.close()
                 for u in unsubscribe:
                     u()
+                links.close()
                 if s.recorder is not None:
                     # only a finished session gets the stream footers: any stop before
                     # (signal, abort, device failure) leaves a file to resume
@@ -467,6 +471,9 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
         "eeg_samples": s.recorder.n_samples,
         "final_learner": testing.snapshot() if testing is not None else None,
+        # the URL each driver drove, and what its link went through
+        "devices": {kind: url for kind, url in dataclasses.asdict(config.devices).items() if url},
+        "links": links.summary(),
     }
     write_json_atomic(run_dir / "summary.json", summary)
     return summary

@@ -1,0 +1,297 @@
+"""The emulators a lab config needs, as one object: :class:`LabEmulators`.
+
+:meth:`LabEmulators.for_config` reads the lab's ``[devices]`` — hardware URLs as the lab
+wrote them — and picks, for each device, the emulator that speaks its protocol:
+
+=================  =============================================================
+``lsl://``         synthetic EEG of a simulated person on an LSL outlet (pylsl)
+``ur5+udp://``     ``errloop robot-server`` (kinematic UR5) as a process of its own,
+                   behind the lossy UDP proxy when ``udp-loss`` is asked for
+``ur5+rtde://``    ``errloop ur-sim`` (the simulated UR controller) as a process
+``serial://``      the cuff controller on the far end of a pty
+``can://``         the cuff controller as a node on python-can's virtual bus
+camera URLs        the simulated camera (``sim://``) with the lab's frame size and rate
+=================  =============================================================
+
+:attr:`devices` is what the drivers are pointed at: the lab's URL with the emulator's
+address put in and every other parameter (keys, timeouts, montage, sites) kept, so the
+rehearsal drives the lab's own link settings through the real drivers on the wall clock.
+
+Two flavours. ``realtime=True`` is the above. ``realtime=False`` (virtual time) gives every
+device its ``sim://`` twin with the same montage, rate and sites: the in-process simulated
+devices, which run on the virtual clock but bypass the drivers and their link parameters
+until the drivers can run over in-memory transports (then this flavour hands the same
+emulators to the drivers through the session's network instead). Faults need the wire
+emulators: :meth:`check_faults` refuses them in virtual time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import uuid
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlencode
+
+from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.config import SessionConfig, to_toml
+from errloop.core.runtime.events import EventBus
+from errloop.devices.base import DEFAULT_SITES
+from errloop.devices.url import DeviceURL
+from errloop.sims.emulators.cuff_controller import CuffController
+from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
+from errloop.sims.emulators.robot_server_process import robot_server_process
+from errloop.sims.emulators.udp_proxy import LossyUDPProxy
+from errloop.sims.rehearsal.fault_spec import LOSS_KIND, FaultSpecError, ScheduledFault
+from errloop.sims.rehearsal.person_outlet import PersonOutlet
+
+__all__ = ["LabEmulators", "RehearsalError"]
+
+CAMERA_SCHEMES = ("opencv", "genicam", "sim")
+_START_TIMEOUT_S = 60.0  # a controller process imports MuJoCo before it listens
+
+
+class RehearsalError(ValueError):
+    """A lab config the rehearsal cannot emulate; the message names the device and why."""
+
+
+def _with(url: DeviceURL, netloc_path: str, params: dict[str, str]) -> str:
+    query = f"?{urlencode(params, safe=',/:')}" if params else ""
+    return f"{url.scheme}://{netloc_path}{query}"
+
+
+def _sites(url: DeviceURL) -> tuple[str, ...]:
+    text = url.params.get("sites", "")
+    return tuple(s.strip() for s in text.split(",") if s.strip()) or DEFAULT_SITES
+
+
+def _first_line(proc: subprocess.Popen, timeout: float, what: str) -> str:
+    """The process's first line of output within ``timeout`` (it says where it listens)."""
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    if not ready:
+        raise RuntimeError(f"{what} did not start within {timeout:g} s")
+    return proc.stdout.readline()
+
+
+class LabEmulators:
+    """Start with :meth:`start` (or ``with``); :attr:`devices` then holds the driven URLs."""
+
+    def __init__(self, config: SessionConfig, workdir: Path, realtime: bool,
+                 udp_loss: float = 0.0) -> None:
+        self.config, self.workdir, self.realtime = config, Path(workdir), realtime
+        self.lab = config.devices
+        self.udp_loss = udp_loss
+        #: The URLs the drivers are pointed at (filled by :meth:`start`).
+        self.devices = dataclasses.replace(config.devices)
+        self.robot_process: subprocess.Popen | None = None
+        self.proxy: LossyUDPProxy | None = None
+        self.eeg: PersonOutlet | None = None
+        self.cuffs: CuffEmulator | None = None
+        self._stack = contextlib.ExitStack()
+        self._parsed = {kind: DeviceURL.parse(raw) for kind, raw in
+                        dataclasses.asdict(config.devices).items() if raw}
+        for kind, url in self._parsed.items():
+            self._check_scheme(kind, url)
+
+    @classmethod
+    def for_config(cls, config: SessionConfig, workdir: Path, realtime: bool,
+                   faults: list[ScheduledFault] = ()) -> LabEmulators:
+        loss = next((f.loss for f in faults if f.kind == LOSS_KIND), 0.0)
+        lab = cls(config, workdir, realtime, udp_loss=loss)
+        lab.check_faults(faults)
+        return lab
+
+    # -------------------------------------------------------------------- the lab's URLs
+
+    _EMULATED = {"amplifier": ("lsl", "sim"), "manipulator": ("ur5+udp", "ur5+rtde", "sim"),
+                 "vibrotactile": ("serial", "can", "sim"), "camera": CAMERA_SCHEMES}
+
+    def _check_scheme(self, kind: str, url: DeviceURL) -> None:
+        if url.scheme not in self._EMULATED[kind]:
+            known = ", ".join(f"{s}://" for s in self._EMULATED[kind])
+            raise RehearsalError(f"devices.{kind} = {url.raw!r}: no emulator for "
+                                 f"{url.scheme}:// to rehearse with (emulated: {known})")
+
+    def scheme(self, kind: str) -> str:
+        url = self._parsed.get(kind)
+        return url.scheme if url is not None else ""
+
+    def check_faults(self, faults: list[ScheduledFault]) -> None:
+        """Each fault needs the device it acts on, and the wire emulators to act through."""
+        needs = {"robot-stall": ("manipulator", ("ur5+udp", "ur5+rtde")),
+                 "lsl-restart": ("amplifier", ("lsl",)),
+                 "cuffs-unplug": ("vibrotactile", ("serial", "can")),
+                 LOSS_KIND: ("manipulator", ("ur5+udp",))}
+        for fault in faults:
+            if not self.realtime:
+                raise FaultSpecError(f"--faults item {fault.describe()!r}: faults act on the "
+                                     "wire emulators; rehearse with --realtime")
+            kind, schemes = needs[fault.kind]
+            if self.scheme(kind) not in schemes:
+                wanted = " or ".join(f"{s}://" for s in schemes)
+                raise FaultSpecError(f"--faults item {fault.describe()!r}: needs a {wanted} "
+                                     f"{kind} in [devices] (have "
+                                     f"{self._parsed[kind].raw if kind in self._parsed else 'none'!r})")
+
+    # ------------------------------------------------------------------------ lifecycle
+
+    def start(self) -> LabEmulators:
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        try:
+            for kind, url in self._parsed.items():
+                driven = self._start(kind, url) if self.realtime else self._twin(kind, url)
+                setattr(self.devices, kind, driven)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _start(self, kind: str, url: DeviceURL) -> str:
+        if url.scheme == "sim":
+            return url.raw
+        start = getattr(self, f"_start_{url.scheme.replace('+', '_')}", None)
+        if start is None:  # a camera
+            return self._twin(kind, url)
+        return start(url)
+
+    def _twin(self, kind: str, url: DeviceURL) -> str:
+        """The in-process simulated device standing in for the lab's ``url``."""
+        if url.scheme == "sim":
+            return url.raw
+        keep = {"amplifier": ("channels", "rate"), "vibrotactile": (),
+                "camera": ("width", "height", "fps"), "manipulator": ()}[kind]
+        params = {k: v for k, v in url.params.items() if k in keep}
+        if kind == "amplifier":
+            session = self.config.session
+            params.update(subject=session.subject, seed=str(session.seed))
+        return _with(url, "", params).replace(f"{url.scheme}://", "sim://", 1)
+
+    def _start_lsl(self, url: DeviceURL) -> str:
+        session = self.config.session
+        channels = tuple(c.strip() for c in url.params["channels"].split(",")) \
+            if "channels" in url.params else None
+        tag = uuid.uuid4().hex[:12]
+        name = f"{url.params.get('name') or 'eeg'}-rehearsal-{tag}"
+        kwargs: dict[str, Any] = {} if channels is None else {"channels": channels}
+        from errloop.core.decoding.montage import PAPER_MONTAGE
+
+        self.eeg = PersonOutlet(name, f"rehearsal-{tag}", session.subject, session.seed,
+                                session.condition, kwargs.get("channels", PAPER_MONTAGE),
+                                float(url.params.get("rate", 256.0)))
+        self.eeg.start()
+        self._stack.callback(self.eeg.close)
+        params = {k: v for k, v in url.params.items() if k not in ("name", "source_id")}
+        params.update(name=name, source_id=f"rehearsal-{tag}")
+        return _with(url, "", params)
+
+    def _start_ur5_udp(self, url: DeviceURL) -> str:
+        key_file = self.workdir / "robot.key"
+        key_file.write_text(url.params.get("key", ""))
+        config_file = self.workdir / "robot-server.toml"
+        config_file.write_text(to_toml(self.config.to_dict()))
+        self.robot_process, port = self._stack.enter_context(
+            robot_server_process(key_file, "--config", str(config_file)))
+        address = ("127.0.0.1", port)
+        if self.udp_loss:
+            self.proxy = self._stack.enter_context(
+                LossyUDPProxy(address, loss=self.udp_loss, seed=self.config.session.seed))
+            address = self.proxy.address
+        return _with(url, f"{address[0]}:{address[1]}", dict(url.params))
+
+    def _start_ur5_rtde(self, url: DeviceURL) -> str:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "errloop.cli", "ur-sim", "--host", "127.0.0.1", "--port", "0",
+             *(arg for name in ("dashboard", "primary", "secondary", "realtime")
+               for arg in (f"--{name}-port", "0"))],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        self.robot_process = proc
+        self._stack.callback(self._end_process, proc)
+        line = _first_line(proc, _START_TIMEOUT_S, "the simulated UR controller")
+        if not line.startswith("RTDE on "):
+            raise RuntimeError(f"the simulated UR controller did not start: {line!r}")
+        rtde, dashboard = (part.split(" on ")[1].rsplit(":", 1)[1]
+                           for part in line.split(", ")[:2])
+        params = dict(url.params, dashboard_port=dashboard)
+        return _with(url, f"127.0.0.1:{rtde}", params)
+
+    @staticmethod
+    def _end_process(proc: subprocess.Popen) -> None:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGCONT)  # a stalled process cannot end
+            proc.terminate()
+        try:
+            proc.communicate(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate(timeout=10.0)
+
+    def _controller(self, url: DeviceURL) -> CuffController:
+        return CuffController(WallClock(), sites=_sites(url))
+
+    def _start_serial(self, url: DeviceURL) -> str:
+        self.cuffs = PtyCuffEmulator(self._controller(url), self.workdir)
+        self.cuffs.start()
+        self._stack.callback(self.cuffs.close)
+        params = {k: v for k, v in url.params.items() if k != "port"}
+        return _with(url, self.cuffs.port, params)
+
+    def _start_can(self, url: DeviceURL) -> str:
+        channel = f"rehearsal-{uuid.uuid4().hex[:12]}"
+        node = int(url.params.get("node", 1))
+        self.cuffs = CanCuffEmulator(self._controller(url), channel, node=node)
+        self.cuffs.start()
+        self._stack.callback(self.cuffs.close)
+        params = {k: v for k, v in url.params.items() if k != "bitrate"}
+        return _with(url, f"virtual/{channel}", params)
+
+    def watch(self, session_bus: EventBus) -> None:
+        """The emulated person perceives the session's stimuli (until :meth:`close`)."""
+        if self.eeg is not None:
+            self._stack.callback(self.eeg.watch(session_bus))
+
+    def check(self) -> None:
+        """Raise what failed on an emulator's own thread."""
+        for emulator in (self.eeg, self.cuffs):
+            if emulator is not None:
+                emulator.check()
+
+    def close(self) -> None:
+        self._stack.close()
+
+    def __enter__(self) -> LabEmulators:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --------------------------------------------------------------------------- faults
+
+    def stall_robot(self, length_s: float, wait: threading.Event) -> None:
+        """Freeze the robot's controller process for ``length_s`` (SIGSTOP, SIGCONT)."""
+        assert self.robot_process is not None
+        os.kill(self.robot_process.pid, signal.SIGSTOP)
+        try:
+            wait.wait(length_s)
+        finally:
+            os.kill(self.robot_process.pid, signal.SIGCONT)
+
+    def restart_eeg(self, length_s: float, wait: threading.Event) -> None:
+        assert self.eeg is not None
+        self.eeg.restart(length_s)
+
+    def unplug_cuffs(self, length_s: float, wait: threading.Event) -> None:
+        assert self.cuffs is not None
+        self.cuffs.disconnect()
+        try:
+            wait.wait(length_s)
+        finally:
+            self.cuffs.reconnect()
