@@ -1,0 +1,80 @@
+"""``errloop rehearse``: the shipped lab configs parse and rehearse; bad faults are one line,
+exit 2, before anything starts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from rehearsal_support import ROOT, assert_complete, quick_lab_config
+
+from errloop.core.runtime.config import load_config
+from errloop.devices.registry import resolve
+
+pytestmark = pytest.mark.timeout(300)
+TRIALS = 16
+
+
+def errloop(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "errloop.cli", *args], cwd=cwd,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=280)
+
+
+@pytest.mark.parametrize("lab", ["udp", "rtde"])
+def test_the_lab_configs_name_hardware_only_and_every_url_resolves(lab):
+    config = load_config(ROOT / "configs" / f"lab-{lab}.toml")
+    urls = {k: v for k, v in vars(config.devices).items() if v}
+    assert "amplifier" in urls and "manipulator" in urls and "vibrotactile" in urls
+    for kind, url in urls.items():
+        assert not url.startswith("sim://"), url
+        resolve(kind, url)  # a registered driver, and a well-formed URL
+
+
+@pytest.mark.parametrize(("spec", "says"), [
+    ("robot-stall@soon", "'robot-stall@soon': the time 'soon'"),
+    ("wobble@3s", "unknown fault 'wobble'"),
+    ("udp-loss:200%", "'udp-loss:200%'"),
+])
+def test_a_bad_faults_spec_is_one_line_and_exit_2(tmp_path, spec, says):
+    config = quick_lab_config("udp", tmp_path)
+    r = errloop("rehearse", str(config), "--realtime", "--faults", spec, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith("errloop rehearse: --faults"), r.stderr
+    assert says in lines[0]
+    assert not (tmp_path / "runs").exists()  # refused before anything started
+
+
+def test_a_fault_the_config_has_no_device_for_is_refused(tmp_path):
+    config = quick_lab_config("rtde", tmp_path)
+    r = errloop("rehearse", str(config), "--realtime", "--faults", "udp-loss:10%",
+                cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "needs a ur5+udp:// manipulator" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+def test_faults_need_the_wall_clock(tmp_path):
+    config = quick_lab_config("udp", tmp_path)
+    r = errloop("rehearse", str(config), "--faults", "robot-stall@5s", cwd=tmp_path)
+    assert r.returncode == 2 and "--realtime" in r.stderr, r.stderr
+
+
+def test_virtual_time_rehearses_the_lab_config_on_its_sim_twins(tmp_path):
+    config = quick_lab_config("rtde", tmp_path)
+    out = tmp_path / "run"
+    r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
+                cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rehearsal"]["clock"] == "virtual"
+    assert summary["rehearsal"]["lab_devices"]["manipulator"] == "ur5+rtde://192.168.1.20"
+    assert all(url.startswith("sim://") for url in summary["devices"].values())
+    folds = summary["rehearsal"]["calibration_folds"]
+    assert folds["used"] == min(folds["configured"], folds["errors"],
+                                folds["trials"] - folds["errors"])
+    if folds["used"] < folds["configured"]:
+        assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
+    assert_complete(out, TRIALS)
