@@ -47,6 +47,8 @@ class SessionControl:
         self._state = ControlState.RUNNING
         self.reason = ""
         self._stop_request: str | None = None
+        #: Pauses so far: a step tells from it whether a fault paused it, however briefly.
+        self.pauses = 0
 
     @property
     def clock(self) -> Clock:
@@ -67,6 +69,7 @@ class SessionControl:
             if self._state is ControlState.ABORTED or self._state is state:
                 return
             previous, self._state, self.reason = self._state, state, reason
+            self.pauses += state is ControlState.PAUSED
         self._bus.publish(
             PhaseChanged(t=self._clock.now(), phase=f"control.{state.value}",
                          previous=f"control.{previous.value}")

@@ -45,10 +45,14 @@ class StepContext:
 def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> None:
     """Move to ``cell``; a move cut short by a fault pause is re-issued after the resume."""
     manipulator = ctx.devices.manipulator
+    pauses = ctx.control.pauses
     manipulator.move_to_cell(cell, trial)
     while not manipulator.wait_until_arrived(timeout) or manipulator.state().cell != cell:
-        if ctx.control.state is ControlState.PAUSED:
+        # paused now, or a pause came and went while the move was cut short (a watchdog
+        # stop the robot side clears itself as soon as it hears the control side again)
+        if ctx.control.state is ControlState.PAUSED or ctx.control.pauses != pauses:
             ctx.control.checkpoint()
+            pauses = ctx.control.pauses
             manipulator.move_to_cell(cell, trial)
             continue
         manipulator.stop()
