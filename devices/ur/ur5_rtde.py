@@ -295,6 +295,7 @@ class UR5RTDE(Manipulator):
         self._pending: tuple[int, Cell, int] | None = None  # (seq, cell, trial)
         self._onset_seen = False
         self._safety = SafetyState.NORMAL
+        self._watchdog_stopped = False  # the program reports its heartbeat watchdog tripped
         self._arrived = threading.Event()
         self._arrived.set()
         self._lock = threading.Lock()
@@ -436,6 +437,20 @@ class UR5RTDE(Manipulator):
                     t=self._session_time(values["timestamp"]),
                     device=self.name,
                     condition="ok" if safety is SafetyState.NORMAL else safety.value,
+                )
+            )
+        watchdog = values[prog.OUT_STATUS] == prog.Status.WATCHDOG_STOPPED
+        if watchdog is not self._watchdog_stopped:
+            # published before the move ends: whoever waits for the arrival finds the
+            # session paused, and moves again once the heartbeat is heard again
+            self._watchdog_stopped = watchdog
+            bus.publish(
+                DeviceCondition(
+                    t=self._session_time(values["timestamp"]),
+                    device=self.name,
+                    condition="watchdog_stop" if watchdog else "ok",
+                    detail="the program's watchdog stopped the arm (heartbeat late)"
+                    if watchdog else "heartbeat heard again",
                 )
             )
         events: list[MovementOnset | ArrivalEvent] = []

@@ -37,9 +37,9 @@ import sys
 import threading
 import uuid
 from pathlib import Path
-from typing import Any
 from urllib.parse import urlencode
 
+from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime.clock import WallClock
 from errloop.core.runtime.config import SessionConfig, to_toml
 from errloop.core.runtime.events import EventBus
@@ -137,9 +137,9 @@ class LabEmulators:
             kind, schemes = needs[fault.kind]
             if self.scheme(kind) not in schemes:
                 wanted = " or ".join(f"{s}://" for s in schemes)
+                have = self._parsed[kind].raw if kind in self._parsed else "none"
                 raise FaultSpecError(f"--faults item {fault.describe()!r}: needs a {wanted} "
-                                     f"{kind} in [devices] (have "
-                                     f"{self._parsed[kind].raw if kind in self._parsed else 'none'!r})")
+                                     f"{kind} in [devices] (have {have!r})")
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -176,15 +176,12 @@ class LabEmulators:
 
     def _start_lsl(self, url: DeviceURL) -> str:
         session = self.config.session
-        channels = tuple(c.strip() for c in url.params["channels"].split(",")) \
-            if "channels" in url.params else None
+        channels = (tuple(c.strip() for c in url.params["channels"].split(",") if c.strip())
+                    if "channels" in url.params else PAPER_MONTAGE)
         tag = uuid.uuid4().hex[:12]
         name = f"{url.params.get('name') or 'eeg'}-rehearsal-{tag}"
-        kwargs: dict[str, Any] = {} if channels is None else {"channels": channels}
-        from errloop.core.decoding.montage import PAPER_MONTAGE
-
         self.eeg = PersonOutlet(name, f"rehearsal-{tag}", session.subject, session.seed,
-                                session.condition, kwargs.get("channels", PAPER_MONTAGE),
+                                session.condition, channels,
                                 float(url.params.get("rate", 256.0)))
         self.eeg.start()
         self._stack.callback(self.eeg.close)
