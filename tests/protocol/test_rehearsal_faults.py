@@ -53,10 +53,10 @@ def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes
         assert at <= fired[kind]["started_s"] < at + 1.0, fired[kind]
 
     stall = start + fired["robot-stall"]["started_s"]
-    assert lost_then_ok(events, "ur5-udp", stall)[0] in ("link_lost",)
+    assert lost_then_ok(events, "ur5-udp", stall)[0] == "link_lost"
     paused_and_resumed_after(events, stall)
     restart = start + fired["lsl-restart"]["started_s"]
-    assert lost_then_ok(events, "lsl:", restart) [0] == "stream_lost"
+    assert lost_then_ok(events, "lsl:", restart)[0] == "stream_lost"
     unplug = start + fired["cuffs-unplug"]["started_s"]
     assert lost_then_ok(events, "cuffs:", unplug)[0] != "ok"
     links = summary["links"]
@@ -72,5 +72,8 @@ def test_a_stalled_ur_controller_and_unplugged_can_cuffs_are_survived(tmp_path):
     summary, events, start = run("rtde", "robot-stall@4s:0.8s,cuffs-unplug@12s:2s", tmp_path)
     fired = {f["fault"].split("@")[0]: f for f in summary["rehearsal"]["faults"]}
     assert set(fired) == {"robot-stall", "cuffs-unplug"}
+    stall = start + fired["robot-stall"]["started_s"]
+    assert lost_then_ok(events, "ur5-rtde", stall)[0] in ("link_lost", "watchdog_stop")
+    paused_and_resumed_after(events, stall)
     unplug = start + fired["cuffs-unplug"]["started_s"]
     assert lost_then_ok(events, "cuffs:", unplug)[0] != "ok"
