@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _rehearse(args: argparse.Namespace) -> int:
-    from errloop.cli.run import StopOnSignal, session_progress
+    from errloop.cli.run import StopOnSignal, _exit_code, session_progress
     from errloop.core.runtime.config import load_config
     from errloop.protocol.control import SessionAborted
     from errloop.protocol.session import make_run_dir
@@ -66,7 +66,11 @@ def _rehearse(args: argparse.Namespace) -> int:
     except (FaultSpecError, RehearsalError) as exc:
         raise CliError(str(exc), EXIT_USAGE) from None
     except SessionAborted as exc:
-        raise CliError(f"rehearsal stopped: {exc}") from None
+        raise CliError(f"rehearsal stopped: {exc}", code=_exit_code(exc)) from None
+    except (ValueError, RuntimeError) as exc:
+        if not str(exc).startswith("calibration"):
+            raise
+        raise CliError(f"{exc}; rehearse with more --trials") from None
     finally:
         reporter.close()
     s = result.summary

@@ -78,3 +78,13 @@ def test_virtual_time_rehearses_the_lab_config_on_its_sim_twins(tmp_path):
     if folds["used"] < folds["configured"]:
         assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
     assert_complete(out, TRIALS)
+
+
+def test_too_few_trials_to_calibrate_is_one_line_naming_the_way_out(tmp_path):
+    config = quick_lab_config("rtde", tmp_path)
+    r = errloop("rehearse", str(config), "--trials", "2", "-q", cwd=tmp_path)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+    assert "calibration needs" in r.stderr and "more --trials" in r.stderr
+    r = errloop("rehearse", str(config), "--trials", "0", cwd=tmp_path)
+    assert r.returncode == 2 and "--trials 0" in r.stderr, r.stderr
