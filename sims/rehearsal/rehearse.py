@@ -10,6 +10,7 @@ rehearsal did to ``summary.json`` under ``rehearsal``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import tempfile
 import threading
@@ -53,6 +54,7 @@ class FaultSchedule:
         self._errors: list[BaseException] = []
         self._lock = threading.Lock()
         self._clock: Clock | None = None
+        self._unsubscribe: Callable[[], None] | None = None
 
     def attach(self, control: SessionControl) -> None:
         """Start the schedule when the session's training starts (its session time 0)."""
@@ -66,7 +68,7 @@ class FaultSchedule:
                     self._threads.append(thread)
                     thread.start()
 
-        control.bus.subscribe(PhaseChanged, on_phase)
+        self._unsubscribe = control.bus.subscribe(PhaseChanged, on_phase)
 
     def _fire(self, fault: ScheduledFault, t0: float) -> None:
         clock = self._clock
@@ -90,6 +92,8 @@ class FaultSchedule:
     def close(self) -> None:
         """End what is still waiting; a fault that failed on the emulator side is raised."""
         self._ending.set()
+        if self._unsubscribe is not None:
+            self._unsubscribe()
         for thread in self._threads:
             thread.join(timeout=15.0)
         if self._errors:
@@ -99,8 +103,6 @@ class FaultSchedule:
 
 def _folds_note(config: SessionConfig, run_dir: Path) -> dict[str, Any] | None:
     """How many cross-validation folds the calibration used, against the configured."""
-    import json
-
     path = run_dir / "calibration.json"
     if not path.exists():
         return None
