@@ -42,11 +42,18 @@ class SessionControl:
         self._state = ControlState.RUNNING
         self.reason = ""
         self._stop_request: str | None = None
+        #: Pauses so far: a step tells from it whether a fault paused it, however briefly.
+        self.pauses = 0
 
     @property
     def clock(self) -> Clock:
         """The session clock (for whatever must act at a session time)."""
         return self._clock
+
+    @property
+    def bus(self) -> EventBus:
+        """The session's event bus (what the session's stimuli and conditions go through)."""
+        return self._bus
 
     @property
     def state(self) -> ControlState:
@@ -57,6 +64,7 @@ class SessionControl:
             if self._state is ControlState.ABORTED or self._state is state:
                 return
             previous, self._state, self.reason = self._state, state, reason
+            self.pauses += state is ControlState.PAUSED
         self._bus.publish(
             PhaseChanged(t=self._clock.now(), phase=state, previous=previous)
         )

@@ -12,6 +12,7 @@ continues an interrupted run from its last completed trial, appending to the sam
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 from collections.abc import Callable
@@ -50,6 +51,7 @@ from errloop.protocol.assembly import assemble
 from errloop.protocol.control import SessionControl
 from errloop.protocol.errp import FilteredSignal, calibrate_session
 from errloop.protocol.faults import FaultMonitor
+from errloop.protocol.link_stats import LinkMonitor
 from errloop.protocol.model_reuse import install_given_model, load_given_model
 from errloop.protocol.observer import SessionObserver
 from errloop.protocol.resume import ResumeError, load_resumable, parse_config_dict, prepare_resume
@@ -261,6 +263,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         review = None
     rig = assemble(config, realtime=realtime, network=network)
     clock, bus, devices = rig.clock, rig.bus, rig.devices
+    links = LinkMonitor(bus, devices)
     if control_hook is not None:
         control_hook(rig.control)
     ctx = rig.step_context()
@@ -337,6 +340,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 if ctx.tactile is not None:
                     ctx.tactile.close()
                 listeners.close()
+                links.close()
                 if s.recorder is not None:
                     # only a finished session gets the stream footers: any stop before
                     # (signal, abort, device failure) leaves a file to resume
@@ -361,6 +365,9 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
         "eeg_samples": s.recorder.n_samples,
         "final_learner": testing.snapshot() if testing is not None else None,
+        # the URL each driver drove, and what its link went through
+        "devices": {kind: url for kind, url in dataclasses.asdict(config.devices).items() if url},
+        "links": links.summary(),
     }
     write_json_atomic(run_dir / "summary.json", summary)
     return summary

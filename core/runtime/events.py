@@ -174,6 +174,7 @@ class Condition(enum.StrEnum):
     EMERGENCY_STOP = "emergency_stop"
     COMMAND_REJECTED = "command_rejected"
     MOVE_TIMEOUT = "move_timeout"
+    WATCHDOG_STOP = "watchdog_stop"  # the robot's own watchdog stopped the arm (heartbeat late)
     MOTOR_FAULT = "motor_fault"
     MONTAGE_MISMATCH = "montage_mismatch"
     BAD_SAMPLES = "bad_samples"  # non-finite samples

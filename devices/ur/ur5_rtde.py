@@ -301,6 +301,7 @@ class UR5RTDE(Manipulator):
         self._pending: tuple[int, Cell, int] | None = None  # (seq, cell, trial)
         self._onset_seen = False
         self._safety = SafetyState.NORMAL
+        self._watchdog_stopped = False  # the program reports its heartbeat watchdog tripped
         self._arrived = threading.Event()
         self._arrived.set()
         self._lock = threading.Lock()
@@ -441,6 +442,20 @@ class UR5RTDE(Manipulator):
                     t=self._session_time(values["timestamp"]),
                     device=self.name,
                     condition=safety.condition,
+                )
+            )
+        watchdog = values[prog.OUT_STATUS] == prog.Status.WATCHDOG_STOPPED
+        if watchdog is not self._watchdog_stopped:
+            # published before the move ends: whoever waits for the arrival finds the
+            # session paused, and moves again once the heartbeat is heard again
+            self._watchdog_stopped = watchdog
+            bus.publish(
+                DeviceCondition(
+                    t=self._session_time(values["timestamp"]),
+                    device=self.name,
+                    condition=Condition.WATCHDOG_STOP if watchdog else Condition.OK,
+                    detail="the program's watchdog stopped the arm (heartbeat late)"
+                    if watchdog else "heartbeat heard again",
                 )
             )
         events: list[MovementOnset | ArrivalEvent] = []
