@@ -23,10 +23,21 @@ learning. A paper-decoder update costs O(features) (a few µs for the paper's 88
 one a covariance and a tangent-space map: both inside the per-move budget. The whole state
 is plain arrays (:meth:`FeatureAdaptation.state_dict`), so a session snapshot holds it and a
 resume continues from exactly it.
+
+A session snapshots the adaptation after every testing trial. A full state (four arrays of
+the 880 features, ~70 kB of JSON) per trial would make an adaptive recording ~50 MB of
+snapshots, so a trial's snapshot holds the compact state (:meth:`FeatureAdaptation.compact_state`):
+the counters and the input of the update made since the previous snapshot (its window's
+prepared features, float64 bytes in base64, ~9 kB). The state after any trial is the
+calibrated decoder with those inputs replayed in order (:meth:`FeatureAdaptation.replay`):
+the same floating-point operations on the same inputs, so a resumed session continues from
+exactly the uninterrupted session's decoder.
 """
 
 from __future__ import annotations
 
+import base64
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,7 +45,7 @@ import numpy as np
 
 from errloop.core.decoding import ErrPDecoder, FeatureDecoder, XdawnTangentDecoder
 
-__all__ = ["ADAPTATIONS", "AdaptationStep", "FeatureAdaptation"]
+__all__ = ["ADAPTATIONS", "AdaptationStep", "FeatureAdaptation", "decode_input", "encode_input"]
 
 #: Values of ``[decoding] adaptation``; "none" is the paper (the decoder stays frozen).
 ADAPTATIONS = ("none", "supervised", "unsupervised", "both")
@@ -73,6 +84,8 @@ class FeatureAdaptation:
         self.var_ = np.zeros(0) if self._riemann else decoder.scale_**2
         self.error_prior = 0.5
         self.updates = 0
+        #: inputs of the updates made since the last compact state (see compact_state)
+        self._journal: list[dict[str, Any]] = []
 
     def applies(self, labelled: bool) -> bool:
         """Whether a window with (route learning) or without (target learning) a label is
@@ -91,6 +104,7 @@ class FeatureAdaptation:
         step = (self._supervised(x, bool(label)) if label is not None
                 else self._unsupervised(x))
         self.updates += 1
+        self._journal.append(encode_input(x, None if label is None else bool(label)))
         return step
 
     def _supervised(self, x: np.ndarray, is_error: bool) -> AdaptationStep:
@@ -142,6 +156,33 @@ class FeatureAdaptation:
         return {"mode": self.mode, "error_prior": self.error_prior, "updates": self.updates,
                 "arrays": {k: np.asarray(v, dtype=float).tolist() for k, v in arrays.items()}}
 
+    def compact_state(self) -> dict[str, Any]:
+        """The counters and the inputs of the updates made since the previous compact state
+        (consumed: each update is in exactly one compact state). The calibrated decoder with
+        every compact state's inputs replayed in order is this adaptation."""
+        journal, self._journal = self._journal, []
+        return {"mode": self.mode, "error_prior": self.error_prior, "updates": self.updates,
+                "inputs": journal}
+
+    def replay(self, states: Iterable[dict[str, Any]]) -> None:
+        """Continue a fresh adaptation (of the calibrated decoder) through recorded compact
+        states, in order; the last one's counters are checked against the result."""
+        if self.updates:
+            raise ValueError("replay needs the adaptation as calibrated (no updates yet)")
+        last: dict[str, Any] | None = None
+        for state in states:
+            if state.get("mode") != self.mode:
+                raise ValueError(f"decoder state is for adaptation {state.get('mode')!r}, "
+                                 f"not {self.mode!r}")
+            for item in state["inputs"]:
+                self.update(*decode_input(item))
+            last = state
+        self._journal = []
+        if last is not None and (last["updates"] != self.updates
+                                 or last["error_prior"] != self.error_prior):
+            raise ValueError(f"the recorded decoder updates do not replay to the recorded state "
+                             f"({self.updates} updates, expected {last['updates']})")
+
     def _names(self) -> tuple[str, ...]:
         return _RIEMANN_ARRAYS if self._riemann else _STATE_ARRAYS
 
@@ -158,3 +199,15 @@ class FeatureAdaptation:
         self.var_ = arrays["var_"]
         self.error_prior = float(state["error_prior"])
         self.updates = int(state["updates"])
+
+
+def encode_input(features: np.ndarray, label: bool | None) -> dict[str, Any]:
+    """One update's input as JSON: the features' float64 bytes (exact) and the label."""
+    x = np.ascontiguousarray(features, dtype="<f8")
+    return {"label": label, "shape": list(x.shape),
+            "x": base64.b64encode(x.tobytes()).decode("ascii")}
+
+
+def decode_input(item: dict[str, Any]) -> tuple[np.ndarray, bool | None]:
+    x = np.frombuffer(base64.b64decode(item["x"]), dtype="<f8").reshape(item["shape"])
+    return x.copy(), item["label"]

@@ -5,8 +5,10 @@ per session event, from :data:`errloop.core.event_labels.VOCABULARY`), ``events-
 full JSON of each of those events, with the same timestamps), ``robot`` (tool position,
 moving flag, cell, safety state at 10 Hz),
 ``cuffs`` (vibration commands and the controller's acknowledged start), ``decoder`` (one
-ErrP decision per testing step) and ``learner`` (a JSON snapshot after every trial, from
-which a session resumes). The header holds the software version and the full config.
+ErrP decision per testing step), ``decoder-updates`` (one row per update of an adaptive
+decoder; the inputs are in the learner snapshots) and ``learner`` (a JSON snapshot after
+every trial, from which a session resumes). The header holds the software version and the
+full config.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,7 @@ import numpy as np
 
 from .eeg_header import eeg_stream_spec
 from .event_labels import event_label
-from .events import ErrPDecision, Event, VibrationStarted
+from .events import DecoderUpdated, ErrPDecision, Event, VibrationStarted
 from .xdf import StreamSpec, XdfError, XdfWriter, load_xdf
 
 __all__ = ["EEG_STREAM_KEY", "EVENTS_JSON", "RECORDING_NAME", "Recording", "SessionRecorder",
@@ -36,6 +38,10 @@ EEG_STREAM_KEY = "eeg_stream"
 ROBOT_CHANNELS = ("x", "y", "z", "moving", "cell_x", "cell_y", "safety")
 SAFETY_CODES = {"normal": 0, "protective_stop": 1, "emergency_stop": 2, "link_lost": 3}
 DECODER_CHANNELS = ("trial", "is_error", "score", "delay", "latency", "run")
+#: An adaptive decoder's update: kind 0 = supervised, 1 = unsupervised; label 1 error,
+#: 0 correct, NaN none; size the hinge loss or the re-centring shift; updates the count so far.
+UPDATE_CHANNELS = ("trial", "kind", "label", "size", "updates", "run")
+UPDATE_KINDS = ("supervised", "unsupervised")
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -63,6 +69,11 @@ def _specs(eeg: StreamSpec) -> list[StreamSpec]:
                    desc={"encoding": "JSON: command at send time, started at acknowledged start"}),
         StreamSpec("decoder", "ErrP", len(DECODER_CHANNELS), 0.0, "double64",
                    channels=[{"label": c} for c in DECODER_CHANNELS]),
+        StreamSpec("decoder-updates", "ErrP", len(UPDATE_CHANNELS), 0.0, "double64",
+                   channels=[{"label": c} for c in UPDATE_CHANNELS],
+                   desc={"kinds": json.dumps(UPDATE_KINDS),
+                         "inputs": "each update's window features: the learner snapshot "
+                                   "after its trial (testing.decoder.inputs)"}),
         StreamSpec("learner", "Snapshots", 1, 0.0, "string",
                    desc={"encoding": "JSON: protocol state and learner state after each trial"}),
     ]
@@ -129,6 +140,11 @@ class SessionRecorder:
             row = [event.trial, float(event.is_error), event.score, event.delay, event.latency,
                    self.run]
             self.writer.push("decoder", np.array([row]), np.array([event.t]))
+        elif isinstance(event, DecoderUpdated):
+            label = np.nan if event.label is None else float(event.label)
+            row = [event.trial, UPDATE_KINDS.index(event.kind), label, event.size,
+                   event.updates, self.run]
+            self.writer.push("decoder-updates", np.array([row]), np.array([event.t]))
 
     def snapshot(self, t: float, data: dict[str, Any]) -> None:
         self.writer.push_strings("learner", [json.dumps({**data, "run": self.run})], [t])
@@ -158,6 +174,9 @@ class Recording:
     snapshots: list[dict[str, Any]]
     robot_last_t: float
     runs: int  # 1 + the number of resumes
+    #: an adaptive decoder's updates (UPDATE_CHANNELS; empty without adaptation, or in
+    #: recordings from before the stream)
+    decoder_updates: list[dict[str, float]] = field(default_factory=list)
 
     @property
     def config(self) -> dict[str, Any]:
@@ -216,7 +235,10 @@ def _recording(streams: list[dict[str, Any]], header: dict[str, Any]) -> Recordi
     resumes = [(int(e["run"]), float(e["from_t"])) for _, e in events
                if e["type"] == "SessionResumed"]
     decisions = rows("decoder", lambda v: dict(zip(DECODER_CHANNELS, map(float, v), strict=True)))
-    for _, d in decisions:
+    updates = (rows("decoder-updates",
+                    lambda v: dict(zip(UPDATE_CHANNELS, map(float, v), strict=True)))
+               if "decoder-updates" in by_name else [])
+    for _, d in decisions + updates:
         d["run"] = int(d["run"])
     snapshots = rows("learner", lambda v: json.loads(v[0]))
     robot_t = by_name["robot"]["time_stamps"]
@@ -225,6 +247,7 @@ def _recording(streams: list[dict[str, Any]], header: dict[str, Any]) -> Recordi
         sampling_rate=float(eeg["info"]["nominal_srate"][0]),
         eeg=np.asarray(eeg["time_series"]), eeg_t=np.asarray(eeg["time_stamps"]),
         events=_supersede(events, resumes), decisions=_supersede(decisions, resumes),
+        decoder_updates=_supersede(updates, resumes),
         snapshots=_supersede(snapshots, resumes),
         robot_last_t=float(robot_t[-1]) if len(robot_t) else -np.inf,
         runs=1 + max((r for r, _ in resumes), default=0),

@@ -291,7 +291,7 @@ def _run_testing(s: _Session, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                rng=np.random.default_rng([seed, 2]),
                                learner_rng=np.random.default_rng([seed, 3]), adaptive=decoder)
     if snap is not None:
-        protocol.restore(snap)
+        protocol.restore(snap, snap.get("decoder_history", ()))
     # no snapshot before the first step: one stamped with the time of the first command
     # could not tell the calibration's events (kept) from the first move's (redone); a stop
     # before the first step resumes after the last training trial and calibrates again
@@ -467,7 +467,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "decoder_accuracy": s.decoder_hits / s.decoder_total if s.decoder_total else None,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
         "eeg_samples": s.recorder.n_samples,
-        "final_learner": testing.snapshot() if testing is not None else None,
+        "final_learner": testing.snapshot(full=True) if testing is not None else None,
     }
     write_json_atomic(run_dir / "summary.json", summary)
     return summary
@@ -490,6 +490,10 @@ def _prepare_resume(
         phase = snap["phase"]
         training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
         testing = snap["testing"]
+        if testing is not None:  # an adaptive decoder replays the updates of every snapshot
+            testing = {**testing, "decoder_history": [
+                r["testing"]["decoder"] for r in rec.snapshots
+                if r.get("testing") and r["testing"].get("decoder")]}
         if training is not None:
             from_t, cell = training.next_t, training.cell
         else:

@@ -8,7 +8,7 @@ command -> cursor/vibration -> robot moves -> EEG window -> decision -> learner 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -124,22 +124,33 @@ class TestingProtocol:
 
     # -- snapshots ------------------------------------------------------------------------
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self, full: bool = False) -> dict[str, Any]:
         """Protocol state, both learners (the route maps inside the target learner's state),
-        the protocol's random state, the last step and an adaptive decoder's state."""
+        the protocol's random state, the last step and an adaptive decoder's state: compact
+        (the update since the previous snapshot, see
+        :meth:`~errloop.core.adaptation.FeatureAdaptation.compact_state`) or ``full``."""
         last = asdict(self.steps[-1]) if self.steps else None
-        decoder = self.adaptive.adaptation.state_dict() if self.adaptive else None
+        decoder = None
+        if self.adaptive is not None:
+            adaptation = self.adaptive.adaptation
+            decoder = adaptation.state_dict() if full else adaptation.compact_state()
         return {"state": self.state.to_dict(), "learner": self.target_learner.state_dict(),
                 "rng": self.rng.bit_generator.state, "last_step": last, "decoder": decoder}
 
-    def restore(self, snap: dict[str, Any]) -> None:
+    def restore(self, snap: dict[str, Any], history: Sequence[dict[str, Any]] = ()) -> None:
+        """Continue from ``snap``; an adaptive decoder from its full state, or by replaying
+        ``history``, the decoder states of every testing snapshot up to ``snap`` in order."""
         self.state = TestingState.from_dict(snap["state"])
         self.target_learner.load_state_dict(snap["learner"])
         self.rng.bit_generator.state = snap["rng"]
         if self.adaptive is not None:
-            if snap.get("decoder") is None:
+            state = snap.get("decoder")
+            if state is None:
                 raise ValueError("the snapshot holds no adaptive decoder state to resume")
-            self.adaptive.adaptation.load_state_dict(snap["decoder"])
+            if "arrays" in state:  # a full state (recordings before compact snapshots)
+                self.adaptive.adaptation.load_state_dict(state)
+            else:
+                self.adaptive.adaptation.replay(history)
 
     # -- the phase ------------------------------------------------------------------------
 

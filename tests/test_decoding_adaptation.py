@@ -157,3 +157,63 @@ def test_online_updates_come_after_the_decision_and_skip_lost_windows():
     assert [e.trial for e in updates.of_type(DecoderUpdated)] == [d.trial
                                                                  for d in decoder.decisions]
     assert adapt.updates == len(decoder.decisions) > 40
+
+
+def _random_paper_decoder(rng, n):
+    decoder = FeatureDecoder(FS)
+    decoder.set_arrays({"mean_": rng.normal(size=n), "scale_": rng.uniform(0.5, 2, n),
+                        "coef_": rng.normal(size=n), "intercept_": rng.normal(size=1)})
+    return decoder
+
+
+@settings(max_examples=25, deadline=None)
+@given(mode=st.sampled_from(["supervised", "unsupervised", "both"]),
+       seed=st.integers(0, 10_000), cuts=st.lists(st.integers(0, 30), max_size=8))
+def test_compact_states_replay_to_the_exact_decoder(mode, seed, cuts):
+    """Compact states taken at any moments (several updates, one, none in between), through
+    JSON, replayed on the calibrated decoder give bit for bit the adapted decoder."""
+    rng = np.random.default_rng(seed)
+    n = 12
+    calibrated = _random_paper_decoder(rng, n)
+    live = copy.deepcopy(calibrated)
+    adapt = FeatureAdaptation(live, mode, aggressiveness=0.5)
+    states = []
+    for k in range(30):
+        label = None if rng.random() < 0.4 else bool(rng.random() < 0.3)
+        adapt.update(rng.normal(size=n) * 3, label)
+        if k in cuts:
+            states.append(json.loads(json.dumps(adapt.compact_state())))
+    states.append(json.loads(json.dumps(adapt.compact_state())))
+    assert sum(len(s["inputs"]) for s in states) == adapt.updates  # each update exactly once
+    replayed = copy.deepcopy(calibrated)
+    again = FeatureAdaptation(replayed, mode, aggressiveness=0.5)
+    again.replay(states)
+    assert again.state_dict() == adapt.state_dict()
+    probe = rng.normal(size=(4, n))
+    assert np.array_equal(replayed.decision_function(probe), live.decision_function(probe))
+
+
+def test_replay_refuses_inputs_that_do_not_give_the_recorded_state():
+    rng = np.random.default_rng(5)
+    calibrated = _random_paper_decoder(rng, 6)
+    adapt = FeatureAdaptation(copy.deepcopy(calibrated), "both")
+    for _ in range(5):
+        adapt.update(rng.normal(size=6), True)
+    state = adapt.compact_state()
+    state["inputs"] = state["inputs"][:-1]  # one update's record missing
+    with pytest.raises(ValueError, match="do not replay"):
+        FeatureAdaptation(copy.deepcopy(calibrated), "both").replay([state])
+    with pytest.raises(ValueError, match="adaptation 'both'"):
+        FeatureAdaptation(copy.deepcopy(calibrated), "supervised").replay([state])
+
+
+def test_xdawn_windows_replay_exactly():
+    epochs, y = make_epochs(120, latency=0.4, seed=6)
+    calibrated = XdawnTangentDecoder().fit(epochs[:, :, WINDOW], y)
+    adapt = FeatureAdaptation(copy.deepcopy(calibrated), "both")
+    for x, label in zip(epochs[:20, :, WINDOW], y[:20], strict=True):
+        adapt.update(x, bool(label) if label else None)
+    states = [json.loads(json.dumps(adapt.compact_state()))]
+    again = FeatureAdaptation(copy.deepcopy(calibrated), "both")
+    again.replay(states)
+    assert again.state_dict() == adapt.state_dict()

@@ -51,7 +51,8 @@ def test_kill9_then_resume_matches_uninterrupted(tmp_path, phase, at):
     # the file is readable by pyxdf as it is, with every stream
     streams, header = pyxdf.load_xdf(str(run_dir / "session.xdf"))
     names = {s["info"]["name"][0] for s in streams}
-    assert names == {"EEG", "events", "events-json", "robot", "cuffs", "decoder", "learner"}
+    assert names == {"EEG", "events", "events-json", "robot", "cuffs", "decoder",
+                     "decoder-updates", "learner"}
     assert "config" in header["info"]
     eeg = next(s for s in streams if s["info"]["name"][0] == "EEG")
     assert len(eeg["time_stamps"]) > 0

@@ -1,5 +1,7 @@
 """kill -9 during an adaptive session: the resume continues from the decoder's recorded state."""
 
+import json
+
 import numpy as np
 import pytest
 from test_session_resume import CONFIG, _kill_during
@@ -25,6 +27,15 @@ def test_adaptive_resume_matches_uninterrupted(tmp_path):
     assert all(u["label"] is None for u in ref_updates if u["kind"] == "unsupervised")
     decided = {int(d["trial"]) for d in ref.decisions}
     assert {u["trial"] for u in ref_updates} <= decided
+    # every update in the decoder-updates stream, as in the events
+    assert [(int(u["trial"]), ("supervised", "unsupervised")[int(u["kind"])], int(u["updates"]))
+            for u in ref.decoder_updates] == [(u["trial"], u["kind"], u["updates"])
+                                             for u in ref_updates]
+    # compact snapshots: a trial's holds its own update's input, never the full arrays
+    testing = [r["testing"]["decoder"] for r in ref.snapshots if r.get("testing")]
+    assert all("arrays" not in d and len(d["inputs"]) <= 1 for d in testing)
+    assert sum(len(d["inputs"]) for d in testing) == len(ref_updates)
+    assert max(len(json.dumps(d)) for d in testing) < 12_000
     run_dir = tmp_path / "killed"
     _kill_during(run_dir, "route", 25, ADAPTIVE)
     resumed = resume_session(run_dir).summary
