@@ -20,6 +20,8 @@ examples:
   errloop replicate --conditions both --seeds 3 --jobs 2
   errloop replicate --subjects S01,S02 --set testing.trials=100 --set testing.route_trials=80
   errloop replicate --seeds 20 --scheduler tcp://HOST:8786
+  errloop replicate --sim 'errp_drift=-0.3&latency_drift=0.1&noise_drift=1'
+  errloop replicate --seeds 3 --adaptations none,supervised,unsupervised,both --jobs 2
 
 Each run's seed is derived from its subject, condition and base seed (--seed .. --seed +
 --seeds - 1): see errloop.protocol.replicate.run_seed. An output folder that already holds
@@ -44,6 +46,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="settings", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="config value for every run, repeatable "
                    "(TOML value; a bare word is a string)")
+    p.add_argument("--sim", default="", metavar="QUERY", help="simulated-amplifier parameters "
+                   "of every run: the slow drifts per hour, e.g. "
+                   "'errp_drift=-0.3&latency_drift=0.1&noise_drift=1' (none)")
+    p.add_argument("--adaptations", metavar="LIST", help="compare decoders: one replication "
+                   "per [decoding] adaptation into DIR/<mode>/ (e.g. "
+                   "none,supervised,unsupervised,both; none is required), then "
+                   "DIR/adaptation.{md,html,csv}")
     p.add_argument("-o", "--output", type=Path, help="output folder "
                    "(default runs/replicate-<time>)")
     where = p.add_mutually_exclusive_group()
@@ -67,10 +76,12 @@ def _run(args: argparse.Namespace) -> int:
     out_dir = args.output or Path("runs") / time.strftime("replicate-%Y%m%d-%H%M%S")
     bar = Progress.for_args("replicate", args)
     start = time.perf_counter()
+    options = {"sim": args.sim, "n_jobs": args.jobs, "scheduler": args.scheduler,
+               "connect_timeout": args.connect_timeout, "progress": bar.callback("runs")}
     try:
-        rows, index = replicate(runs, out_dir, args.settings, n_jobs=args.jobs,
-                                scheduler=args.scheduler, connect_timeout=args.connect_timeout,
-                                progress=bar.callback("runs"))
+        if args.adaptations:
+            return _compare(runs, out_dir, args, options)
+        rows, index = replicate(runs, out_dir, args.settings, **options)
     except OSError as exc:
         if args.scheduler is None:
             raise CliError(f"{exc}") from None
@@ -90,4 +101,21 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{len(runs)} run(s) in {elapsed:.1f} s")
     print(f"tables: {out_dir / 'tables.csv'}")
     print(f"report: {index}")
+    return 0
+
+
+def _compare(runs: list, out_dir: Path, args: argparse.Namespace, options: dict) -> int:
+    """--adaptations: one replication per decoder mode, then the comparison."""
+    from errloop.protocol.adaptation_compare import replicate_adaptations
+
+    modes = [m.strip() for m in args.adaptations.split(",") if m.strip()]
+    note = (f"{len(runs)} run(s) per mode; --sim {args.sim!r}" if args.sim
+            else f"{len(runs)} run(s) per mode")
+    summary, page = replicate_adaptations(runs, out_dir, modes, args.settings, note, **options)
+    for r in summary:
+        if r["mode"] != "none":
+            print(f"{r['condition']} {r['mode']}: AUC {r['test_auc']:.3f}, "
+                  f"mean ΔAUC {r['d_auc']:+.3f}, worst subject {r['worst_d_auc']:+.3f}, "
+                  f"goal {r['goal_met']}")
+    print(f"comparison: {page}")
     return 0

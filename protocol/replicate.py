@@ -15,6 +15,7 @@ import contextlib
 import json
 import math
 import tomllib
+import urllib.parse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,13 +30,16 @@ from .report import SessionFigures, analyse, report_sessions, session_row
 from .report_tables import PAPER_COLUMNS, paper_values, write_csv
 from .session import resume_session, run_session
 
-__all__ = ["CONDITION_CHOICES", "RunSpec", "apply_settings", "plan_runs", "replicate",
-           "run_config", "run_seed", "table_row"]
+__all__ = ["CONDITION_CHOICES", "SIM_PARAMS", "RunSpec", "apply_settings", "plan_runs",
+           "replicate", "run_config", "run_seed", "sim_params", "table_row"]
 
 CONDITION_CHOICES = ("paper", "V", "VT", "both")
 #: Keys the plan sets for each run: ``--set`` may not change them.
 PLANNED_KEYS = {("session", k) for k in ("name", "subject", "condition", "seed", "output_dir")}
 PLANNED_KEYS.add(("devices", "amplifier"))
+#: Parameters of the simulated amplifier every run may be given (``--sim``): the slow drifts
+#: of :mod:`errloop.sims.eeg` (per hour of session). Seed, subject and condition are the plan's.
+SIM_PARAMS = ("errp_drift", "latency_drift", "noise_drift")
 
 
 @dataclass(frozen=True)
@@ -111,12 +115,39 @@ def apply_settings(settings: Sequence[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def run_config(spec: RunSpec, settings: dict[str, dict[str, Any]], runs_dir: Path) -> str:
-    """The TOML of one run's config (validated: a bad ``--set`` raises ConfigError)."""
+def sim_params(text: str) -> str:
+    """``--sim`` (``errp_drift=-0.3&latency_drift=0.1``) checked and normalised: known keys,
+    numbers, each once; "" for none."""
+    try:
+        pairs = urllib.parse.parse_qsl(text, keep_blank_values=True, strict_parsing=bool(text))
+    except ValueError:
+        raise ConfigError([f"--sim: expected KEY=VALUE&..., got {text!r}"]) from None
+    problems = []
+    keys = [k for k, _ in pairs]
+    for key, value in pairs:
+        if key not in SIM_PARAMS:
+            problems.append(f"--sim: unknown parameter {key!r}; expected {', '.join(SIM_PARAMS)}")
+        elif keys.count(key) > 1:
+            problems.append(f"--sim: {key} given twice")
+        else:
+            try:
+                float(value)
+            except ValueError:
+                problems.append(f"--sim: {key}={value!r} is not a number")
+    if problems:
+        raise ConfigError(sorted(set(problems)))
+    return urllib.parse.urlencode(pairs)
+
+
+def run_config(spec: RunSpec, settings: dict[str, dict[str, Any]], runs_dir: Path,
+               sim: str = "") -> str:
+    """The TOML of one run's config (validated: a bad ``--set`` raises ConfigError);
+    ``sim``: extra simulated-amplifier parameters (:func:`sim_params`)."""
+    amplifier = f"sim://?seed={spec.seed}" + (f"&{sim}" if sim else "")
     data: dict[str, dict[str, Any]] = {
         "session": {"name": spec.name, "subject": spec.subject, "condition": spec.condition,
                     "seed": spec.seed, "output_dir": str(runs_dir)},
-        "devices": {"amplifier": f"sim://?seed={spec.seed}", "manipulator": "sim://",
+        "devices": {"amplifier": amplifier, "manipulator": "sim://",
                     "vibrotactile": "sim://", "camera": ""},
     }
     for section, values in settings.items():
@@ -195,6 +226,7 @@ def replicate(
     out_dir: Path,
     settings: Sequence[str] = (),
     *,
+    sim: str = "",
     n_jobs: int = 1,
     scheduler: str | None = None,
     connect_timeout: float = 30.0,
@@ -202,13 +234,15 @@ def replicate(
 ) -> tuple[list[dict[str, Any]], Path]:
     """Run ``runs`` into ``out_dir/runs``; write ``out_dir/tables.csv`` and ``out_dir/report``.
 
-    ``settings`` (``SECTION.KEY=VALUE``) apply to every run. Returns the table rows and the
+    ``settings`` (``SECTION.KEY=VALUE``) and ``sim`` (simulated-amplifier parameters, e.g.
+    ``"errp_drift=-0.3&noise_drift=1"``) apply to every run. Returns the table rows and the
     report's index page. ``progress(done, total)`` counts finished runs."""
     if not runs:
         raise ValueError("nothing to run")
     sections = apply_settings(settings)
+    sim = sim_params(sim)
     runs_dir = Path(out_dir) / "runs"
-    texts = [run_config(spec, sections, runs_dir) for spec in runs]  # every error up front
+    texts = [run_config(spec, sections, runs_dir, sim) for spec in runs]  # every error up front
     runs_dir.mkdir(parents=True, exist_ok=True)
     import joblib
 

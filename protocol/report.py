@@ -215,7 +215,7 @@ def _transfer(run_dir: Path) -> Any:
 #: The columns of one session's row (Tables I/II plus the learning outcome).
 ROW_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e", "test_auc",
                "test_lost", "static_auc", "within_auc", "route_iterations",
-               "target_iterations", "correct_guess")
+               "target_iterations", "target_steps", "correct_guess")
 
 
 def session_row(s: SessionFigures) -> dict[str, Any]:
@@ -230,6 +230,7 @@ def session_row(s: SessionFigures) -> dict[str, Any]:
             "within_auc": s.transfer.within_auc if s.transfer else nan,
             "route_iterations": len(s.route_steps),
             "target_iterations": len(s.target_steps),
+            "target_steps": float(np.mean(s.target_steps)) if s.target_steps else nan,
             "correct_guess": s.target_correct if s.target_correct is not None else nan}
 
 
