@@ -214,7 +214,7 @@ def _transfer(run_dir: Path) -> Any:
 
 #: The columns of one session's row (Tables I/II plus the learning outcome).
 ROW_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e", "test_auc",
-               "test_lost", "static_auc", "within_auc", "route_iterations",
+               "test_lost", "static_auc", "attended_auc", "within_auc", "route_iterations",
                "target_iterations", "target_steps", "correct_guess")
 
 
@@ -227,6 +227,7 @@ def session_row(s: SessionFigures) -> dict[str, Any]:
             "test_c": s.testing.get("c", nan), "test_e": s.testing.get("e", nan),
             "test_auc": s.testing.get("auc", nan), "test_lost": s.testing.get("lost", nan),
             "static_auc": s.transfer.static_auc if s.transfer else nan,
+            "attended_auc": s.transfer.attended_auc if s.transfer else nan,
             "within_auc": s.transfer.within_auc if s.transfer else nan,
             "route_iterations": len(s.route_steps),
             "target_iterations": len(s.target_steps),

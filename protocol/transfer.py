@@ -6,6 +6,11 @@ Three numbers per session, all on the testing phase's moves (labels from the tas
   adapted), applied offline to the testing windows, i.e. what a frozen decoder gets;
 * ``within_auc``: a decoder cross-validated within testing, on the route-learning moves
   (the labelled ones), at the model's delay; the ceiling a decoder trained in 2-D reaches;
+* ``attended_auc`` (simulated sessions only): ``static_auc`` without the error moves the
+  simulated person did not attend to (the ``StimulusPerceived`` ground truth of
+  :mod:`errloop.sims.person`; such a move carries no ErrP). What is left between it and the
+  calibration's AUC is what a decoder could still recover; the gap to ``static_auc`` is the
+  attention lapses' share of the drop, which no decoder recovers. Never used by a decoder;
 * ``online_auc`` and the running AUC: the scores the session's online decoder really gave
   (adaptive or not), over a sliding window of moves.
 
@@ -37,6 +42,7 @@ __all__ = ["Transfer", "measure_transfer", "running_auc"]
 class Transfer:
     static_auc: float
     within_auc: float
+    attended_auc: float
     online_auc: float
     #: trial numbers (end of each sliding window) and the online AUC over that window
     running_trials: np.ndarray
@@ -60,7 +66,7 @@ def _auc(y: np.ndarray, s: np.ndarray) -> float:
 
 
 def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5) -> Transfer:
-    """The three AUCs and the running online AUC of the session recorded in ``run_dir``."""
+    """The four AUCs and the running online AUC of the session recorded in ``run_dir``."""
     run_dir = Path(run_dir)
     rec = load_recording(run_dir / RECORDING_NAME)
     model = load_model(run_dir / MODEL_NAME, rec.channel_names, rec.sampling_rate)
@@ -74,7 +80,14 @@ def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5) -> Transf
                          [m["t"] for m in moves], rec.sampling_rate, n_samples=n,
                          labels=[int(m["is_error"]) for m in moves])
     y = np.asarray(cut.labels, dtype=bool)
-    static = _auc(y, model.score_epochs(cut.epochs))
+    frozen = model.score_epochs(cut.epochs)
+    static = _auc(y, frozen)
+    attended = {e["trial"]: bool(e["attended"]) for e in rec.events  # testing trials only
+                if e["type"] == "StimulusPerceived" and "attended" in e and e["t"] >= moves[0]["t"]}
+    trials = [moves[i]["trial"] for i in cut.kept]
+    keep = np.array([attended.get(t, False) or not err for t, err in zip(trials, y, strict=True)])
+    attended_auc = (_auc(y[keep], frozen[keep]) if all(t in attended for t in trials)
+                    else float("nan"))
     switch = next((e["t"] for e in rec.events if e["type"] == "PhaseChanged"
                    and e["phase"] == "target_learning"), np.inf)
     route = np.array([moves[i]["t"] < switch for i in cut.kept])  # the target was known
@@ -91,7 +104,8 @@ def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5) -> Transf
     decided = [d for d in rec.decisions if int(d["trial"]) in truth]
     labels = np.array([truth[int(d["trial"])] for d in decided])
     scores = np.array([d["score"] for d in decided])
-    return Transfer(static_auc=static, within_auc=within, online_auc=_auc(labels, scores),
+    return Transfer(static_auc=static, within_auc=within, attended_auc=attended_auc,
+                    online_auc=_auc(labels, scores),
                     running_trials=np.array([int(d["trial"]) for d in decided]),
                     running=running_auc(labels, scores, window))
 

@@ -22,6 +22,15 @@ def test_static_decoder_on_testing_moves_is_what_the_online_decoder_gave(tmp_pat
     t = measure_transfer(run, window=30, folds=3)
     assert t.static_auc == pytest.approx(t.online_auc, abs=1e-9)
     assert 0.0 <= t.within_auc <= 1.0
+    # the moves the simulated person attended to: lapsed errors (no ErrP) left out
+    from errloop.core.recording import load_recording
+
+    rec = load_recording(run / "session.xdf")
+    start = min(e["t"] for e in rec.events if e["type"] == "MoveCommanded"
+                and e["phase"] == "testing")
+    perceived = [e for e in rec.events if e["type"] == "StimulusPerceived" and e["t"] >= start]
+    assert len(perceived) == 90 and any(not e["attended"] for e in perceived if e["is_error"])
+    assert 0.0 <= t.attended_auc <= 1.0 and t.attended_auc != t.static_auc
     assert len(t.running_trials) == len(t.running) == 90
     assert np.isnan(t.running[:29]).all() and not math.isnan(t.running[-1])
     # the report shows it: per-session columns and the running-AUC figure with its data
@@ -29,6 +38,7 @@ def test_static_decoder_on_testing_moves_is_what_the_online_decoder_gave(tmp_pat
     table = (tmp_path / "report" / "tables_I_II.csv").read_text().splitlines()
     header, first = table[0].split(","), table[1].split(",")
     assert float(first[header.index("static_auc")]) == pytest.approx(t.static_auc, abs=1e-4)
+    assert float(first[header.index("attended_auc")]) == pytest.approx(t.attended_auc, abs=1e-4)
     assert (tmp_path / "report" / "decoder_running_auc.png").stat().st_size > 0
     curve = (tmp_path / "report" / "decoder_running_auc.csv").read_text().splitlines()
     assert len(curve) == 1 + 90
