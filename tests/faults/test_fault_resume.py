@@ -200,3 +200,29 @@ def test_stop_before_the_first_trial_completes(reference, tmp_path, kind):
     assert len(load_recording(run_dir / "session.xdf").snapshots) == (kind == "amplifier")
     _resume_to_end(run_dir)
     assert differences(ref, outcome(run_dir)) == []
+
+
+ADAPTIVE = CONFIG + "[decoding]\nadaptation = \"both\"\naggressiveness = 0.5\n"
+
+
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("kind", ["kill", "signal"])
+def test_adaptive_session_stopped_while_learning_resumes_exactly(tmp_path, kind):
+    """The adaptive decoder is restored by replaying the recorded update inputs: a stop
+    anywhere in route or target learning ends in the uninterrupted run's decisions, events,
+    learners and final decoder state, bit for bit."""
+    ref_dir = tmp_path / "reference"
+    run_session(parse_config(ADAPTIVE), run_dir=ref_dir)
+    ref = outcome(ref_dir)
+    windows = {p: w for p, w in phase_windows(ref_dir).items()
+               if p in ("route_learning", "target_learning")}
+    rng = np.random.default_rng([SEED, 7, KINDS.index(kind)])
+    failures = []
+    for i, (phase, at) in enumerate(moments(windows, PER_PHASE, rng)):
+        run_dir = tmp_path / f"{kind}-{i}"
+        assert run_until_stopped(parse_config(ADAPTIVE), run_dir, kind, at) is not None
+        _resume_to_end(run_dir)
+        diff = differences(ref, outcome(run_dir))
+        if diff:
+            failures.append(f"{kind} at t={at:.3f} s ({phase}): {'; '.join(diff)}")
+    assert not failures, "\n".join(failures)
