@@ -72,6 +72,10 @@ def prepare_resume(
         phase = snap["phase"]
         training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
         testing = snap["testing"]
+        if testing is not None:  # an adaptive decoder replays the updates of every snapshot
+            testing = {**testing, "decoder_history": [
+                r["testing"]["decoder"] for r in rec.snapshots
+                if r.get("testing") and r["testing"].get("decoder")]}
         if training is not None:
             from_t, cell = training.next_t, training.cell
         else:

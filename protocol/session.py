@@ -164,7 +164,7 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                rng=np.random.default_rng([seed, 2]),
                                learner_rng=np.random.default_rng([seed, 3]), adaptive=decoder)
     if snap is not None:
-        protocol.restore(snap)
+        protocol.restore(snap, snap.get("decoder_history", ()))
     # no snapshot before the first step: one stamped with the time of the first command
     # could not tell the calibration's events (kept) from the first move's (redone); a stop
     # before the first step resumes after the last training trial and calibrates again
@@ -364,7 +364,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
         "decoder_accuracy": s.decoder_hits / s.decoder_total if s.decoder_total else None,
         "route_iterations": list(testing.route.iterations) if testing is not None else [],
         "eeg_samples": s.recorder.n_samples,
-        "final_learner": testing.snapshot() if testing is not None else None,
+        "final_learner": testing.snapshot(full=True) if testing is not None else None,
         # the URL each driver drove, and what its link went through
         "devices": {kind: url for kind, url in dataclasses.asdict(config.devices).items() if url},
         "links": links.summary(),
