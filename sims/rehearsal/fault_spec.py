@@ -11,6 +11,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from errloop.core.runtime.errors import ConfigError
+
 __all__ = ["FAULT_KINDS", "FaultSpecError", "ScheduledFault", "parse_faults"]
 
 #: Timed fault kinds -> (what each does on the emulator's side, default length in s).
@@ -24,7 +26,7 @@ _UNITS = {"ms": 1e-3, "s": 1.0, "": 1.0, "min": 60.0}
 _TIME = re.compile(r"^(\d+(?:\.\d*)?|\.\d+)(ms|s|min|)$")
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(ConfigError):
     """A ``--faults`` item that cannot be scheduled; the message quotes it."""
 
 

@@ -42,6 +42,7 @@ from urllib.parse import urlencode
 from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime.clock import WallClock
 from errloop.core.runtime.config import SessionConfig, to_toml
+from errloop.core.runtime.errors import ConfigError
 from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DEFAULT_SITES
 from errloop.devices.url import DeviceURL
@@ -58,7 +59,7 @@ CAMERA_SCHEMES = ("opencv", "genicam", "sim")
 _START_TIMEOUT_S = 60.0  # a controller process imports MuJoCo before it listens
 
 
-class RehearsalError(ValueError):
+class RehearsalError(ConfigError):
     """A lab config the rehearsal cannot emulate; the message names the device and why."""
 
 
