@@ -143,7 +143,8 @@ def rehearse(
 
             try:
                 result = run_session(session, realtime=realtime, run_dir=run_dir,
-                                     on_progress=on_progress, control_hook=hook)
+                                     on_progress=on_progress, control_hook=hook,
+                                     network=lab.network)
             finally:
                 schedule.close()
             lab.check()

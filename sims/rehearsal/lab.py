@@ -17,12 +17,13 @@ camera URLs        the simulated camera (``sim://``) with the lab's frame size a
 address put in and every other parameter (keys, timeouts, montage, sites) kept, so the
 rehearsal drives the lab's own link settings through the real drivers on the wall clock.
 
-Two flavours. ``realtime=True`` is the above. ``realtime=False`` (virtual time) gives every
-device its ``sim://`` twin with the same montage, rate and sites: the in-process simulated
-devices, which run on the virtual clock but bypass the drivers and their link parameters
-until the drivers can run over in-memory transports (then this flavour hands the same
-emulators to the drivers through the session's network instead). Faults need the wire
-emulators: :meth:`check_faults` refuses them in virtual time.
+Two flavours. ``realtime=True`` is the above. ``realtime=False`` (virtual time) runs the
+lab's own ``ur5+udp://``, ``serial://`` and ``can://`` drivers, URLs as written, over the
+session's in-memory network (:attr:`network`, :class:`~errloop.sims.rehearsal.memory_lab.MemoryLab`:
+the robot server and the cuff firmware at the lab's addresses); ``lsl://``, ``ur5+rtde://``
+and cameras get their ``sim://`` twin with the same montage, rate and frame size (in-process
+simulated devices, which bypass their drivers). Faults need the wire emulators:
+:meth:`check_faults` refuses them in virtual time.
 """
 
 from __future__ import annotations
@@ -36,21 +37,24 @@ import subprocess
 import sys
 import threading
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import urlencode
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
-from errloop.core.runtime.clock import WallClock
+from errloop.core.runtime.clock import Clock, WallClock
 from errloop.core.runtime.config import SessionConfig, to_toml
 from errloop.core.runtime.errors import ConfigError
 from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DEFAULT_SITES
+from errloop.devices.transport import Network
 from errloop.devices.url import DeviceURL
 from errloop.sims.emulators.cuff_controller import CuffController
 from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
 from errloop.sims.emulators.robot_server_process import robot_server_process
 from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 from errloop.sims.rehearsal.fault_spec import LOSS_KIND, FaultSpecError, ScheduledFault
+from errloop.sims.rehearsal.memory_lab import MemoryLab
 from errloop.sims.rehearsal.person_outlet import PersonOutlet
 
 __all__ = ["LabEmulators", "RehearsalError"]
@@ -101,6 +105,13 @@ class LabEmulators:
                         dataclasses.asdict(config.devices).items() if raw}
         for kind, url in self._parsed.items():
             self._check_scheme(kind, url)
+        self._memory = MemoryLab(config, self._parsed)
+
+    @property
+    def network(self) -> Callable[[Clock], Network] | None:
+        """The drivers' transports for the session: None (the real ones) on the wall clock,
+        the in-memory lab in virtual time."""
+        return None if self.realtime else self._memory.network
 
     @classmethod
     def for_config(cls, config: SessionConfig, workdir: Path, realtime: bool,
@@ -164,8 +175,9 @@ class LabEmulators:
         return start(url)
 
     def _twin(self, kind: str, url: DeviceURL) -> str:
-        """The in-process simulated device standing in for the lab's ``url``."""
-        if url.scheme == "sim":
+        """In virtual time: the lab's ``url`` itself when its driver runs over the in-memory
+        network, else the in-process simulated device standing in for it."""
+        if url.scheme == "sim" or self._memory.drives(kind):
             return url.raw
         keep = {"amplifier": ("channels", "rate"), "vibrotactile": (),
                 "camera": ("width", "height", "fps"), "manipulator": ()}[kind]

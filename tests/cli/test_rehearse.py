@@ -62,7 +62,7 @@ def test_faults_need_the_wall_clock(tmp_path):
     assert r.returncode == 2 and "--realtime" in r.stderr, r.stderr
 
 
-def test_virtual_time_rehearses_the_lab_config_on_its_sim_twins(tmp_path):
+def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_the_can_cuffs_in_memory(tmp_path):
     config = quick_lab_config("rtde", tmp_path)
     out = tmp_path / "run"
     r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
@@ -71,13 +71,36 @@ def test_virtual_time_rehearses_the_lab_config_on_its_sim_twins(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rehearsal"]["clock"] == "virtual"
     assert summary["rehearsal"]["lab_devices"]["manipulator"] == "ur5+rtde://192.168.1.20"
-    assert all(url.startswith("sim://") for url in summary["devices"].values())
+    devices = summary["devices"]
+    assert devices["manipulator"].startswith("sim://") and devices["amplifier"].startswith("sim://")
+    assert devices["vibrotactile"] == summary["rehearsal"]["lab_devices"]["vibrotactile"]
+    assert devices["vibrotactile"].startswith("can://")
     folds = summary["rehearsal"]["calibration_folds"]
     assert folds["used"] == min(folds["configured"], folds["errors"],
                                 folds["trials"] - folds["errors"])
     if folds["used"] < folds["configured"]:
         assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
     assert_complete(out, TRIALS)
+
+
+def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory(tmp_path):
+    config = quick_lab_config("udp", tmp_path)
+    text = config.read_text()
+    lab = {line.split("=", 1)[0].strip(): line.split("=", 1)[1].strip().strip('"')
+           for line in text.splitlines() if line.startswith(("manipulator", "vibrotactile"))}
+    out = tmp_path / "run"
+    r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
+                cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    # the lab's own URLs, as written: their real drivers ran, against the in-memory lab
+    assert summary["devices"]["manipulator"] == lab["manipulator"]
+    assert summary["devices"]["vibrotactile"] == lab["vibrotactile"]
+    assert summary["devices"]["amplifier"].startswith("sim://")
+    udp = summary["links"]["ur5-udp"]
+    assert udp["retransmits"] >= 0 and udp["round_trip_ms"]["n"] >= 2 * TRIALS
+    events = assert_complete(out, TRIALS)
+    assert [e for e in events if e["type"] == "VibrationStarted"]
 
 
 def test_too_few_trials_to_calibrate_is_one_line_naming_the_way_out(tmp_path):
