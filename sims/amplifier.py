@@ -20,12 +20,21 @@ from .eeg import RESPONSE_START_S, BackgroundModel, ResponseInfo, SyntheticEEG
 from .montage import PAPER_MONTAGE
 from .presets import CALIBRATION_SEED, PRESETS, subject_eeg
 
-__all__ = ["SimAmplifier"]
+__all__ = ["SimAmplifier", "session_seed"]
 
 _PARAMS = {"subject", "rate", "seed", "difficulty", "condition", "lapse", "channels", "max_read_s",
            "dropout", "errp_drift", "latency_drift", "noise_drift"}
 #: URL parameters of the slow drifts (per hour, see :mod:`errloop.sims.eeg`) -> model fields
 _DRIFTS = {"errp_drift": "amplitude_drift_per_h", "latency_drift": "latency_drift_s_per_h"}
+
+
+def session_seed(context: DeviceContext) -> int:
+    """The seed of the session the device belongs to (its config's ``[session] seed``), or
+    :data:`~errloop.sims.presets.CALIBRATION_SEED` for a device outside a session: the
+    synthetic EEG and the simulated person draw from it, so two sessions of different seeds
+    never share their EEG or their lapses."""
+    session = getattr(context.config, "session", None)
+    return int(session.seed) if session is not None else CALIBRATION_SEED
 
 
 class SimAmplifier(Amplifier):
@@ -111,9 +120,9 @@ class SimAmplifier(Amplifier):
                 raise url.error(f"parameter 'dropout'={period}:{length}: expected "
                                 "0 < LENGTH_S < PERIOD_S")
             dropout = (period, length)
+        seed = url.param("seed", int, session_seed(context))
         try:
-            generator = subject_eeg(subject, url.param("seed", int, CALIBRATION_SEED), channels,
-                                    rate, background, **changes)
+            generator = subject_eeg(subject, seed, channels, rate, background, **changes)
         except ValueError as exc:
             raise url.error(str(exc)) from None
         return cls(context, generator, max_read_s=max_read, dropout=dropout)

@@ -19,6 +19,9 @@ Options (:class:`PersonModel`):
   then drift linearly to ``lapse_end`` over ``drift_s`` seconds: the paper's drop from
   training to testing AUC (mean 0.71 -> 0.60). ``steady_phases=()`` drifts from the first
   move; ``lapse_end=None`` keeps the rate constant.
+* ``seed=None`` (default): the person's draws (lapses, flipped judgements) come from the
+  session's seed (:func:`errloop.sims.amplifier.session_seed`), as the synthetic EEG's do,
+  on a stream of their own (``[seed, 11]``): every session gets its own lapses.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from errloop.core.events import (
 )
 from errloop.core.grids import manhattan
 
-from .amplifier import SimAmplifier
+from .amplifier import SimAmplifier, session_seed
 
 __all__ = ["PersonModel", "SimulatedPerson"]
 
@@ -49,7 +52,7 @@ class PersonModel:
     drift_s: float = 1500.0  # session time over which the lapse rate drifts
     steady_phases: tuple[str, ...] = ("training",)  # no drift during these phases
     perception_delay_s: float = 0.0  # from the stimulus to the brain's time zero
-    seed: int = 0
+    seed: int | None = None  # None: the session's seed
 
     def __post_init__(self) -> None:
         if self.accuracy is not None and not 0.0 <= self.accuracy <= 1.0:
@@ -76,7 +79,8 @@ class SimulatedPerson:
             preset_rate = amplifier.generator.response.lapse_rate
             self._lapse0 = preset_rate if m.lapse_start is None else m.lapse_start
             self._lapse1 = self._lapse0 if m.lapse_end is None else m.lapse_end
-        self._rng = np.random.default_rng([m.seed, 11])
+        seed = session_seed(amplifier.context) if m.seed is None else m.seed
+        self._rng = np.random.default_rng([seed, 11])
         self._t_first: float | None = None
         self._pending: dict[int, MoveCommanded] = {}
         self.perceived: list[StimulusPerceived] = []

@@ -17,7 +17,8 @@ def attach_simulations(
     amplifier: Amplifier, bus: EventBus, person: PersonModel | None = None
 ) -> list[Callable[[], None]]:
     """Wire a simulated person (``person`` options, see :class:`PersonModel`) to a
-    simulated amplifier; returns the detach functions. Real amplifiers get nothing."""
+    simulated amplifier; returns the detach functions. Real amplifiers get nothing. Unless
+    ``person`` sets a seed, the person draws from the session's seed, like the amplifier."""
     if isinstance(amplifier, SimAmplifier):
         return [SimulatedPerson(bus, amplifier, person).close]
     return []

@@ -24,9 +24,9 @@ from errloop.sims.person import PersonModel, SimulatedPerson
 from errloop.sims.wiring import attach_simulations
 
 
-def _amp(url: str = "sim://?subject=S02&seed=4"):
+def _amp(url: str = "sim://?subject=S02&seed=4", config=None):
     clock, bus = VirtualClock(), EventBus()
-    amp = create_device("amplifier", url, DeviceContext(clock, bus))
+    amp = create_device("amplifier", url, DeviceContext(clock, bus, config))
     assert isinstance(amp, SimAmplifier)
     return clock, bus, amp
 
@@ -94,8 +94,9 @@ def test_person_judges_against_their_target_and_locks_to_the_first_stimulus():
     assert [i.is_error for i in infos] == [True, False]
 
 
-def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training"):
-    clock, bus, amp = _amp()
+def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training",
+             amp_args=()):
+    clock, bus, amp = _amp(*amp_args)
     log = EventLog(bus, StimulusPerceived)
     rng = np.random.default_rng(1)
     with clock.participant():
@@ -130,6 +131,29 @@ def test_attention_lapses_drift_after_training():
     assert all(p.attended for p in perceived if not p.is_error)
     steady = [p for p in _session(model) if p.is_error]  # training: the preset's rate
     assert np.mean([not p.attended for p in steady if p.t > 2200]) == pytest.approx(0.1, abs=0.05)
+
+
+def test_the_eeg_and_the_persons_lapses_follow_the_session_seed():
+    from errloop.core.config import SessionConfig, parse_config
+    from errloop.sims.presets import CALIBRATION_SEED
+
+    def config(seed: int) -> SessionConfig:
+        return parse_config(f"[session]\nsubject = 'S03'\nseed = {seed}\n")
+
+    assert _amp("sim://", config(17))[2].generator.seed == 17
+    assert _amp("sim://?seed=5", config(17))[2].generator.seed == 5  # the URL's wins
+    assert _amp("sim://")[2].generator.seed == CALIBRATION_SEED  # outside a session
+    model = PersonModel(lapse_start=0.5, lapse_end=None)
+
+    def lapses(seed: int) -> list[bool]:
+        # the same EEG seed in the URL: only the session seed differs
+        return [p.attended for p in _session(model, n=200, amp_args=("sim://?seed=4",
+                                                                     config(seed)))]
+
+    assert lapses(3) == lapses(3) and lapses(3) != lapses(4)
+    fixed = dataclasses.replace(model, seed=9)
+    assert ([p.attended for p in _session(fixed, n=200, amp_args=("sim://", config(3)))]
+            == [p.attended for p in _session(fixed, n=200, amp_args=("sim://", config(4)))])
 
 
 def test_real_amplifiers_get_no_person():
