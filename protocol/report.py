@@ -198,14 +198,14 @@ def analyse(run_dir: Path) -> SessionFigures:
         route_steps=[int(e["steps"]) for e in route], route_truncated=cut,
         target_steps=[int(e["steps"]) for e in target], target_correct_share=shares,
         target_correct=float(np.mean(flat)) if flat else None,
-        transfer=_transfer(run_dir))
+        transfer=_transfer(run_dir, rec))
 
 
-def _transfer(run_dir: Path) -> Any:
+def _transfer(run_dir: Path, rec: Recording) -> Any:
     from .transfer import measure_transfer
 
     try:
-        return measure_transfer(run_dir)
+        return measure_transfer(run_dir, rec=rec)
     except (FileNotFoundError, ValueError):  # no model (training only) or no testing moves
         return None
 

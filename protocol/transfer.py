@@ -20,12 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import rankdata
 from sklearn.metrics import roc_auc_score
 
 from errloop.core.calibration import calibrate
 from errloop.core.epochs import extract_epochs
 from errloop.core.model_io import load_model
-from errloop.core.recording import RECORDING_NAME, load_recording
+from errloop.core.recording import RECORDING_NAME, Recording, load_recording
 
 from .errp import FilteredSignal
 from .session import MODEL_NAME
@@ -45,13 +46,18 @@ class Transfer:
 
 def running_auc(labels: np.ndarray, scores: np.ndarray, window: int) -> np.ndarray:
     """AUC over the last ``window`` moves at every move (NaN before ``window`` moves or when
-    the window holds a single class)."""
+    the window holds a single class). Each window's AUC is its Mann-Whitney U over the
+    mid-ranks, ROC AUC with ties counted half, as ``roc_auc_score`` gives, but without its
+    per-call validation (the bulk of a report's analysis time for 500 windows)."""
     labels, scores = np.asarray(labels, dtype=bool), np.asarray(scores, dtype=float)
     out = np.full(len(labels), np.nan)
     for k in range(window - 1, len(labels)):
         y = labels[k - window + 1 : k + 1]
-        if 0 < y.sum() < len(y):
-            out[k] = roc_auc_score(y, scores[k - window + 1 : k + 1])
+        n_pos = int(y.sum())
+        if 0 < n_pos < len(y):
+            ranks = rankdata(scores[k - window + 1 : k + 1])
+            u = ranks[y].sum() - n_pos * (n_pos + 1) / 2
+            out[k] = u / (n_pos * (len(y) - n_pos))
     return out
 
 
@@ -59,10 +65,12 @@ def _auc(y: np.ndarray, s: np.ndarray) -> float:
     return float(roc_auc_score(y, s)) if 0 < y.sum() < len(y) else float("nan")
 
 
-def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5) -> Transfer:
-    """The three AUCs and the running online AUC of the session recorded in ``run_dir``."""
+def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5,
+                     rec: Recording | None = None) -> Transfer:
+    """The three AUCs and the running online AUC of the session recorded in ``run_dir``
+    (``rec``: its recording, when the caller has already loaded it)."""
     run_dir = Path(run_dir)
-    rec = load_recording(run_dir / RECORDING_NAME)
+    rec = rec if rec is not None else load_recording(run_dir / RECORDING_NAME)
     model = load_model(run_dir / MODEL_NAME, rec.channel_names, rec.sampling_rate)
     moves = [e for e in rec.events if e["type"] == "MoveCommanded" and e["phase"] == "testing"]
     if not moves:

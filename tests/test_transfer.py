@@ -41,6 +41,8 @@ def test_running_auc_is_the_auc_of_each_window(seed):
     rng = np.random.default_rng(seed)
     y = rng.random(60) < 0.3
     s = rng.normal(size=60) + y
+    if seed % 2:  # tied scores count half, as in roc_auc_score
+        s = np.round(s)
     out = running_auc(y, s, 20)
     for k in range(19, 60):
         w = slice(k - 19, k + 1)
