@@ -5,6 +5,11 @@ and best delay that :func:`errloop.core.calibration.calibrate` finds on a simula
 600-trial training phase next to the paper's values. ``--tune`` searches each preset's
 latency and difficulty again (bisection on the difficulty for a few latencies) and
 prints the values to put into :mod:`errloop.sims.presets`.
+
+The presets are tuned on the closed-loop sessions over three seeds (``python -m benchmarks
+fidelity``); on one seed offline, a best delay scatters by ±0.2 s, so the exit status
+follows :func:`consistent`: every AUC within ±0.06 of its subject's, each condition's mean
+within ±0.05 of the paper's, VT's mean best delay earlier than V's.
 """
 
 from __future__ import annotations
@@ -22,9 +27,11 @@ from errloop.core.preprocessing import preprocess_offline
 from .eeg import RESPONSE_END_S, simulate_training
 from .presets import CALIBRATION_SEED, PRESETS, preset, subject_eeg
 
-__all__ = ["PresetCheck", "check_preset", "main", "training_epochs", "tune_preset"]
+__all__ = ["PresetCheck", "check_preset", "consistent", "main", "training_epochs", "tune_preset"]
 
 AUC_TOLERANCE = 0.05
+#: One subject's AUC on one seed (the session's 10-fold CV AUC scatters by ±0.03 over seeds).
+SUBJECT_AUC_TOLERANCE = 0.06
 DELAY_TOLERANCE_S = 0.1
 
 
@@ -69,6 +76,25 @@ def check_preset(name: str, seed: int = CALIBRATION_SEED, **changes: object) -> 
     result = calibrate(epochs, labels, fs, window_s=0.8, folds=10, decoder="paper", seed=0)
     return PresetCheck(name, p.latency_s, p.difficulty, float(result.auc),
                        float(result.best_delay), tuple(float(a) for a in result.auc_per_delay))
+
+
+def consistent(checks: Sequence[PresetCheck]) -> list[str]:
+    """What keeps one offline run of all presets from matching the paper (empty: nothing)."""
+    problems = [f"{c.name}: AUC {c.auc:.3f}, paper {preset(c.name).published.train_auc:.2f}"
+                for c in checks if abs(c.auc_error) > SUBJECT_AUC_TOLERANCE]
+    by_condition: dict[str, list[PresetCheck]] = {}
+    for c in checks:
+        by_condition.setdefault(preset(c.name).condition, []).append(c)
+    for cond, group in sorted(by_condition.items()):
+        ours = float(np.mean([c.auc for c in group]))
+        paper = float(np.mean([preset(c.name).published.train_auc for c in group]))
+        if abs(ours - paper) > AUC_TOLERANCE:
+            problems.append(f"{cond}: mean AUC {ours:.3f}, paper {paper:.3f}")
+    if {"V", "VT"} <= by_condition.keys():
+        v, vt = (float(np.mean([c.best_delay for c in by_condition[k]])) for k in ("V", "VT"))
+        if not vt < v:
+            problems.append(f"VT's mean best delay {vt:.2f} s is not earlier than V's {v:.2f} s")
+    return problems
 
 
 def tune_preset(name: str, seed: int = CALIBRATION_SEED, steps: int = 6) -> PresetCheck:
@@ -151,7 +177,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(_table(checks))
     if args.plot:
         plot_checks(checks, args.plot)
-    return 0 if all(c.ok for c in checks) else 1
+    problems = consistent(checks)
+    for problem in problems:
+        print(problem)
+    return 1 if problems else 0
 
 
 if __name__ == "__main__":

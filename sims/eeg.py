@@ -114,7 +114,9 @@ class ResponseModel:
     #: measures it: at FCz after the common average reference. Induced activity: it does not
     #: shrink with the ErrP's difficulty.
     theta_gain: float = 0.3
-    theta_vt_factor: float = 1.5  # the increase is this much stronger in VT
+    #: The increase is this much stronger in VT. More than the paper's ~1.5: the ErrP's own
+    #: late negativity adds 5-10 Hz power in the 1-1.5 s box in V, where it comes later.
+    theta_vt_factor: float = 2.25
     #: Slow non-stationarity of the ErrP over the session, linear in session time from the
     #: first sample: amplitude change as a share per hour (fatigue, habituation: e.g. -0.3
     #: is 30 % less after 1 h, never below 0) and latency shift in seconds per hour.

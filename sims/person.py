@@ -48,8 +48,8 @@ __all__ = ["PersonModel", "SimulatedPerson"]
 class PersonModel:
     accuracy: float | None = None  # None: as the EEG allows
     lapse_start: float | None = None  # None: the EEG preset's lapse rate (0 with accuracy)
-    lapse_end: float | None = 0.8  # None: no drift
-    drift_s: float = 1500.0  # session time over which the lapse rate drifts
+    lapse_end: float | None = 0.85  # None: no drift
+    drift_s: float = 900.0  # session time over which the lapse rate drifts
     steady_phases: tuple[str, ...] = ("training",)  # no drift during these phases
     perception_delay_s: float = 0.0  # from the stimulus to the brain's time zero
     seed: int | None = None  # None: the session's seed

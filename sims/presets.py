@@ -1,11 +1,13 @@
 """Eight synthetic subjects modelled on the paper's Tables I/II (spec §3).
 
-Each preset sets the ErrP's latency and difficulty so that the paper's decoding pipeline,
-run on a simulated 600-trial training phase (seed :data:`CALIBRATION_SEED`), lands
-within ±0.05 of the subject's published 10-fold CV AUC and within ±0.1 s of its best
-delay. ``python -m errloop.sims.calibrate_presets`` re-derives the values. The latencies
-stay within ±0.1 s (the ErrP stretches with them, see ``ResponseModel.latency_s``) so that
-the eight subjects still average into the paper's grand average (~270 and ~650 ms).
+Each preset sets the ErrP's latency and difficulty. They are tuned for the closed-loop
+session's own pipeline, on the mean over three base seeds (``python -m benchmarks
+fidelity``): each condition's mean training AUC near the paper's and each subject's best
+delay near its published one. A single seed's best delay scatters by ±0.2 s (the AUC per
+delay is flat), so one offline run (``python -m errloop.sims.calibrate_presets``, seed
+:data:`CALIBRATION_SEED`) checks the AUCs and the ordering, not every delay. The latencies
+stay within ±0.15 s (the ErrP stretches with them, see ``ResponseModel.latency_s``) so
+that the eight subjects still average into the paper's grand average (~270 and ~650 ms).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from .montage import PAPER_MONTAGE
 
 __all__ = ["CALIBRATION_SEED", "PRESETS", "Published", "SubjectPreset", "preset", "subject_eeg"]
 
-#: The seed the presets were calibrated on (training labels and EEG).
+#: The seed of the offline check (training labels and EEG) and of a simulated amplifier
+#: outside a session.
 CALIBRATION_SEED = 1
 
 
@@ -57,14 +60,14 @@ def _p(delay: float, *row: float) -> Published:
 PRESETS: dict[str, SubjectPreset] = {
     p.name: p
     for p in (
-        SubjectPreset("S01", "V", 0.00, 0.059, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
-        SubjectPreset("S03", "V", 0.10, 0.713, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
-        SubjectPreset("S05", "V", 0.00, 0.594, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
-        SubjectPreset("S07", "V", 0.10, 0.475, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
-        SubjectPreset("S02", "VT", 0.10, 0.475, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
-        SubjectPreset("S04", "VT", -0.10, 0.653, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
-        SubjectPreset("S06", "VT", -0.05, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
-        SubjectPreset("S08", "VT", 0.00, 0.594, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
+        SubjectPreset("S01", "V", -0.05, 0.140, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
+        SubjectPreset("S03", "V", 0.10, 0.790, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
+        SubjectPreset("S05", "V", 0.00, 0.669, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
+        SubjectPreset("S07", "V", 0.15, 0.511, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
+        SubjectPreset("S02", "VT", 0.05, 0.529, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
+        SubjectPreset("S04", "VT", -0.15, 0.782, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
+        SubjectPreset("S06", "VT", -0.15, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
+        SubjectPreset("S08", "VT", 0.00, 0.663, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
     )
 }
 
