@@ -70,16 +70,26 @@ def measure(out_dir: Path) -> None:
             continue
         t = np.array([float(r["time_s"]) for r in pts])
         d = np.array([float(r["diff_uv"]) for r in pts])
-        troughs = ", ".join(f"{1000 * a:.0f} ms ({b:.2f} µV)" for a, b in _negativities(t, d))
+        found = _negativities(t, d)
+        troughs = ", ".join(f"{1000 * a:.0f} ms ({b:.2f} µV)" for a, b in found)
+        first = [b for a, b in found if abs(a - 0.27) <= 0.05]
+        second = [b for a, b in found if abs(a - 0.65) <= 0.06]
+        ok = bool(first and second and min(second) < min(first))
         print(f"| grand average E − C at FCz, {cond}: negativities | {troughs} | ~270 and "
-              "~650 ms (larger) | |")
+              f"~650 ms (larger) | {'yes' if ok else 'no'} (270 ± 50, 650 ± 60 ms) |")
     tf = _rows(out_dir / "report" / "fig5_time_frequency.csv")
+    means = {}
     for cond in ("V", "VT"):
         box = [float(r["diff_pct"]) for r in tf if r["condition"] == cond
                and 5 <= float(r["freq_hz"]) <= 10 and 1.0 <= float(r["time_s"]) <= 1.5]
         if box:
+            means[cond] = np.mean(box)
             print(f"| {cond} 5–10 Hz, 1–1.5 s: E − C power | mean {np.mean(box):+.0f} %, max "
                   f"{np.max(box):+.0f} % | up to +30 %, stronger in VT | |")
+    if len(means) == 2:
+        ratio = means["VT"] / means["V"] if means["V"] > 0 else float("nan")
+        print(f"| 5–10 Hz box, VT / V | {ratio:.2f} | ~1.5 | "
+              f"{'yes' if ratio >= 1.3 else 'no'} (≥ 1.3) |")
 
 
 def main() -> None:
