@@ -34,6 +34,9 @@ class DeviceSettings:
     #: The feedback condition ("V" or "VT"); None outside a session (a simulated
     #: amplifier then keeps its preset's own).
     condition: str | None = None
+    #: The session's seed (``[session] seed``); None outside a session. Simulated devices
+    #: draw from it, so two sessions of different seeds never share their randomness.
+    seed: int | None = None
 
     @classmethod
     def from_config(cls, config: SessionConfig) -> DeviceSettings:
@@ -44,4 +47,5 @@ class DeviceSettings:
             move_duration_s=config.feedback.move_duration_s,
             subject=config.session.subject,
             condition=config.session.condition,
+            seed=config.session.seed,
         )

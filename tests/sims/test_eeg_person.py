@@ -18,15 +18,19 @@ from errloop.core.runtime.events import (
 )
 from errloop.devices.base import DeviceContext
 from errloop.devices.registry import create_device
+from errloop.devices.settings import DeviceSettings
 from errloop.devices.url import DeviceURLError
 from errloop.sims.devices.amplifier import SimAmplifier
 from errloop.sims.subjects.person import PersonModel, SimulatedPerson
 
 
-def _amp(url: str = "sim://?subject=S02&seed=4", person: PersonModel | None = None):
-    """A sim:// amplifier watched by ``person`` (None: by nobody; the test adds its own)."""
+def _amp(url: str = "sim://?subject=S02&seed=4", person: PersonModel | None = None,
+         config=None):
+    """A sim:// amplifier watched by ``person`` (None: by nobody; the test adds its own), in
+    the session of ``config`` (None: outside a session)."""
     clock, bus = VirtualClock(), EventBus()
-    amp = create_device("amplifier", url, DeviceContext(clock, bus))
+    settings = DeviceSettings.from_config(config) if config is not None else DeviceSettings()
+    amp = create_device("amplifier", url, DeviceContext(clock, bus, settings))
     assert isinstance(amp, SimAmplifier) and amp.person_model == PersonModel()
     amp.person_model = person
     return clock, bus, amp
@@ -95,8 +99,9 @@ def test_person_judges_against_their_target_and_locks_to_the_first_stimulus():
     assert [i.is_error for i in infos] == [True, False]
 
 
-def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training"):
-    clock, bus, amp = _amp(person=model)
+def _session(model: PersonModel, n: int = 1500, interval: float = 2.0, phase="training",
+             url: str = "sim://?subject=S02&seed=4", config=None):
+    clock, bus, amp = _amp(url, person=model, config=config)
     log = EventLog(bus, StimulusPerceived)
     rng = np.random.default_rng(1)
     with clock.participant():
@@ -151,6 +156,31 @@ def test_the_person_comes_with_the_amplifier_and_replayed_stimuli_stay_with_it()
     bus.publish(_move(3, 5.0, (0, 0), (1, 0)))  # a closed amplifier's person watches no more
     bus.publish(CursorShown(t=5.0, trial=3, cell=(1, 0)))
     assert len(perceived.events) == 1 and len(amp.generator.responses) == 2
+
+
+
+def test_the_eeg_and_the_persons_lapses_follow_the_session_seed():
+    from errloop.core.runtime.config import SessionConfig, parse_config
+    from errloop.sims.subjects.presets import CALIBRATION_SEED
+
+    def config(seed: int) -> SessionConfig:
+        return parse_config(f"[session]\nsubject = 'S03'\nseed = {seed}\n")
+
+    assert _amp("sim://", config=config(17))[2].generator.seed == 17
+    assert _amp("sim://?seed=5", config=config(17))[2].generator.seed == 5  # the URL's wins
+    assert _amp("sim://")[2].generator.seed == CALIBRATION_SEED  # outside a session
+    model = PersonModel(lapse_start=0.5, lapse_end=None)
+
+    def lapses(seed: int) -> list[bool]:
+        # the same EEG seed in the URL: only the session seed differs
+        return [p.attended for p in _session(model, n=200, url="sim://?seed=4",
+                                                     config=config(seed))]
+
+    assert lapses(3) == lapses(3) and lapses(3) != lapses(4)
+    fixed = dataclasses.replace(model, seed=9)
+    assert ([p.attended for p in _session(fixed, n=200, url="sim://", config=config(3))]
+            == [p.attended for p in _session(fixed, n=200, url="sim://", config=config(4))])
+
 
 
 def test_person_options_are_checked():
