@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from errloop.core.decoding.paper_results import PUBLISHED
 from errloop.core.recording.session_recording import RECORDING_NAME
 from errloop.core.runtime.config import ConfigError, parse_config, to_toml
 from errloop.protocol.report import SessionFigures, analyse, report_sessions, session_row
@@ -66,8 +67,6 @@ def plan_runs(subjects: Sequence[str], conditions: str, seeds: int, base_seed: i
 
     ``conditions``: "paper" (each subject in its condition of the paper), "V", "VT" or
     "both" (each subject in both)."""
-    from errloop.sims.subjects.presets import PRESETS
-
     if conditions not in CONDITION_CHOICES:
         raise ValueError(f"conditions must be one of {', '.join(CONDITION_CHOICES)}, "
                          f"got {conditions!r}")
@@ -75,13 +74,13 @@ def plan_runs(subjects: Sequence[str], conditions: str, seeds: int, base_seed: i
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     if base_seed < 0:
         raise ValueError(f"the base seed must be >= 0, got {base_seed}")
-    unknown = [s for s in subjects if s.upper() not in PRESETS]
+    unknown = [s for s in subjects if s.upper() not in PUBLISHED]
     if unknown or not subjects:
         raise ValueError(f"unknown subject(s) {', '.join(unknown) or '(none given)'}; "
-                         f"subjects are {', '.join(sorted(PRESETS))}")
+                         f"subjects are {', '.join(sorted(PUBLISHED))}")
     runs = []
     for subject in dict.fromkeys(s.upper() for s in subjects):
-        paper = PRESETS[subject].condition
+        paper = PUBLISHED[subject].condition
         conds = {"paper": (paper,), "both": ("V", "VT")}.get(conditions, (conditions,))
         runs += [RunSpec(subject, c, base_seed + k) for c in conds for k in range(seeds)]
     return runs

@@ -13,23 +13,22 @@ from typing import Any
 
 import numpy as np
 
+from errloop.core.decoding.paper_results import published
 from errloop.protocol.report import ROW_COLUMNS, SessionFigures, _write_text, session_row
 
 __all__ = ["PAPER_COLUMNS", "comparison_rows", "html_tables", "paper_values", "write_csv"]
 
-#: The published columns of Tables I/II (``Published`` fields without their ``_s``).
+#: The published columns of Tables I/II (the fields of
+#: :class:`~errloop.core.decoding.paper_results.Published` without their ``_s``).
 PAPER_COLUMNS = ("delay", "train_c", "train_e", "train_auc", "test_c", "test_e", "test_auc")
 
 
 def paper_values(subject: str) -> tuple[str, dict[str, float]] | None:
     """The paper's condition and row for ``subject`` (None for a subject not in the paper)."""
-    from errloop.sims.subjects.presets import PRESETS
-
-    p = PRESETS.get(subject.upper())
-    if p is None:
+    pub = published(subject)
+    if pub is None:
         return None
-    pub = p.published
-    return p.condition, {"delay": pub.delay_s, **{c: getattr(pub, c) for c in PAPER_COLUMNS[1:]}}
+    return pub.condition, {"delay": pub.delay_s, **{c: getattr(pub, c) for c in PAPER_COLUMNS[1:]}}
 
 
 def comparison_rows(sessions: Sequence[SessionFigures]) -> list[dict[str, Any]]:

@@ -15,56 +15,48 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.decoding.paper_results import PUBLISHED, Published
 from errloop.sims.subjects.eeg import BackgroundModel, ResponseModel, SyntheticEEG
 
-__all__ = ["CALIBRATION_SEED", "PRESETS", "Published", "SubjectPreset", "preset", "subject_eeg"]
+__all__ = ["CALIBRATION_SEED", "PRESETS", "SubjectPreset", "preset", "subject_eeg"]
 
 #: The seed the presets were calibrated on (training labels and EEG).
 CALIBRATION_SEED = 1
 
 
 @dataclass(frozen=True)
-class Published:
-    """The subject's row of the paper's results table."""
-
-    delay_s: float
-    train_c: float
-    train_e: float
-    train_auc: float
-    test_c: float
-    test_e: float
-    test_auc: float
-
-
-@dataclass(frozen=True)
 class SubjectPreset:
     name: str
-    condition: str  # "V" or "VT"
     latency_s: float  # ErrP latency shift of this subject
     difficulty: float  # 0 = full ErrP ... 1 = none
-    published: Published
     lapse_rate: float = 0.1
+
+    @property
+    def published(self) -> Published:
+        """The subject's row of the paper's results table."""
+        return PUBLISHED[self.name]
+
+    @property
+    def condition(self) -> str:
+        """The subject's condition in the paper ("V" or "VT")."""
+        return self.published.condition
 
     def response_model(self) -> ResponseModel:
         return ResponseModel(condition=self.condition, latency_s=self.latency_s,
                              difficulty=self.difficulty, lapse_rate=self.lapse_rate)
 
 
-def _p(delay: float, *row: float) -> Published:
-    return Published(delay, *row)
-
-
 PRESETS: dict[str, SubjectPreset] = {
     p.name: p
     for p in (
-        SubjectPreset("S01", "V", 0.00, 0.059, _p(0.5, 0.82, 0.74, 0.85, 0.61, 0.64, 0.68)),
-        SubjectPreset("S03", "V", 0.10, 0.713, _p(0.6, 0.59, 0.61, 0.62, 0.52, 0.49, 0.52)),
-        SubjectPreset("S05", "V", 0.00, 0.594, _p(0.4, 0.65, 0.60, 0.68, 0.63, 0.51, 0.59)),
-        SubjectPreset("S07", "V", 0.10, 0.475, _p(0.6, 0.67, 0.71, 0.75, 0.60, 0.59, 0.62)),
-        SubjectPreset("S02", "VT", 0.10, 0.475, _p(0.5, 0.70, 0.69, 0.74, 0.63, 0.42, 0.55)),
-        SubjectPreset("S04", "VT", -0.10, 0.653, _p(0.2, 0.55, 0.62, 0.61, 0.51, 0.62, 0.57)),
-        SubjectPreset("S06", "VT", -0.05, 0.510, _p(0.2, 0.73, 0.57, 0.72, 0.62, 0.64, 0.66)),
-        SubjectPreset("S08", "VT", 0.00, 0.594, _p(0.3, 0.65, 0.67, 0.69, 0.58, 0.51, 0.59)),
+        SubjectPreset("S01", 0.00, 0.059),
+        SubjectPreset("S03", 0.10, 0.713),
+        SubjectPreset("S05", 0.00, 0.594),
+        SubjectPreset("S07", 0.10, 0.475),
+        SubjectPreset("S02", 0.10, 0.475),
+        SubjectPreset("S04", -0.10, 0.653),
+        SubjectPreset("S06", -0.05, 0.510),
+        SubjectPreset("S08", 0.00, 0.594),
     )
 }
 

@@ -30,16 +30,6 @@ MAY_IMPORT: dict[str, frozenset[str]] = {
     "cli": frozenset({"core", "devices", "sims", "protocol", "ui", "firmware"}),
 }
 
-#: Imports against the layering that are known and have an owner; each entry must still
-#: exist (a fixed one is removed from here), and nothing else may be added.
-KNOWN: dict[tuple[str, str], str] = {
-    ("errloop.protocol.replicate", "errloop.sims.subjects.presets"):
-        "the paper's published subjects live with the simulated presets",
-    ("errloop.protocol.report_tables", "errloop.sims.subjects.presets"):
-        "the paper's published subjects live with the simulated presets",
-}
-
-
 def _modules() -> list[tuple[str, str, Path]]:
     """(layer, dotted module name, path) of every module of the package."""
     found = []
@@ -91,17 +81,12 @@ def test_the_checker_sees_every_layer():
 
 
 def test_imports_follow_the_layers():
-    bad = [v for v in _violations() if v not in KNOWN]
+    bad = _violations()
     assert not bad, "imports against the layering (README 'Layers'):\n" + "\n".join(
         f"  {module} imports {name}: {module.split('.')[1]} may import "
         f"{', '.join(sorted(MAY_IMPORT[module.split('.')[1]])) or 'nothing of errloop'}"
         for module, name in bad
     )
-
-
-def test_known_exceptions_still_exist():
-    gone = set(KNOWN) - set(_violations())
-    assert not gone, f"fixed, remove from KNOWN: {sorted(gone)}"
 
 
 @pytest.mark.parametrize(
