@@ -5,19 +5,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from errloop.protocol.calibration_phase import CALIBRATION_TRANSITIONS
 from errloop.protocol.machine import Transition
 from errloop.protocol.testing import TESTING_TRANSITIONS
 from errloop.protocol.training import TRAINING_TRANSITIONS
 
-__all__ = ["CALIBRATION_TRANSITIONS", "render"]
+__all__ = ["render"]
 
-#: The calibration phase as the session runner drives it (protocol/session.py).
-CALIBRATION_TRANSITIONS = (
-    Transition("training_done", "last_epoch_complete", "calibrating", "EEG up to the last window"),
-    Transition("calibrating", "cv_done", "review", "per-delay AUC table, best delay"),
-    Transition("review", "accept", "accepted", "model saved; testing starts"),
-    Transition("review", "rerun", "training", "operator (or min_auc) asks for new training data"),
-)
 
 CONTROL = """Every phase calls `SessionControl.checkpoint()` before each command, so pause, resume
 and abort work in any state: *pause* holds the protocol before the next command; *resume*

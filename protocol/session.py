@@ -25,7 +25,7 @@ import numpy as np
 from errloop.core.decoding.adaptation import FeatureAdaptation
 from errloop.core.decoding.calibration import CalibrationResult
 from errloop.core.decoding.model import ErrPModel
-from errloop.core.decoding.model_io import load_model, save_model
+from errloop.core.decoding.model_io import load_model
 from errloop.core.decoding.online_decoder import OnlineDecoder
 from errloop.core.recording.session_recording import (
     RECORDING_NAME,
@@ -36,7 +36,6 @@ from errloop.core.recording.session_recording import (
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import (
-    CalibrationFinished,
     Event,
     EventBus,
     MoveCommanded,
@@ -47,8 +46,14 @@ from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
 from errloop.devices.transport import Network
 from errloop.protocol.acquisition import ACQUISITION_PERIOD_S, acquire
 from errloop.protocol.assembly import assemble
+from errloop.protocol.calibration_phase import (
+    CALIBRATION_NAME,
+    MODEL_NAME,
+    count_rerun,
+    run_calibration,
+)
 from errloop.protocol.control import SessionControl
-from errloop.protocol.errp import FilteredSignal, calibrate_session
+from errloop.protocol.errp import FilteredSignal
 from errloop.protocol.faults import FaultMonitor
 from errloop.protocol.model_reuse import install_given_model, load_given_model
 from errloop.protocol.observer import SessionObserver
@@ -59,11 +64,6 @@ from errloop.protocol.training import TrainingProtocol, TrainingState, TrainingT
 
 __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "parse_config_dict",
            "resume_session", "run_session"]
-
-MODEL_NAME = "decoder.npz"
-#: Calibration re-runs of the training phase allowed in ``review = "auto"``.
-MAX_AUTO_RERUNS = 1
-
 
 @dataclass(frozen=True)
 class RunResult:
@@ -112,37 +112,6 @@ def _run_training(s: RunState, state: TrainingState | None) -> list[TrainingTria
 
     protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
     return protocol.run()
-
-
-def _run_calibration(s: RunState) -> CalibrationResult | None:
-    """Train the decoder on the training moves; None when the review asks for a re-run."""
-    c = s.config.calibration
-    s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.CALIBRATION,
-                               previous=SessionPhase.TRAINING))
-    # the last epoch must be complete before calibrating
-    s.clock.sleep(c.window_s + max(c.delays_s) + 2 * ACQUISITION_PERIOD_S)
-    onsets = np.array([t for t, _ in s.training_moves])
-    labels = np.array([e for _, e in s.training_moves])
-    if labels.all() or not labels.any():
-        raise RuntimeError("calibration needs both error and correct training moves")
-    result = calibrate_session(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
-                               c.decoder, s.devices.amplifier.channel_names,
-                               s.config.session.seed)
-    best = {"delay": result.best_delay, "auc": result.auc, "c": result.c, "e": result.e}
-    accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
-    s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
-                                      c=best["c"], e=best["e"], accepted=accepted))
-    table = [{"delay": float(d), "auc": float(a), "c": float(cc), "e": float(e)}
-             for d, a, cc, e in zip(result.delays, result.auc_per_delay, result.c_per_delay,
-                                    result.e_per_delay, strict=True)]
-    write_json_atomic(s.run_dir / "calibration.json",
-                      {"table": table, "best": best, "n_trials": result.n_trials,
-                       "n_errors": result.n_errors, "accepted": accepted,
-                       "calibration": result.to_dict()})
-    if not accepted:
-        return None
-    save_model(result.model, s.run_dir / MODEL_NAME)
-    return result
 
 
 def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> TestingProtocol:
@@ -204,12 +173,9 @@ def _phases(s: RunState, phase: str, training_state: TrainingState | None,
             _run_training(s, training_state)
             if not s.config.testing.trials:
                 return None  # a training-only session: calibration data for later
-            result = _run_calibration(s)
+            result = run_calibration(s)
             if result is None:
-                s.reruns += 1
-                if s.review is None and s.reruns > MAX_AUTO_RERUNS:
-                    raise RuntimeError("calibration rejected after a re-run of training")
-                s.training_moves.clear()
+                count_rerun(s)
                 training_state = None
                 continue
             model = result.model
@@ -345,7 +311,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     devices.close()
                 finally:
                     rig.network.close()
-    calibration = run_dir / "calibration.json"
+    calibration = run_dir / CALIBRATION_NAME
     summary = {
         "run_dir": str(run_dir),
         "session_seconds": clock.now(),
