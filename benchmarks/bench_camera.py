@@ -16,6 +16,7 @@ import numpy as np
 
 from errloop.core.runtime.clock import WallClock
 from errloop.core.runtime.events import CursorShown, EventBus, EventLog, MoveCommanded, PhaseChanged
+from errloop.core.runtime.phases import Machine, SessionPhase
 from errloop.devices.base import DeviceContext
 from errloop.protocol.control import SessionControl
 from errloop.sims.devices.camera import SimCamera
@@ -55,13 +56,13 @@ def _latencies(with_video: bool) -> np.ndarray:
             page.goto(ui.person_url())
             page.wait_for_function("document.body.dataset.connection === 'open'", timeout=20_000)
             page.wait_for_timeout(500)  # clock-sync burst
-            bus.publish(PhaseChanged(t=clock.now(), phase="route_learning.ready"))
+            bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.ROUTE_LEARNING))
             commands = {}
             for trial in range(1, N_COMMANDS + 1):
                 frm, to = cells[(trial - 1) % 4], cells[trial % 4]
                 t = clock.now()
                 commands[trial] = t
-                bus.publish(MoveCommanded(t=t, phase="route_learning", trial=trial,
+                bus.publish(MoveCommanded(t=t, phase=Machine.TESTING, trial=trial,
                                           from_cell=frm, to_cell=to, direction="right",
                                           target=(0, 3), is_error=False))
                 bus.publish(CursorShown(t=t, trial=trial, cell=to))

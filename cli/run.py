@@ -17,6 +17,7 @@ from errloop.core.decoding.calibration import CalibrationResult
 from errloop.core.decoding.model import MontageMismatchError
 from errloop.core.decoding.model_io import ModelFileError
 from errloop.core.runtime.config import load_config
+from errloop.core.runtime.phases import SessionPhase
 from errloop.protocol.control import SessionAborted, SessionControl, SessionInterrupted
 from errloop.protocol.observer import SessionObserver
 from errloop.protocol.session import Progress as SessionProgress
@@ -50,7 +51,7 @@ def session_progress(reporter: Progress) -> Callable[[SessionProgress], None]:
     def on_progress(p: SessionProgress) -> None:
         acc = f"  decoder acc {p.accuracy:.2f}" if p.accuracy is not None else ""
         reporter.update(p.done, p.total, f"{p.phase:<16} session t {p.session_t:.0f} s{acc}",
-                        group="training" if p.phase == "training" else "testing")
+                        group="training" if p.phase == SessionPhase.TRAINING else "testing")
 
     return on_progress
 

@@ -23,6 +23,7 @@ from scipy import signal
 from sklearn.metrics import roc_auc_score
 
 from errloop.core.recording.session_recording import RECORDING_NAME, Recording, load_recording
+from errloop.core.runtime.phases import Machine, SessionPhase
 
 __all__ = ["EPOCH_S", "TF_BASELINE_S", "SessionFigures", "analyse", "report_sessions",
            "session_row", "write_report"]
@@ -104,13 +105,14 @@ def _tf_power(raw: np.ndarray, labels: np.ndarray, rate: float
     return times[keep], out[0], out[1]
 
 
-def _iterations(rec: Recording, phase: str) -> tuple[list[dict[str, Any]], int]:
+def _iterations(rec: Recording, phase: SessionPhase) -> tuple[list[dict[str, Any]], int]:
     """The iterations of ``phase`` that reached their target, and how many were cut short.
 
     The switch from route to target learning ends the running route iteration wherever the
     robot is: such an iteration is not a learning-curve point (its "steps" are not steps to
     the target)."""
-    moves = [e for e in rec.events if e["type"] == "MoveCommanded" and e["phase"] == "testing"]
+    moves = [e for e in rec.events
+             if e["type"] == "MoveCommanded" and e["phase"] == Machine.TESTING]
     move_t = np.array([m["t"] for m in moves])
     done, cut = [], 0
     for e in rec.events:
@@ -162,8 +164,8 @@ def analyse(run_dir: Path) -> SessionFigures:
     rate = rec.sampling_rate
     moves = [m for m in rec.events if m["type"] == "MoveCommanded"]
     # a session that tested with a model calibrated before has no training moves
-    train = ([m for m in moves if m["phase"] == "training"]
-             or [m for m in moves if m["phase"] == "testing"])
+    train = ([m for m in moves if m["phase"] == Machine.TRAINING]
+             or [m for m in moves if m["phase"] == Machine.TESTING])
     onsets = np.array([m["t"] for m in train], dtype=float)
     labels = np.array([m["is_error"] for m in train], dtype=bool)
     car = rec.eeg - rec.eeg.mean(axis=1, keepdims=True)
@@ -177,8 +179,8 @@ def analyse(run_dir: Path) -> SessionFigures:
     tf_times, tf_e, tf_c = _tf_power(raw, labels[ok_tf], rate)
     calibration_path = run_dir / "calibration.json"
     calibration = json.loads(calibration_path.read_text()) if calibration_path.exists() else {}
-    route, cut = _iterations(rec, "route_learning")
-    target, _ = _iterations(rec, "target_learning")
+    route, cut = _iterations(rec, SessionPhase.ROUTE_LEARNING)
+    target, _ = _iterations(rec, SessionPhase.TARGET_LEARNING)
     guesses = _target_guesses(rec)
     flat = [g for it in guesses.values() for g in it]
     shares = [float(np.mean(guesses[e["iteration"]])) if guesses.get(e["iteration"])

@@ -19,6 +19,7 @@ from errloop.core.recording.session_recording import RECORDING_NAME, Recording, 
 from errloop.core.runtime.config import SessionConfig, parse_config, to_toml
 from errloop.core.runtime.errors import SessionError
 from errloop.core.runtime.events import Event, SessionResumed, event_from_dict
+from errloop.core.runtime.phases import Machine
 from errloop.devices.hooks import ReplaysHistory
 from errloop.protocol.run_state import RunState
 from errloop.protocol.steps import reposition
@@ -57,19 +58,19 @@ def _recorded(rec: Recording, kinds: tuple[type[Event], ...], before: float) -> 
 
 def prepare_resume(
     s: RunState, rec: Recording, snap: dict[str, Any] | None
-) -> tuple[str, TrainingState | None, dict[str, Any] | None, SessionResumed]:
+) -> tuple[Machine, TrainingState | None, dict[str, Any] | None, SessionResumed]:
     """Restore counters, random state and EEG history; put the robot where it was.
 
     Returns where to continue and the :class:`SessionResumed` event to publish once the
     recording is open again.
     """
     if snap is None:
-        phase, training, testing, from_t, cell = "training", None, None, 0.0, (0, 0)
+        phase, training, testing, from_t, cell = Machine.TRAINING, None, None, 0.0, (0, 0)
     else:
         s.rng.bit_generator.state = snap["rng"]
         s.reruns = snap.get("reruns", 0)
         s.decoder_hits, s.decoder_total = snap.get("decoder", (0, 0))
-        phase = snap["phase"]
+        phase = Machine(snap["phase"])
         training = TrainingState.from_dict(snap["training"]) if snap["training"] else None
         testing = snap["testing"]
         if training is not None:
@@ -87,7 +88,7 @@ def prepare_resume(
     since = max((e["t"] for e in rec.events if e["type"] == "CalibrationFinished"
                  and not e["accepted"] and e["t"] < from_t), default=-np.inf)
     s.training_moves.extend((e["t"], e["is_error"]) for e in rec.events
-                            if e["type"] == "MoveCommanded" and e["phase"] == "training"
+                            if e["type"] == "MoveCommanded" and e["phase"] == Machine.TRAINING
                             and since <= e["t"] < from_t)
     robot = s.devices.manipulator.state()
     if robot.cell != cell or robot.moving:

@@ -41,7 +41,7 @@ from errloop.core.runtime.events import (
     MoveCommanded,
     PhaseChanged,
 )
-from errloop.core.runtime.phases import SessionPhase
+from errloop.core.runtime.phases import Machine, SessionPhase
 from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
 from errloop.devices.transport import Network
 from errloop.protocol.acquisition import ACQUISITION_PERIOD_S, acquire
@@ -59,7 +59,7 @@ from errloop.protocol.model_reuse import install_given_model, load_given_model
 from errloop.protocol.observer import SessionObserver
 from errloop.protocol.resume import ResumeError, load_resumable, parse_config_dict, prepare_resume
 from errloop.protocol.run_state import Progress, RunState
-from errloop.protocol.testing import TestingProtocol, TestingStep
+from errloop.protocol.testing import LEARNING_PHASES, TestingProtocol, TestingStep
 from errloop.protocol.training import TrainingProtocol, TrainingState, TrainingTrial
 
 __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "parse_config_dict",
@@ -91,7 +91,7 @@ def make_run_dir(config: SessionConfig) -> Path:
 # ---------------------------------------------------------------------------------- phases
 
 
-def _snapshot(s: RunState, phase: str, training: TrainingState | None,
+def _snapshot(s: RunState, phase: Machine, training: TrainingState | None,
               testing: TestingProtocol | None) -> None:
     data = {"phase": phase, "rng": s.rng.bit_generator.state,
             "training": training.to_dict() if training else None,
@@ -105,9 +105,9 @@ def _run_training(s: RunState, state: TrainingState | None) -> list[TrainingTria
     s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.TRAINING))
 
     def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
-        _snapshot(s, "training", st, None)
+        _snapshot(s, Machine.TRAINING, st, None)
         if s.on_progress:
-            s.on_progress(Progress("training", st.trials_done, cfg.trials,
+            s.on_progress(Progress(SessionPhase.TRAINING, st.trials_done, cfg.trials,
                                    s.clock.now() - s.started))
 
     protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
@@ -140,7 +140,7 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
         if step.decision is not None:
             s.decoder_total += 1
             s.decoder_hits += int(step.decision == step.is_error)
-        _snapshot(s, "testing", None, p)
+        _snapshot(s, Machine.TESTING, None, p)
         if s.observer is not None:
             learner = p.target_learner
             guessed = learner.guess if learner.g is not None and step.mode == "target" else None
@@ -148,7 +148,7 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                 guessed)
         if s.on_progress:
             acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
-            s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
+            s.on_progress(Progress(LEARNING_PHASES[step.mode], p.state.trials_done, cfg.trials,
                                    s.clock.now() - s.started, acc))
 
     protocol.on_step = on_step
@@ -161,14 +161,14 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
     return protocol
 
 
-def _phases(s: RunState, phase: str, training_state: TrainingState | None,
+def _phases(s: RunState, phase: Machine, training_state: TrainingState | None,
             testing_snap: dict[str, Any] | None) -> TestingProtocol | None:
     """Training (re-run while the calibration review rejects), calibration, testing."""
     model: ErrPModel | None = None
-    if phase == "training" and s.given_model is not None:
+    if phase == Machine.TRAINING and s.given_model is not None:
         install_given_model(s.given_model, s.run_dir, MODEL_NAME)
         model = s.given_model.model
-    elif phase == "training":
+    elif phase == Machine.TRAINING:
         while model is None:
             _run_training(s, training_state)
             if not s.config.testing.trials:
@@ -204,7 +204,7 @@ class _SessionListeners:
             self.state.recorder.event(event)
 
     def _training_move(self, event: MoveCommanded) -> None:
-        if self.state is not None and event.phase == "training":
+        if self.state is not None and event.phase == Machine.TRAINING:
             self.state.training_moves.append((event.t, event.is_error))
 
     def close(self) -> None:
@@ -279,7 +279,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 watching = True
                 s.observer = observer
             training_state = testing_snap = None
-            phase = "training"
+            phase = Machine.TRAINING
             if resume is not None:
                 phase, training_state, testing_snap, resumed = prepare_resume(s, resume, snap)
                 s.recorder = open_recorder()

@@ -27,7 +27,7 @@ from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TESTING_TRANSITIONS", "TestingProtocol", "TestingState", "TestingStep"]
 
-PHASE = "testing"
+PHASE = Machine.TESTING
 #: Testing mode -> the session phase it is.
 LEARNING_PHASES = {"route": SessionPhase.ROUTE_LEARNING, "target": SessionPhase.TARGET_LEARNING}
 
@@ -229,7 +229,7 @@ class TestingProtocol:
         st.next_t = t + self.config.inter_move_s
         switching = st.trials_done == self.config.route_trials
         if nxt == target_cell or switching:
-            self.ctx.bus.publish(IterationEnded(t=clock.now(), phase=f"{mode}_learning",
+            self.ctx.bus.publish(IterationEnded(t=clock.now(), phase=LEARNING_PHASES[mode],
                                                 iteration=st.iteration, steps=st.steps,
                                                 target=target_cell))
             st.target = None

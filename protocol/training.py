@@ -27,7 +27,7 @@ from errloop.protocol.steps import StepContext, execute_move, return_to_start
 
 __all__ = ["TRAINING_TRANSITIONS", "TrainingProtocol", "TrainingState", "TrainingTrial"]
 
-PHASE = "training"
+PHASE = Machine.TRAINING
 
 TRAINING_TRANSITIONS = (
     Transition("idle", "start", "ready", "first sub-session begins (or resume)"),

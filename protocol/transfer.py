@@ -26,8 +26,8 @@ from errloop.core.decoding.calibration import calibrate
 from errloop.core.decoding.epochs import extract_epochs
 from errloop.core.decoding.model_io import load_model
 from errloop.core.recording.session_recording import RECORDING_NAME, load_recording
-from errloop.protocol.calibration_phase import MODEL_NAME
 from errloop.protocol.errp import FilteredSignal
+from errloop.protocol.session import MODEL_NAME
 
 __all__ = ["Transfer", "measure_transfer", "running_auc"]
 

@@ -22,13 +22,14 @@ from errloop.core.runtime.events import (
     MovementOnset,
     PhaseChanged,
 )
-from errloop.core.runtime.phases import ControlState, MachineState
+from errloop.core.runtime.phases import ControlState, Machine, MachineState, SessionPhase
 
 __all__ = ["PersonScene", "SceneState", "grid_layout", "phase_of"]
 
 #: Phases in which the target is hidden from the person.
-HIDDEN_TARGET_PHASES = frozenset({"target_learning"})
-DIAMOND_PHASES = frozenset({"route_learning", "target_learning", "testing"})
+HIDDEN_TARGET_PHASES = frozenset({SessionPhase.TARGET_LEARNING})
+DIAMOND_PHASES = frozenset({SessionPhase.ROUTE_LEARNING, SessionPhase.TARGET_LEARNING,
+                            Machine.TESTING})
 
 
 def phase_of(event: PhaseChanged) -> str | None:

@@ -35,6 +35,7 @@ from errloop.core.decoding.preprocessing import (
     preprocess_offline,
 )
 from errloop.core.runtime.errors import RecordingError
+from errloop.core.runtime.phases import Machine
 
 __all__ = [
     "DatasetError",
@@ -190,7 +191,8 @@ def load_session_recording(path: str | os.PathLike[str], epoch_s: float = 1.8) -
         rec = load_recording(xdf)
     except (OSError, ValueError, KeyError, IndexError, EOFError) as exc:
         raise DatasetError(f"{xdf}: not a readable errloop session recording ({exc})") from None
-    moves = [e for e in rec.events if e["type"] == "MoveCommanded" and e["phase"] == "training"]
+    moves = [e for e in rec.events
+             if e["type"] == "MoveCommanded" and e["phase"] == Machine.TRAINING]
     if not moves:
         raise DatasetError(f"{xdf}: the recording has no training moves to calibrate on")
     fs = rec.sampling_rate

@@ -27,6 +27,7 @@ from errloop.core.recording.session_recording import RECORDING_NAME, Recording, 
 from errloop.core.recording.xdf import XdfError
 from errloop.core.runtime.errors import RecordingError
 from errloop.core.runtime.event_labels import CODES, event_label
+from errloop.core.runtime.phases import Machine
 
 if TYPE_CHECKING:
     import mne
@@ -118,7 +119,7 @@ def move_epochs(rec: Recording, raw: mne.io.BaseRaw | None = None) -> mne.Epochs
 
     raw = raw if raw is not None else recording_raw(rec)
     moves = [e for e in rec.events if e["type"] == "MoveCommanded"
-             and e["phase"] in ("training", "testing") and rec.eeg_t[0] <= e["t"]]
+             and e["phase"] in (Machine.TRAINING, Machine.TESTING) and rec.eeg_t[0] <= e["t"]]
     if not moves:
         raise ExportError("the recording holds no moves to epoch")
     codes = [MOVE_EVENT_ID[f"{m['phase']}/{event_label(m)}"] for m in moves]

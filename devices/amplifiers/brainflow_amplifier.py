@@ -29,7 +29,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from errloop.core.runtime.events import DeviceCondition
+from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.amplifiers.dejitter import Dejitter
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
@@ -216,14 +216,15 @@ class BrainFlowAmplifier(Amplifier):
         unix = time.time()
         self.clock_map.add(sent, clock.now(), _unix_us(unix))
 
-    def _condition(self, condition: str, detail: str) -> None:
+    def _condition(self, condition: Condition, detail: str) -> None:
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition=condition, detail=detail))
 
     def _new_queue(self) -> SampleQueue:
         return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._rows),
                            on_overflow=lambda lost: self._condition(
-                               "overflow", f"{lost} samples overwritten before they were read"),
+                               Condition.OVERFLOW,
+                               f"{lost} samples overwritten before they were read"),
                            thread="poll")
 
     def _run(self) -> None:
@@ -243,7 +244,7 @@ class BrainFlowAmplifier(Amplifier):
             if self._shim.get_board_data_count() == 0:
                 if now - last_data > self.stall_s and self._state is StreamState.OK:
                     self._state = StreamState.LOST
-                    self._condition(StreamState.LOST.value,
+                    self._condition(Condition.STREAM_LOST,
                                     f"no samples from the board for {self.stall_s:g} s")
                 continue
             last_data = now
@@ -288,7 +289,7 @@ class BrainFlowAmplifier(Amplifier):
             self._queue.put(data[lo:hi], stamps[lo:hi], gap_before=bool(gaps[lo]))
         if resumed:
             self._state = StreamState.OK
-            self._condition(StreamState.OK.value, "samples flow again")
+            self._condition(Condition.OK, "samples flow again")
 
     # ------------------------------------------------------------------------- read
 

@@ -28,7 +28,7 @@ from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime.errors import MontageMismatchError
-from errloop.core.runtime.events import DeviceCondition
+from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
 from errloop.devices.url import DeviceURL
@@ -163,7 +163,8 @@ class LSLAmplifier(Amplifier):
     def _new_queue(self) -> SampleQueue:
         return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._channels),
                            on_overflow=lambda lost: self._condition(
-                               "overflow", f"{lost} samples overwritten before they were read"),
+                               Condition.OVERFLOW,
+                               f"{lost} samples overwritten before they were read"),
                            thread="pull")
 
     @property
@@ -263,7 +264,7 @@ class LSLAmplifier(Amplifier):
 
     # ----------------------------------------------------------------- pull thread
 
-    def _condition(self, condition: str, detail: str) -> None:
+    def _condition(self, condition: Condition, detail: str) -> None:
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition=condition, detail=detail))
 
@@ -313,7 +314,7 @@ class LSLAmplifier(Amplifier):
         if self._state is StreamState.LOST:
             return
         self._state = StreamState.LOST
-        self._condition(StreamState.LOST.value, detail)
+        self._condition(Condition.STREAM_LOST, detail)
 
     def _search(self, allow_same: bool) -> bool:
         """Look for the stream again; connect to a new instance of it (True if so)."""
@@ -326,14 +327,14 @@ class LSLAmplifier(Amplifier):
             self._connect(fresh[0], timeout=1.0)
         except MontageMismatchError as exc:
             self._retry_at = time.monotonic() + self.retry_s  # not again before
-            self._condition("montage_mismatch", str(exc))
+            self._condition(Condition.MONTAGE_MISMATCH, str(exc))
             return False
         except (LSLTimeoutError, LostError):
             return False
         self._queue.mark_gap()
         self._last_stamp = None
         self._state = StreamState.OK
-        self._condition(StreamState.OK.value, f"reconnected to {self.predicate}")
+        self._condition(Condition.OK, f"reconnected to {self.predicate}")
         return True
 
     def _ingest(self, data: np.ndarray, stamps: np.ndarray) -> None:
@@ -348,17 +349,17 @@ class LSLAmplifier(Amplifier):
                 self._in_bad_run = True
                 bad_channels = [self._channels[i] for i in
                                 np.flatnonzero(~np.isfinite(data).all(axis=0))]
-                self._condition("bad_samples", f"NaN/inf samples on {bad_channels} "
+                self._condition(Condition.BAD_SAMPLES, f"NaN/inf samples on {bad_channels} "
                                 f"(delivered as NaN; {self.bad_samples} so far)")
         elif self._in_bad_run:
             self._in_bad_run = False
-            self._condition("ok", "finite samples again")
+            self._condition(Condition.OK, "finite samples again")
         skipped = (self._last_stamp is not None
                    and stamps[0] - self._last_stamp > 2.5 / self._rate)  # the source skipped
         self._last_stamp = float(stamps[-1])
         if self._state is StreamState.LOST:
             self._state = StreamState.OK
-            self._condition("ok", "samples flow again")
+            self._condition(Condition.OK, "samples flow again")
         self._queue.put(data, stamps, gap_before=skipped)
 
     # ------------------------------------------------------------------------- read

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from errloop.core.runtime.clock import Task
-from errloop.core.runtime.events import DeviceCondition, VibrationStarted
+from errloop.core.runtime.events import Condition, DeviceCondition, VibrationStarted
 from errloop.devices.base import (
     DEFAULT_DIRECTION_SITES,
     DEFAULT_SITES,
@@ -237,7 +237,7 @@ class CuffLink(Vibrotactile):
             self._shutdown()
             raise
         self._publish_condition(
-            "ok",
+            Condition.OK,
             f"connected on {self.transport.description}, firmware "
             f"{self.firmware_version[0]}.{self.firmware_version[1]}, clock map "
             f"±{self.clock_map.uncertainty * 1e3:.2f} ms",
@@ -290,7 +290,7 @@ class CuffLink(Vibrotactile):
         start = max(self.clock_map.to_session(ack.controller_us, received), sent)
         missing = [s for s in sites if s not in started]
         if missing:
-            self._publish_condition("motor_fault", f"{', '.join(missing)} did not start")
+            self._publish_condition(Condition.MOTOR_FAULT, f"{', '.join(missing)} did not start")
         self.context.bus.publish(
             VibrationStarted(t=start, trial=trial, sites=started, duration=duration, sent_t=sent)
         )
@@ -306,7 +306,7 @@ class CuffLink(Vibrotactile):
         running = self._status().active_sites
         if running:
             detail = f"{', '.join(running)} still running after stop-all"
-            self._publish_condition("motor_fault", detail)
+            self._publish_condition(Condition.MOTOR_FAULT, detail)
             raise DeviceError(f"{self.name}: {detail}")
 
     def ping(self) -> float:
@@ -413,7 +413,7 @@ class CuffLink(Vibrotactile):
             self._reader_error = exc
             self.requests.fail_all(DeviceError(f"{self.name}: the reader thread failed: {exc!r}"))
             with contextlib.suppress(Exception):  # the original failure is what gets raised
-                self._publish_condition("failed", f"reader thread: {exc!r}")
+                self._publish_condition(Condition.FAILED, f"reader thread: {exc!r}")
 
     def _reopen(self) -> None:
         if self.context.clock.wait(self._stop, self.reconnect_s):
@@ -464,7 +464,7 @@ class CuffLink(Vibrotactile):
         if self._link == "link_lost":
             self._link = "ok"
             self._publish_condition(
-                "ok", f"link restored on {self.transport.description}, clock map "
+                Condition.OK, f"link restored on {self.transport.description}, clock map "
                 f"±{self.clock_map.uncertainty * 1e3:.2f} ms",
             )
 
@@ -477,9 +477,9 @@ class CuffLink(Vibrotactile):
         self.requests.fail_all(CuffsUnavailable(f"{self.name}: link lost: {reason}"))
         if was_ok:
             self.stats.link_losses += 1
-            self._publish_condition("link_lost", f"{self.transport.description}: {reason}")
+            self._publish_condition(Condition.LINK_LOST, f"{self.transport.description}: {reason}")
 
-    def _publish_condition(self, condition: str, detail: str) -> None:
+    def _publish_condition(self, condition: Condition, detail: str) -> None:
         self.context.bus.publish(
             DeviceCondition(t=self.context.clock.now(), device=self.name,
                             condition=condition, detail=detail)

@@ -43,7 +43,7 @@ import numpy as np
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.onset import OnsetDetector
 from errloop.core.runtime.clock import Task
-from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.runtime.events import ArrivalEvent, Condition, DeviceCondition, MovementOnset
 from errloop.devices.base import (
     DeviceContext,
     DeviceError,
@@ -423,7 +423,8 @@ class UR5UDPManipulator(Manipulator):
             self._link_ok = True
             bus.publish(
                 DeviceCondition(
-                    t=t_recv, device=self.name, condition="ok", detail="robot link restored"
+                    t=t_recv, device=self.name, condition=Condition.OK,
+                    detail="robot link restored",
                 )
             )
         if state.safety != self._safety:
@@ -435,7 +436,7 @@ class UR5UDPManipulator(Manipulator):
                 DeviceCondition(
                     t=self._session(state.time),
                     device=self.name,
-                    condition="ok" if state.safety == "normal" else state.safety,
+                    condition=SafetyState(state.safety).condition,
                     detail=detail,
                 )
             )
@@ -447,7 +448,7 @@ class UR5UDPManipulator(Manipulator):
                 DeviceCondition(
                     t=self._session(state.time),
                     device=self.name,
-                    condition="ok" if state.feedback_ok else "feedback_lost",
+                    condition=Condition.OK if state.feedback_ok else Condition.FEEDBACK_LOST,
                     detail="" if state.feedback_ok else "joint and tool readings are frozen",
                 )
             )
@@ -498,7 +499,7 @@ class UR5UDPManipulator(Manipulator):
                 DeviceCondition(
                     t=now,
                     device=self.name,
-                    condition="link_lost",
+                    condition=Condition.LINK_LOST,
                     detail=f"no STATE for {now - self._state_t:.3f} s",
                 )
             )

@@ -61,7 +61,7 @@ active wherever errloop is installed):
 """
 
 from errloop.testing.amplifier_suite import AmplifierSuite
-from errloop.testing.bench import Bench, condition_name
+from errloop.testing.bench import Bench
 from errloop.testing.camera_suite import CameraSuite
 from errloop.testing.device_suite import DeviceSuite
 from errloop.testing.manipulator_suite import ManipulatorSuite
@@ -77,5 +77,4 @@ __all__ = [
     "Rig",
     "URLRig",
     "VibrotactileSuite",
-    "condition_name",
 ]

@@ -13,22 +13,17 @@ from typing import Any, TypeVar
 
 import pytest
 
-from errloop.core.runtime.events import DeviceCondition, Event, EventBus, EventLog
+from errloop.core.runtime.events import Condition, DeviceCondition, Event, EventBus, EventLog
 from errloop.devices.base import Device, DeviceError
 from errloop.testing.rig import Rig
 
-__all__ = ["Bench", "condition_name"]
+__all__ = ["Bench"]
 
 E = TypeVar("E", bound=Event)
 #: How often polled state (not announced by an event) is looked at again.
 POLL_S = 0.01
 #: Threads the kit does not hold against a device: the wall clock's own timer thread.
 _CLOCK_THREADS = ("errloop-wallclock-timers",)
-
-
-def condition_name(event: DeviceCondition) -> str:
-    """A condition's name whether the driver publishes a string or an enum member."""
-    return str(getattr(event.condition, "value", event.condition))
 
 
 class Bench:
@@ -102,7 +97,7 @@ class Bench:
         """The device's next "ok" (``healthy``) or non-"ok" condition."""
         return self.wait_for(
             DeviceCondition,
-            lambda e: e.device == self.device.name and (condition_name(e) == "ok") == healthy,
+            lambda e: e.device == self.device.name and (e.condition is Condition.OK) == healthy,
             timeout, since)
 
     def poll_until(self, predicate: Callable[[], Any], what: str,

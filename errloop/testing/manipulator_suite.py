@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.runtime.events import ArrivalEvent, Condition, DeviceCondition, MovementOnset
 from errloop.devices.base import DeviceError, Manipulator, SafetyState
-from errloop.testing.bench import Bench, condition_name
+from errloop.testing.bench import Bench
 from errloop.testing.device_suite import DeviceSuite
 
 __all__ = ["ManipulatorSuite"]
@@ -72,7 +72,7 @@ class ManipulatorSuite(DeviceSuite):
         arm.move_to_cell(cell, 1)
         bench.rig.protective_stop(arm)
         stopped = bench.wait_for(
-            DeviceCondition, lambda e: condition_name(e) == "protective_stop", since=mark)
+            DeviceCondition, lambda e: e.condition is Condition.PROTECTIVE_STOP, since=mark)
         bench.assert_near_now(stopped.t, "the protective_stop condition")
         bench.poll_until(lambda: arm.state().safety is SafetyState.PROTECTIVE_STOP,
                          "state().safety is PROTECTIVE_STOP")

@@ -6,9 +6,9 @@ import random
 
 import pytest
 
-from errloop.core.runtime.events import DeviceCondition, VibrationStarted
+from errloop.core.runtime.events import Condition, DeviceCondition, VibrationStarted
 from errloop.devices.base import DeviceError, Vibrotactile
-from errloop.testing.bench import Bench, condition_name
+from errloop.testing.bench import Bench
 from errloop.testing.device_suite import DeviceSuite
 
 __all__ = ["VibrotactileSuite"]
@@ -76,7 +76,7 @@ class VibrotactileSuite(DeviceSuite):
         with bench.refuses(bench.rig.call_timeout_s, "vibrate to a silent controller"):
             cuffs.vibrate([cuffs.sites[0]], DURATIONS_S[0])
         bench.rig.resume(cuffs)
-        lost = bench.find(DeviceCondition, lambda e: condition_name(e) != "ok", since=mark)
+        lost = bench.find(DeviceCondition, lambda e: e.condition is not Condition.OK, since=mark)
         if lost is not None:  # the silence was long enough to count as a lost link
             bench.wait_for_condition(healthy=True, since=bench.after(lost))
         bench.poll_until(lambda: self._vibrates(bench), "vibrate works again")

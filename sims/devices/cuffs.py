@@ -15,7 +15,7 @@ from typing import Self
 
 import numpy as np
 
-from errloop.core.runtime.events import DeviceCondition, VibrationStarted
+from errloop.core.runtime.events import Condition, DeviceCondition, VibrationStarted
 from errloop.devices.base import DEFAULT_SITES, DeviceContext, DeviceError, Vibrotactile
 from errloop.devices.url import DeviceURL
 
@@ -151,11 +151,11 @@ class SimCuffs(Vibrotactile):
         start = sent + self.latency + self._jitter(trial)
         started = tuple(s for s in sites if s not in self.stuck)
         if not started:
-            self._condition("motor_fault", f"{', '.join(sites)} did not start")
+            self._condition(Condition.MOTOR_FAULT, f"{', '.join(sites)} did not start")
             raise DeviceError(f"{self.name}: none of {list(sites)} could start (motor fault)")
         if len(started) < len(sites):
             missing = [s for s in sites if s not in started]
-            self._condition("motor_fault", f"{', '.join(missing)} did not start")
+            self._condition(Condition.MOTOR_FAULT, f"{', '.join(missing)} did not start")
         for site in started:
             self.felt.start(site, start, duration, intensity)
         event = VibrationStarted(t=start, trial=trial, sites=started, duration=duration,
@@ -175,6 +175,6 @@ class SimCuffs(Vibrotactile):
         self._require_open()
         self.felt.stop_all(self.context.clock.now())
 
-    def _condition(self, condition: str, detail: str) -> None:
+    def _condition(self, condition: Condition, detail: str) -> None:
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition=condition, detail=detail))

@@ -23,7 +23,7 @@ import numpy as np
 
 from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpaceError
-from errloop.core.runtime.events import ArrivalEvent, DeviceCondition, MovementOnset
+from errloop.core.runtime.events import ArrivalEvent, Condition, DeviceCondition, MovementOnset
 from errloop.devices.base import (
     DeviceContext,
     DeviceError,
@@ -173,7 +173,7 @@ class SimManipulator(Manipulator):
                     DeviceCondition(
                         t=clock.now(),
                         device=self.name,
-                        condition="command_rejected",
+                        condition=Condition.COMMAND_REJECTED,
                         detail=str(exc),
                     )
                 )
@@ -227,7 +227,7 @@ class SimManipulator(Manipulator):
             DeviceCondition(
                 t=self.context.clock.now(),
                 device=self.name,
-                condition="protective_stop",
+                condition=Condition.PROTECTIVE_STOP,
                 detail=reason,
             )
         )
@@ -239,7 +239,8 @@ class SimManipulator(Manipulator):
         if was is not SafetyState.NORMAL:
             self.context.bus.publish(
                 DeviceCondition(
-                    t=self.context.clock.now(), device=self.name, condition="ok", detail="re-armed"
+                    t=self.context.clock.now(), device=self.name, condition=Condition.OK,
+                    detail="re-armed",
                 )
             )
 
