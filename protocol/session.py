@@ -26,7 +26,7 @@ import numpy as np
 from errloop.core.decoding.adaptation import FeatureAdaptation
 from errloop.core.decoding.calibration import CalibrationResult
 from errloop.core.decoding.model import ErrPModel
-from errloop.core.decoding.model_io import load_model, save_model
+from errloop.core.decoding.model_io import load_model
 from errloop.core.decoding.online_decoder import OnlineDecoder
 from errloop.core.recording.session_recording import (
     RECORDING_NAME,
@@ -37,35 +37,35 @@ from errloop.core.recording.session_recording import (
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import (
-    CalibrationFinished,
     Event,
     EventBus,
     MoveCommanded,
     PhaseChanged,
 )
-from errloop.core.runtime.phases import SessionPhase
+from errloop.core.runtime.phases import Machine, SessionPhase
 from errloop.devices.lsl.lsl_outlet import EventMarkerOutlet
 from errloop.devices.transport import Network
 from errloop.protocol.acquisition import ACQUISITION_PERIOD_S, acquire
 from errloop.protocol.assembly import assemble
+from errloop.protocol.calibration_phase import (
+    CALIBRATION_NAME,
+    MODEL_NAME,
+    count_rerun,
+    run_calibration,
+)
 from errloop.protocol.control import SessionControl
-from errloop.protocol.errp import FilteredSignal, calibrate_session
+from errloop.protocol.errp import FilteredSignal
 from errloop.protocol.faults import FaultMonitor
 from errloop.protocol.link_stats import LinkMonitor
 from errloop.protocol.model_reuse import install_given_model, load_given_model
 from errloop.protocol.observer import SessionObserver
 from errloop.protocol.resume import ResumeError, load_resumable, parse_config_dict, prepare_resume
 from errloop.protocol.run_state import Progress, RunState
-from errloop.protocol.testing import TestingProtocol, TestingStep
+from errloop.protocol.testing import LEARNING_PHASES, TestingProtocol, TestingStep
 from errloop.protocol.training import TrainingProtocol, TrainingState, TrainingTrial
 
 __all__ = ["Progress", "ResumeError", "RunResult", "make_run_dir", "parse_config_dict",
            "resume_session", "run_session"]
-
-MODEL_NAME = "decoder.npz"
-#: Calibration re-runs of the training phase allowed in ``review = "auto"``.
-MAX_AUTO_RERUNS = 1
-
 
 @dataclass(frozen=True)
 class RunResult:
@@ -93,7 +93,7 @@ def make_run_dir(config: SessionConfig) -> Path:
 # ---------------------------------------------------------------------------------- phases
 
 
-def _snapshot(s: RunState, phase: str, training: TrainingState | None,
+def _snapshot(s: RunState, phase: Machine, training: TrainingState | None,
               testing: TestingProtocol | None) -> None:
     data = {"phase": phase, "rng": s.rng.bit_generator.state,
             "training": training.to_dict() if training else None,
@@ -107,44 +107,13 @@ def _run_training(s: RunState, state: TrainingState | None) -> list[TrainingTria
     s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.TRAINING))
 
     def on_trial(trial: TrainingTrial, st: TrainingState) -> None:
-        _snapshot(s, "training", st, None)
+        _snapshot(s, Machine.TRAINING, st, None)
         if s.on_progress:
-            s.on_progress(Progress("training", st.trials_done, cfg.trials,
+            s.on_progress(Progress(SessionPhase.TRAINING, st.trials_done, cfg.trials,
                                    s.clock.now() - s.started))
 
     protocol = TrainingProtocol(cfg, s.ctx, s.rng, state=state, on_trial=on_trial)
     return protocol.run()
-
-
-def _run_calibration(s: RunState) -> CalibrationResult | None:
-    """Train the decoder on the training moves; None when the review asks for a re-run."""
-    c = s.config.calibration
-    s.bus.publish(PhaseChanged(t=s.clock.now(), phase=SessionPhase.CALIBRATION,
-                               previous=SessionPhase.TRAINING))
-    # the last epoch must be complete before calibrating
-    s.clock.sleep(c.window_s + max(c.delays_s) + 2 * ACQUISITION_PERIOD_S)
-    onsets = np.array([t for t, _ in s.training_moves])
-    labels = np.array([e for _, e in s.training_moves])
-    if labels.all() or not labels.any():
-        raise RuntimeError("calibration needs both error and correct training moves")
-    result = calibrate_session(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
-                               c.decoder, s.devices.amplifier.channel_names,
-                               s.config.session.seed)
-    best = {"delay": result.best_delay, "auc": result.auc, "c": result.c, "e": result.e}
-    accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
-    s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],
-                                      c=best["c"], e=best["e"], accepted=accepted))
-    table = [{"delay": float(d), "auc": float(a), "c": float(cc), "e": float(e)}
-             for d, a, cc, e in zip(result.delays, result.auc_per_delay, result.c_per_delay,
-                                    result.e_per_delay, strict=True)]
-    write_json_atomic(s.run_dir / "calibration.json",
-                      {"table": table, "best": best, "n_trials": result.n_trials,
-                       "n_errors": result.n_errors, "accepted": accepted,
-                       "calibration": result.to_dict()})
-    if not accepted:
-        return None
-    save_model(result.model, s.run_dir / MODEL_NAME)
-    return result
 
 
 def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> TestingProtocol:
@@ -173,7 +142,7 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
         if step.decision is not None:
             s.decoder_total += 1
             s.decoder_hits += int(step.decision == step.is_error)
-        _snapshot(s, "testing", None, p)
+        _snapshot(s, Machine.TESTING, None, p)
         if s.observer is not None:
             learner = p.target_learner
             guessed = learner.guess if learner.g is not None and step.mode == "target" else None
@@ -181,7 +150,7 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
                                 guessed)
         if s.on_progress:
             acc = s.decoder_hits / s.decoder_total if s.decoder_total else None
-            s.on_progress(Progress(f"{step.mode}_learning", p.state.trials_done, cfg.trials,
+            s.on_progress(Progress(LEARNING_PHASES[step.mode], p.state.trials_done, cfg.trials,
                                    s.clock.now() - s.started, acc))
 
     protocol.on_step = on_step
@@ -194,24 +163,21 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
     return protocol
 
 
-def _phases(s: RunState, phase: str, training_state: TrainingState | None,
+def _phases(s: RunState, phase: Machine, training_state: TrainingState | None,
             testing_snap: dict[str, Any] | None) -> TestingProtocol | None:
     """Training (re-run while the calibration review rejects), calibration, testing."""
     model: ErrPModel | None = None
-    if phase == "training" and s.given_model is not None:
+    if phase == Machine.TRAINING and s.given_model is not None:
         install_given_model(s.given_model, s.run_dir, MODEL_NAME)
         model = s.given_model.model
-    elif phase == "training":
+    elif phase == Machine.TRAINING:
         while model is None:
             _run_training(s, training_state)
             if not s.config.testing.trials:
                 return None  # a training-only session: calibration data for later
-            result = _run_calibration(s)
+            result = run_calibration(s)
             if result is None:
-                s.reruns += 1
-                if s.review is None and s.reruns > MAX_AUTO_RERUNS:
-                    raise RuntimeError("calibration rejected after a re-run of training")
-                s.training_moves.clear()
+                count_rerun(s)
                 training_state = None
                 continue
             model = result.model
@@ -240,7 +206,7 @@ class _SessionListeners:
             self.state.recorder.event(event)
 
     def _training_move(self, event: MoveCommanded) -> None:
-        if self.state is not None and event.phase == "training":
+        if self.state is not None and event.phase == Machine.TRAINING:
             self.state.training_moves.append((event.t, event.is_error))
 
     def close(self) -> None:
@@ -316,7 +282,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 watching = True
                 s.observer = observer
             training_state = testing_snap = None
-            phase = "training"
+            phase = Machine.TRAINING
             if resume is not None:
                 phase, training_state, testing_snap, resumed = prepare_resume(s, resume, snap)
                 s.recorder = open_recorder()
@@ -349,7 +315,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                     devices.close()
                 finally:
                     rig.network.close()
-    calibration = run_dir / "calibration.json"
+    calibration = run_dir / CALIBRATION_NAME
     summary = {
         "run_dir": str(run_dir),
         "session_seconds": clock.now(),
