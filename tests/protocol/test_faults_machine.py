@@ -1,11 +1,14 @@
-"""The fault monitor by itself: conditions in, safe state and pause/resume/abort out."""
+"""The fault monitor by itself: conditions in, safe state and pause/resume/abort out.
+
+The monitor pauses at once on the publishing task and does the rest on its own ``faults``
+task, so each test runs as a participant of the rig's virtual clock and gives that task its
+turn after every report."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -23,16 +26,22 @@ DEVICES = ("arm", "amp")
 def _watching(**config) -> Iterator[tuple[Rig, FaultMonitor]]:
     """A fresh rig and its fault monitor (closed afterwards)."""
     rig = Rig.build()
-    monitor = FaultMonitor(FaultsConfig(**config), rig.ctx)
-    try:
-        yield rig, monitor
-    finally:
-        monitor.close()
+    with rig.clock.participant():
+        monitor = FaultMonitor(FaultsConfig(**config), rig.ctx)
+        try:
+            yield rig, monitor
+        finally:
+            monitor.close()
+
+
+#: Virtual time a report is given to be handled (the faults task's turn).
+_HANDLED_S = 1e-3
 
 
 def _report(rig: Rig, device: str, condition: Condition, detail: str = "") -> None:
     rig.bus.publish(DeviceCondition(t=rig.clock.now(), device=device, condition=condition,
                                     detail=detail))
+    rig.clock.sleep(_HANDLED_S)
 
 
 @settings(max_examples=60, deadline=None)
@@ -81,9 +90,9 @@ def test_the_abort_policy_aborts_on_the_first_fault():
 def test_a_fault_longer_than_the_pause_limit_aborts():
     with _watching(max_pause_s=30.0) as (rig, monitor):
         _report(rig, "amp", Condition.STREAM_LOST)
-        rig.run(lambda: rig.clock.sleep(29.0))
+        rig.clock.sleep(29.0)
         assert rig.control.state is ControlState.PAUSED
-        rig.run(lambda: rig.clock.sleep(2.0))
+        rig.clock.sleep(2.0)
         assert rig.control.state is ControlState.ABORTED
         assert rig.control.reason == "amp still faulted (stream_lost) after 30.0 s"
 
@@ -91,18 +100,25 @@ def test_a_fault_longer_than_the_pause_limit_aborts():
 def test_a_recovered_fault_does_not_abort_later():
     with _watching(max_pause_s=30.0) as (rig, monitor):
         _report(rig, "amp", Condition.STREAM_LOST)
-        rig.run(lambda: rig.clock.sleep(10.0))
+        rig.clock.sleep(10.0)
         _report(rig, "amp", Condition.OK)
-        rig.run(lambda: rig.clock.sleep(60.0))
+        rig.clock.sleep(60.0)
         assert rig.control.state is ControlState.RUNNING
 
 
-def test_a_failing_safe_state_reaches_the_publisher_in_virtual_time():
+def test_a_failing_safe_state_is_logged_and_the_session_stays_paused(caplog):
+    # the link to the arm is down: its own side stops it (the robot server's watchdog); the
+    # session waits, paused, until the arm reports back
     with _watching() as (rig, monitor):
 
         def refuse() -> None:
             raise DeviceError("arm: stop refused")
 
         rig.arm.stop = refuse  # type: ignore[method-assign]
-        with pytest.raises(DeviceError, match="stop refused"):
+        with caplog.at_level("WARNING", logger="errloop.faults"):
             _report(rig, "arm", Condition.FEEDBACK_LOST)
+        assert "stop refused" in caplog.text
+        assert rig.control.state is ControlState.PAUSED
+        assert monitor.faulted == {"arm": Condition.FEEDBACK_LOST}
+        _report(rig, "arm", Condition.OK)
+        assert rig.control.state is ControlState.RUNNING
