@@ -62,7 +62,7 @@ def _corrupt(data: bytes, rng: np.random.Generator) -> bytes:
 
 def test_the_intact_recording_loads_whole(tmp_path, recording):
     streams, _, check = _load(tmp_path, recording)
-    assert not check.incomplete and len(streams) == check.streams == 7  # every stream written
+    assert not check.incomplete and len(streams) == check.streams == 8  # every stream written
 
 
 @pytest.mark.parametrize("seed", range(4))
