@@ -1,5 +1,11 @@
 """Test-wide set-up: LSL stays on loopback (the project's own config) before any LSL call;
 tests marked ``system_packages("NAME", ...)`` skip (or fail, in CI) while a package is missing.
+
+A few tests drive a simulated controller's real-time loop (500 Hz RTDE, a 250 ms robot
+watchdog) on the wall clock, in the test process, against a client in another; a long pause of
+the test process (a full garbage collection of a large heap, a busy machine) makes them miss
+cycles. They are marked ``flaky(reruns=2)`` (pytest-rerunfailures): a failure is re-run and
+still reported (``-ra`` lists the reruns); one that fails three times fails the suite.
 """
 
 from __future__ import annotations

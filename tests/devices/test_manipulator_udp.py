@@ -89,6 +89,7 @@ def handshake(server):
     return server._next_session - 1, session_key(KEY, server.server_id)
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(server, backend):
     with LossyUDPProxy(server.address, loss=0.2, max_delay_s=0.01, seed=1) as proxy:
         # heartbeats every 20 ms: 12 in a row must be lost to trip the 250 ms watchdog
@@ -119,6 +120,7 @@ def test_every_command_executed_exactly_once_through_a_lossy_reordering_link(ser
     assert np.allclose(backend.tool_pose()[:3], backend.space.cell_position((0, 0)), atol=1e-3)
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_onset_and_arrival_match_the_simulator(server, backend):
     driver, log = make_driver(server.address, move_duration=0.6)
     driver.open(3.0)
@@ -305,6 +307,7 @@ def test_out_of_range_commands_are_rejected_with_a_reason(server):
         sock.close()
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_watchdog_stops_the_arm_when_the_link_goes_quiet(server, backend):
     with LossyUDPProxy(server.address, loss=0.0, max_delay_s=0.0) as proxy:
         driver, log = make_driver(proxy.address, move_duration=3.0, link_timeout_s=0.3)

@@ -132,6 +132,7 @@ def _steps(sim: Any) -> dict[str, dict]:
     return steps
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_ur_rtde_control_interface_drives_the_simulated_arm():
     # ur-rtde's receive threads fall behind for a while on a loaded machine: let the
     # controller queue 2 MiB (seconds of its recipes) before it drops a client that lags

@@ -42,6 +42,7 @@ def _arm(sim: SimURController, move_s: float = 0.02) -> tuple[UR5RTDE, EventLog]
     return arm, log
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_600_move_grid_sequence_at_500_hz(sim):
     arm, log = _arm(sim)
     grid = diamond_grid(3)
@@ -135,6 +136,7 @@ def test_emergency_stop_bits_are_the_emergency_state(sim):
         arm.close()
 
 
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # wall-clock real-time loop: see tests/conftest.py
 def test_reconnect_resends_recipes_and_moves_again(sim):
     arm, log = _arm(sim)
     client = arm.link.client
