@@ -43,18 +43,36 @@ class StepContext:
     tactile: TactileFeedback | None = None
 
 
+def _paused_since(ctx: StepContext, pauses: int) -> bool:
+    """Paused now, or a pause came and went since ``pauses`` was read (a watchdog stop the
+    robot side clears itself as soon as it hears the control side again)."""
+    return ctx.control.state is ControlState.PAUSED or ctx.control.pauses != pauses
+
+
+def _command_move(ctx: StepContext, cell: Cell, trial: int) -> None:
+    """Command the move; one that failed because a fault paused the session meanwhile (the
+    link went down with the command in flight) is commanded again after the resume."""
+    while True:
+        pauses = ctx.control.pauses
+        try:
+            ctx.devices.manipulator.move_to_cell(cell, trial)
+            return
+        except DeviceError:
+            if not _paused_since(ctx, pauses):
+                raise
+        ctx.control.checkpoint()
+
+
 def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> None:
     """Move to ``cell``; a move cut short by a fault pause is re-issued after the resume."""
     manipulator = ctx.devices.manipulator
     pauses = ctx.control.pauses
-    manipulator.move_to_cell(cell, trial)
+    _command_move(ctx, cell, trial)
     while not manipulator.wait_until_arrived(timeout) or manipulator.state().cell != cell:
-        # paused now, or a pause came and went while the move was cut short (a watchdog
-        # stop the robot side clears itself as soon as it hears the control side again)
-        if ctx.control.state is ControlState.PAUSED or ctx.control.pauses != pauses:
+        if _paused_since(ctx, pauses):
             ctx.control.checkpoint()
             pauses = ctx.control.pauses
-            manipulator.move_to_cell(cell, trial)
+            _command_move(ctx, cell, trial)
             continue
         manipulator.stop()
         ctx.bus.publish(DeviceCondition(t=ctx.clock.now(), device=manipulator.name,

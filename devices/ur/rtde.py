@@ -292,6 +292,8 @@ class RTDEClient:
         log.warning("RTDE link to %s:%d lost: %s", self.host, self.port, detail)
         if was and self.on_link is not None:
             self.on_link(False, detail)
+        with self._state_cond:  # whoever waits for a package learns of the loss now
+            self._state_cond.notify_all()
 
     def _reconnect(self) -> None:
         delay = 0.05

@@ -39,7 +39,14 @@ from errloop.devices.ur.rtde import RTDEClient, RTDEError
 from errloop.devices.ur.rtde_protocol import SafetyMode
 from errloop.devices.url import DeviceURL
 
-__all__ = ["UR5RTDE", "RTDERobotBackend", "URProgramLink", "safety_from_bits"]
+__all__ = [
+    "UR5RTDE",
+    "CommandLinkLost",
+    "CommandRejected",
+    "RTDERobotBackend",
+    "URProgramLink",
+    "safety_from_bits",
+]
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +92,10 @@ class CommandRejected(DeviceError, ValueError):
     """The program on the controller refused a command (a ValueError, as backends raise)."""
 
 
+class CommandLinkLost(DeviceError):
+    """The link went down while a command waited to be taken: whether it was is unknown."""
+
+
 def safety_from_bits(bits: int) -> SafetyState:
     """``safety_status_bits`` -> the manipulator's safety state (emergency wins)."""
     if bits & _EMERGENCY_BITS:
@@ -115,6 +126,7 @@ class URProgramLink:
         #: Heartbeats keep the program's watchdog quiet; turning them off lets it stop the arm.
         self.heartbeat = True
         self._seq = 0
+        self._losses = 0  # link losses so far: a command in flight across one is lost
         self._beat = 0
         self._next_beat = 0.0
         self._cmd_lock = threading.Lock()
@@ -156,6 +168,7 @@ class URProgramLink:
 
     def _link(self, up: bool, detail: str) -> None:
         self._next_beat = 0.0
+        self._losses += not up
         if self._on_link is not None:
             self._on_link(up, detail)
 
@@ -175,11 +188,14 @@ class URProgramLink:
         """Send one command, wait until the program took it; returns its sequence number.
 
         ``on_seq(seq)`` runs just before sending, so a caller can watch for the command's
-        effects from the very first state package that shows them.
+        effects from the very first state package that shows them. A link lost before the
+        program took the command raises :class:`CommandLinkLost` at once (the link's
+        ``link_lost`` condition is published first).
         """
         with self._cmd_lock:
             self._seq = max(self._seq, int(self.state()[prog.OUT_ACK])) + 1
             seq = self._seq
+            losses = self._losses
             if on_seq is not None:
                 on_seq(seq)
             values: dict[str, Any] = {prog.CMD_SEQ: seq, prog.CMD_KIND: kind}
@@ -187,13 +203,19 @@ class URProgramLink:
             values[prog.DURATION] = float(duration)
             self.client.send(0, values)
             try:
-                state = self.client.wait_for(lambda v: v[prog.OUT_ACK] == seq, self.timeout)
+                state = self.client.wait_for(
+                    lambda v: v[prog.OUT_ACK] == seq or self._losses != losses, self.timeout
+                )
             except TimeoutError:
                 raise DeviceError(
                     f"{self.host}: the program did not take command {seq} within "
                     f"{self.timeout} s (safety: {self.safety().value}; a safety stop pauses "
                     "the program; is errloop_rtde.urscript playing?)"
                 ) from None
+            if state[prog.OUT_ACK] != seq:
+                raise CommandLinkLost(
+                    f"{self.host}: the RTDE link was lost before the program took command {seq}"
+                )
         if state[prog.OUT_STATUS] == prog.Status.REJECTED:
             safety = safety_from_bits(state["safety_status_bits"])
             raise CommandRejected(
@@ -302,6 +324,8 @@ class UR5RTDE(Manipulator):
         self._onset_seen = False
         self._safety = SafetyState.NORMAL
         self._watchdog_stopped = False  # the program reports its heartbeat watchdog tripped
+        #: the link was lost: the program may still run a move this side gave up on
+        self._stale_move = False
         self._arrived = threading.Event()
         self._arrived.set()
         self._lock = threading.Lock()
@@ -380,6 +404,9 @@ class UR5RTDE(Manipulator):
     def _move(self, q: np.ndarray, cell: Cell | None, trial: int) -> None:
         if not self._arrived.is_set():
             raise DeviceError(f"{self.name}: move commanded while still moving")
+        if self._stale_move:  # a move left running across a link loss would refuse this one
+            self.link.command(prog.Command.STOP)
+            self._stale_move = False
         q0 = np.asarray(self.link.state()["actual_q"])
         duration = self.space.move_duration(q0, q, self.move_duration)
         if duration > self.move_duration:  # limit-bound: margin for actual vs commanded q
@@ -490,7 +517,7 @@ class UR5RTDE(Manipulator):
 
     def _on_link(self, up: bool, detail: str) -> None:
         self.clock_map.reset()
-        self.context.bus.publish(
+        self.context.bus.publish(  # first: whoever waits for the arrival finds it paused
             DeviceCondition(
                 t=self.context.clock.now(),
                 device=self.name,
@@ -498,6 +525,13 @@ class UR5RTDE(Manipulator):
                 detail=detail,
             )
         )
+        if not up:  # the pending move's end will not be seen: it is over for this side
+            with self._lock:
+                if self._pending is not None:
+                    self._stale_move = True
+                self._pending = None
+                self._cell = None
+            self._arrived.set()
 
 
 class RTDERobotBackend(RobotBackend):

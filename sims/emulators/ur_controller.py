@@ -476,8 +476,10 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
                 for key in list(sel.get_map().values()):  # retry queued output, forget dropped
                     conn = key.data
                     if isinstance(conn, ClientConn):
-                        if conn.closed:
+                        if conn.closed:  # its send failed: the client is gone
                             unregister(sel, key.fileobj)
+                            with self._lock:  # its input registers are free for a reconnect
+                                self._drop(conn, None)
                         elif conn.pending:
                             self._send(conn, b"")
         finally:

@@ -31,10 +31,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import select
 import signal
 import subprocess
-import sys
 import threading
 import uuid
 from collections.abc import Callable
@@ -53,6 +51,7 @@ from errloop.sims.emulators.cuff_controller import CuffController
 from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
 from errloop.sims.emulators.robot_server_process import robot_server_process
 from errloop.sims.emulators.udp_proxy import LossyUDPProxy
+from errloop.sims.emulators.ur_sim_process import ur_sim_process
 from errloop.sims.rehearsal.fault_spec import LOSS_KIND, FaultSpecError, ScheduledFault
 from errloop.sims.rehearsal.memory_lab import MemoryLab
 from errloop.sims.rehearsal.person_outlet import PersonOutlet
@@ -75,15 +74,6 @@ def _with(url: DeviceURL, netloc_path: str, params: dict[str, str]) -> str:
 def _sites(url: DeviceURL) -> tuple[str, ...]:
     text = url.params.get("sites", "")
     return tuple(s.strip() for s in text.split(",") if s.strip()) or DEFAULT_SITES
-
-
-def _first_line(proc: subprocess.Popen, timeout: float, what: str) -> str:
-    """The process's first line of output within ``timeout`` (it says where it listens)."""
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], timeout)
-    if not ready:
-        raise RuntimeError(f"{what} did not start within {timeout:g} s")
-    return proc.stdout.readline()
 
 
 class LabEmulators:
@@ -217,32 +207,10 @@ class LabEmulators:
         return _with(url, f"{address[0]}:{address[1]}", dict(url.params))
 
     def _start_ur5_rtde(self, url: DeviceURL) -> str:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "errloop.cli", "ur-sim", "--host", "127.0.0.1", "--port", "0",
-             *(arg for name in ("dashboard", "primary", "secondary", "realtime")
-               for arg in (f"--{name}-port", "0"))],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        self.robot_process = proc
-        self._stack.callback(self._end_process, proc)
-        line = _first_line(proc, _START_TIMEOUT_S, "the simulated UR controller")
-        if not line.startswith("RTDE on "):
-            raise RuntimeError(f"the simulated UR controller did not start: {line!r}")
-        rtde, dashboard = (part.split(" on ")[1].rsplit(":", 1)[1]
-                           for part in line.split(", ")[:2])
-        params = dict(url.params, dashboard_port=dashboard)
-        return _with(url, f"127.0.0.1:{rtde}", params)
-
-    @staticmethod
-    def _end_process(proc: subprocess.Popen) -> None:
-        if proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(proc.pid, signal.SIGCONT)  # a stalled process cannot end
-            proc.terminate()
-        try:
-            proc.communicate(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate(timeout=10.0)
+        controller = self._stack.enter_context(ur_sim_process(timeout=_START_TIMEOUT_S))
+        self.robot_process = controller.process
+        params = dict(url.params, dashboard_port=str(controller.dashboard_port))
+        return _with(url, f"127.0.0.1:{controller.rtde_port}", params)
 
     def _controller(self, url: DeviceURL) -> CuffController:
         return CuffController(WallClock(), sites=_sites(url))
