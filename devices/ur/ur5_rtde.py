@@ -66,6 +66,7 @@ OUTPUTS = (
     prog.OUT_ACK,
     prog.OUT_DONE,
     prog.OUT_STATUS,
+    prog.HEARTBEAT,  # the beat the controller holds: tells when the program hears this side
 )
 COMMAND_INPUTS = (prog.CMD_SEQ, prog.CMD_KIND, *prog.TARGET, prog.DURATION)
 #: Heartbeats per second; a few per watchdog period so one late packet does not trip it.
@@ -129,6 +130,11 @@ class URProgramLink:
         self._losses = 0  # link losses so far: a command in flight across one is lost
         self._beat = 0
         self._next_beat = 0.0
+        self._first_beat: int | None = None  # the first beat sent on this connection
+        self._beat_held = False  # the previous package held a beat of this connection
+        #: the program has heard this connection's heartbeat for a whole cycle and is not
+        #: watchdog-stopped: a command sent now is not refused for a stale watchdog trip
+        self.heard = False
         self._cmd_lock = threading.Lock()
         self.client = RTDEClient(
             host,
@@ -151,14 +157,26 @@ class URProgramLink:
                 f"{self.host}: no program is playing (runtime_state {state['runtime_state']}); "
                 "load and play errloop_rtde.urscript on the controller first"
             )
+        try:
+            self.client.wait_for(lambda v: self.heard, self.timeout)
+        except TimeoutError:
+            self.client.close()
+            raise DeviceError(
+                f"{self.host}: the program did not hear the heartbeat within {self.timeout} s "
+                f"({prog.HEARTBEAT} = {self.client.latest()[0][prog.HEARTBEAT]}); is "
+                "errloop_rtde.urscript the program playing?"
+            ) from None
 
     def close(self) -> None:
         self.client.close()
 
     def _state(self, values: dict[str, Any], t: float) -> None:
+        self._hears(values)
         if self.heartbeat and t >= self._next_beat and self.client.connected:
             self._next_beat = t + 1.0 / HEARTBEAT_HZ
             self._beat = (self._beat + 1) % 2**31
+            if self._first_beat is None:
+                self._first_beat = self._beat
             try:
                 self.client.send(1, {prog.HEARTBEAT: self._beat})
             except RTDEError:
@@ -166,9 +184,19 @@ class URProgramLink:
         if self._on_state is not None:
             self._on_state(values, t)
 
+    def _hears(self, values: dict[str, Any]) -> None:
+        """Track :attr:`heard`: a beat of this connection held over two packages means the
+        program's watchdog has seen it change (and cleared a trip of the silent spell)."""
+        first, beat = self._first_beat, int(values[prog.HEARTBEAT])
+        held = first is not None and (beat - first) % 2**31 <= (self._beat - first) % 2**31
+        if held and self._beat_held and values[prog.OUT_STATUS] != prog.Status.WATCHDOG_STOPPED:
+            self.heard = True
+        self._beat_held = held
+
     def _link(self, up: bool, detail: str) -> None:
         self._next_beat = 0.0
         self._losses += not up
+        self._first_beat, self._beat_held, self.heard = None, False, False
         if self._on_link is not None:
             self._on_link(up, detail)
 
@@ -326,6 +354,7 @@ class UR5RTDE(Manipulator):
         self._watchdog_stopped = False  # the program reports its heartbeat watchdog tripped
         #: the link was lost: the program may still run a move this side gave up on
         self._stale_move = False
+        self._restoring: str | None = None  # the link is back, the program not heard yet
         self._arrived = threading.Event()
         self._arrived.set()
         self._lock = threading.Lock()
@@ -461,6 +490,12 @@ class UR5RTDE(Manipulator):
     def _on_state(self, values: dict[str, Any], t: float) -> None:
         self.clock_map.add_arrival(values["timestamp"], t)
         bus = self.context.bus
+        if self._restoring is not None:  # the link is back once the program hears it again
+            if not self.link.heard:
+                return
+            detail, self._restoring = self._restoring, None
+            self._watchdog_stopped = False  # heard implies not watchdog-stopped
+            self._publish_link(True, detail)
         safety = safety_from_bits(values["safety_status_bits"])
         if safety is not self._safety:
             self._safety = safety
@@ -517,7 +552,20 @@ class UR5RTDE(Manipulator):
 
     def _on_link(self, up: bool, detail: str) -> None:
         self.clock_map.reset()
-        self.context.bus.publish(  # first: whoever waits for the arrival finds it paused
+        if up:  # reported restored from the first package the program has heard us by:
+            self._restoring = detail  # its watchdog tripped meanwhile refuses a move before
+            return
+        self._restoring = None
+        self._publish_link(False, detail)  # first: whoever waits for the arrival finds it paused
+        with self._lock:  # the pending move's end will not be seen: it is over for this side
+            if self._pending is not None:
+                self._stale_move = True
+            self._pending = None
+            self._cell = None
+        self._arrived.set()
+
+    def _publish_link(self, up: bool, detail: str) -> None:
+        self.context.bus.publish(
             DeviceCondition(
                 t=self.context.clock.now(),
                 device=self.name,
@@ -525,13 +573,6 @@ class UR5RTDE(Manipulator):
                 detail=detail,
             )
         )
-        if not up:  # the pending move's end will not be seen: it is over for this side
-            with self._lock:
-                if self._pending is not None:
-                    self._stale_move = True
-                self._pending = None
-                self._cell = None
-            self._arrived.set()
 
 
 class RTDERobotBackend(RobotBackend):
