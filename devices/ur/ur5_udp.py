@@ -480,6 +480,16 @@ class UR5UDPManipulator(Manipulator):
                     )
                 )
             self._arrived.set()
+        elif not state.moving:
+            # the server ended the move short of its target with its arm in a normal safety
+            # state: its watchdog stopped it and heard us again between two STATEs this side
+            # received (the STATEs saying so were lost) — the same fault, reported late
+            for condition, detail in ((Condition.LINK_LOST, "the robot server's watchdog "
+                                       "stopped the arm (seen from the move's end)"),
+                                      (Condition.OK, "the robot server heard us again")):
+                bus.publish(DeviceCondition(t=t, device=self.name, condition=condition,
+                                            detail=detail))
+            self._abort_move()
 
     def _abort_move(self) -> None:
         self._move = None
@@ -539,8 +549,8 @@ class UR5UDPManipulator(Manipulator):
 
     def stop(self) -> None:
         self._check()
+        self._abort_move()  # first: the STOP's own effect must not read as a fault
         self._request(MsgType.STOP)
-        self._abort_move()
 
     def rearm(self) -> None:
         self._check()

@@ -3,6 +3,8 @@ against the controller firmware, all over the in-memory network at a lab's addre
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 
 from errloop.core.robot.task_space import session_cells
@@ -30,8 +32,10 @@ KEY = "lab-shared-secret"
 CELLS = [(1, 0), (2, 0), (2, 1), (1, 1), (0, 1), (0, 0)]
 
 
-def robot_session(loss: float = 0.0, stall: float | None = None):
-    """Moves through ur5+udp://192.168.1.10 served in memory; (events, server, driver)."""
+@contextlib.contextmanager
+def robot_link(loss: float = 0.0):
+    """ur5+udp://192.168.1.10 served in memory, inside a participant of a virtual clock:
+    (clock, event log, server, opened driver)."""
     clock, bus = VirtualClock(), EventBus()
     log = EventLog(bus)
     with clock.participant():
@@ -45,20 +49,26 @@ def robot_session(loss: float = 0.0, stall: float | None = None):
                                "&move_s=0.3", DeviceContext(clock, bus, network=net))
         driver.open(3.0)
         try:
-            for trial, cell in enumerate(CELLS, start=1):
-                driver.move_to_cell(cell, trial)
-                if stall is not None and trial == 3:
-                    server.stall(stall)  # the server process freezes, then carries on
-                arrived = driver.wait_until_arrived(5.0)
-                assert arrived or stall is not None, cell
-                if not arrived:
-                    clock.sleep(0.5)
-                    driver.rearm()
-                    driver.move_to_cell(cell, trial)
-                    assert driver.wait_until_arrived(5.0), cell
+            yield clock, log, server, driver
         finally:
             driver.close()
             server.close()
+
+
+def robot_session(loss: float = 0.0, stall: float | None = None):
+    """Moves through the in-memory robot link; (events, server, driver)."""
+    with robot_link(loss) as (clock, log, server, driver):
+        for trial, cell in enumerate(CELLS, start=1):
+            driver.move_to_cell(cell, trial)
+            if stall is not None and trial == 3:
+                server.stall(stall)  # the server process freezes, then carries on
+            arrived = driver.wait_until_arrived(5.0)
+            assert arrived or stall is not None, cell
+            if not arrived:
+                clock.sleep(0.5)
+                driver.rearm()
+                driver.move_to_cell(cell, trial)
+                assert driver.wait_until_arrived(5.0), cell
     return log.events, server, driver
 
 
@@ -86,6 +96,22 @@ def test_a_stalled_server_is_link_lost_then_restored():
     conditions = [e.condition for e in events if isinstance(e, DeviceCondition)]
     assert "link_lost" in conditions and conditions[-1] == "ok"
     assert [e.cell for e in events if isinstance(e, ArrivalEvent)][-1] == CELLS[-1]
+
+
+def test_a_watchdog_stop_none_of_whose_states_arrived_is_still_reported():
+    """The server's watchdog stops the arm and hears the driver again between two of the
+    STATEs that reach the driver (the ones showing it were lost): the move's end without an
+    arrival tells the driver, which reports the fault (the session pauses and moves again)."""
+    with robot_link() as (clock, log, server, driver):
+        driver.move_to_cell((1, 0), 1)
+        clock.sleep(0.1)
+        server.backend.stop()  # the watchdog's stop, and its recovery, unseen
+        server._cancel_move()
+        assert not driver.wait_until_arrived(5.0)
+        conditions = [e.condition for e in log.of_type(DeviceCondition)]
+        assert conditions == ["link_lost", "ok"]
+        driver.move_to_cell((1, 0), 1)
+        assert driver.wait_until_arrived(5.0) and driver.state().cell == (1, 0)
 
 
 def test_a_real_network_driver_refuses_virtual_time():
