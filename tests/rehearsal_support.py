@@ -14,10 +14,12 @@ QUICK = {"inter_move_s = 2.5": "inter_move_s = 0.5", "move_duration_s = 1.0":
          "move_duration_s = 0.3", "vibration_s = 1.0": "vibration_s = 0.3"}
 
 
-def quick_lab_config(lab: str, tmp_path: Path) -> Path:
-    """configs/lab-LAB.toml with shorter pauses and moves, a unique name, output in tmp."""
+def quick_lab_config(lab: str, tmp_path: Path, *, quick: bool = True) -> Path:
+    """configs/lab-LAB.toml with shorter pauses and moves (unless not ``quick``: the lab's
+    own pace), a unique name, output in tmp."""
     text = (ROOT / "configs" / f"lab-{lab}.toml").read_text()
-    for old, new in {**QUICK, f'name = "lab-{lab}"': f'name = "lab-{lab}-{uuid.uuid4().hex[:8]}"',
+    for old, new in {**(QUICK if quick else {}),
+                     f'name = "lab-{lab}"': f'name = "lab-{lab}-{uuid.uuid4().hex[:8]}"',
                      'output_dir = "runs"': f'output_dir = "{tmp_path / "runs"}"'}.items():
         assert old in text, old
         text = text.replace(old, new)

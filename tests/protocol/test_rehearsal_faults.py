@@ -33,8 +33,8 @@ def paused_and_resumed_after(events: list[dict], after: float) -> None:
     assert any(p == "control.running" for _, p in phases[paused:])
 
 
-def run(lab: str, spec: str, tmp_path) -> tuple[dict, list[dict], float]:
-    config = with_trials(load_config(quick_lab_config(lab, tmp_path)), TRIALS)
+def run(lab: str, spec: str, tmp_path, quick: bool = True) -> tuple[dict, list[dict], float]:
+    config = with_trials(load_config(quick_lab_config(lab, tmp_path, quick=quick)), TRIALS)
     result = rehearse(config, realtime=True, run_dir=tmp_path / "run",
                       faults=parse_faults(spec))
     summary = json.loads((result.run_dir / "summary.json").read_text())
@@ -68,8 +68,12 @@ def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes
     assert cuffs["transport_reopens"] >= 1
 
 
-def test_a_stalled_ur_controller_and_unplugged_can_cuffs_are_survived(tmp_path):
-    summary, events, start = run("rtde", "robot-stall@4s:0.8s,cuffs-unplug@12s:2s", tmp_path)
+@pytest.mark.parametrize("pace,spec", [
+    ("quick", "robot-stall@4s:0.8s,cuffs-unplug@12s:2s"),
+    ("lab", "robot-stall@15s:0.8s,cuffs-unplug@30s:2s"),  # configs/lab-rtde.toml as shipped
+])
+def test_a_stalled_ur_controller_and_unplugged_can_cuffs_are_survived(pace, spec, tmp_path):
+    summary, events, start = run("rtde", spec, tmp_path, quick=pace == "quick")
     fired = {f["fault"].split("@")[0]: f for f in summary["rehearsal"]["faults"]}
     assert set(fired) == {"robot-stall", "cuffs-unplug"}
     stall = start + fired["robot-stall"]["started_s"]
