@@ -2,9 +2,10 @@
 
 :func:`rehearse` starts :class:`~errloop.sims.rehearsal.lab.LabEmulators` for the config,
 runs the ordinary session (:func:`~errloop.protocol.session.run_session`) with the drivers
-pointed at them, fires the ``--faults`` at their session times on the emulators' side
-(the session's fault policy must then cope, as it would on the day) and adds what the
-rehearsal did to ``summary.json`` under ``rehearsal``.
+pointed at them, fires the ``--faults`` at their session times on the emulators' side — on
+the wall clock or in virtual time, as the session runs — (the session's fault policy must
+then cope, as it would on the day) and adds what the rehearsal did to ``summary.json``
+under ``rehearsal``.
 """
 
 from __future__ import annotations
@@ -13,13 +14,13 @@ import dataclasses
 import json
 import logging
 import tempfile
-import threading
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from errloop.core.recording.session_recording import write_json_atomic
-from errloop.core.runtime.clock import Clock
+from errloop.core.runtime.clock import Clock, ClockEvent, Task
 from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import PhaseChanged
 from errloop.protocol.control import SessionControl
@@ -30,6 +31,7 @@ from errloop.sims.rehearsal.lab import LabEmulators
 __all__ = ["FaultSchedule", "rehearse", "with_trials"]
 
 log = logging.getLogger("errloop.rehearse")
+_END_TIMEOUT_S = 15.0  # a fault under way ends at once when told; this bounds the wait
 
 
 def with_trials(config: SessionConfig, trials: int) -> SessionConfig:
@@ -43,62 +45,73 @@ def with_trials(config: SessionConfig, trials: int) -> SessionConfig:
 
 class FaultSchedule:
     """Fires the timed faults on the emulators at session times (from the training's
-    start), each on its own thread so that a long one never delays the next."""
+    start), each as a task of the session clock so that a long one never delays the next.
+
+    The clock decides how: on the wall clock each task is a thread waiting in real time
+    while the emulator processes run; in virtual time a participant of the virtual clock,
+    so a fault lands at exactly its session time and a seed gives the same rehearsal.
+    The schedule ends with the session (:meth:`LabEmulators.on_session_end`) or at
+    :meth:`close`; a fault under way then ends early.
+    """
 
     def __init__(self, faults: list[ScheduledFault], lab: LabEmulators) -> None:
         self.faults = [f for f in faults if f.kind != LOSS_KIND]
         self.lab = lab
         self.fired: list[dict[str, Any]] = []
-        self._ending = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._errors: list[BaseException] = []
-        self._lock = threading.Lock()
+        self._tasks: list[Task] = []
         self._clock: Clock | None = None
+        self._ending: ClockEvent | None = None
         self._unsubscribe: Callable[[], None] | None = None
 
     def attach(self, control: SessionControl) -> None:
         """Start the schedule when the session's training starts (its session time 0)."""
-        self._clock = control.clock
+        clock = self._clock = control.clock
+        self._ending = clock.new_event()
 
         def on_phase(event: PhaseChanged) -> None:
-            if event.phase == "training" and not self._threads:
+            if event.phase == "training" and not self._tasks and self.faults:
+                self.lab.on_session_end(self._end)
                 for fault in self.faults:
-                    thread = threading.Thread(target=self._fire, args=(fault, event.t),
-                                              name=f"rehearsal-{fault.kind}", daemon=True)
-                    self._threads.append(thread)
-                    thread.start()
+                    self._tasks.append(clock.spawn(partial(self._fire, fault, event.t),
+                                                   f"rehearsal-{fault.kind}"))
 
         self._unsubscribe = control.bus.subscribe(PhaseChanged, on_phase)
 
     def _fire(self, fault: ScheduledFault, t0: float) -> None:
-        clock = self._clock
-        assert clock is not None
-        try:
-            # the emulators run on the wall clock: the wait is real time, measured on the
-            # session clock so the fault lands at its session time
-            if self._ending.wait(max(0.0, t0 + fault.at_s - clock.now())):
-                return
-            started = clock.now() - t0
-            log.info("rehearsal: %s at session time %.1f s", fault.describe(), started)
-            action = {"robot-stall": self.lab.stall_robot, "lsl-restart": self.lab.restart_eeg,
-                      "cuffs-unplug": self.lab.unplug_cuffs}[fault.kind]
-            action(fault.length_s, self._ending)
-            with self._lock:
-                self.fired.append({"fault": fault.describe(), "started_s": round(started, 3),
-                                   "ended_s": round(clock.now() - t0, 3)})
-        except BaseException as exc:  # noqa: BLE001 - re-raised by close()
-            self._errors.append(exc)
+        clock, ending = self._clock, self._ending
+        assert clock is not None and ending is not None
+        if clock.wait(ending, max(0.0, t0 + fault.at_s - clock.now())):
+            return
+        started = clock.now() - t0
+        log.info("rehearsal: %s at session time %.1f s", fault.describe(), started)
+        action = {"robot-stall": self.lab.stall_robot, "lsl-restart": self.lab.restart_eeg,
+                  "cuffs-unplug": self.lab.unplug_cuffs}[fault.kind]
+        action(fault.length_s, partial(clock.wait, ending))
+        self.fired.append({"fault": fault.describe(), "started_s": round(started, 3),
+                           "ended_s": round(clock.now() - t0, 3)})
+
+    def _end(self) -> None:
+        """End what is still waiting or under way, and wait for it (on the session clock)."""
+        clock, ending = self._clock, self._ending
+        assert clock is not None and ending is not None
+        ending.set()
+        for task in self._tasks:
+            if not task.done:
+                clock.wait(task.done_event, _END_TIMEOUT_S)
 
     def close(self) -> None:
-        """End what is still waiting; a fault that failed on the emulator side is raised."""
-        self._ending.set()
+        """End the schedule; a fault that failed on the emulator side, or hung, is raised."""
         if self._unsubscribe is not None:
             self._unsubscribe()
-        for thread in self._threads:
-            thread.join(timeout=15.0)
-        if self._errors:
-            raise RuntimeError(f"a rehearsal fault failed: {self._errors[0]!r}") from \
-                self._errors[0]
+        if self._clock is None:
+            return
+        self._end()
+        for task in self._tasks:
+            if not task.done:
+                raise RuntimeError(f"the rehearsal's {task.name} did not end within "
+                                   f"{_END_TIMEOUT_S:g} s")
+            if task.error is not None:
+                raise RuntimeError(f"a rehearsal fault failed: {task.error!r}") from task.error
 
 
 def _folds_note(config: SessionConfig, run_dir: Path) -> dict[str, Any] | None:

@@ -17,9 +17,9 @@ __all__ = ["FAULT_KINDS", "FaultSpecError", "ScheduledFault", "parse_faults"]
 
 #: Timed fault kinds -> (what each does on the emulator's side, default length in s).
 FAULT_KINDS: dict[str, tuple[str, float]] = {
-    "robot-stall": ("freeze the robot's controller (SIGSTOP, then SIGCONT)", 0.8),
+    "robot-stall": ("freeze the robot's controller (as SIGSTOP, then SIGCONT)", 0.8),
     "lsl-restart": ("take the EEG outlet away and publish it again", 1.0),
-    "cuffs-unplug": ("unplug the cuff controller (the pty or the CAN node goes away)", 2.0),
+    "cuffs-unplug": ("unplug the cuff controller (its serial line or CAN node goes away)", 2.0),
 }
 LOSS_KIND = "udp-loss"
 _UNITS = {"ms": 1e-3, "s": 1.0, "": 1.0, "min": 60.0}

@@ -22,8 +22,14 @@ lab's own ``ur5+udp://``, ``serial://`` and ``can://`` drivers, URLs as written,
 session's in-memory network (:attr:`network`, :class:`~errloop.sims.rehearsal.memory_lab.MemoryLab`:
 the robot server and the cuff firmware at the lab's addresses); ``lsl://``, ``ur5+rtde://``
 and cameras get their ``sim://`` twin with the same montage, rate and frame size (in-process
-simulated devices, which bypass their drivers). Faults need the wire emulators:
-:meth:`check_faults` refuses them in virtual time.
+simulated devices, which bypass their drivers).
+
+The faults act on whichever emulators run: on the wall clock on the processes, the pty, the
+CAN bus and LSL (SIGSTOP/SIGCONT, unplug, outlet restart, a lossy proxy); in virtual time on
+the in-memory lab (the robot server's endpoint frozen, the board's line or CAN node gone,
+datagrams dropped). A fault on a device that runs as its ``sim://`` twin in virtual time
+(``lsl-restart``, a ``robot-stall`` on ``ur5+rtde://``) needs the wall clock:
+:meth:`check_faults` refuses it, saying so.
 """
 
 from __future__ import annotations
@@ -33,9 +39,8 @@ import dataclasses
 import os
 import signal
 import subprocess
-import threading
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from urllib.parse import urlencode
 
@@ -95,7 +100,7 @@ class LabEmulators:
                         dataclasses.asdict(config.devices).items() if raw}
         for kind, url in self._parsed.items():
             self._check_scheme(kind, url)
-        self._memory = MemoryLab(config, self._parsed)
+        self._memory = MemoryLab(config, self._parsed, udp_loss=udp_loss)
 
     @property
     def network(self) -> Callable[[Clock], Network] | None:
@@ -127,21 +132,23 @@ class LabEmulators:
         return url.scheme if url is not None else ""
 
     def check_faults(self, faults: list[ScheduledFault]) -> None:
-        """Each fault needs the device it acts on, and the wire emulators to act through."""
+        """Each fault needs the device it acts on, and an emulator of it to act on: in
+        virtual time only the in-memory lab's devices have one."""
         needs = {"robot-stall": ("manipulator", ("ur5+udp", "ur5+rtde")),
                  "lsl-restart": ("amplifier", ("lsl",)),
                  "cuffs-unplug": ("vibrotactile", ("serial", "can")),
                  LOSS_KIND: ("manipulator", ("ur5+udp",))}
         for fault in faults:
-            if not self.realtime:
-                raise FaultSpecError(f"--faults item {fault.describe()!r}: faults act on the "
-                                     "wire emulators; rehearse with --realtime")
             kind, schemes = needs[fault.kind]
             if self.scheme(kind) not in schemes:
                 wanted = " or ".join(f"{s}://" for s in schemes)
                 have = self._parsed[kind].raw if kind in self._parsed else "none"
                 raise FaultSpecError(f"--faults item {fault.describe()!r}: needs a {wanted} "
                                      f"{kind} in [devices] (have {have!r})")
+            if not self.realtime and not self._memory.drives(kind):
+                raise FaultSpecError(f"--faults item {fault.describe()!r}: the "
+                                     f"{self.scheme(kind)}:// {kind} runs as its sim:// twin "
+                                     "in virtual time; add --realtime")
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -253,23 +260,40 @@ class LabEmulators:
 
     # --------------------------------------------------------------------------- faults
 
-    def stall_robot(self, length_s: float, wait: threading.Event) -> None:
-        """Freeze the robot's controller process for ``length_s`` (SIGSTOP, SIGCONT)."""
+    def on_session_end(self, stop: Callable[[], None]) -> None:
+        """Run ``stop`` as the session ends, however it ends, while the emulators still run:
+        in virtual time when the session closes the in-memory network, on the session
+        clock (call it after the session opened its devices: the network's close hooks run
+        last first). On the wall clock the caller stops what it started after the session."""
+        if not self.realtime and self._memory.net is not None:
+            self._memory.net.on_close(stop)
+
+    def stall_robot(self, length_s: float, hold: Callable[[float], object]) -> None:
+        """Freeze the robot's controller while ``hold(length_s)`` waits: its process
+        (SIGSTOP, SIGCONT) on the wall clock, the in-memory server in virtual time."""
+        stopped = self._memory.robot_stopped() if not self.realtime else self._process_stopped()
+        with stopped:
+            hold(length_s)
+
+    @contextlib.contextmanager
+    def _process_stopped(self) -> Iterator[None]:
         assert self.robot_process is not None
         os.kill(self.robot_process.pid, signal.SIGSTOP)
         try:
-            wait.wait(length_s)
+            yield
         finally:
             os.kill(self.robot_process.pid, signal.SIGCONT)
 
-    def restart_eeg(self, length_s: float, wait: threading.Event) -> None:
+    def restart_eeg(self, length_s: float, hold: Callable[[float], object]) -> None:
         assert self.eeg is not None
         self.eeg.restart(length_s)
 
-    def unplug_cuffs(self, length_s: float, wait: threading.Event) -> None:
-        assert self.cuffs is not None
-        self.cuffs.disconnect()
+    def unplug_cuffs(self, length_s: float, hold: Callable[[float], object]) -> None:
+        """The cuff controller's pty, CAN node or in-memory line goes away and comes back."""
+        cuffs = self.cuffs if self.realtime else self._memory.cuffs
+        assert cuffs is not None
+        cuffs.disconnect()
         try:
-            wait.wait(length_s)
+            hold(length_s)
         finally:
-            self.cuffs.reconnect()
+            cuffs.reconnect()

@@ -5,9 +5,16 @@ on the session clock in which the robot server (for ``ur5+udp://``, on the kinem
 the cuff board's firmware logic (for ``serial://`` and ``can://``) are served at the lab's own
 addresses. The lab's URLs stay as written, so the real drivers run with the lab's link
 settings (key, timeouts, retries) in virtual time.
+
+The faults of a rehearsal act on these emulators as on their processes on the wall clock:
+:meth:`MemoryLab.robot_stopped` freezes the robot server's endpoint (a SIGSTOPped process),
+:attr:`MemoryLab.cuffs` is the board to unplug, and ``udp_loss`` makes the network drop
+that share of datagrams (seeded by the session seed).
 """
 
 from __future__ import annotations
+
+import contextlib
 
 from errloop.core.robot.task_space import TaskSpace, session_cells
 from errloop.core.runtime.clock import Clock
@@ -18,7 +25,11 @@ from errloop.devices.ur.robot_server import RobotServer
 from errloop.devices.url import DeviceURL
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
 from errloop.sims.emulators.cuff_controller import CuffController
-from errloop.sims.emulators.cuff_emulator import MemoryCanCuffEmulator, MemorySerialCuffEmulator
+from errloop.sims.emulators.cuff_emulator import (
+    CuffEmulator,
+    MemoryCanCuffEmulator,
+    MemorySerialCuffEmulator,
+)
 
 __all__ = ["IN_MEMORY", "MemoryLab"]
 
@@ -33,20 +44,31 @@ class MemoryLab:
     """Call :meth:`network` with the session clock: the emulators start on first use and
     stop when the session closes the network."""
 
-    def __init__(self, config: SessionConfig, urls: dict[str, DeviceURL]) -> None:
-        self.config = config
+    def __init__(self, config: SessionConfig, urls: dict[str, DeviceURL],
+                 udp_loss: float = 0.0) -> None:
+        self.config, self.udp_loss = config, udp_loss
         self.urls = {kind: url for kind, url in urls.items()
                      if url.scheme in IN_MEMORY.get(kind, ())}
+        self.net: MemoryNetwork | None = None  # the session's, once it asked for it
         self.server: RobotServer | None = None
+        self.cuffs: CuffEmulator | None = None
 
     def drives(self, kind: str) -> bool:
         """Whether the lab's own driver of ``kind`` runs over the in-memory network."""
         return kind in self.urls
 
     def network(self, clock: Clock) -> MemoryNetwork:
-        net = MemoryNetwork(clock, latency_s=LATENCY_S, seed=self.config.session.seed)
+        net = self.net = MemoryNetwork(clock, latency_s=LATENCY_S, loss=self.udp_loss,
+                                       seed=self.config.session.seed)
         net.on_first_use(lambda: self._start(clock, net))
         return net
+
+    def robot_stopped(self) -> contextlib.AbstractContextManager[None]:
+        """For the ``with`` block the robot server neither reads nor sends, as its
+        process would under SIGSTOP; what the driver sends meanwhile waits for it."""
+        if self.net is None or self.server is None:
+            raise RuntimeError("the in-memory robot server is not running")
+        return self.net.frozen(self.server.address)
 
     def _start(self, clock: Clock, net: MemoryNetwork) -> None:
         arm = self.urls.get("manipulator")
@@ -72,4 +94,5 @@ class MemoryLab:
                                               node=cuffs.param("node", int, 1),
                                               interface=cuffs.host)
             board.start()
+            self.cuffs = board
             net.on_close(board.close)

@@ -1,5 +1,6 @@
-"""``errloop rehearse``: the shipped lab configs parse and rehearse; bad faults are one line,
-exit 2, before anything starts."""
+"""``errloop rehearse``: the shipped lab configs parse and rehearse (with a fault, in virtual
+time); bad faults, and faults that need the wall clock in virtual time, are one line, exit 2,
+before anything starts."""
 
 from __future__ import annotations
 
@@ -9,7 +10,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from rehearsal_support import ROOT, assert_complete, quick_lab_config
+from rehearsal_support import (
+    ROOT,
+    assert_complete,
+    lost_then_ok,
+    paused_and_resumed_after,
+    quick_lab_config,
+)
 
 from errloop.core.runtime.config import load_config
 from errloop.devices.registry import resolve
@@ -56,17 +63,26 @@ def test_a_fault_the_config_has_no_device_for_is_refused(tmp_path):
     assert "needs a ur5+udp:// manipulator" in r.stderr and len(r.stderr.splitlines()) == 1
 
 
-def test_faults_need_the_wall_clock(tmp_path):
-    config = quick_lab_config("udp", tmp_path)
-    r = errloop("rehearse", str(config), "--faults", "robot-stall@5s", cwd=tmp_path)
-    assert r.returncode == 2 and "--realtime" in r.stderr, r.stderr
+@pytest.mark.parametrize(("lab", "spec", "device"), [
+    ("udp", "robot-stall@5s,lsl-restart@40s", "'lsl-restart@40s:1s': the lsl:// amplifier"),
+    ("rtde", "robot-stall@5s", "'robot-stall@5s:0.8s': the ur5+rtde:// manipulator"),
+])
+def test_faults_on_a_sim_twin_of_virtual_time_need_the_wall_clock(tmp_path, lab, spec, device):
+    config = quick_lab_config(lab, tmp_path)
+    r = errloop("rehearse", str(config), "--faults", spec, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"errloop rehearse: --faults item {device} runs as its sim:// twin in virtual time; "
+        "add --realtime"]
+    assert not (tmp_path / "runs").exists()
 
 
-def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_the_can_cuffs_in_memory(tmp_path):
+def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_unplugs_the_can_cuffs_in_memory(
+        tmp_path):
     config = quick_lab_config("rtde", tmp_path)
     out = tmp_path / "run"
     r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
-                cwd=tmp_path)
+                "--faults", "cuffs-unplug@6s:2s", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rehearsal"]["clock"] == "virtual"
@@ -80,7 +96,15 @@ def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_the_can_cuffs_in_memory
                                 folds["trials"] - folds["errors"])
     if folds["used"] < folds["configured"]:
         assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
-    assert_complete(out, TRIALS)
+    # the unplug, at exactly its session time: the CAN node gone, the session paused, back
+    assert summary["rehearsal"]["faults"] == [
+        {"fault": "cuffs-unplug@6s:2s", "started_s": 6.0, "ended_s": 8.0}]
+    assert "fault cuffs-unplug@6s:2s at 6.0 s" in r.stdout
+    events = assert_complete(out, TRIALS)
+    start = next(e["t"] for e in events if e["type"] == "PhaseChanged"
+                 and e["phase"] == "training")
+    assert lost_then_ok(events, "cuffs:", start + 6.0)[0] != "ok"
+    paused_and_resumed_after(events, start + 6.0)
 
 
 def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory(tmp_path):

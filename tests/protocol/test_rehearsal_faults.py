@@ -4,50 +4,21 @@ fault policy pauses and recovers, the session finishes and every trial is record
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from rehearsal_support import assert_complete, quick_lab_config
-
-from errloop.cli.rehearsal import rehearse, with_trials
-from errloop.core.runtime.config import load_config
-from errloop.sims.rehearsal.fault_spec import parse_faults
+from rehearsal_support import fired_faults, lost_then_ok, paused_and_resumed_after, rehearse_faults
 
 pytestmark = pytest.mark.timeout(400)
 TRIALS = 16
 
 
-def lost_then_ok(events: list[dict], device_prefix: str, after: float) -> tuple[str, str]:
-    """The device's first fault after session time ``after`` and its recovery."""
-    conditions = [e for e in events if e["type"] == "DeviceCondition"
-                  and e["device"].startswith(device_prefix) and e["t"] >= after]
-    first = next(i for i, e in enumerate(conditions) if e["condition"] != "ok")
-    recovered = next(e for e in conditions[first:] if e["condition"] == "ok")
-    return conditions[first]["condition"], recovered["detail"]
-
-
-def paused_and_resumed_after(events: list[dict], after: float) -> None:
-    phases = [(e["t"], e["phase"]) for e in events if e["type"] == "PhaseChanged"
-              and e["t"] >= after]
-    paused = next(i for i, (_, p) in enumerate(phases) if p == "control.paused")
-    assert any(p == "control.running" for _, p in phases[paused:])
-
-
 def run(lab: str, spec: str, tmp_path) -> tuple[dict, list[dict], float]:
-    config = with_trials(load_config(quick_lab_config(lab, tmp_path)), TRIALS)
-    result = rehearse(config, realtime=True, run_dir=tmp_path / "run",
-                      faults=parse_faults(spec))
-    summary = json.loads((result.run_dir / "summary.json").read_text())
-    events = assert_complete(result.run_dir, TRIALS)  # nothing lost
-    start = next(e["t"] for e in events if e["type"] == "PhaseChanged"
-                 and e["phase"] == "training")
-    return summary, events, start
+    return rehearse_faults(lab, spec, tmp_path, realtime=True, trials=TRIALS)
 
 
 def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes(tmp_path):
     spec = "robot-stall@4s:0.8s,lsl-restart@10s:1s,cuffs-unplug@16s:2s,udp-loss:20%"
     summary, events, start = run("udp", spec, tmp_path)
-    fired = {f["fault"].split("@")[0].split(":")[0]: f for f in summary["rehearsal"]["faults"]}
+    fired = fired_faults(summary)
     assert set(fired) == {"robot-stall", "lsl-restart", "cuffs-unplug", "udp-loss"}
     for kind, at in (("robot-stall", 4.0), ("lsl-restart", 10.0), ("cuffs-unplug", 16.0)):
         assert at <= fired[kind]["started_s"] < at + 1.0, fired[kind]
@@ -70,7 +41,7 @@ def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes
 
 def test_a_stalled_ur_controller_and_unplugged_can_cuffs_are_survived(tmp_path):
     summary, events, start = run("rtde", "robot-stall@4s:0.8s,cuffs-unplug@12s:2s", tmp_path)
-    fired = {f["fault"].split("@")[0]: f for f in summary["rehearsal"]["faults"]}
+    fired = fired_faults(summary)
     assert set(fired) == {"robot-stall", "cuffs-unplug"}
     stall = start + fired["robot-stall"]["started_s"]
     assert lost_then_ok(events, "ur5-rtde", stall)[0] in ("link_lost", "watchdog_stop")

@@ -1,0 +1,77 @@
+"""``--faults`` in virtual time: the in-memory lab fails as the wire emulators do on the wall
+clock (the robot server frozen as a SIGSTOPped process, the cuffs' serial line or CAN node
+unplugged, datagrams lost), at exactly the scheduled session times (the rtde lab's CAN
+cuffs unplugged: tests/cli/test_rehearse.py); the session's fault
+policy pauses and recovers, the session finishes with every trial recorded, and a seed
+gives the same rehearsal, faults included."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rehearsal_support import (
+    fired_faults,
+    lost_then_ok,
+    paused_and_resumed_after,
+    recorded_events,
+    rehearse_faults,
+)
+
+pytestmark = pytest.mark.timeout(300)
+TRIALS = 16
+SPEC = "robot-stall@4s:0.8s,cuffs-unplug@12s:2s,udp-loss:20%"
+
+
+def decisions(events: list[dict]) -> list[tuple]:
+    return [(e["t"], e["trial"], e["is_error"], e["score"]) for e in events
+            if e["type"] == "ErrPDecision"]
+
+
+def survived_stall(events: list[dict], start: float, fired: dict) -> None:
+    stall = start + fired["started_s"]
+    assert lost_then_ok(events, "ur5-udp", stall)[0] == "link_lost"
+    paused_and_resumed_after(events, stall)
+
+
+def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats_it(tmp_path):
+    summary, events, start = rehearse_faults("udp", SPEC, tmp_path, realtime=False,
+                                             trials=TRIALS)
+    assert summary["rehearsal"]["clock"] == "virtual"
+    fired = fired_faults(summary)
+    assert set(fired) == {"robot-stall", "cuffs-unplug", "udp-loss"}
+    # on the session clock each fault lands at its time and lasts its length, exactly
+    assert (fired["robot-stall"]["started_s"], fired["robot-stall"]["ended_s"]) == (4.0, 4.8)
+    assert (fired["cuffs-unplug"]["started_s"], fired["cuffs-unplug"]["ended_s"]) == (12.0, 14.0)
+
+    survived_stall(events, start, fired["robot-stall"])
+    unplug = start + fired["cuffs-unplug"]["started_s"]
+    assert lost_then_ok(events, "cuffs:", unplug)[0] != "ok"
+    paused_and_resumed_after(events, unplug)
+    links = summary["links"]
+    assert links["ur5-udp"]["retransmits"] > 0  # the lossy network, survived by retransmits
+    assert links["ur5-udp"]["gaps"] >= 1 and links["ur5-udp"]["reconnects"] >= 1
+    cuffs = next(v for k, v in links.items() if k.startswith("cuffs:"))
+    assert cuffs["transport_reopens"] >= 1 and cuffs["reconnects"] >= 1
+
+    again, again_events, _ = rehearse_faults("udp", SPEC, tmp_path, realtime=False,
+                                             trials=TRIALS, name="again")
+    assert again["rehearsal"]["faults"] == summary["rehearsal"]["faults"]
+    assert decisions(again_events) == decisions(events) and decisions(events)
+    assert again["final_learner"] == summary["final_learner"]
+    assert again["links"] == summary["links"]
+
+
+def test_a_robot_stall_at_any_session_moment_is_survived(tmp_path):
+    """Five seeds, each with a stall at a random moment of its fifth of the ~32 s session
+    (training, calibration, testing): each time link lost, pause, restored, resume, done."""
+    rng = np.random.default_rng(13)
+    edges = np.linspace(0.5, 29.0, 6)
+    for seed in range(1, 6):
+        at = round(float(rng.uniform(edges[seed - 1], edges[seed])), 2)
+        summary, events, start = rehearse_faults(
+            "udp", f"robot-stall@{at}s:0.8s", tmp_path, realtime=False, trials=TRIALS,
+            seed=seed, name=f"stall-{seed}")
+        fired = fired_faults(summary)["robot-stall"]
+        assert fired["started_s"] == at, (seed, fired)
+        survived_stall(events, start, fired)
+        assert recorded_events(tmp_path / f"stall-{seed}")[-1]["type"]  # the file reads back
