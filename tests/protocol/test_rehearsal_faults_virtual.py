@@ -13,9 +13,15 @@ from rehearsal_support import (
     fired_faults,
     lost_then_ok,
     paused_and_resumed_after,
+    quick_lab_config,
     recorded_events,
     rehearse_faults,
 )
+
+from errloop.cli.rehearsal import rehearse, with_trials
+from errloop.core.runtime.config import load_config
+from errloop.protocol.control import SessionAborted, SessionControl
+from errloop.sims.rehearsal.fault_spec import parse_faults
 
 pytestmark = pytest.mark.timeout(300)
 TRIALS = 16
@@ -75,3 +81,17 @@ def test_a_robot_stall_at_any_session_moment_is_survived(tmp_path):
         assert fired["started_s"] == at, (seed, fired)
         survived_stall(events, start, fired)
         assert recorded_events(tmp_path / f"stall-{seed}")[-1]["type"]  # the file reads back
+
+
+def test_a_session_that_ends_during_a_fault_ends_the_schedule_with_it(tmp_path):
+    """Aborted 2 s into a 10 s stall, with an unplug still to come at 400 s: the stall ends
+    with the session and the unplug never fires (either would fail the rehearsal's close
+    in place of the abort)."""
+    config = with_trials(load_config(quick_lab_config("udp", tmp_path)), TRIALS)
+
+    def abort_mid_stall(control: SessionControl) -> None:
+        control.clock.call_at(6.0, lambda: control.abort("operator"))
+
+    with pytest.raises(SessionAborted, match="operator"):
+        rehearse(config, run_dir=tmp_path / "run", control_hook=abort_mid_stall,
+                 faults=parse_faults("robot-stall@4s:10s,cuffs-unplug@400s:2s"))
