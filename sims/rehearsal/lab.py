@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import os
 import signal
 import subprocess
@@ -51,6 +52,7 @@ from errloop.core.runtime.errors import ConfigError
 from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DEFAULT_SITES
 from errloop.devices.transport import Network
+from errloop.devices.ur.robot_server import log as robot_server_log
 from errloop.devices.url import DeviceURL
 from errloop.sims.emulators.cuff_controller import CuffController
 from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
@@ -79,6 +81,21 @@ def _with(url: DeviceURL, netloc_path: str, params: dict[str, str]) -> str:
 def _sites(url: DeviceURL) -> tuple[str, ...]:
     text = url.params.get("sites", "")
     return tuple(s.strip() for s in text.split(",") if s.strip()) or DEFAULT_SITES
+
+
+@contextlib.contextmanager
+def _logged_to(logger: logging.Logger, path: Path) -> Iterator[None]:
+    """``logger``'s records go to ``path`` only, for the ``with`` block."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    propagate, logger.propagate = logger.propagate, False
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+        handler.close()
 
 
 class LabEmulators:
@@ -154,6 +171,11 @@ class LabEmulators:
 
     def start(self) -> LabEmulators:
         self.workdir.mkdir(parents=True, exist_ok=True)
+        if not self.realtime and self._memory.drives("manipulator"):
+            # as the robot-server process's on the wall clock, the in-memory server's log
+            # (stale datagrams after a stall, ...) goes to its file, not the terminal
+            self._stack.enter_context(_logged_to(robot_server_log,
+                                                 self.workdir / "robot-server.log"))
         try:
             for kind, url in self._parsed.items():
                 driven = self._start(kind, url) if self.realtime else self._twin(kind, url)
