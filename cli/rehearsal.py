@@ -166,7 +166,8 @@ def rehearse(
         "clock": "wall" if realtime else "virtual",
         "lab_devices": {k: v for k, v in dataclasses.asdict(config.devices).items() if v},
         "faults": schedule.fired
-        + [{"fault": f.describe()} for f in faults if f.kind == LOSS_KIND],
+        + [{"fault": f.describe(), "dropped": lab.dropped_datagrams()}
+           for f in faults if f.kind == LOSS_KIND],
         "calibration_folds": _folds_note(config, result.run_dir),
     }
     write_json_atomic(result.run_dir / "summary.json", summary)

@@ -90,7 +90,8 @@ def _rehearse(args: argparse.Namespace) -> int:
     for name, stats in s["links"].items():
         print(f"  {name}: {json.dumps(stats)}")
     for fault in rehearsal["faults"]:
-        print(f"  fault {fault['fault']}" + (f" at {fault['started_s']:.1f} s"
-                                             if "started_s" in fault else ""))
+        when = f" at {fault['started_s']:.1f} s" if "started_s" in fault else ""
+        dropped = f": {fault['dropped']} datagrams dropped" if "dropped" in fault else ""
+        print(f"  fault {fault['fault']}{when}{dropped}")
     print(f"results: {result.run_dir}")
     return 0

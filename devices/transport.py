@@ -598,6 +598,8 @@ class MemoryNetwork(Network):
         self._next_port = 40000
         #: datagrams sent to an address nobody is bound to, or dropped by ``loss``
         self.lost_datagrams = 0
+        #: of those, the ones ``loss`` dropped
+        self.dropped_datagrams = 0
         self._on_first_use: list[Callable[[], None]] = []
         self._on_close: list[Callable[[], None]] = []
 
@@ -637,8 +639,10 @@ class MemoryNetwork(Network):
 
     def _route_datagram(self, data: bytes, source: Peer, peer: Peer) -> None:
         target = self._datagrams.get(peer) or self._datagrams.get(("0.0.0.0", peer[1]))
-        if target is None or (self.loss and self._rng.random() < self.loss):
+        dropped = target is not None and bool(self.loss) and self._rng.random() < self.loss
+        if target is None or dropped:
             self.lost_datagrams += 1
+            self.dropped_datagrams += dropped
             return
         self._deliver(target.inbox, (data, source))
 

@@ -290,6 +290,14 @@ class LabEmulators:
         if not self.realtime and self._memory.net is not None:
             self._memory.net.on_close(stop)
 
+    def dropped_datagrams(self) -> int:
+        """How many datagrams ``udp-loss`` dropped: the lossy proxy's on the wall clock, the
+        in-memory network's in virtual time."""
+        if self.realtime:
+            return self.proxy.dropped if self.proxy is not None else 0
+        net = self._memory.net
+        return net.dropped_datagrams if net is not None else 0
+
     def stall_robot(self, length_s: float, hold: Callable[[float], object]) -> None:
         """Freeze the robot's controller while ``hold(length_s)`` waits: its process
         (SIGSTOP, SIGCONT) on the wall clock, the in-memory server in virtual time."""

@@ -107,22 +107,27 @@ def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_unplugs_the_can_cuffs_i
     paused_and_resumed_after(events, start + 6.0)
 
 
-def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory(tmp_path):
+def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory_through_loss(
+        tmp_path):
     config = quick_lab_config("udp", tmp_path)
     text = config.read_text()
     lab = {line.split("=", 1)[0].strip(): line.split("=", 1)[1].strip().strip('"')
            for line in text.splitlines() if line.startswith(("manipulator", "vibrotactile"))}
     out = tmp_path / "run"
     r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
-                cwd=tmp_path)
+                "--faults", "udp-loss:10%", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     # the lab's own URLs, as written: their real drivers ran, against the in-memory lab
     assert summary["devices"]["manipulator"] == lab["manipulator"]
     assert summary["devices"]["vibrotactile"] == lab["vibrotactile"]
     assert summary["devices"]["amplifier"].startswith("sim://")
+    # over a network that drops a tenth of the datagrams, which retransmits make up for
+    [loss] = summary["rehearsal"]["faults"]
+    assert loss["fault"] == "udp-loss:10%" and loss["dropped"] > 0
+    assert f"fault udp-loss:10%: {loss['dropped']} datagrams dropped" in r.stdout
     udp = summary["links"]["ur5-udp"]
-    assert udp["retransmits"] >= 0 and udp["round_trip_ms"]["n"] >= 2 * TRIALS
+    assert udp["retransmits"] > 0 and udp["round_trip_ms"]["n"] >= 2 * TRIALS
     events = assert_complete(out, TRIALS)
     assert [e for e in events if e["type"] == "VibrationStarted"]
 

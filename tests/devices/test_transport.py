@@ -39,7 +39,7 @@ def test_datagram_waits_in_virtual_time_and_arrives_after_the_latency():
         server.send(b"back", peer)
         assert client.recv(1.0) == (b"back", server.address)
         client.send(b"nobody", ("192.168.1.10", 1))  # nobody bound there: lost
-        assert net.lost_datagrams == 1
+        assert net.lost_datagrams == 1 and net.dropped_datagrams == 0  # lost, not by loss
         server.close()
         with pytest.raises(TransportError, match="closed"):
             server.recv(0.1)

@@ -31,6 +31,7 @@ def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes
     unplug = start + fired["cuffs-unplug"]["started_s"]
     assert lost_then_ok(events, "cuffs:", unplug)[0] != "ok"
     links = summary["links"]
+    assert fired["udp-loss"]["dropped"] > 0
     assert links["ur5-udp"]["retransmits"] > 0  # the lossy network, survived by retransmits
     assert links["ur5-udp"]["gaps"] >= 1 and links["ur5-udp"]["reconnects"] >= 1
     lsl = next(v for k, v in links.items() if k.startswith("lsl:"))

@@ -54,7 +54,8 @@ def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats
     assert lost_then_ok(events, "cuffs:", unplug)[0] != "ok"
     paused_and_resumed_after(events, unplug)
     links = summary["links"]
-    assert links["ur5-udp"]["retransmits"] > 0  # the lossy network, survived by retransmits
+    assert fired["udp-loss"]["dropped"] > 0  # the lossy network, survived by retransmits
+    assert links["ur5-udp"]["retransmits"] > 0
     assert links["ur5-udp"]["gaps"] >= 1 and links["ur5-udp"]["reconnects"] >= 1
     cuffs = next(v for k, v in links.items() if k.startswith("cuffs:"))
     assert cuffs["transport_reopens"] >= 1 and cuffs["reconnects"] >= 1
