@@ -20,10 +20,12 @@ QUICK = {"inter_move_s = 2.5": "inter_move_s = 0.5", "move_duration_s = 1.0":
          "move_duration_s = 0.3", "vibration_s = 1.0": "vibration_s = 0.3"}
 
 
-def quick_lab_config(lab: str, tmp_path: Path) -> Path:
-    """configs/lab-LAB.toml with shorter pauses and moves, a unique name, output in tmp."""
+def quick_lab_config(lab: str, tmp_path: Path, *, quick: bool = True) -> Path:
+    """configs/lab-LAB.toml with shorter pauses and moves (unless not ``quick``: the lab's
+    own pace), a unique name, output in tmp."""
     text = (ROOT / "configs" / f"lab-{lab}.toml").read_text()
-    for old, new in {**QUICK, f'name = "lab-{lab}"': f'name = "lab-{lab}-{uuid.uuid4().hex[:8]}"',
+    for old, new in {**(QUICK if quick else {}),
+                     f'name = "lab-{lab}"': f'name = "lab-{lab}-{uuid.uuid4().hex[:8]}"',
                      'output_dir = "runs"': f'output_dir = "{tmp_path / "runs"}"'}.items():
         assert old in text, old
         text = text.replace(old, new)
@@ -66,11 +68,12 @@ def paused_and_resumed_after(events: list[dict], after: float) -> None:
 
 
 def rehearse_faults(lab: str, spec: str, tmp_path: Path, *, realtime: bool, trials: int,
-                    seed: int | None = None, name: str = "run",
+                    seed: int | None = None, name: str = "run", quick: bool = True,
                     ) -> tuple[dict, list[dict], float]:
-    """Rehearse the quick ``lab`` config under ``--faults spec``: its summary, its recorded
-    events (every trial checked there) and the session time its training started."""
-    config = with_trials(load_config(quick_lab_config(lab, tmp_path)), trials)
+    """Rehearse the ``lab`` config (``quick``: see :func:`quick_lab_config`) under
+    ``--faults spec``: its summary, its recorded events (every trial checked there) and the
+    session time its training started."""
+    config = with_trials(load_config(quick_lab_config(lab, tmp_path, quick=quick)), trials)
     if seed is not None:
         config = dataclasses.replace(config, session=dataclasses.replace(config.session,
                                                                           seed=seed))

@@ -11,8 +11,8 @@ pytestmark = pytest.mark.timeout(400)
 TRIALS = 16
 
 
-def run(lab: str, spec: str, tmp_path) -> tuple[dict, list[dict], float]:
-    return rehearse_faults(lab, spec, tmp_path, realtime=True, trials=TRIALS)
+def run(lab: str, spec: str, tmp_path, quick: bool = True) -> tuple[dict, list[dict], float]:
+    return rehearse_faults(lab, spec, tmp_path, realtime=True, trials=TRIALS, quick=quick)
 
 
 def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes(tmp_path):
@@ -42,7 +42,7 @@ def test_every_fault_of_a_udp_lab_pauses_the_session_which_recovers_and_finishes
 
 def test_a_stalled_ur_controller_and_unplugged_can_cuffs_are_survived(tmp_path):
     summary, events, start = run("rtde", "robot-stall@4s:0.8s,cuffs-unplug@12s:2s", tmp_path)
-    fired = fired_faults(summary)
+    fired = {f["fault"].split("@")[0]: f for f in summary["rehearsal"]["faults"]}
     assert set(fired) == {"robot-stall", "cuffs-unplug"}
     stall = start + fired["robot-stall"]["started_s"]
     assert lost_then_ok(events, "ur5-rtde", stall)[0] in ("link_lost", "watchdog_stop")
