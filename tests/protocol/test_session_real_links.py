@@ -21,6 +21,7 @@ pytestmark = pytest.mark.timeout(300)
 KEY = "lab-shared-secret"
 CUFFS = {"serial": "serial:///dev/ttyUSB0", "can": "can://socketcan/can0?node=1"}
 TRIALS = 24
+TESTING = 12
 
 
 def lab_config(cuffs: str, seed: int = 4) -> SessionConfig:
@@ -38,7 +39,7 @@ inter_move_s = 1.2
 [feedback]
 move_duration_s = 0.5
 [testing]
-trials = 12
+trials = {TESTING}
 route_trials = 8
 """)
 
@@ -83,19 +84,22 @@ def run(tmp_path, cuffs: str, name: str, stall_at: float | None = None):
 
 
 def decisions(run_dir):
+    """Every ErrP decision of the session (one per testing trial: nothing is lost in memory)."""
     events = load_recording(run_dir / "session.xdf").events
-    return [(e["trial"], e.get("error"), e.get("probability")) for e in events
-            if e["type"] == "Decision"]
+    found = [(e["t"], e["trial"], e["is_error"], e["score"]) for e in events
+             if e["type"] == "ErrPDecision"]
+    assert len(found) == TESTING  # never two empty lists compared
+    return found
 
 
 @pytest.mark.parametrize("cuffs", ["serial", "can"])
 def test_a_session_through_the_real_drivers_in_virtual_time(tmp_path, cuffs):
     result, lab = run(tmp_path, cuffs, "a")
     s = result.summary
-    assert s["training_trials"] == TRIALS and s["testing_trials"] == 12
+    assert s["training_trials"] == TRIALS and s["testing_trials"] == TESTING
     events = load_recording(result.run_dir / "session.xdf").events
     arrivals = [e for e in events if e["type"] == "ArrivalEvent"]
-    assert len(arrivals) >= TRIALS + 12
+    assert len(arrivals) >= TRIALS + TESTING
     vibrations = [e for e in events if e["type"] == "VibrationStarted"]
     assert len(vibrations) >= TRIALS
     assert lab.server.watchdog_stops == 0, lab.server.watchdog_log
