@@ -58,6 +58,7 @@ def _command_move(ctx: StepContext, cell: Cell, trial: int) -> None:
             ctx.devices.manipulator.move_to_cell(cell, trial)
             return
         except DeviceError:
+            ctx.control.check_aborted()  # an abort meanwhile is the session's end, not this
             if not _paused_since(ctx, pauses):
                 raise
         ctx.control.checkpoint()
@@ -69,6 +70,7 @@ def _move_and_wait(ctx: StepContext, cell: Cell, trial: int, timeout: float) -> 
     pauses = ctx.control.pauses
     _command_move(ctx, cell, trial)
     while not manipulator.wait_until_arrived(timeout) or manipulator.state().cell != cell:
+        ctx.control.check_aborted()  # aborted meanwhile (say, during a fault): say so
         if _paused_since(ctx, pauses):
             ctx.control.checkpoint()
             pauses = ctx.control.pauses

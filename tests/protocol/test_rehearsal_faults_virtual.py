@@ -84,14 +84,16 @@ def test_a_robot_stall_at_any_session_moment_is_survived(tmp_path):
         assert recorded_events(tmp_path / f"stall-{seed}")[-1]["type"]  # the file reads back
 
 
-def test_a_session_that_ends_during_a_fault_ends_the_schedule_with_it(tmp_path):
-    """Aborted 2 s into a 10 s stall, with an unplug still to come at 400 s: the stall ends
-    with the session and the unplug never fires (either would fail the rehearsal's close
-    in place of the abort)."""
+@pytest.mark.parametrize("abort_at", [6.0, 4.4])
+def test_a_session_that_ends_during_a_fault_ends_the_schedule_with_it(tmp_path, abort_at):
+    """Aborted 2 s into a 10 s stall (or 0.4 s: the link's loss not yet noticed, the move
+    still waited for), with an unplug still to come at 400 s: the session ends as aborted,
+    the stall ends with it and the unplug never fires (either would fail the rehearsal's
+    close in place of the abort)."""
     config = with_trials(load_config(quick_lab_config("udp", tmp_path)), TRIALS)
 
     def abort_mid_stall(control: SessionControl) -> None:
-        control.clock.call_at(6.0, lambda: control.abort("operator"))
+        control.clock.call_at(abort_at, lambda: control.abort("operator"))
 
     with pytest.raises(SessionAborted, match="operator"):
         rehearse(config, run_dir=tmp_path / "run", control_hook=abort_mid_stall,
