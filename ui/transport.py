@@ -140,6 +140,12 @@ class WebTransport:
             for task in tasks:
                 task.cancel()
             loop.run_until_complete(self._teardown())
+            # sends still under way (a frame being compressed) end before the loop closes
+            left = asyncio.all_tasks(loop)
+            for task in left:
+                task.cancel()
+            loop.run_until_complete(asyncio.gather(*left, return_exceptions=True))
+            loop.run_until_complete(loop.shutdown_asyncgens())
             loop.close()
 
     async def _setup(self) -> None:
