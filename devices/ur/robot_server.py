@@ -30,7 +30,9 @@ The loop is a task of the server's session clock. On a :class:`~errloop.devices.
 MemoryNetwork` (simulation, rehearsal) the server binds the same address in memory and
 serves from one endpoint (no kernel queues to keep apart there), in virtual time or on the
 wall clock; the duplicate cache is the reliable-request engine's
-(:class:`~errloop.devices.reliable.ReplyCache`).
+(:class:`~errloop.devices.reliable.ReplyCache`). In virtual time the control tick is a
+timer of the clock rather than a wake-up of the server's task (the same ticks at the same
+session times, without a thread hand-off for each STATE).
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ ACK_CACHE = 1024
 MAX_MOVE_S = 30.0
 _LOG_FIRST = 20
 _BATCH = 256  # datagrams read from the shared socket per wake-up
+#: In virtual time, how often the receiving task looks whether the server is stopping.
+_VIRTUAL_POLL_S = 0.25
 #: HMAC checks per second for datagrams that claim a session from elsewhere than its
 #: address (a roaming client, or a forger)
 _STRANGER_HMAC_RATE = 200.0
@@ -210,6 +214,7 @@ class RobotServer:
         self._task: Task | None = None
         self._stalled_until = -math.inf
         self._stopping = threading.Event()
+        self._generation = 0  # of the virtual-time tick timers: one chain per start()
         self._error: BaseException | None = None
         self._t0 = 0.0
         self._advanced = 0.0  # seconds handed to backend.advance so far
@@ -241,7 +246,7 @@ class RobotServer:
             except TransportError as exc:
                 raise OSError(f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: "
                               f"{exc}") from exc
-            self._begin(self._run_endpoint)
+            self._begin(self._run_endpoint if self.clock.realtime else self._serve_virtual)
             return
         try:
             if self._bind[1]:  # a busy port must fail, even though we bind it shared
@@ -358,6 +363,55 @@ class RobotServer:
             self._error = exc
             log.exception("robot server loop failed")
             self.backend.stop()
+
+    def _serve_virtual(self) -> None:
+        """The loop in virtual time: the task only receives; the control tick is a timer
+        of the clock, run by whichever participant hands the baton on. A STATE then costs
+        no wake-up of this task, and the driver that receives it often runs on without a
+        thread switch at all."""
+        endpoint = self._endpoint
+        assert endpoint is not None
+        self._generation += 1
+        self._schedule_tick(self.clock.now(), self._generation)
+        try:
+            while not self._stopping.is_set():
+                got = endpoint.recv(_VIRTUAL_POLL_S)
+                for _ in range(_BATCH):
+                    if got is None:
+                        break
+                    if self._stalled_until > self.clock.now():  # frozen: it queues up
+                        self.clock.sleep_until(self._stalled_until)
+                    self.handle(*got)
+                    got = endpoint.recv(0.0)
+        except BaseException as exc:  # surfaced by check()/close()
+            self._fail(exc)
+
+    def _schedule_tick(self, t: float, generation: int) -> None:
+        """The control tick at ``t`` (then every ``period_s``), until the server stops or
+        is started again (another ``generation``); a stall defers it, as a frozen process
+        would."""
+
+        def tick() -> None:
+            if self._stopping.is_set() or generation != self._generation or self._error:
+                return
+            now = self.clock.now()
+            if self._stalled_until > now:
+                self._schedule_tick(self._stalled_until, generation)
+                return
+            try:
+                self._tick(now)
+            except Exception as exc:  # surfaced by check()/close()
+                self._fail(exc)
+                return
+            self._schedule_tick(t + self.period_s if t + self.period_s > now
+                                else now + self.period_s, generation)
+
+        self.clock.call_at(t, tick)
+
+    def _fail(self, exc: BaseException) -> None:
+        self._error = exc
+        log.error("robot server loop failed", exc_info=exc)
+        self.backend.stop()
 
     def _drain(self, sock: socket.socket) -> None:
         """Handle what is queued, at most one batch: a flood never starves the tick."""
