@@ -19,6 +19,8 @@ from filterpy.kalman import KalmanFilter
 
 __all__ = ["OnsetDetector"]
 
+_MODELS_KEPT = 64  # distinct sample intervals whose F and Q are kept
+
 
 class OnsetDetector:
     """Feed :meth:`update` with (time, position); :meth:`arm` before each commanded move."""
@@ -48,6 +50,8 @@ class OnsetDetector:
         self._kf.H[0, 0] = self._kf.H[1, 2] = self._kf.H[2, 4] = 1.0
         self._kf.R *= noise_m**2
         self._t: float | None = None
+        #: F and Q by sample interval: a steady stream has a handful of (rounded) dts
+        self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._recent: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=rest_samples
         )
@@ -95,6 +99,17 @@ class OnsetDetector:
     def disarm(self) -> None:
         self._armed = False
 
+    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The constant-velocity model's F and Q for a step of ``dt``, built once per dt."""
+        model = self._models.get(dt)
+        if model is None:
+            if len(self._models) >= _MODELS_KEPT:
+                self._models.clear()
+            model = self._models[dt] = (
+                np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]])),
+                Q_discrete_white_noise(2, dt, self.acceleration_noise**2, block_size=3))
+        return model
+
     def update(self, t: float, position: np.ndarray) -> float | None:
         """Add a sample; returns the onset time once per armed move, else None.
 
@@ -109,8 +124,7 @@ class OnsetDetector:
             dt = t - self._t
             if dt <= 0:
                 return None
-            self._kf.F = np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
-            self._kf.Q = Q_discrete_white_noise(2, dt, self.acceleration_noise**2, block_size=3)
+            self._kf.F, self._kf.Q = self._model(dt)
             self._kf.predict()
             self._kf.update(z.reshape(3, 1))
         self._t = t
