@@ -215,6 +215,8 @@ class RobotServer:
         self._stalled_until = -math.inf
         self._stopping = threading.Event()
         self._generation = 0  # of the virtual-time tick timers: one chain per start()
+        #: in virtual time, datagrams that arrived while stalled (handled when it ends)
+        self._frozen: collections.deque[tuple[bytes, tuple[str, int]]] = collections.deque()
         self._error: BaseException | None = None
         self._t0 = 0.0
         self._advanced = 0.0  # seconds handed to backend.advance so far
@@ -376,20 +378,19 @@ class RobotServer:
         try:
             while not self._stopping.is_set():
                 got = endpoint.recv(_VIRTUAL_POLL_S)
-                for _ in range(_BATCH):
-                    if got is None:
-                        break
-                    if self._stalled_until > self.clock.now():  # frozen: it queues up
-                        self.clock.sleep_until(self._stalled_until)
-                    self.handle(*got)
+                while got is not None:
+                    if self._stalled_until > self.clock.now():
+                        self._frozen.append(got)  # read when the process wakes up
+                    else:
+                        self.handle(*got)
                     got = endpoint.recv(0.0)
         except BaseException as exc:  # surfaced by check()/close()
             self._fail(exc)
 
     def _schedule_tick(self, t: float, generation: int) -> None:
         """The control tick at ``t`` (then every ``period_s``), until the server stops or
-        is started again (another ``generation``); a stall defers it, as a frozen process
-        would."""
+        is started again (another ``generation``). A stall defers it; what arrived meanwhile
+        is handled first, as a process woken by SIGCONT drains its socket before it ticks."""
 
         def tick() -> None:
             if self._stopping.is_set() or generation != self._generation or self._error:
@@ -399,6 +400,8 @@ class RobotServer:
                 self._schedule_tick(self._stalled_until, generation)
                 return
             try:
+                while self._frozen:
+                    self.handle(*self._frozen.popleft())
                 self._tick(now)
             except Exception as exc:  # surfaced by check()/close()
                 self._fail(exc)
