@@ -3,6 +3,8 @@ against the controller firmware, all over the in-memory network at a lab's addre
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from errloop.core.robot.task_space import session_cells
@@ -86,6 +88,38 @@ def test_a_stalled_server_is_link_lost_then_restored():
     conditions = [e.condition for e in events if isinstance(e, DeviceCondition)]
     assert "link_lost" in conditions and conditions[-1] == "ok"
     assert [e.cell for e in events if isinstance(e, ArrivalEvent)][-1] == CELLS[-1]
+
+
+@pytest.mark.parametrize("stall_s", [0.0, 0.05, 0.3])
+def test_the_server_ticks_on_its_grid_in_virtual_time_once_per_period_across_restarts(stall_s):
+    clock = VirtualClock()
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0003)
+        backend = MujocoUR5Backend(seed=1)
+        server = RobotServer(backend, backend.space, session_cells(SessionConfig()),
+                             KEY.encode(), host="192.168.1.10", port=30010, clock=clock,
+                             network=net)
+        ticks: list[float] = []
+        tick = server._tick
+        server._tick = lambda now: (ticks.append(now), tick(now))
+        driver = create_device("manipulator", f"ur5+udp://192.168.1.10:30010?key={KEY}",
+                               DeviceContext(clock, EventBus(), network=net))
+        for run in range(2):  # a restarted server runs one tick timer, not two
+            server.start()
+            if run == 0:
+                driver.open(3.0)
+            first = len(ticks)
+            clock.sleep(0.5)
+            if stall_s:
+                server.stall(stall_s)
+            clock.sleep(0.5 + stall_s)
+            server.close()
+            gaps = sorted(round(b - a, 9) for a, b in itertools.pairwise(ticks[first:]))
+            assert len(gaps) >= 120 and gaps[-1] <= round(stall_s + server.period_s, 9)
+            odd = 1 if stall_s else 0  # the tick at the stall's end
+            assert gaps[:len(gaps) - odd] == [round(server.period_s, 9)] * (len(gaps) - odd)
+        driver.close()
+    assert server.watchdog_stops == 0
 
 
 def test_a_real_network_driver_refuses_virtual_time():
