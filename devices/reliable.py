@@ -197,6 +197,12 @@ class RequestEngine:
                 del self._pending[p.seq]
         return expired
 
+    def next_expiry(self) -> float | None:
+        """When the oldest keep-alive request in flight expires; None when none is."""
+        with self._lock:
+            sent = [p.sent for p in self._pending.values() if p.on_reply is not None]
+        return min(sent) + self.rto_s if sent else None
+
     def fail_all(self, error: BaseException) -> None:
         """Every waiting request raises ``error`` (the link was lost or closed)."""
         with self._lock:

@@ -67,7 +67,10 @@ __all__ = [
 LINK_OPTIONS = frozenset(
     {"timeout_s", "retries", "keepalive_s", "reconnect_s", "sites", "directions"}
 )
-_READ_SLICE_S = 0.02  # how long one reader iteration waits for bytes
+_READ_SLICE_S = 0.02  # how long one reader iteration waits for bytes on the wall clock
+#: in virtual time: the shortest and longest wait for bytes (time must advance; close()
+#: must find the reader within its join timeout)
+_MIN_SLICE_S, _MAX_SLICE_S = 0.001, 0.25
 
 
 class CuffsUnavailable(DeviceError):
@@ -401,7 +404,7 @@ class CuffLink(Vibrotactile):
                     self._reopen()
                     continue
                 try:
-                    messages = self.transport.receive(_READ_SLICE_S)
+                    messages = self.transport.receive(self._read_slice())
                 except TransportError as exc:
                     self._lose_link(f"read failed: {exc}", port_failed=True)
                     continue
@@ -443,8 +446,7 @@ class CuffLink(Vibrotactile):
             self._missed_pings += len(expired)
             if self._link == "ok" and self._missed_pings >= self.lost_after:
                 self._lose_link(f"{self._missed_pings} pings unanswered", port_failed=False)
-        interval = self.keepalive_s if self._link == "ok" else min(self.keepalive_s, 0.1)
-        if now - self._last_traffic < interval:
+        if now - self._last_traffic < self._ping_interval():
             return
         pending = self.requests.register(Command.PING, on_reply=self._keepalive_reply)
         self._last_traffic = now
@@ -452,6 +454,23 @@ class CuffLink(Vibrotactile):
             pending.sent = self._send(Message(pending.seq, Command.PING))
         except CuffsUnavailable:
             self.requests.discard(pending)
+
+    def _ping_interval(self) -> float:
+        """How long the line may stay quiet before a keep-alive ping (shorter when lost)."""
+        return self.keepalive_s if self._link == "ok" else min(self.keepalive_s, 0.1)
+
+    def _read_slice(self) -> float:
+        """How long one reader iteration waits for bytes: a short slice on the wall clock;
+        in virtual time, where every wake-up is a hand-off of the clock, until the reader's
+        next duty (a ping due, or one expiring)."""
+        clock = self.context.clock
+        if clock.realtime:
+            return _READ_SLICE_S
+        due = self._last_traffic + self._ping_interval()
+        expiry = self.requests.next_expiry()
+        if expiry is not None:
+            due = min(due, expiry)
+        return min(max(due - clock.now(), _MIN_SLICE_S), _MAX_SLICE_S)
 
     def _keepalive_reply(self, pending: Pending) -> None:
         assert pending.reply is not None

@@ -31,10 +31,8 @@ class SerialTransport(CuffTransport):
     """Framed messages over a serial line from the network; garbage on the line is
     skipped (resync)."""
 
-    def __init__(self, network: Network, port: str, baudrate: int = 115200,
-                 read_timeout: float = 0.02) -> None:
+    def __init__(self, network: Network, port: str, baudrate: int = 115200) -> None:
         self.network, self.port, self.baudrate = network, port, baudrate
-        self.read_timeout = read_timeout
         self.description = port
         self.decoder = FrameDecoder()
         self._line: ByteStream | None = None
@@ -61,7 +59,7 @@ class SerialTransport(CuffTransport):
         self._get_line().write(encode_frame(message), timeout)
 
     def receive(self, timeout: float) -> list[Message]:
-        data = self._get_line().read(4096, self.read_timeout)
+        data = self._get_line().read(4096, timeout)
         return self.decoder.feed(data) if data else []
 
 

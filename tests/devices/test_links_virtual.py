@@ -20,6 +20,7 @@ from errloop.core.runtime.events import (
 )
 from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.cuffs.cuff_link import CuffsUnavailable
+from errloop.devices.cuffs.cuff_protocol import Command
 from errloop.devices.registry import create_device
 from errloop.devices.transport import MemoryNetwork
 from errloop.devices.ur.robot_server import RobotServer
@@ -182,6 +183,31 @@ def test_cuff_links_against_the_firmware_in_virtual_time(transport):
         assert abs(event.t - f.t) < 0.001 and event.t - event.sent_t > 0.0029
     assert stats.timeouts == stats.retries == 0
     assert cuff_session(transport) == (events, felt, stats)  # deterministic
+
+
+def test_in_virtual_time_the_idle_cuff_reader_wakes_for_its_pings_not_every_slice():
+    clock, bus = VirtualClock(), EventBus()
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0002)
+        board = MemorySerialCuffEmulator(CuffController(clock), net, "/dev/ttyUSB0")
+        board.start()
+        cuffs = create_device("vibrotactile", "serial:///dev/ttyUSB0?keepalive_s=0.5",
+                              DeviceContext(clock, bus, network=net))
+        cuffs.open(2.0)
+        reads, pings = [], []
+        receive, send = cuffs.transport.receive, cuffs.transport.send
+        cuffs.transport.receive = lambda timeout: (reads.append(clock.now()),
+                                                   receive(timeout))[1]
+        cuffs.transport.send = lambda message, timeout: (
+            pings.append(clock.now()) if message.command == Command.PING else None,
+            send(message, timeout))[1]
+        clock.sleep(10.0)
+        pinged = len(pings)
+        assert cuffs.stats.timeouts == 0 and cuffs.stats.link_losses == 0
+        cuffs.close()
+        board.close()
+    assert 19 <= pinged <= 21  # one keep-alive every 0.5 s, answered
+    assert len(reads) <= 4 * pinged  # a wake-up per ping, its answer, at most a few more
 
 
 @pytest.mark.parametrize("transport", ["serial", "can"])
