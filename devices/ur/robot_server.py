@@ -336,9 +336,7 @@ class RobotServer:
                     if now - next_tick > 10 * self.period_s:  # fell behind: do not burst
                         next_tick = now + self.period_s
         except BaseException as exc:  # surfaced by check()/close()
-            self._error = exc
-            log.exception("robot server loop failed")
-            self.backend.stop()
+            self._fail(exc)
 
     def _run_endpoint(self) -> None:
         """The loop on an endpoint of another network: receive until the next tick, tick."""
@@ -362,9 +360,7 @@ class RobotServer:
                     if now - next_tick > 10 * self.period_s:  # fell behind: do not burst
                         next_tick = now + self.period_s
         except BaseException as exc:  # surfaced by check()/close()
-            self._error = exc
-            log.exception("robot server loop failed")
-            self.backend.stop()
+            self._fail(exc)
 
     def _serve_virtual(self) -> None:
         """The loop in virtual time: the task only receives; the control tick is a timer
