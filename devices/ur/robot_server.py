@@ -30,7 +30,9 @@ The loop is a task of the server's session clock. On a :class:`~errloop.devices.
 MemoryNetwork` (simulation, rehearsal) the server binds the same address in memory and
 serves from one endpoint (no kernel queues to keep apart there), in virtual time or on the
 wall clock; the duplicate cache is the reliable-request engine's
-(:class:`~errloop.devices.reliable.ReplyCache`).
+(:class:`~errloop.devices.reliable.ReplyCache`). In virtual time the control tick is a
+timer of the clock rather than a wake-up of the server's task (the same ticks at the same
+session times, without a thread hand-off for each STATE).
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ ACK_CACHE = 1024
 MAX_MOVE_S = 30.0
 _LOG_FIRST = 20
 _BATCH = 256  # datagrams read from the shared socket per wake-up
+#: In virtual time, how often the receiving task looks whether the server is stopping.
+_VIRTUAL_POLL_S = 0.25
 #: HMAC checks per second for datagrams that claim a session from elsewhere than its
 #: address (a roaming client, or a forger)
 _STRANGER_HMAC_RATE = 200.0
@@ -210,6 +214,9 @@ class RobotServer:
         self._task: Task | None = None
         self._stalled_until = -math.inf
         self._stopping = threading.Event()
+        self._generation = 0  # of the virtual-time tick timers: one chain per start()
+        #: in virtual time, datagrams that arrived while stalled (handled when it ends)
+        self._frozen: collections.deque[tuple[bytes, tuple[str, int]]] = collections.deque()
         self._error: BaseException | None = None
         self._t0 = 0.0
         self._advanced = 0.0  # seconds handed to backend.advance so far
@@ -241,7 +248,7 @@ class RobotServer:
             except TransportError as exc:
                 raise OSError(f"robot server cannot bind {self._bind[0]}:{self._bind[1]}: "
                               f"{exc}") from exc
-            self._begin(self._run_endpoint)
+            self._begin(self._run_endpoint if self.clock.realtime else self._serve_virtual)
             return
         try:
             if self._bind[1]:  # a busy port must fail, even though we bind it shared
@@ -329,9 +336,7 @@ class RobotServer:
                     if now - next_tick > 10 * self.period_s:  # fell behind: do not burst
                         next_tick = now + self.period_s
         except BaseException as exc:  # surfaced by check()/close()
-            self._error = exc
-            log.exception("robot server loop failed")
-            self.backend.stop()
+            self._fail(exc)
 
     def _run_endpoint(self) -> None:
         """The loop on an endpoint of another network: receive until the next tick, tick."""
@@ -355,9 +360,57 @@ class RobotServer:
                     if now - next_tick > 10 * self.period_s:  # fell behind: do not burst
                         next_tick = now + self.period_s
         except BaseException as exc:  # surfaced by check()/close()
-            self._error = exc
-            log.exception("robot server loop failed")
-            self.backend.stop()
+            self._fail(exc)
+
+    def _serve_virtual(self) -> None:
+        """The loop in virtual time: the task only receives; the control tick is a timer
+        of the clock, run by whichever participant hands the baton on. A STATE then costs
+        no wake-up of this task, and the driver that receives it often runs on without a
+        thread switch at all."""
+        endpoint = self._endpoint
+        assert endpoint is not None
+        self._generation += 1
+        self._schedule_tick(self.clock.now(), self._generation)
+        try:
+            while not self._stopping.is_set():
+                got = endpoint.recv(_VIRTUAL_POLL_S)
+                while got is not None:
+                    if self._stalled_until > self.clock.now():
+                        self._frozen.append(got)  # read when the process wakes up
+                    else:
+                        self.handle(*got)
+                    got = endpoint.recv(0.0)
+        except BaseException as exc:  # surfaced by check()/close()
+            self._fail(exc)
+
+    def _schedule_tick(self, t: float, generation: int) -> None:
+        """The control tick at ``t`` (then every ``period_s``), until the server stops or
+        is started again (another ``generation``). A stall defers it; what arrived meanwhile
+        is handled first, as a process woken by SIGCONT drains its socket before it ticks."""
+
+        def tick() -> None:
+            if self._stopping.is_set() or generation != self._generation or self._error:
+                return
+            now = self.clock.now()
+            if self._stalled_until > now:
+                self._schedule_tick(self._stalled_until, generation)
+                return
+            try:
+                while self._frozen:
+                    self.handle(*self._frozen.popleft())
+                self._tick(now)
+            except Exception as exc:  # surfaced by check()/close()
+                self._fail(exc)
+                return
+            self._schedule_tick(t + self.period_s if t + self.period_s > now
+                                else now + self.period_s, generation)
+
+        self.clock.call_at(t, tick)
+
+    def _fail(self, exc: BaseException) -> None:
+        self._error = exc
+        log.error("robot server loop failed", exc_info=exc)
+        self.backend.stop()
 
     def _drain(self, sock: socket.socket) -> None:
         """Handle what is queued, at most one batch: a flood never starves the tick."""

@@ -4,6 +4,7 @@ against the controller firmware, all over the in-memory network at a lab's addre
 from __future__ import annotations
 
 import contextlib
+import itertools
 
 import pytest
 
@@ -20,6 +21,7 @@ from errloop.core.runtime.events import (
 )
 from errloop.devices.base import DeviceContext, DeviceError
 from errloop.devices.cuffs.cuff_link import CuffsUnavailable
+from errloop.devices.cuffs.cuff_protocol import Command
 from errloop.devices.registry import create_device
 from errloop.devices.transport import MemoryNetwork
 from errloop.devices.ur.robot_server import RobotServer
@@ -114,6 +116,38 @@ def test_a_watchdog_stop_none_of_whose_states_arrived_is_still_reported():
         assert driver.wait_until_arrived(5.0) and driver.state().cell == (1, 0)
 
 
+@pytest.mark.parametrize("stall_s", [0.0, 0.05, 0.3])
+def test_the_server_ticks_on_its_grid_in_virtual_time_once_per_period_across_restarts(stall_s):
+    clock = VirtualClock()
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0003)
+        backend = MujocoUR5Backend(seed=1)
+        server = RobotServer(backend, backend.space, session_cells(SessionConfig()),
+                             KEY.encode(), host="192.168.1.10", port=30010, clock=clock,
+                             network=net)
+        ticks: list[float] = []
+        tick = server._tick
+        server._tick = lambda now: (ticks.append(now), tick(now))
+        driver = create_device("manipulator", f"ur5+udp://192.168.1.10:30010?key={KEY}",
+                               DeviceContext(clock, EventBus(), network=net))
+        for run in range(2):  # a restarted server runs one tick timer, not two
+            server.start()
+            if run == 0:
+                driver.open(3.0)
+            first = len(ticks)
+            clock.sleep(0.5)
+            if stall_s:
+                server.stall(stall_s)
+            clock.sleep(0.5 + stall_s)
+            server.close()
+            gaps = sorted(round(b - a, 9) for a, b in itertools.pairwise(ticks[first:]))
+            assert len(gaps) >= 120 and gaps[-1] <= round(stall_s + server.period_s, 9)
+            odd = 1 if stall_s else 0  # the tick at the stall's end
+            assert gaps[:len(gaps) - odd] == [round(server.period_s, 9)] * (len(gaps) - odd)
+        driver.close()
+    assert server.watchdog_stops == 0
+
+
 def test_a_real_network_driver_refuses_virtual_time():
     clock = VirtualClock()
     driver = create_device("manipulator", f"ur5+udp://127.0.0.1:30010?key={KEY}",
@@ -174,6 +208,31 @@ def test_cuff_links_against_the_firmware_in_virtual_time(transport):
         assert abs(event.t - f.t) < 0.001 and event.t - event.sent_t > 0.0029
     assert stats.timeouts == stats.retries == 0
     assert cuff_session(transport) == (events, felt, stats)  # deterministic
+
+
+def test_in_virtual_time_the_idle_cuff_reader_wakes_for_its_pings_not_every_slice():
+    clock, bus = VirtualClock(), EventBus()
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0002)
+        board = MemorySerialCuffEmulator(CuffController(clock), net, "/dev/ttyUSB0")
+        board.start()
+        cuffs = create_device("vibrotactile", "serial:///dev/ttyUSB0?keepalive_s=0.5",
+                              DeviceContext(clock, bus, network=net))
+        cuffs.open(2.0)
+        reads, pings = [], []
+        receive, send = cuffs.transport.receive, cuffs.transport.send
+        cuffs.transport.receive = lambda timeout: (reads.append(clock.now()),
+                                                   receive(timeout))[1]
+        cuffs.transport.send = lambda message, timeout: (
+            pings.append(clock.now()) if message.command == Command.PING else None,
+            send(message, timeout))[1]
+        clock.sleep(10.0)
+        pinged = len(pings)
+        assert cuffs.stats.timeouts == 0 and cuffs.stats.link_losses == 0
+        cuffs.close()
+        board.close()
+    assert 19 <= pinged <= 21  # one keep-alive every 0.5 s, answered
+    assert len(reads) <= 4 * pinged  # a wake-up per ping, its answer, at most a few more
 
 
 @pytest.mark.parametrize("transport", ["serial", "can"])
