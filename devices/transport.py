@@ -29,8 +29,7 @@ Two networks hand them out:
   :class:`~errloop.core.runtime.clock.VirtualClock` (time advances only when every
   participant waits; deterministic per seed) as on the
   :class:`~errloop.core.runtime.clock.WallClock`. Optional one-way ``latency_s`` (delivery
-  through ``clock.call_later``) and datagram ``loss`` (seeded) stand in for a real line;
-  :meth:`MemoryNetwork.frozen` stops an endpoint's owner as SIGSTOP stops a process.
+  through ``clock.call_later``) and datagram ``loss`` (seeded) stand in for a real line.
 
 CAN goes through :class:`FrameChannel` on this seam rather than python-can's own
 ``virtual`` interface: that bus waits in real time on its own queues, which a virtual clock
@@ -46,7 +45,7 @@ import socket
 import termios
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
@@ -73,7 +72,6 @@ Peer = tuple[str, int]
 
 _MAX_DATAGRAM = 65507
 _WILDCARD = ("", "0.0.0.0")
-_FROZEN_RECHECK_S = 1.0  # bounds each wait of a frozen endpoint's owner (thaw wakes it)
 
 
 class TransportError(DeviceError):
@@ -391,15 +389,13 @@ class RealNetwork(Network):
 
 
 class _Inbox:
-    """A queue whose ``get`` waits on the session clock; a frozen one hands nothing out."""
+    """A queue whose ``get`` waits on the session clock."""
 
     def __init__(self, clock: Clock) -> None:
         self._clock = clock
         self._items: collections.deque[Any] = collections.deque()
         self._lock = threading.Lock()
         self._ready = clock.new_event()
-        self._running = clock.new_event()  # clear while frozen
-        self._running.set()
         self.broken: str | None = None  # why every further get fails
 
     def put(self, item: Any) -> None:
@@ -411,39 +407,21 @@ class _Inbox:
         with self._lock:
             self.broken = reason
             self._ready.set()
-            self._running.set()
-
-    def freeze(self) -> None:
-        """The reader stops as a stopped process would: a ``get`` under way or to come
-        returns only after :meth:`thaw`; what is put meanwhile waits for it."""
-        self._running.clear()
-
-    def thaw(self) -> None:
-        with self._lock:
-            self._running.set()
-            self._ready.set()
-
-    def wait_running(self) -> None:
-        """Return once the inbox is not frozen (at once if it is not)."""
-        while not self._running.is_set():
-            self._clock.wait(self._running, _FROZEN_RECHECK_S)
 
     def get(self, timeout: float, take: int = 1) -> list[Any]:
         """Up to ``take`` items (at least one unless the timeout passed first)."""
         deadline = self._clock.now() + max(0.0, timeout)
         while True:
             with self._lock:
-                running = self._running.is_set()
+                if self._items:
+                    return [self._items.popleft() for _ in range(min(take, len(self._items)))]
                 if self.broken is not None:
                     raise TransportError(self.broken)
-                if running and self._items:
-                    return [self._items.popleft() for _ in range(min(take, len(self._items)))]
                 self._ready.clear()
             remaining = deadline - self._clock.now()
-            if running and remaining <= 0:
+            if remaining <= 0:
                 return []
-            self._clock.wait(self._ready, remaining if running else
-                             max(remaining, _FROZEN_RECHECK_S))
+            self._clock.wait(self._ready, remaining)
 
 
 class _Closable:
@@ -482,7 +460,6 @@ class _MemoryDatagram(DatagramEndpoint, _Closable):
         return self._address
 
     def send(self, data: bytes, peer: Peer) -> None:
-        self.inbox.wait_running()  # a stopped process sends nothing until it runs again
         self._check_open(self.description)
         self._net._route_datagram(bytes(data), self._address, peer)
 
@@ -682,21 +659,6 @@ class MemoryNetwork(Network):
             raise TransportError(f"memory tcp {address[0]}:{address[1]} is already listening")
         listener = self._listeners[address] = _MemoryListener(self, address)
         return listener
-
-    @contextlib.contextmanager
-    def frozen(self, address: Peer) -> Iterator[None]:
-        """The datagram endpoint bound at ``address`` behaves, for the ``with`` block, as
-        the socket of a stopped process (SIGSTOP ... SIGCONT): its owner's ``recv`` and
-        ``send`` return only afterwards, and what is sent to it meanwhile waits to be read."""
-        endpoint = self._datagrams.get(address)
-        if endpoint is None:
-            raise TransportError(f"memory udp {address[0]}:{address[1]}: nobody is bound "
-                                 "there to freeze")
-        endpoint.inbox.freeze()
-        try:
-            yield
-        finally:
-            endpoint.inbox.thaw()
 
     def serial(self, port: str, baudrate: int = 115200) -> ByteStream:
         self._first_use()

@@ -26,7 +26,7 @@ simulated devices, which bypass their drivers).
 
 The faults act on whichever emulators run: on the wall clock on the processes, the pty, the
 CAN bus and LSL (SIGSTOP/SIGCONT, unplug, outlet restart, a lossy proxy); in virtual time on
-the in-memory lab (the robot server's endpoint frozen, the board's line or CAN node gone,
+the in-memory lab (the robot server stalled, the board's line or CAN node gone,
 datagrams dropped). A fault on a device that runs as its ``sim://`` twin in virtual time
 (``lsl-restart``, a ``robot-stall`` on ``ur5+rtde://``) needs the wall clock:
 :meth:`check_faults` refuses it, saying so.
@@ -301,8 +301,11 @@ class LabEmulators:
     def stall_robot(self, length_s: float, hold: Callable[[float], object]) -> None:
         """Freeze the robot's controller while ``hold(length_s)`` waits: its process
         (SIGSTOP, SIGCONT) on the wall clock, the in-memory server in virtual time."""
-        stopped = self._memory.robot_stopped() if not self.realtime else self._process_stopped()
-        with stopped:
+        if not self.realtime:
+            self._memory.stall_robot(length_s)
+            hold(length_s)
+            return
+        with self._process_stopped():
             hold(length_s)
 
     @contextlib.contextmanager

@@ -14,8 +14,6 @@ that share of datagrams (seeded by the session seed).
 
 from __future__ import annotations
 
-import contextlib
-
 from errloop.core.robot.task_space import TaskSpace, session_cells
 from errloop.core.runtime.clock import Clock
 from errloop.core.runtime.config import SessionConfig
@@ -63,12 +61,12 @@ class MemoryLab:
         net.on_first_use(lambda: self._start(clock, net))
         return net
 
-    def robot_stopped(self) -> contextlib.AbstractContextManager[None]:
-        """For the ``with`` block the robot server neither reads nor sends, as its
-        process would under SIGSTOP; what the driver sends meanwhile waits for it."""
-        if self.net is None or self.server is None:
+    def stall_robot(self, length_s: float) -> None:
+        """For ``length_s`` the robot server neither reads, ticks nor sends, as its process
+        would under SIGSTOP; what the driver sends meanwhile waits for it, then is read."""
+        if self.server is None:
             raise RuntimeError("the in-memory robot server is not running")
-        return self.net.frozen(self.server.address)
+        self.server.stall(length_s)
 
     def _start(self, clock: Clock, net: MemoryNetwork) -> None:
         arm = self.urls.get("manipulator")

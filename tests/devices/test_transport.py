@@ -92,56 +92,6 @@ def test_a_stream_delivers_every_byte_in_order_at_its_time(writes, latency):
         clock.join(task, 60.0)
 
 
-@settings(max_examples=25, deadline=None)
-@given(st.floats(0.0, 1.0), st.floats(0.01, 1.0),
-       st.lists(st.floats(0.0, 2.5), min_size=1, max_size=8))
-def test_a_frozen_endpoint_neither_reads_nor_sends_until_it_thaws(at, length, sends):
-    """As a SIGSTOPped process: the server's pending and later recv return only at the
-    thaw, what was sent to it meanwhile is read then, and its own sends wait for it."""
-    address, thaw, sends = ("192.168.1.10", 30010), at + length, sorted(sends)
-    read: list[tuple[float, bytes]] = []
-    acks: list[float] = []
-
-    def main(clock):
-        net = MemoryNetwork(clock)
-        server, client = net.datagram(address), net.datagram(("0.0.0.0", 0))
-
-        def serve() -> None:
-            while clock.now() < 3.0:
-                if (got := server.recv(0.05)) is not None:
-                    read.append((clock.now(), got[0]))
-                    server.send(b"ack", got[1])
-
-        def stall() -> None:
-            clock.sleep_until(at)
-            with net.frozen(address):
-                clock.sleep(length)
-
-        def send() -> None:
-            for i, t in enumerate(sends):
-                clock.sleep_until(t)
-                client.send(str(i).encode(), address)
-
-        tasks = [clock.spawn(f, f.__name__) for f in (serve, stall, send)]
-        while clock.now() < 3.0:
-            if client.recv(0.05) is not None:
-                acks.append(clock.now())
-        for task in tasks:
-            clock.join(task, 60.0)
-        with pytest.raises(TransportError, match="nobody is bound"):
-            net.frozen(("192.168.1.10", 1)).__enter__()
-    run_virtual(main)
-
-    assert not [t for t, _ in read if at < t < thaw], (at, thaw, read)
-    assert not [t for t in acks if at < t < thaw], (at, thaw, acks)
-    assert len(read) == len(acks) == len(sends)  # nothing lost, only held
-    for (t, _), sent in zip(sorted(read, key=lambda r: int(r[1])), sends, strict=True):
-        if at < sent < thaw:
-            assert t == pytest.approx(thaw)  # waited for the thaw, read then
-        elif sent > thaw or sent < at:
-            assert t == pytest.approx(sent)
-
-
 def test_serial_line_unplug_and_replug():
     def main(clock):
         net = MemoryNetwork(clock)
