@@ -231,7 +231,8 @@ class LabEmulators:
         address = ("127.0.0.1", port)
         if self.udp_loss:
             self.proxy = self._stack.enter_context(
-                LossyUDPProxy(address, loss=self.udp_loss, seed=self.config.session.seed))
+                LossyUDPProxy(address, loss=self.udp_loss, max_delay_s=0.0,
+                              seed=self.config.session.seed))  # loss only, as in memory
             address = self.proxy.address
         return _with(url, f"{address[0]}:{address[1]}", dict(url.params))
 
