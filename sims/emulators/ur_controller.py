@@ -478,8 +478,9 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
                     if isinstance(conn, ClientConn):
                         if conn.closed:  # its send failed: the client is gone
                             unregister(sel, key.fileobj)
-                            with self._lock:  # its input registers are free for a reconnect
-                                self._drop(conn, None)
+                            if conn.kind == "rtde":  # (a script sent there still runs)
+                                with self._lock:  # its input registers free for a reconnect
+                                    self._drop(conn, None)
                         elif conn.pending:
                             self._send(conn, b"")
         finally:

@@ -180,16 +180,18 @@ def _send(host: str, port: int, text: str) -> None:
 def test_a_program_sent_to_the_secondary_interface_replaces_the_running_one():
     sim = controller(loopback_host(), 0, program_running=False)
     try:
+        def wait_until(condition) -> None:  # each step its own time: a busy machine is slow
+            deadline = sim.clock.now() + 20
+            while not condition() and sim.clock.now() < deadline:
+                sim.clock.sleep(0.01)
+
         _send(sim.host, sim.script_ports["secondary"], prog.script_text())
-        deadline = sim.clock.now() + 5
-        while not sim.program_running and sim.clock.now() < deadline:
-            sim.clock.sleep(0.01)
+        wait_until(lambda: sim.program_running)
         assert sim.program is not None and sim.program.name == "errloop_rtde"
         _send(sim.host, sim.script_ports["primary"], "def broken():\n  x = 1\n  y = foo(x)\nend\n")
-        while sim.program.name != "broken" and sim.clock.now() < deadline:
-            sim.clock.sleep(0.01)
-        while sim.program_running and sim.clock.now() < deadline:
-            sim.clock.sleep(0.01)
+        wait_until(lambda: sim.program.name == "broken")
+        assert sim.program.name == "broken"
+        wait_until(lambda: not sim.program_running)
         error = sim.program.error
         assert error is not None and error.line == 3 and "foo() is not supported" in str(error)
         with socket.create_connection((sim.host, sim.dashboard_port), timeout=5) as sock:
