@@ -37,8 +37,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import os
-import signal
 import subprocess
 import uuid
 from collections.abc import Callable, Iterator
@@ -56,6 +54,7 @@ from errloop.devices.ur.robot_server import log as robot_server_log
 from errloop.devices.url import DeviceURL
 from errloop.sims.emulators.cuff_controller import CuffController
 from errloop.sims.emulators.cuff_emulator import CanCuffEmulator, CuffEmulator, PtyCuffEmulator
+from errloop.sims.emulators.process_stall import stopped
 from errloop.sims.emulators.robot_server_process import robot_server_process
 from errloop.sims.emulators.udp_proxy import LossyUDPProxy
 from errloop.sims.emulators.ur_sim_process import ur_sim_process
@@ -306,17 +305,9 @@ class LabEmulators:
             self._memory.stall_robot(length_s)
             hold(length_s)
             return
-        with self._process_stopped():
-            hold(length_s)
-
-    @contextlib.contextmanager
-    def _process_stopped(self) -> Iterator[None]:
         assert self.robot_process is not None
-        os.kill(self.robot_process.pid, signal.SIGSTOP)
-        try:
-            yield
-        finally:
-            os.kill(self.robot_process.pid, signal.SIGCONT)
+        with stopped(self.robot_process.pid):
+            hold(length_s)
 
     def restart_eeg(self, length_s: float, hold: Callable[[float], object]) -> None:
         assert self.eeg is not None

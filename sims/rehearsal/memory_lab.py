@@ -7,7 +7,7 @@ addresses. The lab's URLs stay as written, so the real drivers run with the lab'
 settings (key, timeouts, retries) in virtual time.
 
 The faults of a rehearsal act on these emulators as on their processes on the wall clock:
-:meth:`MemoryLab.robot_stopped` freezes the robot server's endpoint (a SIGSTOPped process),
+:meth:`MemoryLab.stall_robot` stalls the robot server itself (as a SIGSTOPped process),
 :attr:`MemoryLab.cuffs` is the board to unplug, and ``udp_loss`` makes the network drop
 that share of datagrams (seeded by the session seed).
 """

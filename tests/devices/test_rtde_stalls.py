@@ -7,9 +7,7 @@ tests/protocol/test_rehearsal_faults.py)."""
 
 from __future__ import annotations
 
-import os
 import random
-import signal
 import threading
 
 import numpy as np
@@ -20,6 +18,7 @@ from errloop.core.runtime.events import Condition, DeviceCondition, EventBus
 from errloop.devices.base import DeviceContext
 from errloop.devices.registry import create_device
 from errloop.devices.ur.ur5_rtde import UR5RTDE, CommandLinkLost
+from errloop.sims.emulators.process_stall import stall_for
 from errloop.sims.emulators.ur_sim_process import ur_sim_process
 
 pytestmark = pytest.mark.timeout(300)
@@ -65,13 +64,6 @@ def _arm(ctrl) -> tuple[UR5RTDE, LinkWatch]:
     return arm, watch
 
 
-def _stall(ctrl, length_s: float) -> threading.Thread:
-    os.kill(ctrl.process.pid, signal.SIGSTOP)
-    resume = threading.Timer(length_s, os.kill, (ctrl.process.pid, signal.SIGCONT))
-    resume.start()
-    return resume
-
-
 @pytest.mark.parametrize("seed", range(2))
 def test_a_stall_at_any_moment_ends_the_move_and_the_next_one_is_taken(controller, seed):
     rng = random.Random(seed)
@@ -83,7 +75,7 @@ def test_a_stall_at_any_moment_ends_the_move_and_the_next_one_is_taken(controlle
             # before the command is sent (so it is in flight when the link drops), mid-move,
             # or after the arrival, in turn; the moment within each at random
             delay = (-1.0, rng.uniform(0.0, MOVE_S), MOVE_S + rng.uniform(0.05, 0.3))[k % 3]
-            resume = _stall(controller, STALL_S) if delay < 0 else None
+            resume = stall_for(controller.process.pid, STALL_S) if delay < 0 else None
             try:
                 arm.move_to_cell(target)
                 in_flight = False
@@ -92,7 +84,7 @@ def test_a_stall_at_any_moment_ends_the_move_and_the_next_one_is_taken(controlle
             assert in_flight == (delay < 0)
             if resume is None:
                 threading.Event().wait(delay)  # the random moment itself is what is tested
-                resume = _stall(controller, STALL_S)
+                resume = stall_for(controller.process.pid, STALL_S)
             # the move ends for this side (arrived, or given up when the link went down)
             assert arm.wait_until_arrived(MOVE_S + STALL_S + 3.0)
             lost, back = watch.wait_for(seen + 2, STALL_S + 10.0)[seen:seen + 2]

@@ -8,9 +8,7 @@ the moments a test chose is not the claim."""
 from __future__ import annotations
 
 import contextlib
-import os
 import random
-import signal
 import threading
 
 import pytest
@@ -19,6 +17,7 @@ from udp_support import KEY, robot_server
 from errloop.core.recording.session_recording import load_recording
 from errloop.core.runtime.config import parse_config
 from errloop.protocol.session import run_session
+from errloop.sims.emulators.process_stall import stall_for
 from errloop.sims.emulators.robot_server_process import closing_counts
 from errloop.sims.emulators.ur_sim_process import ur_sim_process
 
@@ -26,18 +25,6 @@ STALL_S = 0.8
 TRIALS = 8
 INTER_MOVE_S = 0.3
 MOVE_S = 0.2
-
-
-def stall(pid: int, delay_s: float, done: threading.Event) -> None:
-    """After ``delay_s``, freeze the controller for STALL_S of wall time, as a hung robot
-    PC would (the delay and the fault's length: nothing to wait for but time)."""
-    threading.Event().wait(delay_s)
-    try:
-        os.kill(pid, signal.SIGSTOP)
-        threading.Event().wait(STALL_S)
-    finally:
-        os.kill(pid, signal.SIGCONT)
-        done.set()
 
 
 @contextlib.contextmanager
@@ -73,19 +60,16 @@ move_duration_s = {MOVE_S}
 [testing]
 trials = 0
 """)
-        stalled = threading.Event()
         started: list[threading.Thread] = []
 
         def on_progress(progress) -> None:
             if progress.phase == "training" and progress.done == at_trial and not started:
-                started.append(threading.Thread(target=stall,
-                                                args=(process.pid, delay_s, stalled)))
-                started[0].start()
+                started.append(stall_for(process.pid, STALL_S, after_s=delay_s))
 
         result = run_session(config, realtime=True, run_dir=tmp_path / "run",
                              on_progress=on_progress)
-        assert stalled.is_set()
         started[0].join(5.0)
+        assert not started[0].is_alive()  # the stall happened and is over
         if link == "udp":
             assert closing_counts(process).executed >= TRIALS
     assert result.summary["training_trials"] == TRIALS
