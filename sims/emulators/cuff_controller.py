@@ -90,10 +90,11 @@ class CuffController:
     ) -> None:
         self.clock, self.sites = clock, tuple(sites)
         self.clock_offset_s, self.drift_ppm = clock_offset_s, drift_ppm
-        self.start_latency_s = start_latency_s
+        self.start_latency_s, self.link_timeout_s = start_latency_s, link_timeout_s
         self.felt = felt if felt is not None else FeltLog()
         self.faults = Faults()
         self._boot = self.handling_t = clock.now()  # session time of the request in hand
+        self._last_request_t = self._boot
         self._lock = threading.Lock()
         self.firmware = cuff_core.Controller(
             FeltMotors(self), self._board_clock(), round(start_latency_s * 1e6),
@@ -120,7 +121,8 @@ class CuffController:
         with self._lock:
             now = self.handling_t = self.clock.now()
             self.felt.stop_all(now)
-            self._boot, self.clock_offset_s = now, clock_offset_s
+            self._boot = self._last_request_t = now
+            self.clock_offset_s = clock_offset_s
             self.firmware.clock = self._board_clock()
             self.firmware.reset()
 
@@ -129,7 +131,22 @@ class CuffController:
         with self._lock:
             self.handling_t = self.clock.now()
             reply = self.firmware.handle(request.seq, request.command, request.payload)
+            if reply is not None:  # a request (replies get none): the host is heard
+                self._last_request_t = self.handling_t
         return None if reply is None else Message(request.seq, *reply)
+
+    def quiet_s(self, longest: float, shortest: float = 0.001) -> float:
+        """How long the board may wait for the host before :meth:`poll` has work, within
+        ``shortest``-``longest``: until the first vibration ends, or the host's silence
+        would time the link out while one runs. A front-end on the session clock waits that
+        long instead of waking at a fixed rate; ``shortest`` keeps time moving when the
+        firmware's own µs clock (offset, drift) puts a deadline a little later."""
+        now = self.clock.now()
+        ends = [f.end for f in self.felt if f.end > now]
+        if not ends:
+            return longest
+        due = min(min(ends), self._last_request_t + self.link_timeout_s)
+        return min(longest, max(shortest, due - now))
 
     def poll(self) -> None:
         """Let the firmware end vibrations whose time is up and notice a quiet host."""

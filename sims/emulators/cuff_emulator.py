@@ -49,6 +49,10 @@ __all__ = ["CanCuffEmulator", "CuffEmulator", "MemoryCanCuffEmulator",
            "MemorySerialCuffEmulator", "PtyCuffEmulator"]
 
 _POLL_S = 0.05  # upper bound on how long the thread sleeps before checking its requests
+#: In memory, the board waits for bytes until its firmware has work (a vibration ending,
+#: the host's silence timing the link out), at most this long: the host pings a quiet line
+#: more often than that (every 0.5 s by default), so the wait ends on its traffic.
+_QUIET_S = 1.0
 
 
 class CuffEmulator(ABC):
@@ -73,7 +77,7 @@ class CuffEmulator(ABC):
 
     def close(self) -> None:
         self._stop.set()
-        self._wake()
+        self._interrupt()
         if self._task is not None:
             task, self._task = self._task, None
             try:
@@ -166,6 +170,10 @@ class CuffEmulator(ABC):
     @abstractmethod
     def _wake(self) -> None:
         """Interrupt the thread's wait so that a request runs now."""
+
+    def _interrupt(self) -> None:
+        """End the thread's wait for good: it is to stop."""
+        self._wake()
 
     @abstractmethod
     def _receive(self) -> list[Message]: ...
@@ -297,9 +305,12 @@ class CanCuffEmulator(CuffEmulator):
     def _idle(self) -> None:
         self._stop.wait(_POLL_S / 5)
 
+    def _receive_timeout(self) -> float:
+        return _POLL_S / 5
+
     def _receive(self) -> list[Message]:
         assert self._bus is not None
-        frame = self._bus.recv(_POLL_S / 5)
+        frame = self._bus.recv(self._receive_timeout())
         if frame is None or frame.arbitration_id != CAN_COMMAND_BASE + self.node:
             return []
         try:
@@ -350,7 +361,14 @@ class MemorySerialCuffEmulator(CuffEmulator):
             line.close()
 
     def _wake(self) -> None:
-        pass  # the loop waits at most _POLL_S
+        pass  # the loop waits at most _QUIET_S
+
+    def _interrupt(self) -> None:
+        if (line := self._line) is not None:
+            line.close()  # the read in progress ends at once
+
+    def _receive_timeout(self) -> float:
+        return self.controller.quiet_s(_QUIET_S)
 
     def _idle(self) -> None:
         self.controller.clock.sleep(_POLL_S)
@@ -359,7 +377,7 @@ class MemorySerialCuffEmulator(CuffEmulator):
         line = self._line
         assert line is not None
         try:
-            data = line.read(4096, _POLL_S)
+            data = line.read(4096, self._receive_timeout())
         except TransportError:
             if getattr(line, "closed", False):  # unplugged while the loop waited for bytes
                 return []
@@ -367,8 +385,14 @@ class MemorySerialCuffEmulator(CuffEmulator):
         return [Message(*m) for m in self.decoder.feed(data)] if data else []
 
     def _send(self, reply: Message, corrupt: bool) -> None:
-        if self._line is not None:
-            self._line.write(_frame(reply, self.rng if corrupt else None), 1.0)
+        line = self._line
+        if line is None:
+            return
+        try:
+            line.write(_frame(reply, self.rng if corrupt else None), 1.0)
+        except TransportError:
+            if not getattr(line, "closed", False):  # closed meanwhile: unplugged or closing
+                raise
 
 
 class MemoryCanCuffEmulator(CanCuffEmulator):
@@ -396,6 +420,21 @@ class MemoryCanCuffEmulator(CanCuffEmulator):
             if bus is None or getattr(bus, "closed", False):  # unplugged while it waited
                 return []
             raise
+
+    def _receive_timeout(self) -> float:
+        return self.controller.quiet_s(_QUIET_S)
+
+    def _interrupt(self) -> None:
+        if (bus := self._bus) is not None:
+            bus.close()  # type: ignore[union-attr]  # the receive in progress ends at once
+
+    def _send(self, reply: Message, corrupt: bool) -> None:
+        bus = self._bus
+        try:
+            super()._send(reply, corrupt)
+        except TransportError:
+            if bus is None or not getattr(bus, "closed", False):  # closed meanwhile
+                raise
 
     def _idle(self) -> None:
         self.controller.clock.sleep(_POLL_S)

@@ -25,6 +25,7 @@ from errloop.devices.cuffs.cuff_protocol import Command
 from errloop.devices.registry import create_device
 from errloop.devices.transport import MemoryNetwork
 from errloop.devices.ur.robot_server import RobotServer
+from errloop.firmware import cuff_core
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
 from errloop.sims.emulators.cuff_controller import CuffController
 from errloop.sims.emulators.cuff_emulator import MemoryCanCuffEmulator, MemorySerialCuffEmulator
@@ -233,6 +234,63 @@ def test_in_virtual_time_the_idle_cuff_reader_wakes_for_its_pings_not_every_slic
         board.close()
     assert 19 <= pinged <= 21  # one keep-alive every 0.5 s, answered
     assert len(reads) <= 4 * pinged  # a wake-up per ping, its answer, at most a few more
+
+
+def counting_polls(controller: CuffController, clock: VirtualClock) -> list[float]:
+    polls: list[float] = []
+    poll = controller.poll
+    controller.poll = lambda: (polls.append(clock.now()), poll())[1]
+    return polls
+
+
+def test_in_virtual_time_the_board_wakes_for_the_hosts_traffic_and_its_vibrations_ends():
+    clock, bus = VirtualClock(), EventBus()
+    with clock.participant():
+        net = MemoryNetwork(clock, latency_s=0.0002)
+        controller = CuffController(clock, drift_ppm=-80.0, start_latency_s=0.002)
+        polls = counting_polls(controller, clock)
+        board = MemorySerialCuffEmulator(controller, net, "/dev/ttyUSB0")
+        board.start()
+        cuffs = create_device("vibrotactile", "serial:///dev/ttyUSB0?keepalive_s=0.5",
+                              DeviceContext(clock, bus, network=net))
+        cuffs.open(2.0)
+        opened = len(polls)
+        clock.sleep(1.0)
+        cuffs.vibrate_direction("right", 0.3, trial=1)
+        clock.sleep(9.0)
+        woken = polls[opened:]
+        cuffs.close()
+        board.close()
+    (felt,) = controller.felt.entries
+    assert felt.duration == pytest.approx(0.3, abs=1e-3)
+    # a wake-up per keep-alive ping (one each 0.5 s) or command, one as the vibration ends;
+    # polling every 50 ms would be 200
+    assert 18 <= len(woken) <= 22, woken
+    assert any(abs(t - felt.end) < 0.002 for t in woken)
+
+
+def test_a_board_whose_host_falls_silent_stops_its_motors_at_the_link_timeout():
+    clock = VirtualClock()
+    with clock.participant():
+        net = MemoryNetwork(clock)
+        controller = CuffController(clock, clock_offset_s=4294.9, drift_ppm=-80.0)
+        polls = counting_polls(controller, clock)
+        board = MemorySerialCuffEmulator(controller, net, "/dev/ttyUSB0")
+        board.start()
+        host = net.serial("/dev/ttyUSB0")
+        clock.sleep(0.25)
+        sent = clock.now()
+        ten_s = (10_000).to_bytes(2, "little")
+        host.write(cuff_core.encode_frame(1, cuff_core.VIBRATE, bytes((0b1, 255)) + ten_s), 1.0)
+        assert host.read(64, 1.0)  # the ack; then the host says nothing more
+        clock.sleep(5.0)
+        board.close()
+        host.close()
+    (felt,) = controller.felt.entries
+    assert felt.t - sent == pytest.approx(0.0, abs=1e-3)
+    assert felt.end - sent == pytest.approx(cuff_core.LINK_TIMEOUT_MS / 1000, abs=2e-3)
+    assert controller.stats.link_timeouts == 1
+    assert len(polls) < 20  # woken by the deadline, not spinning on it
 
 
 @pytest.mark.parametrize("transport", ["serial", "can"])
