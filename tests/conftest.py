@@ -5,7 +5,7 @@ A few tests drive a simulated controller's real-time loop (500 Hz RTDE, a 250 ms
 watchdog) on the wall clock, in the test process, against a client in another; a long pause of
 the test process (a full garbage collection of a large heap, a busy machine) makes them miss
 cycles. They are marked ``flaky(reruns=2)`` (pytest-rerunfailures): a failure is re-run and
-still reported (``-ra`` lists the reruns); one that fails three times fails the suite.
+still reported (``-raR`` lists the reruns); one that fails three times fails the suite.
 """
 
 from __future__ import annotations
