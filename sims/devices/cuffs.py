@@ -149,7 +149,8 @@ class SimCuffs(Vibrotactile):
         clock = self.context.clock
         sent = clock.now()
         start = sent + self.latency + self._jitter(trial)
-        started = tuple(s for s in sites if s not in self.stuck)
+        # in the cuffs' own site order, as a controller's bit mask reports them
+        started = tuple(s for s in self.sites if s in sites and s not in self.stuck)
         if not started:
             self._condition(Condition.MOTOR_FAULT, f"{', '.join(sites)} did not start")
             raise DeviceError(f"{self.name}: none of {list(sites)} could start (motor fault)")

@@ -24,7 +24,8 @@ TRIALS = 24
 TESTING = 12
 
 
-def lab_config(cuffs: str, seed: int = 4) -> SessionConfig:
+def lab_config(cuffs: str, seed: int = 4, inter_move_s: float = 1.2,
+               move_s: float = 0.5) -> SessionConfig:
     return parse_config(f"""
 [session]
 seed = {seed}
@@ -35,9 +36,9 @@ manipulator = "ur5+udp://192.168.1.10:30010?key={KEY}"
 vibrotactile = "{CUFFS[cuffs]}"
 [training]
 trials = {TRIALS}
-inter_move_s = 1.2
+inter_move_s = {inter_move_s}
 [feedback]
-move_duration_s = 0.5
+move_duration_s = {move_s}
 [testing]
 trials = {TESTING}
 route_trials = 8
@@ -47,13 +48,15 @@ route_trials = 8
 class Lab:
     """The lab's robot server and cuff board, in memory on the session's clock."""
 
-    def __init__(self, config: SessionConfig, cuffs: str, stall_at: float | None = None):
+    def __init__(self, config: SessionConfig, cuffs: str, stall_at: float | None = None,
+                 latency_s: float = 0.0003):
         self.config, self.cuffs, self.stall_at = config, cuffs, stall_at
+        self.latency_s = latency_s
         self.server: RobotServer | None = None
         self.boards: list = []
 
     def network(self, clock: Clock) -> MemoryNetwork:
-        net = MemoryNetwork(clock, latency_s=0.0003)
+        net = MemoryNetwork(clock, latency_s=self.latency_s)
 
         def start() -> None:
             backend = MujocoUR5Backend(seed=1)
@@ -76,9 +79,10 @@ class Lab:
         return net
 
 
-def run(tmp_path, cuffs: str, name: str, stall_at: float | None = None):
-    config = lab_config(cuffs)
-    lab = Lab(config, cuffs, stall_at)
+def run(tmp_path, cuffs: str, name: str, stall_at: float | None = None,
+        latency_s: float = 0.0003, config: SessionConfig | None = None):
+    config = config or lab_config(cuffs)
+    lab = Lab(config, cuffs, stall_at, latency_s)
     result = run_session(config, run_dir=tmp_path / name, network=lab.network)
     return result, lab
 
@@ -107,6 +111,46 @@ def test_a_session_through_the_real_drivers_in_virtual_time(tmp_path, cuffs):
     again, _ = run(tmp_path, cuffs, "b")  # the same seed: the same session
     assert again.summary["decoder_accuracy"] == s["decoder_accuracy"]
     assert decisions(again.run_dir) == decisions(result.run_dir)
+
+
+def protocol_events(run_dir) -> list[dict]:
+    """What the protocol did and decided, when; of what follows an arrival (an iteration's
+    end, the phase after a move) only what, not when: the arm's own timing is the device's."""
+    timed = {"TrialStarted", "MoveCommanded", "CursorShown", "StimulusPerceived",
+             "ErrPDecision", "CalibrationFinished"}
+    untimed = {"IterationEnded", "PhaseChanged"}
+    return [e if e["type"] in timed else {k: v for k, v in e.items() if k != "t"}
+            for e in load_recording(run_dir / "session.xdf").events
+            if e["type"] in timed | untimed]
+
+
+@pytest.mark.parametrize("cuffs", ["serial", "can"])
+def test_on_an_ideal_network_the_real_drivers_run_the_session_the_sim_devices_do(tmp_path,
+                                                                                  cuffs):
+    # the paper's timing: a return to the middle fits in the interval, so the schedule
+    # of trials is the protocol's alone
+    config = lab_config(cuffs, inter_move_s=2.5, move_s=1.0)
+    real, _ = run(tmp_path, cuffs, "real", latency_s=0.0, config=config)
+    sim_config = lab_config(cuffs, inter_move_s=2.5, move_s=1.0)
+    sim_config.devices.manipulator = "sim://"
+    sim_config.devices.vibrotactile = "sim://?latency_s=0.002"  # the board's motor spin-up
+    sim = run_session(sim_config, run_dir=tmp_path / "sim")
+    assert decisions(real.run_dir) == decisions(sim.run_dir)
+    assert protocol_events(real.run_dir) == protocol_events(sim.run_dir)
+    for key in ("training_errors", "testing_trials", "decoder_accuracy", "calibration"):
+        assert real.summary[key] == sim.summary[key], key
+    # on a lab network (0.3 ms each way) opening the links takes session time (the robot
+    # link's handshake, the cuffs' clock-sync pings: a few ms), and every protocol instant
+    # moves with it, by that one amount
+    lan, _ = run(tmp_path, cuffs, "lan", config=config)
+
+    def training_moves(run_dir) -> list[float]:  # pre-programmed: the same in both
+        return [e["t"] for e in protocol_events(run_dir)
+                if e["type"] == "MoveCommanded" and e["phase"] == "training"]
+
+    shift = {round(b - a, 6) for a, b in zip(training_moves(sim.run_dir),
+                                             training_moves(lan.run_dir), strict=True)}
+    assert len(shift) == 1 and 0.001 < shift.pop() < 0.05
 
 
 def test_a_robot_server_stall_pauses_the_session_in_virtual_time(tmp_path):

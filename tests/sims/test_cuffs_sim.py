@@ -28,7 +28,8 @@ def test_vibration_starts_after_the_latency_in_virtual_time():
         assert log.of_type(VibrationStarted) == []  # published when it starts, not before
         clock.sleep(0.02)
         (event,) = log.of_type(VibrationStarted)
-        assert (event.t, event.sent_t, event.sites) == (start, 5.0, ("left_wrist", "right_wrist"))
+        # the sites in the cuffs' own order, as a controller's bit mask reports them
+        assert (event.t, event.sent_t, event.sites) == (start, 5.0, ("right_wrist", "left_wrist"))
         assert cuffs.felt.active(5.5) == ("left_wrist", "right_wrist")
         assert cuffs.felt.active(6.02) == ()
 
