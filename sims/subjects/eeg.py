@@ -110,13 +110,16 @@ class ResponseModel:
     jitter_s: float = 0.04  # trial-to-trial latency SD
     amplitude_cv: float = 0.3  # trial-to-trial amplitude variability (log-normal SD)
     lapse_rate: float = 0.1  # share of error trials without ErrP (when not set per trial)
-    #: Relative 5-10 Hz power increase 1-1.5 s after an attended error (V), as the paper
-    #: measures it: at FCz after the common average reference. Induced activity: it does not
-    #: shrink with the ErrP's difficulty.
-    theta_gain: float = 0.3
+    #: Relative 5-10 Hz power increase 1-1.5 s after an attended error (V) at difficulty 0,
+    #: as the paper measures it: at FCz after the common average reference. Induced
+    #: activity of the same error monitoring as the ErrP (midfrontal theta), so it shrinks
+    #: with the ErrP: the power increase is ``theta_gain * (1 - difficulty)``. An increase
+    #: kept whole for a hard subject would make windows of 1-1.8 s decode as well as the
+    #: faint ErrP and pull the subject's best delay late (S04: 1.0 s instead of 0.2 s).
+    theta_gain: float = 0.6
     #: The increase is this much stronger in VT. More than the paper's ~1.5: the ErrP's own
     #: late negativity adds 5-10 Hz power in the 1-1.5 s box in V, where it comes later.
-    theta_vt_factor: float = 2.25
+    theta_vt_factor: float = 2.6
     #: Slow non-stationarity of the ErrP over the session, linear in session time from the
     #: first sample: amplitude change as a share per hour (fatigue, habituation: e.g. -0.3
     #: is 30 % less after 1 h, never below 0) and latency shift in seconds per hour.
@@ -435,8 +438,9 @@ class SyntheticEEG:
         errp = amp * _bumps(t, [(lat * stretch, width * stretch, g)
                                 for lat, width, g in components], jitter + info.drift_s)
         out += np.outer(errp * ramp, self._errp_topo)
-        gain = m.theta_gain * (m.theta_vt_factor if m.condition == "VT" else 1.0)
-        if gain > 0 and self._theta_sos is not None and m.difficulty < 1.0:
+        gain = m.theta_gain * (1.0 - m.difficulty) * (
+            m.theta_vt_factor if m.condition == "VT" else 1.0)
+        if gain > 0 and self._theta_sos is not None:
             burst = self._theta_bursts.get(info.index)
             length = int(RESPONSE_END_S * fs) + 1
             k0 = int(np.floor(info.onset))

@@ -55,9 +55,9 @@ PRESETS: dict[str, SubjectPreset] = {
         SubjectPreset("S01", -0.05, 0.140),
         SubjectPreset("S03", 0.10, 0.790),
         SubjectPreset("S05", 0.00, 0.669),
-        SubjectPreset("S07", 0.15, 0.511),
+        SubjectPreset("S07", 0.125, 0.511),
         SubjectPreset("S02", 0.05, 0.529),
-        SubjectPreset("S04", -0.15, 0.782),
+        SubjectPreset("S04", -0.15, 0.750),
         SubjectPreset("S06", -0.15, 0.510),
         SubjectPreset("S08", 0.00, 0.663),
     )

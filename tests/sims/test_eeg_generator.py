@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from scipy.signal import butter, sosfiltfilt, welch
@@ -134,16 +136,19 @@ def test_lapses_difficulty_and_correct_moves_give_smaller_responses():
     assert all(eeg.add_response(1.0, False).attended for _ in range(50))
 
 
-def test_theta_power_rises_after_errors():
-    """By the preset's gain at FCz after the common average reference, as the paper measures."""
-    model = ResponseModel(errp_uv=0.0, evoked_uv=0.0, theta_gain=0.3, lapse_rate=0.0)
+@functools.cache
+def _theta_ratio(difficulty: float, trials: int = 400) -> float:
+    """5-10 Hz power 1-1.5 s after errors over that after correct moves, at FCz after the
+    common average reference (as the paper measures it); no ErrP or evoked response."""
+    model = ResponseModel(errp_uv=0.0, evoked_uv=0.0, theta_gain=0.3, lapse_rate=0.0,
+                          difficulty=difficulty)
     bg = BackgroundModel(blink_rate_hz=0, muscle_rate_hz=0)
     sos = butter(4, [5, 10], btype="bandpass", fs=FS, output="sos")
-    fcz, n = PAPER_MONTAGE.index("FCz"), 400
+    fcz = PAPER_MONTAGE.index("FCz")
 
     def band_power(is_error):
         eeg = SyntheticEEG(seed=2, background=bg, response=model)
-        onsets = [int(2 * FS) + k * int(2.5 * FS) for k in range(n)]
+        onsets = [int(2 * FS) + k * int(2.5 * FS) for k in range(trials)]
         for o in onsets:
             eeg.add_response(o, is_error)
         x = eeg.samples(0, onsets[-1] + int(2 * FS))
@@ -151,8 +156,20 @@ def test_theta_power_rises_after_errors():
         win = slice(int(1.0 * FS), int(1.5 * FS))
         return np.mean([np.mean(x[o:][win] ** 2) for o in onsets])
 
-    ratio = band_power(True) / band_power(False)
-    assert 1.12 < ratio < 1.4
+    return band_power(True) / band_power(False)
+
+
+def test_theta_power_rises_after_errors():
+    """By the model's gain at FCz after the common average reference, as the paper measures."""
+    assert 1.12 < _theta_ratio(0.0) < 1.4
+
+
+@pytest.mark.parametrize("difficulty", [0.5, 0.78])
+def test_theta_power_shrinks_with_the_errp(difficulty):
+    # induced by the same error monitoring as the ErrP: a hard subject's increase is smaller
+    # in proportion (kept whole, it outweighed a faint ErrP in windows of 1-1.8 s)
+    share = (_theta_ratio(difficulty) - 1.0) / (_theta_ratio(0.0) - 1.0)
+    assert share == pytest.approx(1.0 - difficulty, abs=0.08)
 
 
 def test_other_montages_and_rates():
