@@ -6,7 +6,8 @@ occasional frontal eye blinks and lateral muscle bursts. Responses: every percei
 evokes a small response; an attended error move adds the ErrP difference wave (first
 negativity ~270 ms, larger negativity ~650 ms, the positivities around them, fronto-central
 topography peaking at FCz), with trial-to-trial latency jitter and amplitude variability, a
-condition latency shift (VT vs V) and a 5-10 Hz power increase 1-1.5 s after onset.
+condition latency shift (VT vs V) and a 5-10 Hz power increase 1-1.5 s after onset that
+shrinks with the ErrP.
 
 Non-stationarity over the session (all 0 by default, so the presets' numbers stay as
 calibrated): ``ResponseModel.amplitude_drift_per_h`` (ErrP amplitude, share per hour),
@@ -118,7 +119,8 @@ class ResponseModel:
     #: faint ErrP and pull the subject's best delay late (S04: 1.0 s instead of 0.2 s).
     theta_gain: float = 0.6
     #: The increase is this much stronger in VT. More than the paper's ~1.5: the ErrP's own
-    #: late negativity adds 5-10 Hz power in the 1-1.5 s box in V, where it comes later.
+    #: late negativity adds 5-10 Hz power in the 1-1.5 s box in V, where it comes later,
+    #: and the VT presets' ErrPs (and so their increases) are the fainter ones.
     theta_vt_factor: float = 2.6
     #: Slow non-stationarity of the ErrP over the session, linear in session time from the
     #: first sample: amplitude change as a share per hour (fatigue, habituation: e.g. -0.3

@@ -3,11 +3,22 @@
 Each preset sets the ErrP's latency and difficulty. They are tuned for the closed-loop
 session's own pipeline, on the mean over three base seeds (``python -m benchmarks
 fidelity``): each condition's mean training AUC near the paper's and each subject's best
-delay near its published one. A single seed's best delay scatters by ±0.2 s (the AUC per
-delay is flat), so one offline run (``python -m errloop.sims.subjects.calibrate_presets``, seed
-:data:`CALIBRATION_SEED`) checks the AUCs and the ordering, not every delay. The latencies
-stay within ±0.15 s (the ErrP stretches with them, see ``ResponseModel.latency_s``) so
-that the eight subjects still average into the paper's grand average (~270 and ~650 ms).
+delay near its published one (24 sessions: mean training AUC V / VT 0.732 / 0.691, paper
+0.73 / 0.69; every subject's mean best delay within ±0.1 s of the paper's, VT 0.30 s and V
+0.55 s on average, paper 0.30 / 0.53). A best delay is the argmax of a flat curve: the 0.8 s
+window holds most of the ErrP from several delays on, so the AUC per delay has a plateau a
+few hundredths high and one seed's argmax scatters over it by ±0.2 s. Where the plateau lies
+is what a preset sets. For a hard subject (S04: difficulty 0.75, AUC ~0.6) the plateau is
+the faint ErrP barely above chance, and any power left in the late windows competes with it:
+the 5-10 Hz increase 1-1.5 s after an error shrinks with the ErrP
+(``ResponseModel.theta_gain``), or S04's windows of 0.8-1.8 s, which hold none of its ErrP,
+win on some seeds (its best delays were 1.0, 0.5, 0.3 s offline; 0.8, 0.3, 0.8 in the
+sessions, paper 0.2). A late latency stretches the plateau to the right (S07 at +0.15 s:
+best delays 0.8, 0.6, 0.9 s, paper 0.6; +0.125 s centres it). So one offline run (``python
+-m errloop.sims.subjects.calibrate_presets``, seed :data:`CALIBRATION_SEED`) checks the AUCs
+and the ordering, not every delay. The latencies stay within ±0.15 s (the ErrP stretches
+with them, see ``ResponseModel.latency_s``) so that the eight subjects still average into
+the paper's grand average (~270 and ~650 ms).
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from errloop.core.decoding.calibration import calibrate
 from errloop.core.runtime.clock import VirtualClock
 from errloop.core.runtime.events import (
     CursorShown,
@@ -22,6 +23,7 @@ from errloop.core.runtime.events import (
 from errloop.devices.base import DeviceContext
 from errloop.protocol.report import TF_EPOCH_S, _onset_epochs, _tf_power
 from errloop.sims.devices.amplifier import SimAmplifier
+from errloop.sims.subjects.calibrate_presets import training_epochs
 from errloop.sims.subjects.eeg import simulate_training
 from errloop.sims.subjects.person import PersonModel
 from errloop.sims.subjects.presets import PRESETS, subject_eeg
@@ -93,3 +95,14 @@ def test_vt_subjects_respond_earlier():
     shifts = {c: np.mean([p.response_model().shift_s for p in PRESETS.values()
                           if p.condition == c]) for c in ("V", "VT")}
     assert shifts["VT"] < shifts["V"] - 0.1
+
+
+def test_a_hard_subjects_late_windows_decode_worse_than_its_errp():
+    # S04 (the hardest VT preset, paper 0.2 s): windows from 0.8 s on hold none of its ErrP,
+    # only the 5-10 Hz increase. Kept whole instead of shrinking with the ErrP, that increase
+    # made them decode as well as the faint ErrP (on this seed, best at 1.0 s), and the
+    # sessions' best delays came out late: a best delay is an argmax over a flat curve.
+    epochs, labels, fs = training_epochs("S04", seed=0)
+    delays = (0.0, 0.1, 0.2, 0.3, 0.8, 0.9, 1.0)
+    auc = calibrate(epochs, labels, fs, delays, window_s=0.8, decoder="paper").auc_per_delay
+    assert max(auc[4:]) < max(auc[:4]), dict(zip(delays, auc.round(3), strict=True))
