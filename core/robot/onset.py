@@ -2,24 +2,92 @@
 
 The command time is not when the arm moves: the robot side adds latency and a smooth
 (quintic) start moves the tool by micrometres in its first tens of milliseconds. A
-constant-velocity Kalman filter (filterpy) on the 3-D tool position gives a clean velocity;
+constant-velocity Kalman filter on the 3-D tool position gives a clean velocity;
 once the speed exceeds a threshold the move is certain, and the onset is found by going
 back: the displacement from rest is fitted with the minimum-jerk profile of the planned
 duration, or, when the duration is unknown, its cube root (the profile starts as
 ``(t - t0)^3``) with a straight line whose zero is ``t0``.
+
+The filter runs on every STATE the robot streams (125 a second), so it is written out in
+closed form (:class:`ConstantVelocityFilter`) rather than as filterpy's generic 6x6 matrix
+products: its axes are independent and share one 2x2 covariance. It computes filterpy's
+``KalmanFilter`` (predict, then the Joseph-form update) with the same model, to rounding.
 """
 
 from __future__ import annotations
 
 import collections
+import math
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
-__all__ = ["OnsetDetector"]
+__all__ = ["ConstantVelocityFilter", "OnsetDetector"]
 
-_MODELS_KEPT = 64  # distinct sample intervals whose F and Q are kept
+_MODELS_KEPT = 64  # distinct sample intervals whose process noise is kept
+
+
+class ConstantVelocityFilter:
+    """A constant-velocity Kalman filter of a 3-D position, each axis (position, velocity).
+
+    The model is filterpy's ``KalmanFilter(dim_x=6, dim_z=3)`` with state ``x, vx, y, vy,
+    z, vz``, ``F`` the constant-velocity step, ``Q = Q_discrete_white_noise(2, dt,
+    acceleration_noise**2, block_size=3)``, ``R = noise_m**2 I`` and an initial covariance
+    ``diag(noise_m**2 + 1e-12, 1e-6)`` per axis. Every matrix of it is block diagonal with
+    three equal blocks, so the covariance stays so: one 2x2 block ``[[a, b], [b, c]]`` serves
+    all three axes, and a step is a few scalar products instead of 6x6 matrix ones.
+    """
+
+    def __init__(self, noise_m: float, acceleration_noise: float) -> None:
+        self.r = noise_m**2
+        self.variance = acceleration_noise**2
+        self.position = [0.0, 0.0, 0.0]
+        self.velocity = [0.0, 0.0, 0.0]
+        self.covariance = (0.0, 0.0, 0.0)  # a, b, c of the shared block
+        self._noise: dict[float, tuple[float, float, float]] = {}
+
+    def start(self, z: tuple[float, float, float]) -> None:
+        """At rest at the first measurement, position known to its noise."""
+        self.position = [float(z[0]), float(z[1]), float(z[2])]
+        self.velocity = [0.0, 0.0, 0.0]
+        self.covariance = (self.r + 1e-12, 0.0, 1e-6)
+
+    def _process_noise(self, dt: float) -> tuple[float, float, float]:
+        """filterpy's discrete white-noise ``Q`` for ``dt``, kept for the dts of a stream."""
+        q = self._noise.get(dt)
+        if q is None:
+            if len(self._noise) >= _MODELS_KEPT:
+                self._noise.clear()
+            v = self.variance
+            q = self._noise[dt] = (0.25 * dt**4 * v, 0.5 * dt**3 * v, dt**2 * v)
+        return q
+
+    def step(self, dt: float, z: tuple[float, float, float]) -> None:
+        """Predict ``dt`` ahead, then update with the measured position ``z``."""
+        q11, q12, q22 = self._process_noise(dt)
+        a, b, c = self.covariance
+        # predict: P = F P F' + Q
+        a, b = (a + dt * b) + (b + dt * c) * dt + q11, (b + dt * c) + q12
+        c = c + q22
+        # update: gain K = P H' / (H P H' + R); Joseph form (I - KH) P (I - KH)' + K R K'
+        s = a + self.r
+        k1, k2 = a / s, b / s
+        m = 1.0 - k1
+        self.covariance = (
+            m * a * m + self.r * k1 * k1,
+            -(m * a * k2) + m * b + self.r * k1 * k2,
+            (k2 * a - b) * k2 + (c - k2 * b) + self.r * k2 * k2,
+        )
+        p, v = self.position, self.velocity
+        for i in range(3):
+            predicted = p[i] + dt * v[i]
+            residual = z[i] - predicted
+            p[i] = predicted + k1 * residual
+            v[i] = v[i] + k2 * residual
+
+    @property
+    def speed(self) -> float:
+        v = self.velocity
+        return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 
 
 class OnsetDetector:
@@ -45,13 +113,8 @@ class OnsetDetector:
         self.fit_span_m = max(fit_span_m, 10 * self.floor)
         self.model_span_m = max(model_span_m, 10 * self.floor)
         self.order = order
-        self._kf = KalmanFilter(dim_x=6, dim_z=3)  # state ordered x, vx, y, vy, z, vz
-        self._kf.H = np.zeros((3, 6))
-        self._kf.H[0, 0] = self._kf.H[1, 2] = self._kf.H[2, 4] = 1.0
-        self._kf.R *= noise_m**2
+        self._kf = ConstantVelocityFilter(noise_m, acceleration_noise)
         self._t: float | None = None
-        #: F and Q by sample interval: a steady stream has a handful of (rounded) dts
-        self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._recent: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=rest_samples
         )
@@ -71,11 +134,11 @@ class OnsetDetector:
     @property
     def velocity(self) -> np.ndarray:
         """Filtered tool velocity (m/s)."""
-        return self._kf.x[[1, 3, 5], 0].copy()
+        return np.array(self._kf.velocity)
 
     @property
     def position(self) -> np.ndarray:
-        return self._kf.x[[0, 2, 4], 0].copy()
+        return np.array(self._kf.position)
 
     def arm(self, t_command: float | None = None, duration: float | None = None) -> None:
         """A move was commanded at ``t_command``: the next onset belongs to it.
@@ -99,17 +162,6 @@ class OnsetDetector:
     def disarm(self) -> None:
         self._armed = False
 
-    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The constant-velocity model's F and Q for a step of ``dt``, built once per dt."""
-        model = self._models.get(dt)
-        if model is None:
-            if len(self._models) >= _MODELS_KEPT:
-                self._models.clear()
-            model = self._models[dt] = (
-                np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]])),
-                Q_discrete_white_noise(2, dt, self.acceleration_noise**2, block_size=3))
-        return model
-
     def update(self, t: float, position: np.ndarray) -> float | None:
         """Add a sample; returns the onset time once per armed move, else None.
 
@@ -118,15 +170,12 @@ class OnsetDetector:
         """
         z = np.asarray(position, dtype=float)
         if self._t is None:
-            self._kf.x = np.array([[z[0]], [0.0], [z[1]], [0.0], [z[2]], [0.0]])
-            self._kf.P = np.diag([self.noise_m**2 + 1e-12, 1e-6] * 3)
+            self._kf.start(z.tolist())
         else:
             dt = t - self._t
             if dt <= 0:
                 return None
-            self._kf.F, self._kf.Q = self._model(dt)
-            self._kf.predict()
-            self._kf.update(z.reshape(3, 1))
+            self._kf.step(dt, z.tolist())
         self._t = t
         if not self._armed:
             self._recent.append((t, z))
@@ -135,7 +184,7 @@ class OnsetDetector:
             self._rest = z.copy()
         self._since_arm.append((t, z))
         if self._detected_t is None:
-            if np.linalg.norm(self.velocity) < self.speed_threshold:
+            if self._kf.speed < self.speed_threshold:
                 self._above = 0
                 return None
             self._above += 1

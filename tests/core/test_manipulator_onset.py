@@ -56,3 +56,45 @@ def test_no_onset_without_arming_and_at_rest():
     detector.arm(4.0)
     for i in range(500, 1000):
         assert detector.update(i * 0.008, rng.normal(0, 1e-5, 3)) is None
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_closed_form_filter_is_filterpys_kalman_filter(seed):
+    """The onset filter computes filterpy's KalmanFilter with the same model, to rounding:
+    random noise settings, tracks and sample intervals (steady, jittered and irregular)."""
+    from filterpy.common import Q_discrete_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    from errloop.core.robot.onset import ConstantVelocityFilter
+
+    rng = np.random.default_rng(seed)
+    noise, acceleration = 10 ** rng.uniform(-6, -3), 10 ** rng.uniform(-1, 1)
+    reference = KalmanFilter(dim_x=6, dim_z=3)
+    reference.H = np.zeros((3, 6))
+    reference.H[0, 0] = reference.H[1, 2] = reference.H[2, 4] = 1.0
+    reference.R *= noise**2
+    fast = ConstantVelocityFilter(noise, acceleration)
+    z, v = rng.normal(0.0, 0.3, 3), rng.normal(0.0, 0.2, 3)
+    reference.x = np.array([[z[0]], [0.0], [z[1]], [0.0], [z[2]], [0.0]])
+    reference.P = np.diag([noise**2 + 1e-12, 1e-6] * 3)
+    fast.start(tuple(z))
+    for _ in range(400):
+        dt = float(rng.choice([0.008, 0.008 + 1e-12, 0.008 - 1e-12, rng.uniform(1e-3, 0.1)]))
+        z = z + v * dt + rng.normal(0.0, noise, 3)
+        v = v + rng.normal(0.0, 0.05, 3) * (rng.random() < 0.3)
+        reference.F = np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
+        reference.Q = Q_discrete_white_noise(2, dt, acceleration**2, block_size=3)
+        reference.predict()
+        reference.update(z.reshape(3, 1))
+        fast.step(dt, z.tolist())
+        x = reference.x[:, 0]
+        np.testing.assert_allclose(fast.position, x[[0, 2, 4]], rtol=1e-12, atol=0)
+        scale = max(float(np.abs(x[[1, 3, 5]]).max()), 1e-9)
+        np.testing.assert_allclose(fast.velocity, x[[1, 3, 5]], rtol=0, atol=1e-9 * scale)
+        a, b, c = fast.covariance
+        block = np.array([[a, b], [b, c]])
+        for axis in range(3):  # three equal blocks, nothing between the axes
+            i = 2 * axis
+            np.testing.assert_allclose(reference.P[i:i + 2, i:i + 2], block, rtol=1e-9)
+        assert np.count_nonzero(reference.P) == 12
+        assert fast.speed == pytest.approx(float(np.linalg.norm(x[[1, 3, 5]])), rel=1e-9)
