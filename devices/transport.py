@@ -56,6 +56,7 @@ from errloop.core.runtime.clock import Clock
 from errloop.devices.base import DeviceError
 
 __all__ = [
+    "ArrivalLoop",
     "ByteStream",
     "DatagramEndpoint",
     "FrameChannel",
@@ -101,6 +102,100 @@ class DatagramEndpoint(ABC):
 
     @abstractmethod
     def close(self) -> None: ...
+
+
+class ArrivalLoop:
+    """A task's receive loop on an in-memory datagram endpoint, in virtual time, as clock
+    callbacks (:meth:`~errloop.core.runtime.clock.VirtualClock.wait_then`)::
+
+        while not stopping:
+            got = endpoint.recv(before(clock.now()))
+            if got is not None:
+                handle(*got)
+
+    ``before(now)`` holds the loop's duties and returns the receive timeout. Each step
+    runs where the task's would, to the bit (its waits are the same clock waits, made
+    without a thread), so a stream of datagrams wakes no thread and the session's timeline
+    is the task's. :meth:`stop` waits, as joining the task would, until the loop ends at
+    its next datagram (still handled) or timeout. What a step raises goes to ``fail`` and
+    ends the loop.
+    """
+
+    def __init__(self, clock: Clock, before: Callable[[float], float],
+                 handle: Callable[[bytes, Peer], None],
+                 fail: Callable[[BaseException], None]) -> None:
+        self.clock, self.before, self.handle, self.fail = clock, before, handle, fail
+        self.stopping = False
+        self.done = clock.new_event()
+        self._endpoint: _MemoryDatagram | None = None
+        self._wait_then: Callable[..., None] = lambda *_: None
+        self._deadline = 0.0  # of the receive under way
+
+    def start(self, endpoint: DatagramEndpoint) -> bool:
+        """Run on ``endpoint``: True if it is in memory and the clock virtual (else nothing
+        starts; run the loop as a task)."""
+        wait_then = getattr(self.clock, "wait_then", None)
+        if not isinstance(endpoint, _MemoryDatagram) or wait_then is None or endpoint.closed:
+            return False
+        self._endpoint, self._wait_then = endpoint, wait_then
+        wait_then(None, 0.0, self._resume_top)  # runnable now, as a task just spawned
+        return True
+
+    def stop(self, timeout: float) -> bool:
+        """End the loop where the task would end; False if that took over ``timeout``."""
+        ended = True
+        if not self.done.is_set():
+            self.stopping = True
+            ended = self.clock.wait(self.done, timeout)
+        self.done.set()
+        return ended
+
+    def _resume_top(self, _by_event: bool) -> None:
+        self._step(self._top)
+
+    def _resume_receive(self, _by_event: bool) -> None:
+        self._step(lambda: self._receive() or self._top())
+
+    def _step(self, step: Callable[[], object]) -> None:
+        if self.done.is_set():
+            return
+        try:
+            step()
+        except BaseException as exc:
+            self.done.set()
+            self.fail(exc)
+
+    def _top(self) -> None:
+        """The loop from its top until it waits (or ends)."""
+        while True:
+            if self.stopping:
+                self.done.set()
+                return
+            self._deadline = self.clock.now() + max(0.0, self.before(self.clock.now()))
+            if self._receive():
+                return
+
+    def _receive(self) -> bool:
+        """The receive (:meth:`_Inbox.get`) until it waits: True; False when it returned
+        (a datagram, then handled, or nothing within its timeout)."""
+        endpoint = self._endpoint
+        assert endpoint is not None
+        endpoint._check_open(endpoint.description)
+        inbox = endpoint.inbox
+        with inbox._lock:
+            item = inbox._items.popleft() if inbox._items else None
+            if item is None:
+                if inbox.broken is not None:
+                    raise TransportError(inbox.broken)
+                inbox._ready.clear()
+        if item is not None:
+            self.handle(*item)
+            return False
+        remaining = self._deadline - self.clock.now()
+        if remaining <= 0:
+            return False
+        self._wait_then(inbox._ready, remaining, self._resume_receive)
+        return True
 
 
 class ByteStream(ABC):

@@ -276,6 +276,8 @@ class _Participant:
     ticket: int = 0  # order in which it started waiting (ties)
     woken_by_event: bool = False
     aborted: BaseException | None = field(default=None, repr=False)
+    #: a participant without a thread (:meth:`VirtualClock.wait_then`): run when woken
+    callback: Callable[[bool], None] | None = field(default=None, repr=False)
 
 
 class VirtualClock(Clock):
@@ -299,6 +301,7 @@ class VirtualClock(Clock):
         self._lock = threading.RLock()  # re-entrant: timer callbacks set events
         self._participants: dict[int, _Participant] = {}  # by thread ident
         self._pending: dict[str, _Participant] = {}  # spawned, thread not yet started
+        self._waiters: dict[int, _Participant] = {}  # waits of wait_then, by order
         self._active: _Participant | None = None
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
         self._seq = itertools.count()
@@ -330,6 +333,25 @@ class VirtualClock(Clock):
     def call_at(self, t: float, callback: Callable[[], None]) -> None:
         with self._lock:
             heapq.heappush(self._timers, (max(t, self._now), next(self._seq), callback))
+
+    def wait_then(self, event: ClockEvent | None, timeout: float,
+                  callback: Callable[[bool], None]) -> None:
+        """Wait as a participant without a thread: ``callback(woken_by_event)`` (short,
+        non-blocking) runs when ``event`` is set or ``timeout`` passes, at the moment and in
+        the order a participant's :meth:`wait` (or :meth:`sleep`, ``event`` None) begun
+        now would return. A task's loop written as such callbacks keeps the task's
+        timeline exactly and wakes no thread; ``timeout`` 0 with no event: runnable now,
+        as a task just spawned."""
+        if event is not None and (not isinstance(event, _VirtualEvent) or event._clock is not self):
+            raise TypeError("wait_then needs an event made by this clock's new_event()")
+        if timeout < 0:
+            raise ValueError(f"timeout must be >= 0, got {timeout}")
+        with self._lock:
+            p = _Participant(name="wait_then", order=next(self._order), wake=None,  # type: ignore[arg-type]
+                             callback=callback)
+            p.waiting, p.event, p.ticket = True, event, next(self._seq)
+            p.deadline = self._now + timeout if math.isfinite(timeout) else None
+            self._waiters[p.order] = p
 
     def check(self) -> None:
         if self._timer_error is not None:
@@ -397,7 +419,7 @@ class VirtualClock(Clock):
         return p
 
     def _all(self) -> list[_Participant]:
-        return [*self._participants.values(), *self._pending.values()]
+        return [*self._participants.values(), *self._pending.values(), *self._waiters.values()]
 
     def _enqueue_runnable(self, p: _Participant) -> None:
         p.waiting, p.deadline, p.event, p.ticket = True, self._now, None, next(self._seq)
@@ -461,6 +483,10 @@ class VirtualClock(Clock):
             if ready:
                 nxt = min(ready, key=lambda p: p.ticket)
                 nxt.woken_by_event = True
+                if nxt.callback is not None:
+                    if not self._run_waiter(nxt):
+                        return
+                    continue
                 self._hand_to(nxt)
                 return
             timed = [p for p in waiting if p.deadline is not None]
@@ -480,8 +506,26 @@ class VirtualClock(Clock):
                 self._abort_all(DeadlockError(f"virtual clock deadlock: {names} wait forever"))
                 return
             self._now = max(self._now, first.deadline)
+            if first.callback is not None:
+                if not self._run_waiter(first):
+                    return
+                continue
             self._hand_to(first)
             return
+
+    def _run_waiter(self, p: _Participant) -> bool:
+        """Run the callback of a wait_then() that woke; False if it failed (all aborted)."""
+        del self._waiters[p.order]
+        p.waiting = False
+        callback = p.callback
+        assert callback is not None
+        try:
+            callback(p.woken_by_event)
+        except Exception as exc:  # as a timer's
+            self._timer_error = self._timer_error or exc
+            self._abort_all(TaskFailed(f"a clock wait callback failed: {exc!r}"))
+            return False
+        return True
 
     def _hand_to(self, p: _Participant) -> None:
         p.waiting, p.deadline, p.event = False, None, None
@@ -493,8 +537,10 @@ class VirtualClock(Clock):
             if p.waiting:
                 p.aborted = error
                 p.waiting = False
+        self._waiters.clear()  # no thread to raise in: their waits end
         self._wake_all()
 
     def _wake_all(self) -> None:
         for p in self._all():
-            p.wake.notify()
+            if p.callback is None:
+                p.wake.notify()

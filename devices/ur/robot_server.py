@@ -58,7 +58,13 @@ from errloop.core.robot.task_space import TaskSpace, TaskSpaceError
 from errloop.core.runtime.clock import Clock, Task, WallClock
 from errloop.devices.base import SafetyState
 from errloop.devices.reliable import ReplyCache
-from errloop.devices.transport import DatagramEndpoint, Network, RealNetwork, TransportError
+from errloop.devices.transport import (
+    ArrivalLoop,
+    DatagramEndpoint,
+    Network,
+    RealNetwork,
+    TransportError,
+)
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.devices.ur.robot_link import (
     ACK_OK,
@@ -212,6 +218,8 @@ class RobotServer:
         self._sock: socket.socket | None = None
         self._endpoint: DatagramEndpoint | None = None  # a network other than sockets
         self._task: Task | None = None
+        self._arrivals: ArrivalLoop | None = None  # the virtual-time loop as clock callbacks
+        self._ticking = False  # the virtual-time tick timers run
         self._stalled_until = -math.inf
         self._stopping = threading.Event()
         self._generation = 0  # of the virtual-time tick timers: one chain per start()
@@ -271,7 +279,13 @@ class RobotServer:
         self._stopping.clear()
         self._advanced = self.backend.now()  # a restarted server goes on from where it is
         self._t0 = self.clock.now() - self._advanced
-        self._task = self.clock.spawn(loop, "errloop-robot-server")
+        self._ticking = False
+        arrivals = ArrivalLoop(self.clock, self._virtual_duties, self._arrival, self._fail)
+        if loop == self._serve_virtual and self._endpoint is not None and arrivals.start(
+                self._endpoint):  # each datagram handled on arrival, no thread woken for it
+            self._arrivals = arrivals
+        else:
+            self._task = self.clock.spawn(loop, "errloop-robot-server")
         log.info("robot server listening on %s:%d", *self.address)
 
     def stall(self, seconds: float) -> None:
@@ -288,6 +302,10 @@ class RobotServer:
 
     def close(self, timeout: float = 2.0) -> None:
         self._stopping.set()
+        if self._arrivals is not None:
+            arrivals, self._arrivals = self._arrivals, None
+            if self._error is None and not arrivals.stop(timeout):
+                raise TimeoutError(f"robot server did not stop within {timeout} s")
         if self._task is not None:
             task, self._task = self._task, None
             try:
@@ -365,23 +383,33 @@ class RobotServer:
     def _serve_virtual(self) -> None:
         """The loop in virtual time: the task only receives; the control tick is a timer
         of the clock, run by whichever participant hands the baton on. A STATE then costs
-        no wake-up of this task, and the driver that receives it often runs on without a
-        thread switch at all."""
+        no wake-up of this task. Where the endpoint hands datagrams over on arrival (a line
+        latency), this loop runs as clock callbacks instead (:class:`ArrivalLoop`): nor
+        does a heartbeat or a command wake a thread."""
         endpoint = self._endpoint
         assert endpoint is not None
-        self._generation += 1
-        self._schedule_tick(self.clock.now(), self._generation)
         try:
             while not self._stopping.is_set():
-                got = endpoint.recv(_VIRTUAL_POLL_S)
+                got = endpoint.recv(self._virtual_duties(self.clock.now()))
                 while got is not None:
-                    if self._stalled_until > self.clock.now():
-                        self._frozen.append(got)  # read when the process wakes up
-                    else:
-                        self.handle(*got)
+                    self._arrival(*got)
                     got = endpoint.recv(0.0)
         except BaseException as exc:  # surfaced by check()/close()
             self._fail(exc)
+
+    def _virtual_duties(self, now: float) -> float:
+        """In virtual time: the tick timers start with the loop; how long to receive."""
+        if not self._ticking:
+            self._ticking = True
+            self._generation += 1
+            self._schedule_tick(now, self._generation)
+        return _VIRTUAL_POLL_S
+
+    def _arrival(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self._stalled_until > self.clock.now():
+            self._frozen.append((data, addr))  # read when the process wakes up
+        else:
+            self.handle(data, addr)
 
     def _schedule_tick(self, t: float, generation: int) -> None:
         """The control tick at ``t`` (then every ``period_s``), until the server stops or

@@ -53,7 +53,7 @@ from errloop.devices.base import (
 )
 from errloop.devices.clock_sync import DeviceClockMap
 from errloop.devices.reliable import Pending, RequestEngine, RequestTimeout, counter
-from errloop.devices.transport import DatagramEndpoint, TransportError
+from errloop.devices.transport import ArrivalLoop, DatagramEndpoint, TransportError
 from errloop.devices.ur.robot_link import (
     ACK_OK,
     DEFAULT_PORT,
@@ -131,6 +131,8 @@ class UR5UDPManipulator(Manipulator):
         self._unheard_since: float | None = None
         self._endpoint: DatagramEndpoint | None = None
         self._task: Task | None = None
+        self._loop: ArrivalLoop | None = None  # the link task's loop as clock callbacks
+        self._next_heartbeat = 0.0
         self._stopping = clock.new_event()
         self._first_state = clock.new_event()
         self._error: BaseException | None = None
@@ -207,7 +209,13 @@ class UR5UDPManipulator(Manipulator):
         except TransportError as exc:
             raise DeviceError(f"{self.name}: {exc}") from exc
         self._stopping.clear()
-        self._task = clock.spawn(self._run, f"{self.name}-link")
+        self._next_heartbeat = clock.now()
+        loop = ArrivalLoop(clock, self._duties, lambda data, _sender: self._take(data),
+                           self._fail)
+        if loop.start(self._endpoint):  # virtual time: no thread woken for each STATE
+            self._loop = loop
+        else:
+            self._task = clock.spawn(self._run, f"{self.name}-link")
         self._hello()
         deadline = clock.now() + timeout
         while not clock.wait(self._first_state, min(0.1, max(0.0, deadline - clock.now()))):
@@ -235,6 +243,10 @@ class UR5UDPManipulator(Manipulator):
 
     def _shutdown(self) -> None:
         self._stopping.set()
+        if self._loop is not None:
+            loop, self._loop = self._loop, None
+            if self._error is None and not loop.stop(2.0):
+                log.warning("%s: the link did not stop within 2 s", self.name)
         if self._task is not None:
             task, self._task = self._task, None
             try:
@@ -318,30 +330,40 @@ class UR5UDPManipulator(Manipulator):
     def _run(self) -> None:
         endpoint = self._endpoint
         assert endpoint is not None
-        next_heartbeat = self.context.clock.now()
         try:
             while not self._stopping.is_set():
-                now = self.context.clock.now()
-                if now >= next_heartbeat:
-                    self._send(MsgType.HEARTBEAT)
-                    if self._needs_session():  # restarted server or dropped session
-                        self._hello()
-                    next_heartbeat = now + self.heartbeat_s
-                self._watch_link(now)
                 try:
-                    got = endpoint.recv(max(0.001, next_heartbeat - now))
+                    got = endpoint.recv(self._duties(self.context.clock.now()))
                 except TransportError:
                     if self._stopping.is_set():
                         return
                     raise
-                if got is not None and len(got[0]) <= MAX_DATAGRAM:
-                    self._receive(got[0])
-                elif got is not None:
-                    self.rejected["too_long"] += 1
+                if got is not None:
+                    self._take(got[0])
         except BaseException as exc:  # re-raised to the caller by _check()
-            self._error = exc
-            log.exception("%s: link thread failed", self.name)
-            self._arrived.set()
+            self._fail(exc)
+
+    def _duties(self, now: float) -> float:
+        """The heartbeat when due (with a HELLO when the session needs one) and the link
+        watch; returns how long to wait for a datagram."""
+        if now >= self._next_heartbeat:
+            self._send(MsgType.HEARTBEAT)
+            if self._needs_session():  # restarted server or dropped session
+                self._hello()
+            self._next_heartbeat = now + self.heartbeat_s
+        self._watch_link(now)
+        return max(0.001, self._next_heartbeat - now)
+
+    def _take(self, data: bytes) -> None:
+        if len(data) <= MAX_DATAGRAM:
+            self._receive(data)
+        else:
+            self.rejected["too_long"] += 1
+
+    def _fail(self, exc: BaseException) -> None:
+        self._error = exc
+        log.error("%s: link failed", self.name, exc_info=exc)
+        self._arrived.set()
 
     def _needs_session(self) -> bool:
         """No session, no STATE for a while, or the server has not heard us for a while.

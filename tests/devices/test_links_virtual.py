@@ -242,3 +242,19 @@ def test_an_unplugged_cuff_board_is_link_lost_then_restored(transport):
     assert conditions.count("link_lost") == 1 and conditions[-1] == "ok"
     assert [e.trial for e in events if isinstance(e, VibrationStarted)][-1] == 7
     assert stats.link_losses == 1
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.2])
+def test_the_link_loops_as_clock_callbacks_keep_the_tasks_timeline(monkeypatch, loss):
+    """In virtual time the driver's and the server's receive loops run without a thread
+    (:class:`ArrivalLoop`); as tasks they give the very same events at the very same
+    times, retransmissions and a stall included."""
+    from errloop.devices.transport import ArrivalLoop
+
+    def timeline(stall):
+        events, server, driver = robot_session(loss=loss, stall=stall)
+        return events, dict(server.accepted), dict(driver.sent), driver.retransmissions
+
+    callbacks = [timeline(None), timeline(0.8)]
+    monkeypatch.setattr(ArrivalLoop, "start", lambda self, endpoint: False)
+    assert [timeline(None), timeline(0.8)] == callbacks

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from errloop.core.runtime.clock import VirtualClock, WallClock
-from errloop.devices.transport import MemoryNetwork, RealNetwork, TransportError
+from errloop.devices.transport import ArrivalLoop, MemoryNetwork, RealNetwork, TransportError
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -183,3 +183,81 @@ def test_real_network_on_loopback():
     node.send(can.Message(arbitration_id=0x382, data=b"\x01", is_extended_id=False), 1.0)
     assert host.recv(0.05) is None
     host.close(), node.close()
+
+
+def receive_timeline(seed: int, on_arrival: bool) -> list[tuple]:
+    """A receive loop (``while not stopping: got = recv(before(now)); handle(got)``) as a
+    task, or as an :class:`ArrivalLoop`, against a sender and a sleeper whose times are
+    drawn from ``seed``; everything each side saw, when."""
+    import numpy as np
+
+    seen: list[tuple] = []
+    timeouts = np.random.default_rng(seed + 1)
+
+    def before(now: float) -> float:
+        seen.append(("before", now))
+        return float(timeouts.choice([0.0, 0.001, timeouts.uniform(0.0, 0.03), 0.05]))
+
+    def main(clock):
+        rng = np.random.default_rng(seed)
+        net = MemoryNetwork(clock, latency_s=float(rng.uniform(1e-4, 2e-3)))
+        receiver = net.datagram(("10.0.0.2", 7))
+        sender = net.datagram(("10.0.0.1", 0))
+        stopping = clock.new_event()
+        loop = ArrivalLoop(clock, before, lambda data, peer: seen.append(("got", clock.now(),
+                                                                           data)), seen.append)
+        if not (on_arrival and loop.start(receiver)):
+            assert not on_arrival
+
+            def task():
+                while not stopping.is_set():
+                    got = receiver.recv(before(clock.now()))
+                    if got is not None:
+                        seen.append(("got", clock.now(), got[0]))
+
+            handle = clock.spawn(task, "receiver")
+
+        def sleeper():
+            for _ in range(40):
+                clock.sleep(float(rng.choice([0.001, 0.004, rng.uniform(0.0, 0.01)])))
+                seen.append(("sleeper", clock.now()))
+
+        other = clock.spawn(sleeper, "sleeper")
+        for i in range(60):
+            clock.sleep(float(rng.choice([0.0, 0.001, rng.uniform(0.0, 0.01)])))
+            sender.send(bytes([i]), receiver.address)
+        clock.sleep(float(rng.uniform(0.0, 0.05)))
+        stopping.set()
+        if on_arrival:
+            assert loop.stop(2.0)
+        else:
+            clock.join(handle, 2.0)
+        seen.append(("stopped", clock.now()))
+        clock.join(other, 2.0)
+
+    run_virtual(main)
+    return seen
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_an_arrival_loop_keeps_the_timeline_of_the_receive_task(seed):
+    """Datagrams handed over on arrival are handled at the moments, in the order and with
+    the timeouts a task blocked in recv() would have had, to the last bit, ending where
+    joining that task would end."""
+    task = receive_timeline(seed, on_arrival=False)
+    assert receive_timeline(seed, on_arrival=True) == task
+    assert sum(1 for e in task if e[0] == "got") >= 50  # (the last may come after the stop)
+
+
+def test_an_arrival_loop_runs_only_on_an_in_memory_endpoint_in_virtual_time():
+    def nothing(*_):
+        return 0.01
+
+    clock = VirtualClock()
+    assert not ArrivalLoop(WallClock(), nothing, nothing, nothing).start(
+        MemoryNetwork(WallClock()).datagram(("10.0.0.1", 1)))
+    real = RealNetwork().datagram(("127.0.0.1", 0))
+    try:
+        assert not ArrivalLoop(clock, nothing, nothing, nothing).start(real)
+    finally:
+        real.close()
