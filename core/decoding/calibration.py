@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from joblib import Parallel, delayed
+from sklearn import config_context
 from sklearn.base import clone
 from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
@@ -209,11 +210,14 @@ def _cross_validate(
 ) -> tuple[float, float, float, float]:
     scores = np.empty(len(y))
     aucs = []
-    for train, test in splits:
-        est = clone(proto).fit(X[train], y[train])
-        s = est.decision_function(X[test])
-        scores[test] = s
-        aucs.append(roc_auc_score(y[test], s))
+    # the inputs were checked once (finite, labelled); scikit-learn's own checks of every
+    # fold's arrays and arguments cost more than a small fold's fit, and change no number
+    with config_context(assume_finite=True, skip_parameter_validation=True):
+        for train, test in splits:
+            est = clone(proto).fit(X[train], y[train])
+            s = est.decision_function(X[test])
+            scores[test] = s
+            aucs.append(roc_auc_score(y[test], s))
     c = float(np.mean(scores[y == 0] <= 0))
     e = float(np.mean(scores[y == 1] > 0))
     return float(np.mean(aucs)), float(np.std(aucs)), c, e

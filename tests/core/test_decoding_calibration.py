@@ -99,3 +99,23 @@ def test_session_config_offers_every_decoder():
     field = {f.name: f for f in dataclasses.fields(CalibrationConfig)}["decoder"]
     assert set(field.metadata["choices"]) == {*DECODERS, "best"}
     assert CalibrationConfig().decoder == "paper"
+
+
+@pytest.mark.parametrize("decoder", ["paper", "best"])
+def test_skipping_scikit_learns_fold_checks_changes_no_number(monkeypatch, decoder):
+    """The folds run without scikit-learn's per-call input and parameter checks: every
+    score and the final model are those of the checked computation, to the bit."""
+    import contextlib
+
+    import errloop.core.decoding.calibration as calibration
+
+    epochs, labels = make_epochs(160, latency=0.3, amplitude=1.0, seed=4)
+    fast = calibrate(epochs, labels, FS, folds=5, decoder=decoder, seed=2)
+    monkeypatch.setattr(calibration, "config_context", lambda **_: contextlib.nullcontext())
+    checked = calibrate(epochs, labels, FS, folds=5, decoder=decoder, seed=2)
+    assert fast.to_dict() == checked.to_dict()
+    for name in fast.scores:
+        for field in ("auc", "auc_std", "c", "e"):
+            assert np.array_equal(getattr(fast.scores[name], field),
+                                  getattr(checked.scores[name], field))
+    assert np.array_equal(fast.model.score_epochs(epochs), checked.model.score_epochs(epochs))
