@@ -66,6 +66,7 @@ class DeviceClockMap:
         #: arrivals: the one with the smallest delay so far, aged (O(1) per report, for
         #: streams of hundreds a second)
         self._arrival: ClockSample | None = None
+        self._offset: float | None = None  # :attr:`offset` until the next sample
 
     @property
     def synced(self) -> bool:
@@ -80,11 +81,14 @@ class DeviceClockMap:
 
     def _best(self, t: float) -> ClockSample | None:
         with self._lock:
-            if self._arrival is not None:
-                return self._arrival
-            if not self._samples:
-                return None
-            return min(self._samples, key=lambda s: self._bound(s, t))
+            return self._best_locked(t)
+
+    def _best_locked(self, t: float) -> ClockSample | None:
+        if self._arrival is not None:
+            return self._arrival
+        if not self._samples:
+            return None
+        return min(self._samples, key=lambda s: self._bound(s, t))
 
     def uncertainty_at(self, t: float) -> float:
         """Bound on the mapping error (s) for a timestamp taken at session time ``t``
@@ -100,16 +104,23 @@ class DeviceClockMap:
 
     @property
     def offset(self) -> float:
-        """Device seconds minus session seconds, as of the latest sample (0 before any)."""
-        latest = self._latest
-        best = None if latest is None else self._best(latest.received)
-        return 0.0 if best is None else best.offset
+        """Device seconds minus session seconds, as of the latest sample (0 before any).
+
+        Kept until the next sample: a driver maps every report of a 125 Hz stream with it.
+        """
+        with self._lock:
+            if self._offset is None:
+                latest = self._latest
+                best = None if latest is None else self._best_locked(latest.received)
+                self._offset = 0.0 if best is None else best.offset
+            return self._offset
 
     def reset(self) -> None:
         """Forget the device's clock (it may have rebooted after a reconnect)."""
         with self._lock:
             self._samples.clear()
             self._latest = self._arrival = None
+            self._offset = None
 
     def _add(self, sample: ClockSample) -> ClockSample:
         if sample.received < sample.sent:
@@ -125,6 +136,7 @@ class DeviceClockMap:
                                            >= self._aged(self._arrival, sample.received)):
                 self._arrival = sample
             self._latest = sample
+            self._offset = None
         return sample
 
     # -- seconds ---------------------------------------------------------------------

@@ -476,12 +476,24 @@ class VirtualClock(Clock):
     def _schedule(self) -> None:
         """Hand the baton on (caller holds the lock and nobody holds the baton)."""
         while True:
-            waiting = [p for p in self._all() if p.waiting]
+            # one pass: the first woken by its event (lowest ticket), else the first due
+            # (lowest deadline, then ticket); ties keep the order of _all()
+            nxt = first = None
+            waiting = False
+            for p in self._all():
+                if not p.waiting:
+                    continue
+                waiting = True
+                if p.event is not None and p.event._flag:
+                    if nxt is None or p.ticket < nxt.ticket:
+                        nxt = p
+                elif nxt is None and p.deadline is not None and (
+                        first is None or p.deadline < first.deadline
+                        or (p.deadline == first.deadline and p.ticket < first.ticket)):
+                    first = p
             if not waiting:
                 return
-            ready = [p for p in waiting if p.event is not None and p.event.is_set()]
-            if ready:
-                nxt = min(ready, key=lambda p: p.ticket)
+            if nxt is not None:
                 nxt.woken_by_event = True
                 if nxt.callback is not None:
                     if not self._run_waiter(nxt):
@@ -489,8 +501,6 @@ class VirtualClock(Clock):
                     continue
                 self._hand_to(nxt)
                 return
-            timed = [p for p in waiting if p.deadline is not None]
-            first = min(timed, key=lambda p: (p.deadline, p.ticket)) if timed else None
             if self._timers and (first is None or self._timers[0][0] <= first.deadline):
                 t, _, callback = heapq.heappop(self._timers)
                 self._now = max(self._now, t)
@@ -502,7 +512,7 @@ class VirtualClock(Clock):
                     return
                 continue
             if first is None:
-                names = ", ".join(p.name for p in waiting)
+                names = ", ".join(p.name for p in self._all() if p.waiting)
                 self._abort_all(DeadlockError(f"virtual clock deadlock: {names} wait forever"))
                 return
             self._now = max(self._now, first.deadline)

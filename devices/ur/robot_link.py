@@ -22,9 +22,13 @@ from __future__ import annotations
 import enum
 import hmac
 import math
+import re
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from errloop.core.runtime.errors import DeviceError
 
@@ -91,6 +95,17 @@ _PAYLOADS: dict[MsgType, struct.Struct] = {
     # seq of the move the arm last settled after, the time it settled
     MsgType.STATE: struct.Struct("!d6d6d3dBBiiQQd"),
 }
+
+def _float_fields(layout: struct.Struct) -> Callable[[tuple[Any, ...]], list[float]]:
+    """The floats (``d``, ``f``) of a payload unpacked with ``layout`` (no ``s``/``x``)."""
+    runs = re.findall(r"(\d*)(\D)", layout.format.lstrip("!"))
+    assert not {code for _, code in runs} & set("spx"), layout.format
+    kinds = [code for count, code in runs for _ in range(int(count or 1))]
+    where = [i for i, code in enumerate(kinds) if code in "df"]
+    return lambda fields: [fields[i] for i in where]
+
+
+_FLOAT_FIELDS = {t: _float_fields(layout) for t, layout in _PAYLOADS.items()}
 
 #: Signed with the shared key: the handshake that learns the server run and a session.
 HANDSHAKE = frozenset({MsgType.HELLO, MsgType.WELCOME})
@@ -225,6 +240,12 @@ class State:
         )
 
 
+def _floats(values: Any) -> list[float]:
+    """Python floats of a sequence (an array's ``tolist`` gives the same, faster)."""
+    return values.tolist() if isinstance(values, np.ndarray) and values.dtype == np.float64 \
+        else [float(v) for v in values]
+
+
 def state_fields(
     time: float,
     q: Any,
@@ -247,7 +268,7 @@ def state_fields(
     )
     cx, cy = cell if cell is not None else (0, 0)
     return (
-        float(time), *map(float, q), *map(float, qd), *map(float, tool[:3]),
+        float(time), *_floats(q), *_floats(qd), *_floats(tool[:3]),
         SAFETY_CODES[safety], flags, int(cx), int(cy), int(last_seq), int(arrived_seq),
         float(arrived_time),
     )
@@ -294,8 +315,8 @@ def decode(key: bytes, data: bytes) -> Datagram:
                 "bad_payload", f"{msg_type.name} needs {layout.size} bytes, got {len(payload)}"
             )
         fields, reason = layout.unpack(payload), ""
-    if not math.isfinite(time) or any(isinstance(f, float) and not math.isfinite(f)
-                                      for f in fields):
+    floats = _FLOAT_FIELDS[msg_type]
+    if not math.isfinite(time) or not all(map(math.isfinite, floats(fields))):
         raise LinkRejected("not_finite", f"{msg_type.name} carries NaN or infinity")
     if msg_type is MsgType.STATE and fields[16] not in SAFETY_NAMES:
         raise LinkRejected("bad_payload", f"unknown safety code {fields[16]}")
