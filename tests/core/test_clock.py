@@ -152,3 +152,36 @@ def test_ctrl_c_while_waiting_unwinds_holding_the_baton():
             clock.join(task, timeout=10.0)  # raised "runs without holding the baton" before
     assert info.value.__context__ is None and task.done and task.error is None
     assert clock.now() < 1000.0
+
+
+def test_wait_then_runs_where_a_participants_wait_would_return():
+    """A thread-less wait (wait_then) wakes in the participants' order: by its event first,
+    else by (deadline, when it began waiting), after the timers due by then."""
+    clock, order = VirtualClock(), []
+    event = clock.new_event()
+    with clock.participant():
+        def sleeper():
+            clock.sleep(0.5)
+            order.append(("sleeper", clock.now()))
+
+        task = clock.spawn(sleeper, "sleeper")
+        clock.wait_then(None, 0.5, lambda by_event: order.append(("timed", clock.now(),
+                                                                  by_event)))
+        clock.wait_then(event, 10.0, lambda by_event: order.append(("event", clock.now(),
+                                                                    by_event)))
+        clock.call_at(0.5, lambda: order.append(("timer", clock.now())))
+        clock.call_at(0.25, event.set)
+        clock.join(task, 5.0)
+    # the spawned sleeper began waiting (at its first run) after the wait_then calls
+    assert order == [("event", 0.25, True), ("timer", 0.5), ("timed", 0.5, False),
+                     ("sleeper", 0.5)]
+
+
+def test_a_failing_wait_then_callback_fails_the_participants():
+    clock = VirtualClock()
+    with clock.participant():
+        clock.wait_then(None, 0.1, lambda _: 1 / 0)
+        with pytest.raises(TaskFailed, match="wait callback failed"):
+            clock.sleep(1.0)
+    with pytest.raises(TaskFailed):
+        clock.check()
