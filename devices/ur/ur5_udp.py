@@ -3,7 +3,9 @@
 The driver talks through a datagram endpoint of the context's
 :class:`~errloop.devices.transport.Network` (a UDP socket on hardware; in memory against the
 robot server in simulation), and its link task, waits and timers go through the session
-clock, so the same code runs on the wall clock and in virtual time. It first learns the
+clock, so the same code runs on the wall clock and in virtual time (where, on an in-memory
+endpoint, the link task's loop runs as clock callbacks: the same timeline, no thread woken
+for each STATE). It first learns the
 server's run and a session id (HELLO -> WELCOME, signed with the shared key); everything
 else is signed with that run's key. Commands (move to a cell or pose, stop, re-arm) are
 sent with a fresh sequence number and retransmitted every ``rto_ms`` until the robot
