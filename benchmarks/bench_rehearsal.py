@@ -1,11 +1,12 @@
 """One session, twice in one run: through a lab's real drivers in virtual time, and on sim://.
 
 (a) ``errloop rehearse`` of ``configs/lab-udp.toml`` without its camera, in virtual time:
-the ``ur5+udp://`` and ``serial://`` drivers, URLs as written, talk over the in-memory
-network to the robot server (kinematic UR5) and the cuff firmware; the ``lsl://`` amplifier
-is its ``sim://`` twin. (b) the same config, seed and trials with ``sim://`` manipulator and
-cuffs. Both have ``configs/sim.toml``'s timing; the default is the full paper session (600
-training + calibration + 600 testing trials). ``--trials N`` runs N training and N testing.
+the ``lsl://``, ``ur5+udp://`` and ``serial://`` drivers, URLs as written, talk over the
+in-memory network to the simulated person's EEG outlet, the robot server (kinematic UR5)
+and the cuff firmware. (b) the same config, seed and trials with ``sim://`` amplifier,
+manipulator and cuffs. Both have ``configs/sim.toml``'s timing; the default is the full
+paper session (600 training + calibration + 600 testing trials). ``--trials N`` runs N
+training and N testing.
 
 A short untimed sim:// session first pays the imports both would otherwise leave to the
 first. Wall time, CPU time and the voluntary context switches (each a thread hand-off that
@@ -41,8 +42,8 @@ def configs(trials: int | None) -> dict[str, SessionConfig]:
         lab, devices=dataclasses.replace(lab.devices, camera=""),
         calibration=dataclasses.replace(lab.calibration, review="auto"))
     sim = dataclasses.replace(lab, devices=dataclasses.replace(
-        lab.devices, manipulator="sim://", vibrotactile="sim://"))
-    return {"real drivers (ur5+udp, serial)": lab, "sim:// devices": sim}
+        lab.devices, amplifier="sim://", manipulator="sim://", vibrotactile="sim://"))
+    return {"real drivers (lsl, ur5+udp, serial)": lab, "sim:// devices": sim}
 
 
 def measure(config: SessionConfig, run_dir: Path) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
 A driver never opens a socket, a serial port or a CAN bus itself; it asks the
 :class:`Network` in its :class:`~errloop.devices.base.DeviceContext` (``context.network``)
-for one of four small things, each with a timeout on every blocking call:
+for one of five small things, each with a timeout on every blocking call:
 
 * :class:`DatagramEndpoint` — UDP-like: ``send(data, peer)``, ``recv(timeout)`` ->
   ``(data, peer)`` or None; loss and reordering are the protocol's problem.
@@ -11,6 +11,9 @@ for one of four small things, each with a timeout on every blocking call:
   unplugged line raises :class:`TransportError`. A :class:`StreamListener` accepts them.
 * :class:`FrameChannel` — CAN frames (``can.Message``) on one bus: ``send(frame, timeout)``,
   ``recv(timeout)`` -> frame or None; every member of a bus hears every other member.
+* :class:`~errloop.devices.lsl.sample_streams.SampleStreams` — LSL sample streams
+  (``sample_streams()``): resolve, inlets that pull timestamped chunks and measure the
+  clock offset, outlets; pylsl on the real network, liblsl's behaviour in memory.
 
 Every one has ``close()`` (idempotent) and a ``description`` of the peer, for conditions
 and summaries (``udp 127.0.0.1:30010``, ``serial /dev/ttyUSB0``, ``can virtual:0``).
@@ -21,7 +24,7 @@ Two networks hand them out:
   ``serial_for_url`` for serial ports (so any pyserial URL works: ``socket://``,
   ``rfc2217://``, ``loop://``), python-can buses. Its waits are real waits: it needs the
   wall clock (:attr:`Network.wall_clock_only`).
-* :class:`MemoryNetwork` ``(clock)``: the same four things as in-memory pairs wired by
+* :class:`MemoryNetwork` ``(clock)``: the same five things as in-memory pairs wired by
   address, so a lab config's addresses can be served by emulators bound to the very same
   addresses (``memory.datagram(("192.168.1.10", 30010))`` on the emulator side,
   ``memory.serve_serial("/dev/ttyUSB0")`` for a board on a serial line). Every blocking
@@ -54,6 +57,8 @@ import serial
 
 from errloop.core.runtime.clock import Clock
 from errloop.devices.base import DeviceError
+from errloop.devices.lsl.memory_streams import MemorySampleStreams
+from errloop.devices.lsl.sample_streams import PylslStreams, SampleStreams
 
 __all__ = [
     "ByteStream",
@@ -183,6 +188,10 @@ class Network(ABC):
     ) -> FrameChannel:
         """Join CAN bus ``interface:channel``; only frames with ``receive_ids`` (None:
         all) are received."""
+
+    @abstractmethod
+    def sample_streams(self) -> SampleStreams:
+        """The LSL sample streams reachable on this network."""
 
     def close(self) -> None:  # noqa: B027 - nothing to release by default
         """The session is over (after its devices closed): stop what serves it."""
@@ -384,6 +393,12 @@ class RealNetwork(Network):
                 bitrate: int | None = None) -> FrameChannel:
         return _CanChannel(interface, channel, receive_ids, bitrate)
 
+    def sample_streams(self) -> SampleStreams:
+        return _PYLSL
+
+
+_PYLSL = PylslStreams()
+
 
 # -------------------------------------------------------------------- memory network
 
@@ -563,10 +578,14 @@ class MemoryNetwork(Network):
     """
 
     def __init__(self, clock: Clock, latency_s: float = 0.0, loss: float = 0.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, lsl_host_offset_s: float = 0.0) -> None:
         if latency_s < 0 or not 0 <= loss < 1:
             raise ValueError(f"need latency_s >= 0 and 0 <= loss < 1, got {latency_s}, {loss}")
         self.clock, self.latency_s, self.loss = clock, latency_s, loss
+        #: The LSL streams in memory (emulators publish here); their publishing host's
+        #: clock is ``lsl_host_offset_s`` ahead of the session clock (what the inlets'
+        #: ``time_correction`` measures)
+        self.lsl = MemorySampleStreams(clock, latency_s, lsl_host_offset_s, seed)
         self._rng = np.random.default_rng(seed)
         self._datagrams: dict[Peer, _MemoryDatagram] = {}
         self._listeners: dict[Peer, _MemoryListener] = {}
@@ -671,6 +690,10 @@ class MemoryNetwork(Network):
         host.quiet_close = True
         host.peer, device.peer = device, host
         return host
+
+    def sample_streams(self) -> MemorySampleStreams:
+        self._first_use()
+        return self.lsl
 
     def serve_serial(self, port: str) -> ByteStream:
         """Plug a device in at ``port``: the returned stream is its end of the line.

@@ -222,7 +222,7 @@ class BrainFlowAmplifier(Amplifier):
 
     def _new_queue(self) -> SampleQueue:
         return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._rows),
-                           on_overflow=lambda lost: self._condition(
+                           self.context.clock, on_overflow=lambda lost: self._condition(
                                Condition.OVERFLOW,
                                f"{lost} samples overwritten before they were read"),
                            thread="poll")

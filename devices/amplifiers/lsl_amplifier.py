@@ -11,12 +11,16 @@ the driver keeps looking for it, reconnects when it is back (``ok``) and marks t
 name) is asked again only every ``retry_s`` (URL parameter, default 2 s), so the refusal —
 a ``montage_mismatch`` condition — comes at most once per period. Non-finite samples are
 delivered as NaN and reported as a ``bad_samples`` condition, never silently.
+
+The stream comes through the context's network (``network.sample_streams()``): liblsl on
+the lab network, or the in-memory streams of a
+:class:`~errloop.devices.transport.MemoryNetwork` where an emulator publishes in virtual
+time. The pull loop is a task of the session clock and every wait is the clock's, so this
+same code runs on the wall clock against hardware and on the virtual clock.
 """
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Self
@@ -27,10 +31,12 @@ from pylsl.util import LostError
 from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.runtime.clock import Task
 from errloop.core.runtime.errors import MontageMismatchError
 from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
+from errloop.devices.lsl.sample_streams import SampleInlet
 from errloop.devices.url import DeviceURL
 
 __all__ = ["ClockOffset", "LSLAmplifier"]
@@ -99,11 +105,12 @@ class LSLAmplifier(Amplifier):
         self.stall_s = stall_s
         self.buffer_s = buffer_s
         self.retry_s = retry_s
-        self._retry_at = 0.0  # monotonic time before which a refused stream is not re-asked
+        self._retry_at = 0.0  # session time before which a refused stream is not re-asked
+        self._streams = context.network.sample_streams
         self._queue = self._new_queue()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._inlet: pylsl.StreamInlet | None = None
+        self._stop = context.clock.new_event()
+        self._thread: Task | None = None
+        self._inlet: SampleInlet | None = None
         self._uid = ""
         self._scale = 1.0
         self._state = StreamState.OK
@@ -162,7 +169,7 @@ class LSLAmplifier(Amplifier):
 
     def _new_queue(self) -> SampleQueue:
         return SampleQueue(self.name, int(self.buffer_s * self._rate), len(self._channels),
-                           on_overflow=lambda lost: self._condition(
+                           self.context.clock, on_overflow=lambda lost: self._condition(
                                Condition.OVERFLOW,
                                f"{lost} samples overwritten before they were read"),
                            thread="pull")
@@ -178,9 +185,11 @@ class LSLAmplifier(Amplifier):
     # -------------------------------------------------------------------- lifecycle
 
     def _open(self, timeout: float) -> None:
-        if not self.context.clock.realtime:
-            raise DeviceError(f"{self.name}: an LSL stream runs in real time; use the wall clock")
-        found = pylsl.resolve_bypred(self.predicate, 1, timeout)
+        if self.context.network.wall_clock_only and not self.context.clock.realtime:
+            raise DeviceError(f"{self.name}: an LSL stream on the lab network runs in real "
+                              "time; use the wall clock (in virtual time, give the context "
+                              "an in-memory network)")
+        found = self._streams().resolve(self.predicate, timeout)
         if not found:
             raise DeviceError(f"{self.name}: no LSL stream matching {self.predicate} "
                               f"within {timeout} s")
@@ -188,13 +197,11 @@ class LSLAmplifier(Amplifier):
         self._stop.clear()
         if self._queue.failed:
             self._queue = self._new_queue()
-        self._thread = threading.Thread(target=self._run, name=f"{self.name}-pull", daemon=True)
-        self._thread.start()
+        self._thread = self.context.clock.spawn(self._run, f"{self.name}-pull")
 
     def _connect(self, found: pylsl.StreamInfo, timeout: float) -> None:
         # liblsl buffers at least 10 s, so a slow pull loop never drops samples unseen
-        inlet = pylsl.StreamInlet(found, max_buflen=max(10, int(np.ceil(self.buffer_s))),
-                                  recover=False)
+        inlet = self._streams().inlet(found, max_buflen=max(10, int(np.ceil(self.buffer_s))))
         try:
             info = inlet.info(timeout)
             self._scale = self.check_montage(info)
@@ -241,12 +248,12 @@ class LSLAmplifier(Amplifier):
                                   "the configured montage: " + "; ".join(problems))
         return _UNIT_SCALE[next(iter(units))] if units else 1.0
 
-    def _measure_offset(self, inlet: pylsl.StreamInlet, timeout: float) -> None:
+    def _measure_offset(self, inlet: SampleInlet, timeout: float) -> None:
         try:
             offset = inlet.time_correction(timeout)
         except (LSLTimeoutError, LostError):
             return
-        self.clock_offsets.append(ClockOffset(pylsl.local_clock(), float(offset)))
+        self.clock_offsets.append(ClockOffset(self.context.clock.now(), float(offset)))
 
     @property
     def clock_offset(self) -> float:
@@ -256,10 +263,8 @@ class LSLAmplifier(Amplifier):
     def _close(self) -> None:
         self._stop.set()
         thread, self._thread = self._thread, None
-        if thread is not None:
-            thread.join(timeout=5.0)
-            if thread.is_alive():
-                raise DeviceError(f"{self.name}: the pull thread did not stop within 5 s")
+        if thread is not None and not self.context.clock.wait(thread.done_event, 5.0):
+            raise DeviceError(f"{self.name}: the pull thread did not stop within 5 s")
         self._inlet = None  # inlets go before any outlet of the same process
 
     # ----------------------------------------------------------------- pull thread
@@ -275,21 +280,22 @@ class LSLAmplifier(Amplifier):
             self._queue.fail(exc)
 
     def _pull_loop(self) -> None:
+        clock = self.context.clock
         n_ch = len(self._channels)
         max_chunk = max(1, int(self._rate * 0.1))
-        last_data = time.monotonic()
+        last_data = clock.now()
         next_offset = last_data + self.offset_refresh_s
-        next_search = 0.0
+        next_search = -np.inf
         while not self._stop.is_set():
-            now = time.monotonic()
+            now = clock.now()
             if self._inlet is None or (self._state is StreamState.LOST and now >= next_search):
                 if now >= next_search:
                     next_search = now + 0.25
                     if self._search(allow_same=self._inlet is None):
-                        last_data = time.monotonic()
+                        last_data = clock.now()
                     next_search = max(next_search, self._retry_at)
                 if self._inlet is None:  # nothing to pull: wait for the next search
-                    self._stop.wait(max(0.0, min(next_search - time.monotonic(), 0.05)))
+                    clock.wait(self._stop, max(0.0, min(next_search - clock.now(), 0.05)))
                     continue
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=max_chunk,
@@ -318,7 +324,7 @@ class LSLAmplifier(Amplifier):
 
     def _search(self, allow_same: bool) -> bool:
         """Look for the stream again; connect to a new instance of it (True if so)."""
-        found = pylsl.resolve_bypred(self.predicate, 1, 0.2)
+        found = self._streams().resolve(self.predicate, 0.2)
         fresh = [f for f in found if allow_same or f.uid() != self._uid]
         if not fresh:
             return False
@@ -326,7 +332,7 @@ class LSLAmplifier(Amplifier):
             self._inlet = None
             self._connect(fresh[0], timeout=1.0)
         except MontageMismatchError as exc:
-            self._retry_at = time.monotonic() + self.retry_s  # not again before
+            self._retry_at = self.context.clock.now() + self.retry_s  # not again before
             self._condition(Condition.MONTAGE_MISMATCH, str(exc))
             return False
         except (LSLTimeoutError, LostError):

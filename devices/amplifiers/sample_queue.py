@@ -4,18 +4,19 @@ Bounded (a :class:`~errloop.core.decoding.buffer.SampleRingBuffer`): when the re
 the oldest samples go, are counted (``lost_samples``) and the next chunk is marked as
 following a gap. Gaps the driver found in the stream (a skipped sample counter, a
 reconnect) are marked too, and a chunk never spans one, so ``SampleChunk.gap_before``
-is exact. A failure of the reader thread is stored and raised by ``read()``.
+is exact. A failure of the reader thread is stored and raised by ``read()``. ``read()``
+waits on the session clock, so the hand-over works in virtual time as on the wall clock.
 """
 
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
 
 import numpy as np
 
 from errloop.core.decoding.buffer import SampleRingBuffer
+from errloop.core.runtime.clock import Clock
 from errloop.devices.base import DeviceError, SampleChunk
 from errloop.devices.url import DeviceURL
 
@@ -35,12 +36,14 @@ def stream_params(url: DeviceURL, stall_default: float) -> tuple[float, float]:
 
 
 class SampleQueue:
-    def __init__(self, name: str, capacity: int, n_channels: int,
+    def __init__(self, name: str, capacity: int, n_channels: int, clock: Clock,
                  on_overflow: Callable[[int], None] | None = None, thread: str = "reader") -> None:
         self.name = name
         self.thread = thread  # what the producer thread is called in errors
         self._buffer = SampleRingBuffer(max(1, capacity), n_channels)
-        self._cond = threading.Condition()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._ready = clock.new_event()  # set when samples or a failure came
         self._gaps: list[int] = []  # absolute sample positions preceded by a gap
         self._read_total = 0
         self._error: BaseException | None = None
@@ -58,18 +61,18 @@ class SampleQueue:
 
     def mark_gap(self) -> None:
         """Samples are missing before the next ones handed over (e.g. after a reconnect)."""
-        with self._cond:
+        with self._lock:
             self._gaps.append(self._buffer.total_written)
 
     def put(self, data: np.ndarray, timestamps: np.ndarray, gap_before: bool = False) -> None:
         """Hand over samples (reader thread); ``gap_before``: samples are missing before them."""
         if not len(timestamps):
             return
-        with self._cond:
+        with self._lock:
             if gap_before:
                 self._gaps.append(self._buffer.total_written)
             self._buffer.append(data, timestamps)
-            self._cond.notify_all()
+            self._ready.set()
 
     @property
     def failed(self) -> bool:
@@ -77,24 +80,26 @@ class SampleQueue:
 
     def fail(self, error: BaseException) -> None:
         """The reader thread died: every later ``read()`` raises it."""
-        with self._cond:
+        with self._lock:
             self._error = error
-            self._cond.notify_all()
+            self._ready.set()
 
     def read(self, timeout: float) -> SampleChunk:
         """Samples since the last read, up to the next gap; waits up to ``timeout`` s."""
-        deadline = time.monotonic() + max(0.0, timeout)
-        with self._cond:
-            while True:
+        deadline = self._clock.now() + max(0.0, timeout)
+        while True:
+            with self._lock:
                 if self._error is not None:
                     raise DeviceError(f"{self.name}: the {self.thread} thread failed: "
                                       f"{self._error!r}") from self._error
                 if self._buffer.total_written > self._read_total:
                     break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return SampleChunk(np.empty((0, self.n_channels)), np.empty(0))
-                self._cond.wait(remaining)
+                self._ready.clear()
+            remaining = deadline - self._clock.now()
+            if remaining <= 0:
+                return SampleChunk(np.empty((0, self.n_channels)), np.empty(0))
+            self._clock.wait(self._ready, remaining)
+        with self._lock:
             total = self._buffer.total_written
             new, gap, overflow = total - self._read_total, False, 0
             if new > self._buffer.capacity:  # the reader fell behind: the oldest are gone

@@ -3,7 +3,9 @@
 The EEG outlet describes its channels the way LSL tools expect (``desc/channels/channel``
 with ``label``, ``unit``, ``type``), so recorders, viewers and mne-lsl read it as any lab
 amplifier. Timestamps are pushed per sample: the EEG's own session-clock times, which on
-the wall clock are ``pylsl.local_clock`` times.
+the wall clock are ``pylsl.local_clock`` times. The EEG outlet publishes through any
+:class:`~errloop.devices.lsl.sample_streams.SampleStreams` (pylsl by default; in memory
+for an emulated amplifier in virtual time).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pylsl
 
 from errloop.core.runtime.event_labels import CODES, event_label
 from errloop.core.runtime.events import Event, EventBus
+from errloop.devices.lsl.sample_streams import PylslStreams, SampleOutlet, SampleStreams
 
 __all__ = ["EEGOutlet", "EventMarkerOutlet"]
 
@@ -33,6 +36,7 @@ class EEGOutlet:
         stream_type: str = "EEG",
         chunk_size: int = 0,
         manufacturer: str = "errloop",
+        streams: SampleStreams | None = None,
     ) -> None:
         info = pylsl.StreamInfo(name, stream_type, len(channel_names), sampling_rate,
                                 pylsl.cf_float32, source_id or name)
@@ -46,7 +50,8 @@ class EEGOutlet:
             ch.append_child_value("type", "EEG")
         self.name = name
         self.n_channels = len(channel_names)
-        self._outlet: pylsl.StreamOutlet | None = pylsl.StreamOutlet(info, chunk_size)
+        self._streams = streams or PylslStreams()
+        self._outlet: SampleOutlet | None = self._streams.outlet(info, chunk_size)
         self.pushed = 0
 
     def push(self, data: np.ndarray, timestamps: np.ndarray) -> None:
@@ -70,7 +75,9 @@ class EEGOutlet:
 
     def close(self) -> None:
         """Destroy the outlet (readers see the stream vanish)."""
-        self._outlet = None
+        outlet, self._outlet = self._outlet, None
+        if outlet is not None:
+            self._streams.close_outlet(outlet)
 
 
 class EventMarkerOutlet:

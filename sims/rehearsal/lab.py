@@ -4,7 +4,8 @@
 wrote them — and picks, for each device, the emulator that speaks its protocol:
 
 =================  =============================================================
-``lsl://``         synthetic EEG of a simulated person on an LSL outlet (pylsl)
+``lsl://``         synthetic EEG of a simulated person on an LSL outlet (pylsl; in
+                   virtual time the in-memory LSL streams)
 ``ur5+udp://``     ``errloop robot-server`` (kinematic UR5) as a process of its own,
                    behind the lossy UDP proxy when ``udp-loss`` is asked for
 ``ur5+rtde://``    ``errloop ur-sim`` (the simulated UR controller) as a process
@@ -18,17 +19,18 @@ address put in and every other parameter (keys, timeouts, montage, sites) kept, 
 rehearsal drives the lab's own link settings through the real drivers on the wall clock.
 
 Two flavours. ``realtime=True`` is the above. ``realtime=False`` (virtual time) runs the
-lab's own ``ur5+udp://``, ``serial://`` and ``can://`` drivers, URLs as written, over the
-session's in-memory network (:attr:`network`, :class:`~errloop.sims.rehearsal.memory_lab.MemoryLab`:
-the robot server and the cuff firmware at the lab's addresses); ``lsl://``, ``ur5+rtde://``
-and cameras get their ``sim://`` twin with the same montage, rate and frame size (in-process
+lab's own ``lsl://``, ``ur5+udp://``, ``serial://`` and ``can://`` drivers, URLs as written,
+over the session's in-memory network (:attr:`network`,
+:class:`~errloop.sims.rehearsal.memory_lab.MemoryLab`: the person's EEG outlet under the
+lab's stream name, the robot server and the cuff firmware at the lab's addresses);
+``ur5+rtde://`` and cameras get their ``sim://`` twin with the same frame size (in-process
 simulated devices, which bypass their drivers).
 
 The faults act on whichever emulators run: on the wall clock on the processes, the pty, the
 CAN bus and LSL (SIGSTOP/SIGCONT, unplug, outlet restart, a lossy proxy); in virtual time on
-the in-memory lab (the robot server stalled, the board's line or CAN node gone,
-datagrams dropped). A fault on a device that runs as its ``sim://`` twin in virtual time
-(``lsl-restart``, a ``robot-stall`` on ``ur5+rtde://``) needs the wall clock:
+the in-memory lab (the robot server stalled, the EEG outlet taken away and published again,
+the board's line or CAN node gone, datagrams dropped). A fault on a device that runs as its
+``sim://`` twin in virtual time (a ``robot-stall`` on ``ur5+rtde://``) needs the wall clock:
 :meth:`check_faults` refuses it, saying so.
 """
 
@@ -45,7 +47,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from urllib.parse import urlencode
 
-from errloop.core.decoding.montage import PAPER_MONTAGE
 from errloop.core.runtime.clock import Clock, WallClock
 from errloop.core.runtime.config import SessionConfig, to_toml
 from errloop.core.runtime.errors import ConfigError
@@ -207,14 +208,9 @@ class LabEmulators:
         return _with(url, "", params).replace(f"{url.scheme}://", "sim://", 1)
 
     def _start_lsl(self, url: DeviceURL) -> str:
-        session = self.config.session
-        channels = (tuple(c.strip() for c in url.params["channels"].split(",") if c.strip())
-                    if "channels" in url.params else PAPER_MONTAGE)
         tag = uuid.uuid4().hex[:12]
         name = f"{url.params.get('name') or 'eeg'}-rehearsal-{tag}"
-        self.eeg = PersonOutlet(name, f"rehearsal-{tag}", session.subject, session.seed,
-                                session.condition, channels,
-                                float(url.params.get("rate", 256.0)))
+        self.eeg = PersonOutlet.for_url(url, self.config, name, f"rehearsal-{tag}")
         self.eeg.start()
         self._stack.callback(self.eeg.close)
         params = {k: v for k, v in url.params.items() if k not in ("name", "source_id")}
@@ -261,14 +257,19 @@ class LabEmulators:
         params = {k: v for k, v in url.params.items() if k != "bitrate"}
         return _with(url, f"virtual/{channel}", params)
 
+    @property
+    def _eeg(self) -> PersonOutlet | None:
+        """The emulated amplifier: its pylsl outlet on the wall clock, in memory else."""
+        return self.eeg if self.realtime else self._memory.eeg
+
     def watch(self, session_bus: EventBus) -> None:
         """The emulated person perceives the session's stimuli (until :meth:`close`)."""
-        if self.eeg is not None:
-            self._stack.callback(self.eeg.watch(session_bus))
+        if self._eeg is not None:
+            self._stack.callback(self._eeg.watch(session_bus))
 
     def check(self) -> None:
         """Raise what failed on an emulator's own thread."""
-        for emulator in (self.eeg, self.cuffs):
+        for emulator in (self._eeg, self.cuffs):
             if emulator is not None:
                 emulator.check()
 
@@ -319,8 +320,10 @@ class LabEmulators:
             os.kill(self.robot_process.pid, signal.SIGCONT)
 
     def restart_eeg(self, length_s: float, hold: Callable[[float], object]) -> None:
-        assert self.eeg is not None
-        self.eeg.restart(length_s)
+        """The EEG outlet goes away for ``length_s`` and is published again: the pylsl
+        outlet on the wall clock, the in-memory one in virtual time."""
+        assert self._eeg is not None
+        self._eeg.restart(length_s)
 
     def unplug_cuffs(self, length_s: float, hold: Callable[[float], object]) -> None:
         """The cuff controller's pty, CAN node or in-memory line goes away and comes back."""

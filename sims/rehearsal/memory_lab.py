@@ -1,15 +1,18 @@
-"""A lab's robot server and cuff board in memory, at the addresses its config names.
+"""A lab's amplifier, robot server and cuff board in memory, at the addresses its config names.
 
 The virtual-time rehearsal gives the session a :class:`~errloop.devices.transport.MemoryNetwork`
-on the session clock in which the robot server (for ``ur5+udp://``, on the kinematic UR5) and
-the cuff board's firmware logic (for ``serial://`` and ``can://``) are served at the lab's own
-addresses. The lab's URLs stay as written, so the real drivers run with the lab's link
-settings (key, timeouts, retries) in virtual time.
+on the session clock in which the simulated person's EEG (for ``lsl://``, an outlet under the
+URL's stream name on an amplifier PC whose clock is :data:`LSL_HOST_OFFSET_S` off the
+session's), the robot server (for ``ur5+udp://``, on the kinematic UR5) and the cuff board's
+firmware logic (for ``serial://`` and ``can://``) are served at the lab's own addresses.
+The lab's URLs stay as written, so the real drivers run with the lab's link settings
+(stream names, key, timeouts, retries) in virtual time.
 
 The faults of a rehearsal act on these emulators as on their processes on the wall clock:
-:meth:`MemoryLab.robot_stopped` freezes the robot server's endpoint (a SIGSTOPped process),
-:attr:`MemoryLab.cuffs` is the board to unplug, and ``udp_loss`` makes the network drop
-that share of datagrams (seeded by the session seed).
+:meth:`MemoryLab.stall_robot` freezes the robot server (a SIGSTOPped process),
+:attr:`MemoryLab.eeg` is the outlet to take away and publish again, :attr:`MemoryLab.cuffs`
+the board to unplug, and ``udp_loss`` makes the network drop that share of datagrams
+(seeded by the session seed).
 """
 
 from __future__ import annotations
@@ -28,14 +31,19 @@ from errloop.sims.emulators.cuff_emulator import (
     MemoryCanCuffEmulator,
     MemorySerialCuffEmulator,
 )
+from errloop.sims.rehearsal.person_outlet import PersonOutlet
 
 __all__ = ["IN_MEMORY", "MemoryLab"]
 
 #: The schemes whose real drivers the virtual rehearsal runs over the in-memory network.
-IN_MEMORY = {"manipulator": ("ur5+udp",), "vibrotactile": ("serial", "can")}
+IN_MEMORY = {"amplifier": ("lsl",), "manipulator": ("ur5+udp",),
+             "vibrotactile": ("serial", "can")}
 
 #: One-way latency of the in-memory lab network (a switched lab LAN / a USB-serial adapter).
 LATENCY_S = 0.0003
+#: The amplifier PC's LSL clock minus the session host's (liblsl's clocks count from each
+#: machine's boot): the driver must map every sample through ``time_correction``.
+LSL_HOST_OFFSET_S = 1234.5
 
 
 class MemoryLab:
@@ -50,6 +58,7 @@ class MemoryLab:
         self.net: MemoryNetwork | None = None  # the session's, once it asked for it
         self.server: RobotServer | None = None
         self.cuffs: CuffEmulator | None = None
+        self.eeg: PersonOutlet | None = None
 
     def drives(self, kind: str) -> bool:
         """Whether the lab's own driver of ``kind`` runs over the in-memory network."""
@@ -57,7 +66,14 @@ class MemoryLab:
 
     def network(self, clock: Clock) -> MemoryNetwork:
         net = self.net = MemoryNetwork(clock, latency_s=LATENCY_S, loss=self.udp_loss,
-                                       seed=self.config.session.seed)
+                                       seed=self.config.session.seed,
+                                       lsl_host_offset_s=LSL_HOST_OFFSET_S)
+        eeg = self.urls.get("amplifier")
+        if eeg is not None:  # made now, so the person watches the session from its start
+            name = eeg.param("name", str, "") or "eeg"
+            self.eeg = PersonOutlet.for_url(eeg, self.config, name,
+                                            eeg.param("source_id", str, "") or f"{name}-amp",
+                                            clock=clock, streams=net.lsl)
         net.on_first_use(lambda: self._start(clock, net))
         return net
 
@@ -69,6 +85,9 @@ class MemoryLab:
         self.server.stall(length_s)
 
     def _start(self, clock: Clock, net: MemoryNetwork) -> None:
+        if self.eeg is not None:
+            self.eeg.start()
+            net.on_close(self.eeg.close)
         arm = self.urls.get("manipulator")
         if arm is not None:
             host, port = arm.require_host(DEFAULT_PORT)

@@ -5,6 +5,12 @@ them through :meth:`PersonOutlet.watch` as a participant perceives the screen an
 — and their responses are in the EEG that goes out over LSL, timestamped on LSL's clock,
 to the session's own ``lsl://`` driver. :meth:`restart` takes the outlet away and brings it
 back under the same source_id, as an amplifier's acquisition software restarting does.
+
+It publishes through any :class:`~errloop.devices.lsl.sample_streams.SampleStreams` on any
+clock: pylsl on its own wall clock for a rehearsal on the wall clock; the session's
+in-memory streams on the session clock in virtual time, its pushes a task of that clock.
+Samples go out stamped on the publishing host's clock (``streams.host_offset_s`` from the
+clock the person's EEG is generated on), as an amplifier PC stamps them.
 """
 
 from __future__ import annotations
@@ -12,10 +18,14 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
-from errloop.core.runtime.clock import WallClock
+from errloop.core.decoding.montage import PAPER_MONTAGE
+from errloop.core.runtime.clock import Clock, Task, WallClock
+from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext
 from errloop.devices.lsl.lsl_outlet import EEGOutlet
+from errloop.devices.lsl.sample_streams import PylslStreams, SampleStreams
+from errloop.devices.url import DeviceURL
 from errloop.sims.devices.amplifier import SimAmplifier
 from errloop.sims.devices.stimuli import STIMULI
 from errloop.sims.subjects.person import SimulatedPerson
@@ -27,12 +37,15 @@ PUSH_PERIOD_S = 0.02
 
 
 class PersonOutlet:
-    """Pushes the person's EEG every ``PUSH_PERIOD_S`` on its own thread until :meth:`close`."""
+    """Pushes the person's EEG every ``PUSH_PERIOD_S`` as a task of ``clock`` (default: a
+    wall clock of its own) into ``streams`` (default: pylsl) until :meth:`close`."""
 
     def __init__(self, name: str, source_id: str, subject: str, seed: int, condition: str,
-                 channels: tuple[str, ...], rate: float) -> None:
+                 channels: tuple[str, ...], rate: float, clock: Clock | None = None,
+                 streams: SampleStreams | None = None) -> None:
         self.name, self.source_id = name, source_id
-        self.clock = WallClock()
+        self.clock = clock or WallClock()
+        self.streams = streams or PylslStreams()
         self.person_bus = EventBus()
         generator = subject_eeg(subject, seed, channels, rate, condition=condition)
         self.amplifier = SimAmplifier(DeviceContext(self.clock, self.person_bus), generator)
@@ -40,19 +53,32 @@ class PersonOutlet:
         self.restarts = 0
         self._lock = threading.Lock()  # the outlet in use; None while restarting
         self._outlet: EEGOutlet | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._stop = self.clock.new_event()
+        self._task: Task | None = None
         self._error: BaseException | None = None
+
+    @classmethod
+    def for_url(cls, url: DeviceURL, config: SessionConfig, name: str, source_id: str,
+                clock: Clock | None = None,
+                streams: SampleStreams | None = None) -> PersonOutlet:
+        """The session's simulated person on an outlet of the montage and rate the lab's
+        ``lsl://`` URL expects, published as ``name``/``source_id``."""
+        session = config.session
+        channels = (tuple(c.strip() for c in url.params["channels"].split(",") if c.strip())
+                    if "channels" in url.params else PAPER_MONTAGE)
+        return cls(name, source_id, session.subject, session.seed, session.condition,
+                   channels, float(url.params.get("rate", 256.0)), clock=clock,
+                   streams=streams)
 
     def _new_outlet(self) -> EEGOutlet:
         return EEGOutlet(self.name, self.amplifier.channel_names, self.amplifier.sampling_rate,
-                         source_id=self.source_id)
+                         source_id=self.source_id, streams=self.streams)
 
     def start(self) -> None:
+        """Open the amplifier and publish (in virtual time: as a participant of the clock)."""
         self.amplifier.open()
         self._outlet = self._new_outlet()
-        self._thread = threading.Thread(target=self._guarded, name="rehearsal-eeg", daemon=True)
-        self._thread.start()
+        self._task = self.clock.spawn(self._guarded, "rehearsal-eeg")
 
     def watch(self, session_bus: EventBus) -> Callable[[], None]:
         """Let the person perceive the session's stimuli; returns the unsubscribe."""
@@ -61,11 +87,12 @@ class PersonOutlet:
 
     def _guarded(self) -> None:
         try:
-            while not self._stop.wait(PUSH_PERIOD_S):
+            offset = self.streams.host_offset_s
+            while not self.clock.wait(self._stop, PUSH_PERIOD_S):
                 chunk = self.amplifier.read(timeout=0.0)
                 with self._lock:
                     if self._outlet is not None and len(chunk):
-                        self._outlet.push(chunk.data, chunk.timestamps)
+                        self._outlet.push(chunk.data, chunk.timestamps + offset)
         except BaseException as exc:  # noqa: BLE001 - re-raised by check() / close()
             self._error = exc
 
@@ -75,7 +102,7 @@ class PersonOutlet:
             outlet, self._outlet = self._outlet, None
         if outlet is not None:
             outlet.close()
-        self._stop.wait(down_s)
+        self.clock.wait(self._stop, down_s)
         with self._lock:
             if not self._stop.is_set():
                 self._outlet = self._new_outlet()
@@ -87,11 +114,10 @@ class PersonOutlet:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            if self._thread.is_alive():
+        if self._task is not None:
+            if not self.clock.wait(self._task.done_event, 5.0):
                 raise RuntimeError("the emulated amplifier did not stop within 5 s")
-            self._thread = None
+            self._task = None
         self.person.close()
         with self._lock:
             if self._outlet is not None:

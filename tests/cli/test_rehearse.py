@@ -64,8 +64,8 @@ def test_a_fault_the_config_has_no_device_for_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize(("lab", "spec", "device"), [
-    ("udp", "robot-stall@5s,lsl-restart@40s", "'lsl-restart@40s:1s': the lsl:// amplifier"),
-    ("rtde", "robot-stall@5s", "'robot-stall@5s:0.8s': the ur5+rtde:// manipulator"),
+    ("rtde", "lsl-restart@40s,robot-stall@5s",
+     "'robot-stall@5s:0.8s': the ur5+rtde:// manipulator"),
 ])
 def test_faults_on_a_sim_twin_of_virtual_time_need_the_wall_clock(tmp_path, lab, spec, device):
     config = quick_lab_config(lab, tmp_path)
@@ -77,34 +77,42 @@ def test_faults_on_a_sim_twin_of_virtual_time_need_the_wall_clock(tmp_path, lab,
     assert not (tmp_path / "runs").exists()
 
 
-def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_unplugs_the_can_cuffs_in_memory(
+def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_restarts_lsl_and_unplugs_can(
         tmp_path):
     config = quick_lab_config("rtde", tmp_path)
     out = tmp_path / "run"
     r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
-                "--faults", "cuffs-unplug@6s:2s", cwd=tmp_path)
+                "--faults", "cuffs-unplug@6s:2s,lsl-restart@12s:1s", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rehearsal"]["clock"] == "virtual"
     assert summary["rehearsal"]["lab_devices"]["manipulator"] == "ur5+rtde://192.168.1.20"
     devices = summary["devices"]
-    assert devices["manipulator"].startswith("sim://") and devices["amplifier"].startswith("sim://")
-    assert devices["vibrotactile"] == summary["rehearsal"]["lab_devices"]["vibrotactile"]
-    assert devices["vibrotactile"].startswith("can://")
+    assert devices["manipulator"].startswith("sim://")
+    # the lab's own lsl:// and can:// drivers, URLs as written, against the in-memory lab
+    for kind, scheme in (("amplifier", "lsl://"), ("vibrotactile", "can://")):
+        assert devices[kind] == summary["rehearsal"]["lab_devices"][kind]
+        assert devices[kind].startswith(scheme)
+    eeg = summary["links"]["lsl:gUSBamp"]
+    assert eeg["gaps"] == eeg["reconnects"] == 1 and eeg["clock_offsets"] >= 2
     folds = summary["rehearsal"]["calibration_folds"]
     assert folds["used"] == min(folds["configured"], folds["errors"],
                                 folds["trials"] - folds["errors"])
     if folds["used"] < folds["configured"]:
         assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
-    # the unplug, at exactly its session time: the CAN node gone, the session paused, back
+    # each fault at exactly its session time: the CAN node gone, the EEG outlet gone and
+    # published again; each time the session paused and went on
     assert summary["rehearsal"]["faults"] == [
-        {"fault": "cuffs-unplug@6s:2s", "started_s": 6.0, "ended_s": 8.0}]
+        {"fault": "cuffs-unplug@6s:2s", "started_s": 6.0, "ended_s": 8.0},
+        {"fault": "lsl-restart@12s:1s", "started_s": 12.0, "ended_s": 13.0}]
     assert "fault cuffs-unplug@6s:2s at 6.0 s" in r.stdout
     events = assert_complete(out, TRIALS)
     start = next(e["t"] for e in events if e["type"] == "PhaseChanged"
                  and e["phase"] == "training")
     assert lost_then_ok(events, "cuffs:", start + 6.0)[0] != "ok"
     paused_and_resumed_after(events, start + 6.0)
+    assert lost_then_ok(events, "lsl:", start + 12.0)[0] == "stream_lost"
+    paused_and_resumed_after(events, start + 12.0)
 
 
 def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory_through_loss(
@@ -121,7 +129,8 @@ def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory_through_lo
     # the lab's own URLs, as written: their real drivers ran, against the in-memory lab
     assert summary["devices"]["manipulator"] == lab["manipulator"]
     assert summary["devices"]["vibrotactile"] == lab["vibrotactile"]
-    assert summary["devices"]["amplifier"].startswith("sim://")
+    assert summary["devices"]["amplifier"] == "lsl://?name=gUSBamp&type=EEG"
+    assert summary["links"]["lsl:gUSBamp"]["clock_offsets"] >= 2
     # over a network that drops a tenth of the datagrams, which retransmits make up for
     [loss] = summary["rehearsal"]["faults"]
     assert loss["fault"] == "udp-loss:10%" and loss["dropped"] > 0

@@ -1,7 +1,8 @@
 """``--faults`` in virtual time: the in-memory lab fails as the wire emulators do on the wall
-clock (the robot server frozen as a SIGSTOPped process, the cuffs' serial line or CAN node
-unplugged, datagrams lost), at exactly the scheduled session times (the rtde lab's CAN
-cuffs unplugged: tests/cli/test_rehearse.py); the session's fault
+clock (the robot server frozen as a SIGSTOPped process, the EEG outlet taken away and
+published again, the cuffs' serial line or CAN node unplugged, datagrams lost), at exactly
+the scheduled session times (the rtde lab's CAN cuffs unplugged: tests/cli/test_rehearse.py);
+the session's fault
 policy pauses and recovers, the session finishes with every trial recorded, and a seed
 gives the same rehearsal, faults included."""
 
@@ -25,7 +26,7 @@ from errloop.sims.rehearsal.fault_spec import parse_faults
 
 pytestmark = pytest.mark.timeout(300)
 TRIALS = 16
-SPEC = "robot-stall@4s:0.8s,cuffs-unplug@12s:2s,udp-loss:20%"
+SPEC = "robot-stall@4s:0.8s,cuffs-unplug@12s:2s,lsl-restart@20s:1s,udp-loss:20%"
 
 
 def decisions(events: list[dict]) -> list[tuple]:
@@ -44,10 +45,12 @@ def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats
                                              trials=TRIALS)
     assert summary["rehearsal"]["clock"] == "virtual"
     fired = fired_faults(summary)
-    assert set(fired) == {"robot-stall", "cuffs-unplug", "udp-loss"}
+    assert set(fired) == {"robot-stall", "cuffs-unplug", "lsl-restart", "udp-loss"}
     # on the session clock each fault lands at its time and lasts its length, exactly
     assert (fired["robot-stall"]["started_s"], fired["robot-stall"]["ended_s"]) == (4.0, 4.8)
     assert (fired["cuffs-unplug"]["started_s"], fired["cuffs-unplug"]["ended_s"]) == (12.0, 14.0)
+    assert (fired["lsl-restart"]["started_s"], fired["lsl-restart"]["ended_s"]) == (20.0, 21.0)
+    assert summary["devices"]["amplifier"] == "lsl://?name=gUSBamp&type=EEG"
 
     survived_stall(events, start, fired["robot-stall"])
     unplug = start + fired["cuffs-unplug"]["started_s"]
@@ -59,6 +62,12 @@ def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats
     assert links["ur5-udp"]["gaps"] >= 1 and links["ur5-udp"]["reconnects"] >= 1
     cuffs = next(v for k, v in links.items() if k.startswith("cuffs:"))
     assert cuffs["transport_reopens"] >= 1 and cuffs["reconnects"] >= 1
+    restart = start + fired["lsl-restart"]["started_s"]
+    assert lost_then_ok(events, "lsl:", restart) == ("stream_lost",
+                                                     "reconnected to name='gUSBamp' and "
+                                                     "type='EEG'")
+    paused_and_resumed_after(events, restart)
+    assert links["lsl:gUSBamp"]["gaps"] == links["lsl:gUSBamp"]["reconnects"] == 1
 
     again, again_events, _ = rehearse_faults("udp", SPEC, tmp_path, realtime=False,
                                              trials=TRIALS, name="again")
@@ -68,20 +77,27 @@ def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats
     assert again["links"] == summary["links"]
 
 
-def test_a_robot_stall_at_any_session_moment_is_survived(tmp_path):
-    """Five seeds, each with a stall at a random moment of its fifth of the ~32 s session
-    (training, calibration, testing): each time link lost, pause, restored, resume, done."""
+@pytest.mark.parametrize(("lab", "fault", "device", "lost"), [
+    ("udp", "robot-stall@{}s:0.8s", "ur5-udp", "link_lost"),
+    ("rtde", "lsl-restart@{}s:1s", "lsl:", "stream_lost"),
+])
+def test_a_fault_at_any_session_moment_is_survived(tmp_path, lab, fault, device, lost):
+    """Five seeds, each with the fault at a random moment of its fifth of the ~32 s session
+    (training, calibration, testing): a robot stall of the udp lab, an EEG outlet restart of
+    the rtde lab (its real lsl:// and can:// drivers in memory); each time link or stream
+    lost, pause, restored, resume, done."""
     rng = np.random.default_rng(13)
     edges = np.linspace(0.5, 29.0, 6)
     for seed in range(1, 6):
         at = round(float(rng.uniform(edges[seed - 1], edges[seed])), 2)
         summary, events, start = rehearse_faults(
-            "udp", f"robot-stall@{at}s:0.8s", tmp_path, realtime=False, trials=TRIALS,
-            seed=seed, name=f"stall-{seed}")
-        fired = fired_faults(summary)["robot-stall"]
+            lab, fault.format(at), tmp_path, realtime=False, trials=TRIALS,
+            seed=seed, name=f"{lab}-{seed}")
+        [fired] = summary["rehearsal"]["faults"]
         assert fired["started_s"] == at, (seed, fired)
-        survived_stall(events, start, fired)
-        assert recorded_events(tmp_path / f"stall-{seed}")[-1]["type"]  # the file reads back
+        assert lost_then_ok(events, device, start + at)[0] == lost
+        paused_and_resumed_after(events, start + at)
+        assert recorded_events(tmp_path / f"{lab}-{seed}")[-1]["type"]  # the file reads back
 
 
 @pytest.mark.parametrize("abort_at", [6.0, 4.4])
