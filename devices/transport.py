@@ -264,6 +264,8 @@ class _SocketStream(ByteStream):
         return data
 
     def close(self) -> None:
+        with contextlib.suppress(OSError):  # wakes a read blocked on another thread
+            self._sock.shutdown(socket.SHUT_RDWR)
         self._sock.close()
 
 

@@ -3,22 +3,24 @@
 :class:`RTDEClient` connects to port 30004, negotiates protocol version 2, reads the
 controller version (which fixes the top rate: 500 Hz e-Series, 125 Hz CB-series), sets up
 one output recipe and any number of input recipes, starts, and then receives data packages
-on a background thread. When the link breaks (socket closed, no data for ``stall_timeout``,
-a malformed packet) it reconnects and sends its recipes again, as a controller forgets
-them with the connection; the caller hears about both through ``on_link``.
+on a background task of its clock. When the link breaks (connection closed, no data for
+``stall_timeout``, a malformed packet) it reconnects and sends its recipes again, as a
+controller forgets them with the connection; the caller hears about both through
+``on_link``. The connection is a byte stream of its network
+(:mod:`errloop.devices.transport`: a TCP socket by default) and every wait is its clock's.
 """
 
 from __future__ import annotations
 
 import logging
-import socket
 import struct
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any, Self
 
-from errloop.core.runtime.clock import Clock, WallClock
+from errloop.core.runtime.clock import Clock, Task, WallClock
 from errloop.devices.base import DeviceError
+from errloop.devices.transport import ByteStream, Network, RealNetwork, TransportError
 from errloop.devices.ur.rtde_protocol import (
     PROTOCOL_VERSION,
     FrameReader,
@@ -52,7 +54,8 @@ class RTDEClient:
 
     ``frequency=None`` asks for the controller's top rate. ``on_state(values, t)`` runs on the
     receive thread for every data package, ``t`` being the clock time it arrived;
-    ``on_link(up, detail)`` when the link is lost or back.
+    ``on_link(up, detail)`` when the link is lost or back. ``network``: where the TCP
+    connection comes from (default: real sockets).
     """
 
     def __init__(
@@ -69,6 +72,7 @@ class RTDEClient:
         clock: Clock | None = None,
         on_state: StateCallback | None = None,
         on_link: LinkCallback | None = None,
+        network: Network | None = None,
     ) -> None:
         if not outputs:
             raise ValueError("an RTDE client needs at least one output variable")
@@ -80,22 +84,24 @@ class RTDEClient:
         self.stall_timeout = stall_timeout
         self.reconnect = reconnect
         self.clock = clock or WallClock()
+        self.network = network or RealNetwork()
         self.on_state = on_state
         self.on_link = on_link
         self.controller_version: tuple[int, int, int, int] | None = None
         self.frequency = 0.0
         self.text_messages: list[tuple[str, str, int]] = []
         self.reconnects = 0
-        self._sock: socket.socket | None = None
+        self._sock: ByteStream | None = None
         self._reader = FrameReader()
         self._output: Recipe | None = None
         self._inputs: list[Recipe] = []
         self._send_lock = threading.Lock()
-        self._state_cond = threading.Condition()
+        self._state_lock = threading.Lock()
+        self._state_news = self.clock.new_event()  # set by a package or a loss
         self._state: dict[str, Any] = {}
         self._state_count = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._stop = self.clock.new_event()
+        self._thread: Task | None = None
         self._error: BaseException | None = None
         self._connected = False
 
@@ -107,17 +113,16 @@ class RTDEClient:
             return
         self._session()
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="rtde-receive", daemon=True)
-        self._thread.start()
+        self._thread = self.clock.spawn(self._run, "rtde-receive")
 
     def close(self) -> None:
         self._stop.set()
         self._close_socket()
         if self._thread is not None:
-            self._thread.join(self.timeout + self.stall_timeout + 1.0)
-            alive = self._thread.is_alive()
+            done = self.clock.wait(self._thread.done_event,
+                                   self.timeout + self.stall_timeout + 1.0)
             self._thread = None
-            if alive:
+            if not done:
                 raise RTDEError("the RTDE receive thread did not stop")
         self.check()
 
@@ -143,10 +148,9 @@ class RTDEClient:
         """One connection with every setup step; leaves the link started."""
         self._close_socket()
         try:
-            sock = socket.create_connection((self.host, self.port), timeout=self.timeout)
-        except OSError as exc:
+            sock = self.network.connect((self.host, self.port), self.timeout)
+        except TransportError as exc:
             raise RTDEError(f"cannot connect to RTDE at {self.host}:{self.port}: {exc}") from exc
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._sock, self._reader = sock, FrameReader()
         try:
             self._handshake()
@@ -202,7 +206,10 @@ class RTDEClient:
         """Send one request and wait for its reply (text messages in between are kept)."""
         if self._sock is None:
             raise ConnectionError(f"the RTDE connection to {self.host}:{self.port} is closed")
-        self._sock.sendall(data)
+        try:
+            self._sock.write(data, self.timeout)
+        except TransportError as exc:
+            raise ConnectionError(str(exc)) from exc
         expected = data[2]
         deadline = self.clock.now() + self.timeout
         while True:
@@ -224,13 +231,13 @@ class RTDEClient:
         remaining = deadline - self.clock.now()
         if remaining <= 0:
             raise TimeoutError(f"no reply from {self.host}:{self.port} within {self.timeout} s")
-        sock.settimeout(remaining)
         try:
-            data = sock.recv(65536)
-        except TimeoutError:
-            raise TimeoutError(f"no data from {self.host}:{self.port} in time") from None
+            data = sock.read(65536, remaining)
+        except TransportError as exc:
+            raise ConnectionError(f"{self.host}:{self.port} closed the RTDE connection "
+                                  f"({exc})") from exc
         if not data:
-            raise ConnectionError(f"{self.host}:{self.port} closed the RTDE connection")
+            raise TimeoutError(f"no data from {self.host}:{self.port} in time")
         return list(self._reader.feed(data))
 
     def _text(self, packet: Packet) -> None:
@@ -255,8 +262,7 @@ class RTDEClient:
         except BaseException as exc:  # surfaced by check()
             log.exception("RTDE receive thread for %s:%d failed", self.host, self.port)
             self._error = exc
-            with self._state_cond:
-                self._state_cond.notify_all()
+            self._state_news.set()
 
     def _pump(self) -> None:
         assert self._output is not None
@@ -272,10 +278,10 @@ class RTDEClient:
                             f"data package for unknown recipe {packet.payload[:1]!r}"
                         )
                     values = self._output.unpack(packet.payload)
-                    with self._state_cond:
+                    with self._state_lock:
                         self._state = values
                         self._state_count += 1
-                        self._state_cond.notify_all()
+                        self._state_news.set()
                     if self.on_state is not None:
                         self.on_state(values, now)
                 elif packet.type == PacketType.TEXT_MESSAGE:
@@ -292,8 +298,7 @@ class RTDEClient:
         log.warning("RTDE link to %s:%d lost: %s", self.host, self.port, detail)
         if was and self.on_link is not None:
             self.on_link(False, detail)
-        with self._state_cond:  # whoever waits for a package learns of the loss now
-            self._state_cond.notify_all()
+        self._state_news.set()  # whoever waits for a package learns of the loss now
 
     def _reconnect(self) -> None:
         delay = 0.05
@@ -302,7 +307,7 @@ class RTDEClient:
                 self._session()
             except RTDEError as exc:
                 log.info("RTDE reconnect failed: %s", exc)
-                self._stop.wait(delay)
+                self.clock.wait(self._stop, delay)
                 delay = min(delay * 2, 1.0)
                 continue
             self.reconnects += 1
@@ -313,20 +318,13 @@ class RTDEClient:
     def _close_socket(self) -> None:
         sock, self._sock = self._sock, None
         if sock is not None:
-            try:
-                sock.shutdown(socket.SHUT_RDWR)  # wakes a recv blocked in the receive thread
-            except OSError:
-                pass
-            try:
-                sock.close()
-            except OSError:
-                pass
+            sock.close()  # wakes a read blocked in the receive task
 
     # ------------------------------------------------------------------ data
 
     def latest(self) -> tuple[dict[str, Any], int]:
         """The newest output values and how many packages arrived so far."""
-        with self._state_cond:
+        with self._state_lock:
             return self._state, self._state_count
 
     def wait_for(
@@ -334,14 +332,17 @@ class RTDEClient:
     ) -> dict[str, Any]:
         """Block until a package satisfies ``predicate``; ``TimeoutError`` otherwise."""
         deadline = self.clock.now() + timeout
-        with self._state_cond:
-            while not (self._state and predicate(self._state)):
-                self.check()
-                remaining = deadline - self.clock.now()
-                if remaining <= 0:
-                    raise TimeoutError(f"RTDE state condition not met within {timeout} s")
-                self._state_cond.wait(min(remaining, 0.1))
-            return self._state
+        while True:
+            with self._state_lock:
+                state = self._state
+                if state and predicate(state):
+                    return state
+                self._state_news.clear()
+            self.check()
+            remaining = deadline - self.clock.now()
+            if remaining <= 0:
+                raise TimeoutError(f"RTDE state condition not met within {timeout} s")
+            self.clock.wait(self._state_news, min(remaining, 0.1))
 
     def send(self, index: int, values: dict[str, Any]) -> None:
         """Send input recipe ``index`` (in the order given to the constructor)."""
@@ -354,6 +355,6 @@ class RTDEClient:
             if sock is None:
                 raise RTDEError(f"RTDE link to {self.host}:{self.port} is down")
             try:
-                sock.sendall(data)
-            except OSError as exc:
+                sock.write(data, self.timeout)
+            except TransportError as exc:
                 raise RTDEError(f"RTDE send to {self.host}:{self.port} failed: {exc}") from exc

@@ -9,7 +9,6 @@ dashboard server (port 29999) to unlock a protective stop, which URScript cannot
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any, Self
@@ -33,6 +32,7 @@ from errloop.devices.base import (
     SafetyState,
 )
 from errloop.devices.clock_sync import DeviceClockMap
+from errloop.devices.transport import ByteStream, Network, RealNetwork, TransportError
 from errloop.devices.ur import ur5_program as prog
 from errloop.devices.ur.robot_backend import RobotBackend
 from errloop.devices.ur.rtde import RTDEClient, RTDEError
@@ -120,9 +120,11 @@ class URProgramLink:
         clock: Clock | None = None,
         on_state: Callable[[dict[str, Any], float], None] | None = None,
         on_link: Callable[[bool, str], None] | None = None,
+        network: Network | None = None,
     ) -> None:
         self.host, self.dashboard_port, self.timeout = host, dashboard_port, timeout
         self.clock = clock or WallClock()
+        self.network = network or RealNetwork()
         self._on_state, self._on_link = on_state, on_link
         #: Heartbeats keep the program's watchdog quiet; turning them off lets it stop the arm.
         self.heartbeat = True
@@ -146,6 +148,7 @@ class URProgramLink:
             clock=self.clock,
             on_state=self._state,
             on_link=self._link,
+            network=self.network,
         )
 
     def open(self) -> None:
@@ -296,18 +299,37 @@ class URProgramLink:
 
     def dashboard(self, command: str) -> str:
         """One dashboard server command (port 29999) and its reply line."""
+        deadline = self.clock.now() + self.timeout
         try:
-            with socket.create_connection(
-                (self.host, self.dashboard_port), timeout=self.timeout
-            ) as sock:
-                reader = sock.makefile("rb")
-                reader.readline()  # "Connected: Universal Robots Dashboard Server"
-                sock.sendall(command.encode("ascii") + b"\n")
-                return reader.readline().decode("ascii", "replace").strip()
-        except OSError as exc:
+            stream = self.network.connect((self.host, self.dashboard_port), self.timeout)
+            try:
+                lines = _LineReader(stream, self.clock, deadline)
+                lines.readline()  # "Connected: Universal Robots Dashboard Server"
+                stream.write(command.encode("ascii") + b"\n", self.timeout)
+                return lines.readline().decode("ascii", "replace").strip()
+            finally:
+                stream.close()
+        except (TransportError, TimeoutError) as exc:
             raise DeviceError(
                 f"{self.host}:{self.dashboard_port}: dashboard server unreachable: {exc}"
             ) from exc
+
+
+class _LineReader:
+    """Lines of a byte stream, each within what is left of one deadline."""
+
+    def __init__(self, stream: ByteStream, clock: Clock, deadline: float) -> None:
+        self.stream, self.clock, self.deadline = stream, clock, deadline
+        self._buffer = b""
+
+    def readline(self) -> bytes:
+        while b"\n" not in self._buffer:
+            remaining = self.deadline - self.clock.now()
+            if remaining <= 0:
+                raise TimeoutError("timed out")
+            self._buffer += self.stream.read(4096, remaining)
+        line, _, self._buffer = self._buffer.partition(b"\n")
+        return line
 
 
 class UR5RTDE(Manipulator):
@@ -355,7 +377,7 @@ class UR5RTDE(Manipulator):
         #: the link was lost: the program may still run a move this side gave up on
         self._stale_move = False
         self._restoring: str | None = None  # the link is back, the program not heard yet
-        self._arrived = threading.Event()
+        self._arrived = context.clock.new_event()
         self._arrived.set()
         self._lock = threading.Lock()
         self.link = URProgramLink(
@@ -367,6 +389,7 @@ class UR5RTDE(Manipulator):
             clock=context.clock,
             on_state=self._on_state,
             on_link=self._on_link,
+            network=context.network,
         )
 
     @classmethod
@@ -391,8 +414,9 @@ class UR5RTDE(Manipulator):
         )
 
     def _open(self, timeout: float) -> None:
-        if not self.context.clock.realtime:
-            raise DeviceError(f"{self.name} talks to a real controller: it needs a wall clock")
+        if self.context.network.wall_clock_only and not self.context.clock.realtime:
+            raise DeviceError(f"{self.name} talks to a real controller: it needs a wall clock "
+                              "(in virtual time, give the context an in-memory network)")
         self.link.timeout = self.link.client.timeout = min(self.link.timeout, timeout)
         self.link.open()
         self._safety = self.link.safety()

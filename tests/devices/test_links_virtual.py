@@ -148,12 +148,28 @@ def test_the_server_ticks_on_its_grid_in_virtual_time_once_per_period_across_res
     assert server.watchdog_stops == 0
 
 
-def test_a_real_network_driver_refuses_virtual_time():
+@pytest.mark.parametrize(("kind", "url"), [
+    ("manipulator", f"ur5+udp://127.0.0.1:30010?key={KEY}"),
+    ("manipulator", "ur5+rtde://127.0.0.1"),
+    ("amplifier", "lsl://?name=gUSBamp"),
+])
+def test_a_real_network_driver_refuses_virtual_time(kind, url):
     clock = VirtualClock()
-    driver = create_device("manipulator", f"ur5+udp://127.0.0.1:30010?key={KEY}",
-                           DeviceContext(clock, EventBus()))
+    driver = create_device(kind, url, DeviceContext(clock, EventBus()))
     with clock.participant(), pytest.raises(DeviceError, match="in-memory network"):
         driver.open(1.0)
+
+
+def test_ur5_rtde_connects_through_the_in_memory_network_in_virtual_time():
+    """The RTDE client asks the session's network for its TCP connection: nobody serving
+    192.168.1.20:30004 in memory is a refused connection, said at once, in session time."""
+    clock = VirtualClock()
+    net = MemoryNetwork(clock)
+    driver = create_device("manipulator", "ur5+rtde://192.168.1.20",
+                           DeviceContext(clock, EventBus(), network=net))
+    with clock.participant(), pytest.raises(DeviceError, match="192.168.1.20:30004.*refused"):
+        driver.open(1.0)
+    assert clock.now() == 0.0
 
 
 def cuff_session(transport: str, unplug: bool = False):
