@@ -153,7 +153,6 @@ class _MemoryInlet:
         self._ready: ClockEvent = self._clock.new_event()
         self._subscribed = False
         self._probes_from: float | None = None  # when clock-offset probing started
-        self.dropped = 0  # samples the full buffer let go
 
     # -- from the outlet, one latency after it acted ------------------------------------
 
@@ -172,11 +171,9 @@ class _MemoryInlet:
                     state.data.pop(0)
                     state.stamps.pop(0)
                     state.count -= len(first)
-                    self.dropped += len(first)
                 else:
                     state.data[0], state.stamps[0] = state.data[0][extra:], first[extra:]
                     state.count -= extra
-                    self.dropped += extra
             self._ready.set()
 
     def lose(self) -> None:
