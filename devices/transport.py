@@ -44,6 +44,8 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import math
+import select
 import socket
 import termios
 import threading
@@ -241,19 +243,29 @@ class _SocketDatagram(DatagramEndpoint):
 
 
 class _SocketStream(ByteStream):
+    """A TCP connection; one reader and any writer may use it at once (a read waits in
+    ``poll``, so only writes set the socket's timeout)."""
+
     def __init__(self, sock: socket.socket, description: str) -> None:
         self._sock, self.description = sock, description
+        self._write_timeout: float | None = None
+        self._readable = select.poll()
+        self._readable.register(sock, select.POLLIN)
 
     def write(self, data: bytes, timeout: float) -> None:
         try:
-            self._sock.settimeout(max(timeout, 1e-6))
+            timeout = max(timeout, 1e-6)
+            if timeout != self._write_timeout:
+                self._sock.settimeout(timeout)
+                self._write_timeout = timeout
             self._sock.sendall(data)
         except OSError as exc:
             raise TransportError(f"{self.description}: {exc}") from exc
 
     def read(self, max_bytes: int, timeout: float) -> bytes:
         try:
-            self._sock.settimeout(max(timeout, 1e-6))
+            if not self._readable.poll(math.ceil(max(timeout, 0.0) * 1000)):
+                return b""
             data = self._sock.recv(max_bytes)
         except TimeoutError:
             return b""
