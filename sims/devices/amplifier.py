@@ -23,7 +23,13 @@ from errloop.devices.base import Amplifier, DeviceContext, SampleChunk
 from errloop.devices.hooks import ReplaysHistory
 from errloop.devices.url import DeviceURL
 from errloop.sims.devices.stimuli import STIMULI, StimulusLink
-from errloop.sims.subjects.eeg import RESPONSE_START_S, BackgroundModel, ResponseInfo, SyntheticEEG
+from errloop.sims.subjects.eeg import (
+    RESPONSE_START_S,
+    BackgroundModel,
+    ResponseInfo,
+    SyntheticEEG,
+    TaskChange,
+)
 from errloop.sims.subjects.presets import CALIBRATION_SEED, PRESETS, subject_eeg
 
 if TYPE_CHECKING:  # the person module imports this one
@@ -194,6 +200,12 @@ class SimAmplifier(Amplifier, ReplaysHistory):
         if onset_index + RESPONSE_START_S * self.sampling_rate < self._next_index:
             self.late_responses += 1
         return self.generator.add_response(onset_index, is_error, attended)
+
+    def change_task(self, onset_t: float, change: TaskChange) -> None:
+        """The person's ErrP changes from the stimulus perceived at ``onset_t`` on
+        (:meth:`~errloop.sims.subjects.eeg.SyntheticEEG.change_task`)."""
+        self._require_open()
+        self.generator.change_task((onset_t - self._t0) * self.sampling_rate, change)
 
     def _available(self) -> int:
         return math.floor((self.context.clock.now() - self._t0) * self.sampling_rate + 1e-9) + 1

@@ -51,7 +51,7 @@ class SimStreamer:
         self.amplifier = SimAmplifier(DeviceContext(self.clock, self.bus), generator)
         # a stream runs indefinitely: no attention drift unless asked for
         self.person = SimulatedPerson(self.bus, self.amplifier,
-                                      person or PersonModel(lapse_end=None))
+                                      person or PersonModel(lapse_end=None, task_change=None))
         self.eeg = EEGOutlet(settings.name, generator.channel_names, settings.rate,
                              source_id=f"{settings.name}-eeg")
         self.markers = (EventMarkerOutlet(self.bus, f"{settings.name}-markers",

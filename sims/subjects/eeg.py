@@ -12,9 +12,11 @@ Non-stationarity over the session (all 0 by default, so the presets' numbers sta
 calibrated): ``ResponseModel.amplitude_drift_per_h`` (ErrP amplitude, share per hour),
 ``latency_drift_s_per_h`` (ErrP latency, s per hour) and
 ``BackgroundModel.sensor_drift_per_h`` (sensor noise from electrode impedance, share per
-hour), each linear in session time. The simulated person's attention lapses drift too
-(:mod:`errloop.sims.subjects.person`). Realistic rates for a 40-minute session: amplitude -0.2 to
--0.4 /h, latency +0.05 to +0.15 s/h, noise +0.5 to +1.5 /h.
+hour), each linear in session time. Realistic rates for a 40-minute session: amplitude -0.2 to
+-0.4 /h, latency +0.05 to +0.15 s/h, noise +0.5 to +1.5 /h. A :class:`TaskChange`
+(:meth:`SyntheticEEG.change_task`) changes the ErrP from one moment on, with drifts of its own
+from then: the simulated person's testing phase (:mod:`errloop.sims.subjects.person`, whose
+attention lapses drift too).
 
 Generation is block-based and vectorised: blocks of fixed length are produced in order
 from per-block seeds and carried filter state, so the signal for a seed is the same
@@ -40,6 +42,7 @@ __all__ = [
     "ResponseInfo",
     "ResponseModel",
     "SyntheticEEG",
+    "TaskChange",
     "TrainingRecording",
     "simulate_training",
 ]
@@ -63,6 +66,7 @@ _ERRP_COMPONENTS = (
     (1.13, 0.040, -0.60),
 )
 _MAIN_NEGATIVITY_S = 0.65
+_ERRP_CENTRE, _ERRP_SIGMA = (0.0, 0.25), 0.32  # fronto-central, peaking at FCz
 # VT: the sustained difference over 700-1200 ms.
 _ERRP_VT_COMPONENTS = ((0.95, 0.15, +0.20),)
 # Stimulus-evoked response of every move, in units of ``evoked_uv``.
@@ -137,6 +141,36 @@ class ResponseModel:
 
 
 @dataclass(frozen=True)
+class TaskChange:
+    """How the ErrP differs once the task changes (:meth:`SyntheticEEG.change_task`): the
+    decoder is calibrated on moves along the 1-D line and tested on the 2-D diamond, which
+    the paper names as the reason of its drop from training to testing AUC.
+
+    From the change on, every ErrP is ``latency_shift_s`` later (judging a move against a
+    target in two dimensions takes longer), ``amplitude_factor`` as large, and centred
+    ``topography_shift`` (head-map units, x right, y front) away from its training centre;
+    then it keeps drifting, linearly in the time since the change: amplitude by
+    ``amplitude_drift_per_h`` (share per hour, never below 0) and latency by
+    ``latency_drift_s_per_h``. The evoked response of every move stays as it was.
+    """
+
+    latency_shift_s: float = 0.0
+    amplitude_factor: float = 1.0
+    topography_shift: tuple[float, float] = (0.0, 0.0)
+    amplitude_drift_per_h: float = 0.0
+    latency_drift_s_per_h: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.amplitude_factor < 0:
+            raise ValueError(f"amplitude_factor must be >= 0, got {self.amplitude_factor}")
+
+    def shift_and_gain(self, hours: float) -> tuple[float, float]:
+        """The ErrP's extra latency (s) and amplitude factor ``hours`` after the change."""
+        return (self.latency_shift_s + self.latency_drift_s_per_h * hours,
+                self.amplitude_factor * max(0.0, 1.0 + self.amplitude_drift_per_h * hours))
+
+
+@dataclass(frozen=True)
 class ResponseInfo:
     """One response as drawn: what a test or a plot needs to know about it."""
 
@@ -146,8 +180,9 @@ class ResponseInfo:
     attended: bool  # False: a lapse (no ErrP)
     latency_s: float  # total shift of the ErrP (subject + condition + jitter + drift)
     gain: float  # amplitude factor of this trial
-    drift_s: float = 0.0  # of ``latency_s``, the slow latency drift at this onset
-    drift_gain: float = 1.0  # the slow amplitude drift's factor at this onset (ErrP only)
+    drift_s: float = 0.0  # of ``latency_s``, the ErrP-only shift: slow drift + task change
+    drift_gain: float = 1.0  # the slow drift's and the task change's amplitude factor (ErrP)
+    task_changed: bool = False  # registered after :meth:`SyntheticEEG.change_task`
 
 
 def _bumps(
@@ -247,7 +282,8 @@ class SyntheticEEG:
         self._blink_topo = np.exp(-(0.92 - y) / 0.33) * (1 - 0.3 * np.abs(x))
         self._muscle_topo = np.clip(np.abs(x) / 0.5, 0.1, 1.5)
         self._muscle_side = np.sign(x)
-        self._errp_topo = _topography(self._positions, (0.0, 0.25), 0.32)
+        self._errp_topo = _topography(self._positions, _ERRP_CENTRE, _ERRP_SIGMA)
+        self._task_change: tuple[float, TaskChange, np.ndarray] | None = None
         self._evoked_topo = _topography(self._positions, (0.0, -0.05), 0.5)
         self._theta_sos = (
             butter(4, [5.0, 10.0], btype="bandpass", fs=fs, output="sos") if (fs > 25) else None
@@ -376,6 +412,13 @@ class SyntheticEEG:
             attended = not (is_error and lapse_draw < m.lapse_rate)
         hours = float(onset_index) / self.sampling_rate / 3600.0
         drift_s = m.latency_drift_s_per_h * hours
+        drift_gain = max(0.0, 1.0 + m.amplitude_drift_per_h * hours)
+        changed = self._task_change is not None and onset_index >= self._task_change[0]
+        if changed:
+            assert self._task_change is not None
+            since_h = (onset_index - self._task_change[0]) / self.sampling_rate / 3600.0
+            shift, factor = self._task_change[1].shift_and_gain(since_h)
+            drift_s, drift_gain = drift_s + shift, drift_gain * factor
         info = ResponseInfo(
             index=len(self._responses),
             onset=float(onset_index),
@@ -384,12 +427,29 @@ class SyntheticEEG:
             latency_s=m.shift_s + jitter + drift_s,
             gain=gain,
             drift_s=drift_s,
-            drift_gain=max(0.0, 1.0 + m.amplitude_drift_per_h * hours),
+            drift_gain=drift_gain,
+            task_changed=changed,
         )
         at = bisect.bisect_right(self._onsets, info.onset)
         self._onsets.insert(at, info.onset)
         self._responses.insert(at, info)
         return info
+
+    def change_task(self, onset_index: float, change: TaskChange) -> None:
+        """From sample ``onset_index`` on, the ErrPs of responses registered are those of the
+        new task (:class:`TaskChange`); responses registered before keep theirs. Once only:
+        a session changes from the training task to the testing task once."""
+        if self._task_change is not None:
+            raise ValueError("the task already changed at sample "
+                             f"{self._task_change[0]:.1f}")
+        centre = np.add(_ERRP_CENTRE, change.topography_shift)
+        topo = _topography(self._positions, (float(centre[0]), float(centre[1])), _ERRP_SIGMA)
+        self._task_change = (float(onset_index), change, topo)
+
+    @property
+    def task_change(self) -> tuple[float, TaskChange] | None:
+        """The sample index the task changed at and how, or None (still the training task)."""
+        return None if self._task_change is None else self._task_change[:2]
 
     @property
     def responses(self) -> list[ResponseInfo]:
@@ -434,7 +494,10 @@ class SyntheticEEG:
         # the slow latency drift moves the whole ErrP later (the evoked response stays)
         errp = amp * _bumps(t, [(lat * stretch, width * stretch, g)
                                 for lat, width, g in components], jitter + info.drift_s)
-        out += np.outer(errp * ramp, self._errp_topo)
+        topo = self._errp_topo
+        if info.task_changed and self._task_change is not None:
+            topo = self._task_change[2]
+        out += np.outer(errp * ramp, topo)
         gain = m.theta_gain * (m.theta_vt_factor if m.condition == "VT" else 1.0)
         if gain > 0 and self._theta_sos is not None and m.difficulty < 1.0:
             burst = self._theta_bursts.get(info.index)

@@ -14,11 +14,25 @@ Options (:class:`PersonModel`):
 * ``accuracy=p`` - a fixed detection accuracy (the simulation study's 1.0 / 0.8 / 0.6):
   the judgement is flipped with probability ``1 - p`` on every move, independently;
   lapses are then off unless set explicitly.
-* Attention lapses (no ErrP on an error) stay at ``lapse_start`` (default: the preset's
-  rate, which the presets were calibrated with) during ``steady_phases`` (training) and
-  then drift linearly to ``lapse_end`` over ``drift_s`` seconds: the paper's drop from
-  training to testing AUC (mean 0.71 -> 0.60). ``steady_phases=()`` drifts from the first
-  move; ``lapse_end=None`` keeps the rate constant.
+* The paper's drop from training to testing AUC (0.73 -> 0.60 V, 0.69 -> 0.59 VT), which
+  the paper puts down to the transfer from the 1-D training line to the 2-D diamond (and the
+  training context lost), has two causes here, both from the first move outside
+  ``steady_phases`` (training) on:
+
+  - the task change (``task_change``, default :data:`TESTING_TASK_CHANGE`): the ErrP comes
+    40 ms later, at 0.9 of its amplitude and centred 0.1 head-map units further back
+    (``eeg.TaskChange``), then drifts by -30 % amplitude and +0.1 s latency per hour. It
+    carries about 70 % (V) / 75 % (VT) of the static decoder's drop (the frozen decoder's
+    AUC on the attended testing moves, ``attended_auc``, against the training AUC);
+  - attention lapses (no ErrP on an error): ``lapse_start`` (default: the preset's rate,
+    which the presets were calibrated with) in training, then linear to ``lapse_end``
+    (0.3) over ``drift_s`` (900 s): about 25-30 % of the drop (``attended_auc`` against
+    the online AUC), which no decoder can recover.
+
+  The static decoder then meets the paper's testing AUCs (``python -m benchmarks
+  fidelity``); what an adaptive decoder gains (``errloop replicate --adaptations``) is
+  conditional on this model. ``steady_phases=()`` changes from the first move;
+  ``lapse_end=None`` keeps the lapse rate constant, ``task_change=None`` the ErrP.
 * ``seed=None`` (default): the person's draws (lapses, flipped judgements) come from the
   session's seed (:func:`errloop.sims.devices.amplifier.session_seed`), as the synthetic EEG's do,
   on a stream of their own (``[seed, 11]``): every session gets its own lapses.
@@ -39,17 +53,28 @@ from errloop.core.runtime.events import (
     VibrationStarted,
 )
 from errloop.sims.devices.amplifier import SimAmplifier, session_seed
+from errloop.sims.subjects.eeg import TaskChange
 
-__all__ = ["PersonModel", "SimulatedPerson"]
+__all__ = ["TESTING_TASK_CHANGE", "PersonModel", "SimulatedPerson"]
+
+
+#: The 1-D -> 2-D change of the person's ErrP at the first testing move (the module
+#: docstring says which share of the drop it carries). Assumed rates: a harder, 2-D judgement
+#: delays and weakens the ErrP a little and moves it towards the centro-parietal positivity.
+TESTING_TASK_CHANGE = TaskChange(latency_shift_s=0.04, amplitude_factor=0.9,
+                                 topography_shift=(0.0, -0.10), amplitude_drift_per_h=-0.3,
+                                 latency_drift_s_per_h=0.1)
 
 
 @dataclass(frozen=True)
 class PersonModel:
     accuracy: float | None = None  # None: as the EEG allows
     lapse_start: float | None = None  # None: the EEG preset's lapse rate (0 with accuracy)
-    lapse_end: float | None = 0.85  # None: no drift
+    lapse_end: float | None = 0.3  # None: no drift
     drift_s: float = 900.0  # session time over which the lapse rate drifts
     steady_phases: tuple[str, ...] = ("training",)  # no drift during these phases
+    #: how the ErrP changes at the first move outside ``steady_phases`` (None: it does not)
+    task_change: TaskChange | None = TESTING_TASK_CHANGE
     perception_delay_s: float = 0.0  # from the stimulus to the brain's time zero
     seed: int | None = None  # None: the session's seed
 
@@ -105,7 +130,9 @@ class SimulatedPerson:
             return
         t = event.t + self.model.perception_delay_s
         if self._t_first is None and move.phase not in self.model.steady_phases:
-            self._t_first = t  # the drift starts here
+            self._t_first = t  # the drift starts here, and the new task's ErrP
+            if self.model.task_change is not None:
+                self.amplifier.change_task(t, self.model.task_change)
         is_error = manhattan(move.to_cell, move.target) > manhattan(move.from_cell, move.target)
         flip, lapse = self._rng.random(2)
         judged = is_error

@@ -76,15 +76,18 @@ def _attended_share(phase: str, moves: int = 600, interval_s: float = 2.5) -> fl
     return float(np.mean([p.attended for p in log.of_type(StimulusPerceived) if p.is_error]))
 
 
-def test_testing_lapses_leave_room_for_the_papers_online_auc():
+#: The share of the paper's training-to-testing drop the testing lapses carry (the rest is the
+#: 1-D -> 2-D change of the ErrP, ``person.TESTING_TASK_CHANGE``): about a quarter to a third.
+LAPSE_SHARE = (0.15, 0.45)
+
+
+def test_testing_lapses_carry_only_part_of_the_papers_drop():
     # A frozen decoder's online AUC over errors of which a share a has an ErrP is
-    # 0.5 + a * (its AUC on ErrP errors - 0.5): the paper's drop from training to testing
-    # needs the attended share to fall by the ratio of the AUCs' excess over 0.5, within
-    # the goals' tolerance (and no further, or the 2-D transfer would have to gain).
+    # 0.5 + a * (its AUC on ErrP errors - 0.5): lapses alone carrying the share s of the
+    # paper's drop make the attended share fall by 1 - s * drop / (train AUC - 0.5).
     ratio = _attended_share("route_learning") / _attended_share("training")
     for train, test in PAPER_AUC.values():
-        low = (test - TOLERANCE - 0.5) / (train + TOLERANCE - 0.5)
-        high = (test + TOLERANCE - 0.5) / (train - TOLERANCE - 0.5)
+        low, high = (1 - share * (train - test) / (train - 0.5) for share in LAPSE_SHARE[::-1])
         assert low < ratio < high, (ratio, low, high)
 
 
