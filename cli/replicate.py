@@ -115,6 +115,7 @@ def _compare(runs: list, out_dir: Path, args: argparse.Namespace, options: dict)
         if r["mode"] != "none":
             print(f"{r['condition']} {r['mode']}: AUC {r['test_auc']:.3f}, "
                   f"mean ΔAUC {r['d_auc']:+.3f}, worst subject {r['worst_d_auc']:+.3f}, "
-                  f"goal {r['goal_met']}")
+                  f"goal {r['goal_met']}; on the same moves {r['d_auc_moves']:+.3f} "
+                  f"(worst {r['worst_d_auc_moves']:+.3f})")
     print(f"comparison: {page}")
     return 0

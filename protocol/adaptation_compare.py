@@ -7,9 +7,12 @@ errors and EEG in every mode until the decoders differ). The comparison pairs ev
 with the static run of the same subject, condition and seed and averages per subject: online
 testing AUC, C, E, complete route iterations, steps per target-learning iteration and the
 correct-guess share, each adaptive mode beside the static one with the paired difference of
-the AUC. The goal of the adaptive decoder (issue: a mean lift of the online AUC of at least
-``GOAL_LIFT`` in each condition with no subject worse by more than ``GOAL_WORST``) is
-checked per condition and mode.
+the AUC. Once the decoders differ, the sessions differ (other decisions, other routes, other
+moves), so that difference carries the closed loop's run-to-run spread; ``d_auc_moves``
+pairs exactly: each adaptive run's online AUC against its own frozen training decoder
+replayed on the same testing windows (``static_auc``). The goal of the adaptive decoder
+(issue: a mean lift of the online AUC of at least ``GOAL_LIFT`` in each condition with no
+subject worse by more than ``GOAL_WORST``) is checked per condition and mode.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ __all__ = ["COMPARED", "GOAL_LIFT", "GOAL_WORST", "compare_adaptations", "markdo
 #: Per-run numbers compared (tables.csv columns).
 COMPARED = ("test_auc", "test_c", "test_e", "route_iterations", "target_steps",
             "correct_guess")
+#: The frozen training decoder replayed on the run's own testing windows (tables.csv).
+FROZEN = "static_auc"
 GOAL_LIFT = 0.05
 GOAL_WORST = -0.02
 STATIC = "none"
@@ -46,8 +51,8 @@ def read_tables(path: Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{path}: no runs")
-    return [{k: (_number(v) if k in COMPARED or k == "base_seed" else v) for k, v in r.items()}
-            for r in rows]
+    return [{k: (_number(v) if k in (*COMPARED, FROZEN, "base_seed") else v)
+             for k, v in r.items()} for r in rows]
 
 
 def _number(text: str) -> float:
@@ -82,6 +87,8 @@ def compare_adaptations(tables: Mapping[str, Sequence[dict[str, Any]]]
             row.update({k: _mean([r[k] for r in group]) for k in COMPARED})
             row["d_auc"] = (_mean([r["test_auc"] - s["test_auc"] for r, s in pairs])
                             if mode != STATIC else math.nan)
+            row["d_auc_moves"] = (_mean([r["test_auc"] - r.get(FROZEN, math.nan)
+                                         for r in group]) if mode != STATIC else math.nan)
             out.append(row)
     return out
 
@@ -100,6 +107,9 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         deltas = [r["d_auc"] for r in group if not math.isnan(r["d_auc"])]
         row["d_auc"] = _mean(deltas)
         row["worst_d_auc"] = min(deltas) if deltas else math.nan
+        same = [r["d_auc_moves"] for r in group if not math.isnan(r["d_auc_moves"])]
+        row["d_auc_moves"] = _mean(same)
+        row["worst_d_auc_moves"] = min(same) if same else math.nan
         row["goal_met"] = ("" if mode == STATIC else
                            "yes" if deltas and row["d_auc"] >= GOAL_LIFT
                            and row["worst_d_auc"] >= GOAL_WORST else "no")
@@ -109,14 +119,15 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 _HEADERS = {"test_auc": "AUC", "test_c": "C", "test_e": "E", "route_iterations": "route it.",
             "target_steps": "target steps", "correct_guess": "correct guess",
-            "d_auc": "ΔAUC", "worst_d_auc": "worst ΔAUC", "goal_met": "goal"}
+            "d_auc": "ΔAUC", "worst_d_auc": "worst ΔAUC", "goal_met": "goal",
+            "d_auc_moves": "ΔAUC same moves", "worst_d_auc_moves": "worst same moves"}
 
 
 def _fmt(v: Any, key: str) -> str:
     if isinstance(v, float):
         if math.isnan(v):
             return ""
-        if key in ("d_auc", "worst_d_auc"):
+        if key.startswith(("d_auc", "worst_d_auc")):
             return f"{v:+.3f}"
         return f"{v:.1f}" if key in ("route_iterations", "target_steps") else f"{v:.3f}"
     return str(v)
@@ -141,10 +152,13 @@ def write_comparison(tables: Mapping[str, Sequence[dict[str, Any]]], out_dir: Pa
     write_csv(rows, out_dir / "adaptation.csv")
     write_csv(summary, out_dir / "adaptation_summary.csv")
     per_condition = ("condition", "mode", "subjects", "runs", *COMPARED, "d_auc",
-                     "worst_d_auc", "goal_met")
-    per_subject = ("subject", "condition", "mode", "seeds", *COMPARED, "d_auc")
+                     "worst_d_auc", "goal_met", "d_auc_moves", "worst_d_auc_moves")
+    per_subject = ("subject", "condition", "mode", "seeds", *COMPARED, "d_auc", "d_auc_moves")
     goal = (f"Goal: mean ΔAUC ≥ {GOAL_LIFT} in each condition, no subject below "
-            f"{GOAL_WORST:+}. ΔAUC: paired with the static run of the same seed.")
+            f"{GOAL_WORST:+}. ΔAUC: paired with the static run of the same seed (whose "
+            "session went its own way once the decoders differed). ΔAUC same moves: the "
+            "adaptive run's online AUC against its frozen training decoder replayed on the "
+            "same testing windows (static_auc), the exact pairing.")
     text = (f"# Static vs adaptive decoder, closed loop\n\n{note}\n\n{goal}\n\n"
             + markdown(summary, per_condition) + "\n## Per subject\n\n"
             + markdown(rows, per_subject))

@@ -7,8 +7,14 @@ its decision was made, so a move is never decided by a decoder that has seen its
 * **supervised** (route learning, the true target is known): the move's label from the task
   logic (error = the move increased the distance to the target) drives a class-balanced
   passive-aggressive step (PA-I, Crammer et al. 2006) on the hinge loss of the linear
-  weights. The class priors that balance it are running estimates with the forgetting
-  factor λ, starting from the calibration's balanced 50/50.
+  weights, bounded in what it does to the window's own margin: at most C / 2prior
+  (``aggressiveness`` C), never more than the loss. The bound binds for the paper's 880
+  standardised features (‖z‖² ≈ 880: a step bounded in length, as in plain PA-I, always
+  removed the whole loss there), so one window, and above all a mislabelled one (an error
+  the person did not attend to carries no ErrP), moves the weights only a little, and the
+  weights follow what the labelled windows share. The class priors that balance it are
+  running estimates with the forgetting factor λ, starting from the calibration's balanced
+  50/50.
 * **unsupervised** (target learning, no labels): the running standardisation follows the
   features' drift, mean and variance as exponentially weighted averages with the forgetting
   factor λ (memory ≈ 1 / (1 − λ) windows), so the fixed weights see re-centred features.
@@ -68,7 +74,7 @@ class FeatureAdaptation:
     """Online supervised / unsupervised updates of a fitted paper decoder, in place."""
 
     def __init__(self, decoder: ErrPDecoder, mode: str, forgetting: float = 0.98,
-                 aggressiveness: float = 0.05) -> None:
+                 aggressiveness: float = 1.0) -> None:
         if mode not in ADAPTATIONS or mode == "none":
             raise ValueError(f"adaptation {mode!r}: expected one of {', '.join(ADAPTATIONS[1:])}")
         if not isinstance(decoder, FeatureDecoder | XdawnTangentDecoder):
@@ -114,8 +120,8 @@ class FeatureAdaptation:
         y = 1.0 if is_error else -1.0
         z = self._vector(x)
         loss = max(0.0, 1.0 - y * (float(z @ d.coef_) + float(d.intercept_[0])))
-        if loss > 0.0:
-            tau = min(self.aggressiveness * 0.5 / max(prior, 1e-3), loss / (z @ z + 1.0))
+        if loss > 0.0:  # the margin on this window moves by tau (|z|^2 + 1): at most C / 2prior
+            tau = min(self.aggressiveness * 0.5 / max(prior, 1e-3), loss) / (z @ z + 1.0)
             d.coef_ = d.coef_ + tau * y * z
             d.intercept_ = d.intercept_ + tau * y
         return AdaptationStep("supervised", is_error, loss)

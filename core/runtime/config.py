@@ -125,8 +125,10 @@ class DecodingConfig:
              "labels), unsupervised (re-centring in target learning), both")
     forgetting: float = param(0.98, min=0.5, max=0.9999,
                               help="Forgetting factor per update (memory ~ 1/(1-λ) windows)")
-    aggressiveness: float = param(0.05, min=0.0, max=10.0,
-                                  help="Supervised: largest passive-aggressive step (PA-I C)")
+    aggressiveness: float = param(1.0, min=0.0, max=10.0,
+                                  help="Supervised: the largest change of a window's margin "
+                                       "one passive-aggressive step makes (PA-I C, class-"
+                                       "balanced)")
 
 
 @dataclass

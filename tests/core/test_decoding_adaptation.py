@@ -42,11 +42,36 @@ def test_supervised_updates_follow_a_latency_shift():
     _, X2, y2 = _features(0.55, 700, seed=2)
     learn, held = slice(0, 500), slice(500, None)
     adaptive = copy.deepcopy(static)
-    adapt = FeatureAdaptation(adaptive, "supervised", forgetting=0.98, aggressiveness=0.05)
+    adapt = FeatureAdaptation(adaptive, "supervised", forgetting=0.98)
     for x, label in zip(X2[learn], y2[learn], strict=True):
         assert adapt.update(x, bool(label)).kind == "supervised"
     before, after = _auc(static, X2[held], y2[held]), _auc(adaptive, X2[held], y2[held])
     assert after > before + 0.05, (before, after)
+
+
+@settings(max_examples=40, deadline=None)
+@given(c=st.floats(0.01, 3.0), seed=st.integers(0, 10_000), n=st.sampled_from([8, 880]))
+def test_a_supervised_step_moves_the_margin_by_at_most_the_aggressiveness(c, seed, n):
+    """PA-I with its bound on the margin change, not on the step length: one window (of the
+    paper's 880 standardised features, |z|^2 ~ 880, or a few) moves its own margin by
+    min(C / 2prior, hinge loss), so C binds for the paper decoder and a mislabelled window
+    (an attention lapse: an error label on a window without ErrP) pulls the weights only
+    that far. The earlier step, hinge loss / (|z|^2 + 1) capped at C / 2prior, always
+    removed the whole loss there: C never bound."""
+    rng = np.random.default_rng(seed)
+    decoder = _random_paper_decoder(rng, n)
+    adapt = FeatureAdaptation(decoder, "supervised", aggressiveness=c)
+    for _ in range(10):
+        x = decoder.mean_ + decoder.scale_ * rng.normal(size=n)
+        label = bool(rng.random() < 0.3)
+        y = 1.0 if label else -1.0
+        margin = y * decoder.decision_function(x[None])[0]
+        prior = 0.98 * adapt.error_prior + 0.02 * label
+        bound = c * 0.5 / (prior if label else 1.0 - prior)
+        step = adapt.update(x, label)
+        moved = y * decoder.decision_function(x[None])[0] - margin
+        assert step.size == pytest.approx(max(0.0, 1.0 - margin), rel=1e-9, abs=1e-12)
+        assert moved == pytest.approx(min(bound, step.size), rel=1e-6, abs=1e-12)
 
 
 @settings(max_examples=30, deadline=None)

@@ -107,3 +107,16 @@ def test_cli_compares_the_modes_closed_loop(tmp_path, capsys):
     assert "ΔAUC" in (out / "adaptation.md").read_text()
     assert "both/report/index.html" in (out / "adaptation.html").read_text()
     assert plan_runs(["S01"], "paper", 1)[0].name == "S01-V-seed0"
+
+
+def test_the_lift_on_the_same_moves_pairs_each_run_with_its_own_frozen_decoder():
+    static = [_row("S01", "V", k, 0.6, static_auc=0.6) for k in range(2)]
+    adaptive = [_row("S01", "V", 0, 0.70, static_auc=0.62),
+                _row("S01", "V", 1, 0.58, static_auc=0.55)]
+    rows = compare_adaptations({"none": static, "both": adaptive})
+    by = {r["mode"]: r for r in rows}
+    assert by["both"]["d_auc"] == pytest.approx((0.10 - 0.02) / 2)
+    assert by["both"]["d_auc_moves"] == pytest.approx((0.08 + 0.03) / 2)
+    assert math.isnan(by["none"]["d_auc_moves"])
+    summary = {r["mode"]: r for r in summarise(rows)}
+    assert summary["both"]["worst_d_auc_moves"] == pytest.approx(0.055)
