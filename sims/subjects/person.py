@@ -22,12 +22,13 @@ Options (:class:`PersonModel`):
   - the task change (``task_change``, default :data:`TESTING_TASK_CHANGE`): the ErrP comes
     40 ms later, at 0.9 of its amplitude and centred 0.1 head-map units further back
     (``eeg.TaskChange``), then drifts by -30 % amplitude and +0.1 s latency per hour. It
-    carries about 70 % (V) / 75 % (VT) of the static decoder's drop (the frozen decoder's
-    AUC on the attended testing moves, ``attended_auc``, against the training AUC);
+    carries about 80 % of the static decoder's drop (8 subjects x 3 seeds: training AUC
+    0.734 / 0.690 V / VT, the frozen decoder's on the attended testing moves,
+    ``attended_auc``, 0.622 / 0.591);
   - attention lapses (no ErrP on an error): ``lapse_start`` (default: the preset's rate,
     which the presets were calibrated with) in training, then linear to ``lapse_end``
-    (0.3) over ``drift_s`` (900 s): about 25-30 % of the drop (``attended_auc`` against
-    the online AUC), which no decoder can recover.
+    (0.3) over ``drift_s`` (900 s): about 20 % of the drop (online AUC 0.597 / 0.570),
+    which no decoder can recover.
 
   The static decoder then meets the paper's testing AUCs (``python -m benchmarks
   fidelity``); what an adaptive decoder gains (``errloop replicate --adaptations``) is

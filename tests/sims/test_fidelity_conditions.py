@@ -77,7 +77,7 @@ def _attended_share(phase: str, moves: int = 600, interval_s: float = 2.5) -> fl
 
 
 #: The share of the paper's training-to-testing drop the testing lapses carry (the rest is the
-#: 1-D -> 2-D change of the ErrP, ``person.TESTING_TASK_CHANGE``): about a quarter to a third.
+#: 1-D -> 2-D change of the ErrP, ``person.TESTING_TASK_CHANGE``): about a fifth, measured.
 LAPSE_SHARE = (0.15, 0.45)
 
 
