@@ -32,6 +32,7 @@ __all__ = [
     "VirtualClock",
     "WallClock",
     "lsl_local_clock",
+    "spawn_periodic",
 ]
 
 
@@ -554,3 +555,35 @@ class VirtualClock(Clock):
         for p in self._all():
             if p.callback is None:
                 p.wake.notify()
+
+
+def spawn_periodic(clock: Clock, stop: ClockEvent, period: float, body: Callable[[], None],
+                   name: str) -> Task:
+    """``while not clock.wait(stop, period): body()`` as a task of ``clock``.
+
+    On a :class:`VirtualClock` the loop runs as clock callbacks
+    (:meth:`VirtualClock.wait_then`) instead of a thread: the same waits at the same
+    moments, so the timeline is the task's, but no thread hand-off per period. ``body``
+    must then not block (it runs where the clock schedules). The task ends when ``stop``
+    is set; what ``body`` raises ends it too and is the task's error.
+    """
+    if not isinstance(clock, VirtualClock):
+        def loop() -> None:
+            while not clock.wait(stop, period):
+                body()
+        return clock.spawn(loop, name)
+    task = Task(name, clock.new_event())
+
+    def tick(stopped: bool) -> None:
+        if stopped:
+            task._finish()
+            return
+        try:
+            body()
+        except BaseException as exc:  # noqa: BLE001 - the task's error, as a thread's
+            task._finish(error=exc)
+            return
+        clock.wait_then(stop, period, tick)
+
+    clock.wait_then(None, 0.0, lambda _: clock.wait_then(stop, period, tick))
+    return task

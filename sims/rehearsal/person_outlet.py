@@ -8,7 +8,8 @@ back under the same source_id, as an amplifier's acquisition software restarting
 
 It publishes through any :class:`~errloop.devices.lsl.sample_streams.SampleStreams` on any
 clock: pylsl on its own wall clock for a rehearsal on the wall clock; the session's
-in-memory streams on the session clock in virtual time, its pushes a task of that clock.
+in-memory streams on the session clock in virtual time, its pushes a periodic task of that
+clock (there clock callbacks, so a push wakes no thread).
 Samples go out stamped on the publishing host's clock (``streams.host_offset_s`` from the
 clock the person's EEG is generated on), as an amplifier PC stamps them.
 """
@@ -19,7 +20,7 @@ import threading
 from collections.abc import Callable
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
-from errloop.core.runtime.clock import Clock, Task, WallClock
+from errloop.core.runtime.clock import Clock, Task, WallClock, spawn_periodic
 from errloop.core.runtime.config import SessionConfig
 from errloop.core.runtime.events import EventBus
 from errloop.devices.base import DeviceContext
@@ -55,7 +56,6 @@ class PersonOutlet:
         self._outlet: EEGOutlet | None = None
         self._stop = self.clock.new_event()
         self._task: Task | None = None
-        self._error: BaseException | None = None
 
     @classmethod
     def for_url(cls, url: DeviceURL, config: SessionConfig, name: str, source_id: str,
@@ -78,23 +78,19 @@ class PersonOutlet:
         """Open the amplifier and publish (in virtual time: as a participant of the clock)."""
         self.amplifier.open()
         self._outlet = self._new_outlet()
-        self._task = self.clock.spawn(self._guarded, "rehearsal-eeg")
+        self._task = spawn_periodic(self.clock, self._stop, PUSH_PERIOD_S, self._push,
+                                    "rehearsal-eeg")
 
     def watch(self, session_bus: EventBus) -> Callable[[], None]:
         """Let the person perceive the session's stimuli; returns the unsubscribe."""
         unsubscribe = [session_bus.subscribe(kind, self.person_bus.publish) for kind in STIMULI]
         return lambda: [u() for u in unsubscribe]
 
-    def _guarded(self) -> None:
-        try:
-            offset = self.streams.host_offset_s
-            while not self.clock.wait(self._stop, PUSH_PERIOD_S):
-                chunk = self.amplifier.read(timeout=0.0)
-                with self._lock:
-                    if self._outlet is not None and len(chunk):
-                        self._outlet.push(chunk.data, chunk.timestamps + offset)
-        except BaseException as exc:  # noqa: BLE001 - re-raised by check() / close()
-            self._error = exc
+    def _push(self) -> None:
+        chunk = self.amplifier.read(timeout=0.0)
+        with self._lock:
+            if self._outlet is not None and len(chunk):
+                self._outlet.push(chunk.data, chunk.timestamps + self.streams.host_offset_s)
 
     def restart(self, down_s: float) -> None:
         """No outlet for ``down_s`` (the samples of that time never go out), then a new one."""
@@ -109,15 +105,14 @@ class PersonOutlet:
         self.restarts += 1
 
     def check(self) -> None:
-        if self._error is not None:
-            raise RuntimeError(f"the emulated amplifier failed: {self._error!r}") from self._error
+        error = self._task.error if self._task is not None else None
+        if error is not None:
+            raise RuntimeError(f"the emulated amplifier failed: {error!r}") from error
 
     def close(self) -> None:
         self._stop.set()
-        if self._task is not None:
-            if not self.clock.wait(self._task.done_event, 5.0):
-                raise RuntimeError("the emulated amplifier did not stop within 5 s")
-            self._task = None
+        if self._task is not None and not self.clock.wait(self._task.done_event, 5.0):
+            raise RuntimeError("the emulated amplifier did not stop within 5 s")
         self.person.close()
         with self._lock:
             if self._outlet is not None:

@@ -6,7 +6,13 @@ import time
 
 import pytest
 
-from errloop.core.runtime.clock import DeadlockError, TaskFailed, VirtualClock, WallClock
+from errloop.core.runtime.clock import (
+    DeadlockError,
+    TaskFailed,
+    VirtualClock,
+    WallClock,
+    spawn_periodic,
+)
 
 
 def test_virtual_time_advances_only_when_waiting_and_fast():
@@ -185,3 +191,60 @@ def test_a_failing_wait_then_callback_fails_the_participants():
             clock.sleep(1.0)
     with pytest.raises(TaskFailed):
         clock.check()
+
+
+def _periodic_timeline(as_callbacks: bool) -> list[tuple[str, float]]:
+    """A periodic loop beside a participant that wakes at odd moments and stops it."""
+    clock, seen = VirtualClock(), []
+    stop = clock.new_event()
+
+    def body() -> None:
+        seen.append(("tick", clock.now()))
+
+    def loop() -> None:
+        while not clock.wait(stop, 0.02):
+            body()
+
+    with clock.participant():
+        task = (spawn_periodic(clock, stop, 0.02, body, "periodic") if as_callbacks
+                else clock.spawn(loop, "periodic"))
+        for wake in (0.013, 0.04, 0.0575, 0.11):  # 0.04 coincides with a tick
+            clock.sleep_until(wake)
+            seen.append(("main", clock.now()))
+        stop.set()
+        assert clock.wait(task.done_event, 1.0)
+        seen.append(("stopped", clock.now()))
+    assert task.done and task.error is None
+    return seen
+
+
+def test_a_periodic_task_as_clock_callbacks_keeps_the_threads_timeline():
+    threaded = _periodic_timeline(as_callbacks=False)
+    assert [t for k, t in threaded if k == "tick"] == pytest.approx([0.02, 0.04, 0.06, 0.08, 0.1])
+    assert _periodic_timeline(as_callbacks=True) == threaded
+
+
+def test_a_periodic_tasks_failure_is_its_error_and_ends_it():
+    clock, calls = VirtualClock(), []
+
+    def body() -> None:
+        calls.append(clock.now())
+        if len(calls) == 2:
+            raise ValueError("second push failed")
+
+    with clock.participant():
+        task = spawn_periodic(clock, clock.new_event(), 0.5, body, "failing")
+        clock.sleep(3.0)
+    assert calls == [0.5, 1.0] and task.done
+    assert isinstance(task.error, ValueError)
+    with pytest.raises(TaskFailed, match="second push failed"):
+        task.join(0.0)
+
+
+def test_a_periodic_task_on_the_wall_clock_is_a_thread_that_stops():
+    clock, calls = WallClock(), threading.Event()
+    stop = clock.new_event()
+    task = spawn_periodic(clock, stop, 0.001, calls.set, "wall")
+    assert calls.wait(5.0)
+    stop.set()
+    assert task.join(5.0) is None
