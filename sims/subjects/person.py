@@ -22,12 +22,12 @@ Options (:class:`PersonModel`):
   - the task change (``task_change``, default :data:`TESTING_TASK_CHANGE`): the ErrP comes
     40 ms later, at 0.9 of its amplitude and centred 0.1 head-map units further back
     (``eeg.TaskChange``), then drifts by -30 % amplitude and +0.1 s latency per hour. It
-    carries about 80 % of the static decoder's drop (8 subjects x 3 seeds: training AUC
-    0.734 / 0.690 V / VT, the frozen decoder's on the attended testing moves,
-    ``attended_auc``, 0.622 / 0.591);
+    carries 80-85 % of the static decoder's drop (8 subjects x 3 seeds: training AUC
+    0.732 / 0.691 V / VT, the frozen decoder's on the attended testing moves,
+    ``attended_auc``, 0.621 / 0.594);
   - attention lapses (no ErrP on an error): ``lapse_start`` (default: the preset's rate,
     which the presets were calibrated with) in training, then linear to ``lapse_end``
-    (0.3) over ``drift_s`` (900 s): about 20 % of the drop (online AUC 0.597 / 0.570),
+    (0.3) over ``drift_s`` (900 s): 15-20 % of the drop (online AUC 0.591 / 0.577),
     which no decoder can recover.
 
   The static decoder then meets the paper's testing AUCs (``python -m benchmarks
