@@ -16,7 +16,10 @@ The stream comes through the context's network (``network.sample_streams()``): l
 the lab network, or the in-memory streams of a
 :class:`~errloop.devices.transport.MemoryNetwork` where an emulator publishes in virtual
 time. The pull loop is a task of the session clock and every wait is the clock's, so this
-same code runs on the wall clock against hardware and on the virtual clock.
+same code runs on the wall clock against hardware and on the virtual clock. In memory, in
+virtual time, the loop runs as clock callbacks while the stream flows (the same waits at
+the same moments, without a thread hand-off per chunk); a stalled or lost stream hands it
+to the task, which searches.
 """
 
 from __future__ import annotations
@@ -31,11 +34,12 @@ from pylsl.util import LostError
 from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.decoding.montage import PAPER_MONTAGE
-from errloop.core.runtime.clock import Task
+from errloop.core.runtime.clock import ClockEvent, Task, VirtualClock
 from errloop.core.runtime.errors import MontageMismatchError
 from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
+from errloop.devices.lsl.memory_streams import Pulled
 from errloop.devices.lsl.sample_streams import SampleInlet
 from errloop.devices.url import DeviceURL
 
@@ -43,6 +47,8 @@ __all__ = ["ClockOffset", "LSLAmplifier"]
 
 _UNIT_SCALE = {"": 1.0, "uv": 1.0, "µv": 1.0, "microvolts": 1.0, "microvolt": 1.0,
                "mv": 1e3, "millivolts": 1e3, "v": 1e6, "volts": 1e6, "volt": 1e6}
+#: The longest a pull waits for the first sample (liblsl's ``pull_chunk`` timeout).
+PULL_TIMEOUT_S = 0.02
 _FORMATS = {pylsl.cf_float32: "float32", pylsl.cf_double64: "double64",
             pylsl.cf_int32: "int32", pylsl.cf_int16: "int16", pylsl.cf_int8: "int8",
             pylsl.cf_int64: "int64", pylsl.cf_string: "string"}
@@ -110,6 +116,9 @@ class LSLAmplifier(Amplifier):
         self._queue = self._new_queue()
         self._stop = context.clock.new_event()
         self._thread: Task | None = None
+        self._callbacks_done: ClockEvent | None = None  # set when the callback loop ended
+        self._max_chunk = max(1, int(self._rate * 0.1))
+        self._last_data = self._next_offset = self._next_search = 0.0  # the pull loop's
         self._inlet: SampleInlet | None = None
         self._uid = ""
         self._scale = 1.0
@@ -197,7 +206,7 @@ class LSLAmplifier(Amplifier):
         self._stop.clear()
         if self._queue.failed:
             self._queue = self._new_queue()
-        self._thread = self.context.clock.spawn(self._run, f"{self.name}-pull")
+        self._start_pulling()
 
     def _connect(self, found: pylsl.StreamInfo, timeout: float) -> None:
         # liblsl buffers at least 10 s, so a slow pull loop never drops samples unseen
@@ -262,6 +271,10 @@ class LSLAmplifier(Amplifier):
 
     def _close(self) -> None:
         self._stop.set()
+        done = self._callbacks_done
+        if done is not None and not self.context.clock.wait(done, 5.0):
+            raise DeviceError(f"{self.name}: the pull loop did not stop within 5 s")
+        self._callbacks_done = None
         thread, self._thread = self._thread, None
         if thread is not None and not self.context.clock.wait(thread.done_event, 5.0):
             raise DeviceError(f"{self.name}: the pull thread did not stop within 5 s")
@@ -273,6 +286,19 @@ class LSLAmplifier(Amplifier):
         self.context.bus.publish(DeviceCondition(t=self.context.clock.now(), device=self.name,
                                                  condition=condition, detail=detail))
 
+    def _start_pulling(self) -> None:
+        """The pull loop from its top: as clock callbacks where the inlet can wait without
+        a thread (in memory, in virtual time), else as a task."""
+        clock = self.context.clock
+        self._last_data = clock.now()
+        self._next_offset = self._last_data + self.offset_refresh_s
+        self._next_search = -np.inf
+        if isinstance(clock, VirtualClock) and hasattr(self._inlet, "pull_chunk_then"):
+            self._callbacks_done = clock.new_event()
+            clock.wait_then(None, 0.0, lambda _: self._pull_callbacks())
+        else:
+            self._thread = clock.spawn(self._run, f"{self.name}-pull")
+
     def _run(self) -> None:
         try:
             self._pull_loop()
@@ -281,40 +307,76 @@ class LSLAmplifier(Amplifier):
 
     def _pull_loop(self) -> None:
         clock = self.context.clock
-        n_ch = len(self._channels)
-        max_chunk = max(1, int(self._rate * 0.1))
-        last_data = clock.now()
-        next_offset = last_data + self.offset_refresh_s
-        next_search = -np.inf
         while not self._stop.is_set():
             now = clock.now()
-            if self._inlet is None or (self._state is StreamState.LOST and now >= next_search):
-                if now >= next_search:
-                    next_search = now + 0.25
+            if self._inlet is None or (self._state is StreamState.LOST
+                                       and now >= self._next_search):
+                if now >= self._next_search:
+                    self._next_search = now + 0.25
                     if self._search(allow_same=self._inlet is None):
-                        last_data = clock.now()
-                    next_search = max(next_search, self._retry_at)
+                        self._last_data = clock.now()
+                    self._next_search = max(self._next_search, self._retry_at)
                 if self._inlet is None:  # nothing to pull: wait for the next search
-                    clock.wait(self._stop, max(0.0, min(next_search - clock.now(), 0.05)))
+                    clock.wait(self._stop, max(0.0, min(self._next_search - clock.now(), 0.05)))
                     continue
             try:
-                data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=max_chunk,
-                                                      min_samples=1, as_numpy=True)
-            except LostError:
-                self._inlet = None
-                self._lost("the stream vanished (LSL connection lost)")
-                continue
-            if len(stamps):
-                last_data = now
-                self._ingest(np.asarray(data, dtype=float).reshape(-1, n_ch),
-                             np.asarray(stamps, dtype=float))
-            elif now - last_data > self.stall_s and self._state is StreamState.OK:
-                self._lost(f"no samples for {self.stall_s:g} s")
-            if now >= next_offset and self._inlet is not None:
-                next_offset = now + self.offset_refresh_s
-                # liblsl refreshes the estimate on its own thread: read it, never wait for it
-                # here, where a wait would hold back the samples behind it
-                self._measure_offset(self._inlet, timeout=0.0)
+                pulled: Pulled = self._inlet.pull_chunk(
+                    timeout=PULL_TIMEOUT_S, max_samples=self._max_chunk, min_samples=1,
+                    as_numpy=True)
+            except LostError as exc:
+                pulled = exc
+            self._pulled(now, pulled)
+
+    def _pull_callbacks(self) -> None:
+        """:meth:`_pull_loop` while the stream flows, its waits those of the clock without
+        a thread (the same moments: the session's timeline is the task's); a lost stream
+        hands the loop on to a task, which searches for it."""
+        assert self._callbacks_done is not None
+        clock = self.context.clock
+        try:
+            while not self._stop.is_set():
+                if self._inlet is None or self._state is StreamState.LOST:
+                    self._thread = clock.spawn(self._run, f"{self.name}-pull")
+                    break
+                now = clock.now()
+                pulled = self._inlet.pull_chunk_then(  # type: ignore[attr-defined]
+                    PULL_TIMEOUT_S, self._max_chunk, 1, lambda p, now=now: self._resume(now, p))
+                if pulled is None:
+                    return  # waits; _resume carries on
+                self._pulled(now, pulled)
+        except BaseException as exc:  # noqa: BLE001 - surfaced to the reader by read()
+            self._queue.fail(exc)
+        self._callbacks_done.set()
+
+    def _resume(self, now: float, pulled: Pulled) -> None:
+        try:
+            self._pulled(now, pulled)
+        except BaseException as exc:  # noqa: BLE001 - surfaced to the reader by read()
+            self._queue.fail(exc)
+            assert self._callbacks_done is not None
+            self._callbacks_done.set()
+            return
+        self._pull_callbacks()
+
+    def _pulled(self, now: float, pulled: Pulled) -> None:
+        """One pull's outcome (begun at ``now``): samples in, a stall or loss reported, the
+        clock offset refreshed."""
+        if isinstance(pulled, LostError):
+            self._inlet = None
+            self._lost("the stream vanished (LSL connection lost)")
+            return
+        data, stamps = pulled
+        if len(stamps):
+            self._last_data = now
+            self._ingest(np.asarray(data, dtype=float).reshape(-1, len(self._channels)),
+                         np.asarray(stamps, dtype=float))
+        elif now - self._last_data > self.stall_s and self._state is StreamState.OK:
+            self._lost(f"no samples for {self.stall_s:g} s")
+        if now >= self._next_offset and self._inlet is not None:
+            self._next_offset = now + self.offset_refresh_s
+            # liblsl refreshes the estimate on its own thread: read it, never wait for it
+            # here, where a wait would hold back the samples behind it
+            self._measure_offset(self._inlet, timeout=0.0)
 
     def _lost(self, detail: str) -> None:
         if self._state is StreamState.LOST:

@@ -46,7 +46,10 @@ from pylsl.util import TimeoutError as LSLTimeoutError
 from errloop.core.runtime.clock import Clock, ClockEvent
 from errloop.devices.lsl.sample_streams import SampleStreams
 
-__all__ = ["MemorySampleStreams", "parse_predicate"]
+__all__ = ["MemorySampleStreams", "Pulled", "parse_predicate"]
+
+#: What a pull ends with: the chunk (samples, timestamps), or the ``LostError`` it raised.
+Pulled = tuple[np.ndarray, np.ndarray] | LostError
 
 #: liblsl's clock-offset probing (api_config defaults): the first estimate needs them all.
 TIME_PROBE_COUNT, TIME_PROBE_INTERVAL_S = 8, 0.064
@@ -234,6 +237,36 @@ class _MemoryInlet:
                 with self._lock:
                     return self._take(max_samples)
             self._clock.wait(self._ready, remaining)
+
+    def pull_chunk_then(self, timeout: float, max_samples: int, min_samples: int,
+                        done: Callable[[Pulled], None]) -> Pulled | None:
+        """:meth:`pull_chunk` without a thread, on a clock with ``wait_then``: its result
+        (the chunk, or the ``LostError`` it would raise) now if it would return at once,
+        else None and ``done(result)`` at the moment and in the order it would return."""
+        deadline = self._clock.now() + max(0.0, timeout)
+        wait_then = self._clock.wait_then  # type: ignore[attr-defined]
+
+        def attempt() -> Pulled | None:
+            with self._lock:
+                if self._state.lost:
+                    return LostError("the stream has been lost.")
+                if self._state.count >= min_samples or (self._state.count and
+                                                        self._clock.now() >= deadline):
+                    return self._take(max_samples)
+                self._ready.clear()
+            remaining = deadline - self._clock.now()
+            if remaining <= 0:
+                with self._lock:
+                    return self._take(max_samples)
+            wait_then(self._ready, remaining, resume)
+            return None
+
+        def resume(_by_event: bool) -> None:
+            result = attempt()
+            if result is not None:
+                done(result)
+
+        return attempt()
 
     def _take(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         state = self._state

@@ -5,6 +5,7 @@ behaviour where the driver depends on it (pylsl on loopback side by side)."""
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 
@@ -22,6 +23,7 @@ from errloop.devices.lsl.lsl_outlet import EEGOutlet
 from errloop.devices.lsl.memory_streams import (
     TIME_PROBE_COUNT,
     TIME_PROBE_INTERVAL_S,
+    _MemoryInlet,
     parse_predicate,
 )
 from errloop.devices.lsl.sample_streams import PylslStreams, SampleStreams
@@ -33,6 +35,9 @@ PUSH_S = 0.02
 N_CH = len(PAPER_MONTAGE)
 
 
+NEVER = (1e9, 1e9)
+
+
 def _samples(start: int, n: int) -> np.ndarray:
     """Samples whose first channel is their index."""
     k = start + np.arange(n, dtype=float)
@@ -40,12 +45,15 @@ def _samples(start: int, n: int) -> np.ndarray:
 
 
 def _amplifier_pc(clock, streams: SampleStreams, offset: float, down: tuple[float, float],
-                  end: float) -> None:
+                  end: float, quiet: tuple[float, float] = (1e9, 1e9)) -> None:
     """Publish sample k at session time k / FS, stamped on the host's clock (session time
-    + ``offset``), every 20 ms; no outlet during ``down`` (then a new one, same source)."""
+    + ``offset``), every 20 ms; no outlet during ``down`` (then a new one, same source);
+    the outlet kept but nothing pushed during ``quiet`` (then the backlog at once)."""
     outlet, sent = None, 0
     while clock.now() < end:
         clock.sleep(PUSH_S)
+        if quiet[0] <= clock.now() < quiet[1]:
+            continue
         if down[0] <= clock.now() < down[1]:
             if outlet is not None:
                 outlet.close()
@@ -62,7 +70,7 @@ def _amplifier_pc(clock, streams: SampleStreams, offset: float, down: tuple[floa
 
 
 def _session(seed: int, offset: float, latency: float, down: tuple[float, float] = (1e9, 1e9),
-             until: float = 8.0) -> dict:
+             until: float = 8.0, quiet: tuple[float, float] = (1e9, 1e9)) -> dict:
     clock = VirtualClock()
     net = MemoryNetwork(clock, latency_s=latency, seed=seed, lsl_host_offset_s=offset)
     bus = EventBus()
@@ -71,8 +79,8 @@ def _session(seed: int, offset: float, latency: float, down: tuple[float, float]
                        stall_s=0.5)
     chunks = []
     with clock.participant():
-        pc = clock.spawn(lambda: _amplifier_pc(clock, net.lsl, offset, down, until + 1.0),
-                         "amplifier-pc")
+        pc = clock.spawn(lambda: _amplifier_pc(clock, net.lsl, offset, down, until + 1.0,
+                                               quiet), "amplifier-pc")
         clock.sleep(0.05)
         amp.open(2.0)
         opened = clock.now()
@@ -81,11 +89,13 @@ def _session(seed: int, offset: float, latency: float, down: tuple[float, float]
             if len(chunk):
                 chunks.append((clock.now(), chunk))
         states = amp.stream_state
+        pulling_threads = sum(t.name.endswith("-pull") for t in threading.enumerate())
         amp.close()
         clock.join(pc, 5.0)
     conditions = [(e.t, e.condition, e.detail) for e in log.of_type(DeviceCondition)]
     return {"opened": opened, "chunks": chunks, "state": states, "conditions": conditions,
-            "offsets": amp.clock_offsets, "header": amp.source_header_xml}
+            "offsets": amp.clock_offsets, "header": amp.source_header_xml,
+            "pulling_threads": pulling_threads}
 
 
 def test_samples_arrive_whole_on_the_session_clock_whatever_the_host_offset():
@@ -119,6 +129,26 @@ def test_a_seed_gives_the_same_stream_and_the_header_is_liblsls():
     assert a["conditions"] == b["conditions"] and a["header"] == b["header"]
     assert "<hostname>memory-lsl</hostname>" in a["header"]
     assert "<label>Fz</label>" in a["header"] and "<uid>" in a["header"]
+
+
+@pytest.mark.parametrize(("down", "quiet"), [(NEVER, NEVER), (NEVER, (2.0, 2.3)),
+                                             (NEVER, (2.0, 3.1)), ((4.0, 5.0), NEVER)],
+                         ids=["flowing", "quiet", "stalled", "outlet-lost"])
+def test_the_pull_loop_as_clock_callbacks_keeps_the_tasks_timeline(monkeypatch, down, quiet):
+    """In memory the driver pulls without a thread while the stream flows (a stall or loss
+    hands the loop to a task, which searches): the same reads at the same moments, the
+    same conditions and offsets as the pull task's."""
+    callbacks = _session(2, 321.0, 3e-4, down=down, quiet=quiet)
+    monkeypatch.delattr(_MemoryInlet, "pull_chunk_then")
+    task = _session(2, 321.0, 3e-4, down=down, quiet=quiet)
+    handed_on = bool(callbacks["conditions"])
+    assert handed_on == (quiet[1] - quiet[0] > 0.5 or down != NEVER)
+    assert callbacks["pulling_threads"] == int(handed_on)
+    assert task["pulling_threads"] == 1
+    assert [(t, c.timestamps.tolist(), c.data.tolist()) for t, c in callbacks["chunks"]] == [
+        (t, c.timestamps.tolist(), c.data.tolist()) for t, c in task["chunks"]]
+    assert callbacks["conditions"] == task["conditions"]
+    assert callbacks["offsets"] == task["offsets"]
 
 
 def test_a_lost_outlet_is_reported_and_the_republished_one_found_with_a_gap():
