@@ -1,21 +1,37 @@
-"""The client connections of the simulated UR controller and the socket reads they share.
+"""The client connections of the simulated UR controller and the I/O seam they sit on.
 
-One :class:`ClientConn` per socket a client opened on the RTDE port or on a client interface
-(30001-30003): what was queued for it, its RTDE recipes, and the program text it is sending.
+One :class:`ClientConn` per connection a client opened on the RTDE port or on a client
+interface (30001-30003): what was queued for it, its RTDE recipes, and the program text it
+is sending; one :class:`DashboardConn` per dashboard connection. Each writes through a
+:class:`Channel` (a non-blocking socket, or a stream of an in-memory network), so the
+controller's logic never knows which: a :class:`ControllerIO` binds the ports, accepts,
+reads, and hands the controller each connection and each chunk of bytes.
 """
 
 from __future__ import annotations
 
-import socket
 import threading
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Protocol
 
 from errloop.devices.ur.rtde_protocol import FrameReader, Recipe
 
-__all__ = ["ClientConn", "OutputStream", "receive", "unregister"]
+if TYPE_CHECKING:
+    from errloop.sims.emulators.ur_controller import SimURController
+
+__all__ = ["Channel", "ClientConn", "ControllerIO", "DashboardConn", "OutputStream"]
 
 _REQUEST_LIMIT = 8192  # no client request is longer than a full variable list
+
+
+class Channel(Protocol):
+    """Where a connection's bytes go: ``send`` never blocks (it returns how many bytes it
+    took, raises ``BlockingIOError`` when it takes none, ``OSError`` when the link broke)."""
+
+    def send(self, data: bytes, /) -> int: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -27,7 +43,7 @@ class OutputStream:
 
 @dataclass(eq=False)
 class ClientConn:
-    sock: socket.socket
+    channel: Channel
     peer: str
     reader: FrameReader = field(default_factory=lambda: FrameReader(_REQUEST_LIMIT))
     outputs: dict[int, OutputStream] = field(default_factory=dict)
@@ -45,18 +61,26 @@ class ClientConn:
     script_at: float = 0.0  # clock time of its last bytes
 
 
-def receive(sock: socket.socket) -> bytes | None:
-    """What arrived (b"" when the peer closed or the link broke; None: nothing yet)."""
-    try:
-        return sock.recv(65536)
-    except (BlockingIOError, InterruptedError):
-        return None
-    except OSError:
-        return b""
+@dataclass(eq=False)
+class DashboardConn:
+    channel: Channel
+    buffer: bytearray = field(default_factory=bytearray)  # the command line being received
 
 
-def unregister(sel: Any, sock: socket.socket) -> None:
-    try:
-        sel.unregister(sock)
-    except (KeyError, ValueError):
-        pass
+class ControllerIO(ABC):
+    """The controller's ports and connections on one kind of network.
+
+    :meth:`listen` binds a port (``tag``: "rtde", "dashboard" or a client interface) and
+    returns the bound port; :meth:`serve` starts accepting and reading, handing the
+    controller each connection (:meth:`SimURController.accepted`) and its bytes
+    (:meth:`SimURController.received`); :meth:`close` stops that and closes the ports.
+    """
+
+    @abstractmethod
+    def listen(self, port: int, tag: str) -> int: ...
+
+    @abstractmethod
+    def serve(self, controller: SimURController) -> None: ...
+
+    @abstractmethod
+    def close(self, timeout: float) -> None: ...

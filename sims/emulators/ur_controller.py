@@ -1,9 +1,11 @@
 """A simulated UR controller: RTDE protocol v2 on TCP and a dashboard server, on the MuJoCo arm.
 
-Real clients (ours, ``ur-rtde``) connect to it exactly as to a robot. It runs in real time: a
-control loop at the controller's rate (500 Hz e-Series, 125 Hz CB-series) paced on absolute
-deadlines steps the backend, runs one cycle of the URScript program that is playing
-(:mod:`errloop.sims.emulators.ur_script_program`; by default the shipped ``errloop_rtde.urscript``),
+Real clients (ours, ``ur-rtde``) connect to it exactly as to a robot. A control loop at the
+controller's rate (500 Hz e-Series, 125 Hz CB-series) paced on absolute deadlines (a thread
+on the wall clock, timers of the clock in virtual time) steps the backend, runs one cycle of
+the URScript program that is playing
+(:mod:`errloop.sims.emulators.ur_script_program`; by default the shipped
+``errloop_rtde.urscript``),
 and streams each client's output recipes. Like a real controller: unknown names answer
 ``NOT_FOUND``, an input already taken
 by another client ``IN_USE``, a name list may end with a comma, recipes are numbered from 1
@@ -11,22 +13,26 @@ in setup order, each request gets exactly one reply, input data packages apply w
 without a start, the output rate is capped by the controller series, and a client that stops
 reading is dropped instead of buffered forever.
 
-This module holds the controller itself: lifecycle, control loop, robot state, safety and the
-sockets. Its jobs live next to it: the RTDE sessions (:mod:`.ur_rtde_sessions`), the programs
-and the scripts clients send (:mod:`.ur_programs`), the dashboard server (:mod:`.ur_dashboard`).
+This module holds the controller itself: lifecycle, control loop, robot state and safety.
+Its jobs live next to it: the RTDE sessions (:mod:`.ur_rtde_sessions`), the programs and the
+scripts clients send (:mod:`.ur_programs`), the dashboard server (:mod:`.ur_dashboard`). Its
+ports are a :class:`~.ur_connections.ControllerIO`: loopback sockets for ``errloop ur-sim``
+(:mod:`.ur_socket_io`, the default) or the streams of an in-memory network at a lab's
+address (:mod:`.ur_memory_io`, the virtual-time rehearsal); the logic is the same for both.
 """
 
 from __future__ import annotations
 
 import logging
-import selectors
-import socket
+import math
 import threading
+from collections.abc import Iterable
 from typing import Any, Self
 
 import numpy as np
 
 from errloop.core.decoding.buffer import SampleRingBuffer
+from errloop.core.learning.grids import Cell
 from errloop.core.robot.task_space import TaskSpace
 from errloop.core.runtime.clock import Clock, WallClock
 from errloop.devices.base import SafetyState
@@ -40,7 +46,12 @@ from errloop.devices.ur.rtde_protocol import (
     encode_text_message,
 )
 from errloop.sims.arm.mujoco_ur5 import MujocoUR5Backend
-from errloop.sims.emulators.ur_connections import ClientConn, unregister
+from errloop.sims.emulators.ur_connections import (
+    Channel,
+    ClientConn,
+    ControllerIO,
+    DashboardConn,
+)
 from errloop.sims.emulators.ur_dashboard import BUILD_DATES, ROBOT_MODES, DashboardServer
 from errloop.sims.emulators.ur_primary import (
     PRIMARY_RATE,
@@ -49,9 +60,10 @@ from errloop.sims.emulators.ur_primary import (
     robot_state_package,
     version_message,
 )
-from errloop.sims.emulators.ur_programs import SCRIPT_QUIET_S, ProgramHost
+from errloop.sims.emulators.ur_programs import ProgramHost
 from errloop.sims.emulators.ur_rtde_sessions import RTDESessions, default_value
 from errloop.sims.emulators.ur_script_program import ProgramState, ScriptProgram
+from errloop.sims.emulators.ur_socket_io import SocketIO
 
 __all__ = ["SERIES_VERSIONS", "SimURController", "mujoco_controller"]
 
@@ -89,7 +101,8 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
 
     ``series="cb"`` reports a CB3 controller (3.x, 125 Hz); ``"e"`` an e-Series (5.x, 500 Hz).
     ``port=0`` binds an ephemeral port (see :attr:`port`). ``max_pending`` bounds what is
-    queued for a client that does not read; beyond it the client is dropped.
+    queued for a client that does not read; beyond it the client is dropped. ``io`` serves
+    the ports (default: loopback sockets on ``host``).
     """
 
     def __init__(
@@ -109,11 +122,11 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
         clock: Clock | None = None,
         remote_control: bool = True,
         programs: dict[str, str] | None = None,
+        io: ControllerIO | None = None,
     ) -> None:
         if series not in SERIES_VERSIONS:
             raise ValueError(f"series {series!r}: expected one of {sorted(SERIES_VERSIONS)}")
-        if not host.startswith("127."):
-            raise ValueError(f"the simulated controller binds loopback only, not {host!r}")
+        self.io = io or SocketIO(host)
         self.backend = backend
         self.host = host
         self.series = series
@@ -152,9 +165,9 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
         self.programs: dict[str, str] = {"errloop_rtde.urp": prog.script_text()}
         self.programs.update(programs or {})
         self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        self._thread: threading.Thread | None = None  # the control loop on the wall clock
         self._error: BaseException | None = None
-        self._listeners: dict[socket.socket, str] = {}
+        self._stalled_until = -math.inf
         self._last_pose = np.zeros(6)
         #: Ground truth of the last 20 s: ``actual_q`` + ``actual_TCP_pose`` per cycle,
         #: stamped with the ``timestamp`` the clients receive.
@@ -170,42 +183,30 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
 
     def start(self) -> SimURController:
         port, dash = self._requested
-        self.port = self._listen(port, "rtde")
-        if dash is not None:
-            self.dashboard_port = self._listen(dash, "dashboard")
-        for kind, script_port in self.script_ports.items():
-            if script_port is not None:
-                self.script_ports[kind] = self._listen(script_port, kind)
-        self._spawn(self._control_loop, "ur-sim-control")
-        self._spawn(self._io_loop, "ur-sim-io")
-        return self
-
-    def _listen(self, port: int, tag: str) -> int:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind((self.host, port))
-        except OSError:
-            sock.close()
+            self.port = self.io.listen(port, "rtde")
+            if dash is not None:
+                self.dashboard_port = self.io.listen(dash, "dashboard")
+            for kind, script_port in self.script_ports.items():
+                if script_port is not None:
+                    self.script_ports[kind] = self.io.listen(script_port, kind)
+        except BaseException:
             self.close()
             raise
-        sock.listen(8)
-        sock.setblocking(False)
-        self._listeners[sock] = tag
-        return sock.getsockname()[1]
+        if self.clock.realtime:
+            self._thread = threading.Thread(target=self._control_loop, name="ur-sim-control",
+                                            daemon=True)
+            self._thread.start()
+        else:
+            self._schedule_cycle(*self._next_cycle(self.clock.now()))
+        self.io.serve(self)
+        return self
 
-    def _spawn(self, target: Any, name: str) -> None:
-        def run() -> None:
-            try:
-                target()
-            except BaseException as exc:  # surfaced by check() / close()
-                log.exception("%s failed", name)
-                self._error = self._error or exc
-                self._stop.set()
-
-        thread = threading.Thread(target=run, name=name, daemon=True)
-        thread.start()
-        self._threads.append(thread)
+    def fail(self, exc: BaseException) -> None:
+        """What a loop of the controller or of its I/O died of: kept for :meth:`check`,
+        and everything stops."""
+        self._error = self._error or exc
+        self._stop.set()
 
     def check(self) -> None:
         """Re-raise what a server thread raised."""
@@ -213,23 +214,34 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
             raise RuntimeError("simulated UR controller failed") from self._error
 
     def close(self, timeout: float = 5.0) -> None:
-        """Stop the threads, close every socket; re-raises a server thread's failure."""
+        """Stop the loops, close every connection; re-raises a server loop's failure."""
         self._stop.set()
-        for thread in self._threads:
-            thread.join(timeout)
-            if thread.is_alive():
-                raise RuntimeError(f"{thread.name} did not stop within {timeout} s")
-        self._threads.clear()
+        self.io.close(timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise RuntimeError(f"ur-sim-control did not stop within {timeout} s")
+            self._thread = None
         with self._lock:
             for conn in list(self._conns):
                 self._drop(conn, None)
-        for sock in self._listeners:
-            sock.close()
-        self._listeners.clear()
         with self._lock:
             if self.program is not None:
                 self.program.stop()
         self.check()
+
+    def stall(self, seconds: float) -> None:
+        """For ``seconds`` the controller neither cycles, reads nor sends, as its process
+        would under SIGSTOP; what clients send meanwhile waits, then is read. Virtual time
+        only (on the wall clock, stop the ``errloop ur-sim`` process)."""
+        if self.clock.realtime:
+            raise RuntimeError("stall() needs the controller on a virtual clock")
+        self._stalled_until = self.clock.now() + seconds
+
+    def wait_out_stall(self) -> None:
+        """Block the calling I/O task until a stall is over (no wait without one)."""
+        if self._stalled_until > self.clock.now():
+            self.clock.sleep_until(self._stalled_until)
 
     def __enter__(self) -> Self:
         return self.start()
@@ -299,40 +311,76 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
 
     # ---------------------------------------------------------------- control loop
 
-    def _control_loop(self) -> None:
+    def _next_cycle(self, deadline: float) -> tuple[float, float]:
+        """The deadline of the cycle after the one due at ``deadline``, and the arm's step
+        to it: cycles missed (a late thread, a stall) are counted, never burst, and the step
+        spans them, so the controller's timestamp keeps to the clock."""
         dt = 1.0 / self.rate
-        deadline = self.clock.now()
-        while not self._stop.is_set():
-            deadline += dt
-            step = dt
-            now = self.clock.now()
-            if now > deadline + dt:  # missed whole cycles: count them, never burst, but
-                missed = int((now - deadline) / dt)  # keep the timestamp on real time
-                self.late_cycles += missed
-                deadline += missed * dt
-                step += missed * dt
-            self.clock.sleep_until(deadline)
-            with self._lock:
-                self.backend.advance(step)
-                if self.program is not None:
-                    if self.safety_state() is not SafetyState.NORMAL:
-                        self.program.pause()
-                    self.program.cycle()
-                self.cycles += 1
-                values = self._state(dt)
-                snapshot = self._snapshot(values)
-                primary_due = snapshot.t >= self._next_primary - 1e-9  # 10 Hz of controller time
-                if primary_due:
-                    self._next_primary = (
-                        np.floor(snapshot.t * PRIMARY_RATE + 1e-6) + 1
-                    ) / PRIMARY_RATE
-                for conn in list(self._conns):
-                    if conn.kind == "rtde":
-                        self._stream(conn, values)
-                    elif conn.kind == "realtime":
-                        self._send(conn, realtime_package(snapshot, self.version[0]))
-                    elif primary_due:
-                        self._send(conn, robot_state_package(snapshot))
+        deadline += dt
+        step = dt
+        now = self.clock.now()
+        if now > deadline + dt:
+            missed = int((now - deadline) / dt)
+            self.late_cycles += missed
+            deadline += missed * dt
+            step += missed * dt
+        return deadline, step
+
+    def _control_loop(self) -> None:
+        """The control loop on the wall clock: a thread paced on absolute deadlines."""
+        try:
+            deadline, step = self._next_cycle(self.clock.now())
+            while not self._stop.is_set():
+                self.clock.sleep_until(deadline)
+                self._cycle(step)
+                deadline, step = self._next_cycle(deadline)
+        except BaseException as exc:
+            log.exception("ur-sim-control failed")
+            self.fail(exc)
+
+    def _schedule_cycle(self, deadline: float, step: float) -> None:
+        """The control loop in virtual time: each cycle a timer of the clock, at the very
+        deadlines the thread would keep (no thread woken per cycle); a stall defers it."""
+
+        def cycle() -> None:
+            if self._stop.is_set():
+                return
+            if self._stalled_until > self.clock.now():
+                self.clock.call_at(self._stalled_until, cycle)
+                return
+            try:
+                self._cycle(step)
+                self._schedule_cycle(*self._next_cycle(deadline))
+            except BaseException as exc:
+                log.exception("ur-sim-control failed")
+                self.fail(exc)
+
+        self.clock.call_at(deadline, cycle)
+
+    def _cycle(self, step: float) -> None:
+        """One control cycle: step the arm, run the program, stream to every client."""
+        dt = 1.0 / self.rate
+        with self._lock:
+            self.backend.advance(step)
+            if self.program is not None:
+                if self.safety_state() is not SafetyState.NORMAL:
+                    self.program.pause()
+                self.program.cycle()
+            self.cycles += 1
+            values = self._state(dt)
+            snapshot = self._snapshot(values)
+            primary_due = snapshot.t >= self._next_primary - 1e-9  # 10 Hz of controller time
+            if primary_due:
+                self._next_primary = (
+                    np.floor(snapshot.t * PRIMARY_RATE + 1e-6) + 1
+                ) / PRIMARY_RATE
+            for conn in list(self._conns):
+                if conn.kind == "rtde":
+                    self._stream(conn, values)
+                elif conn.kind == "realtime":
+                    self._send(conn, realtime_package(snapshot, self.version[0]))
+                elif primary_due:
+                    self._send(conn, robot_state_package(snapshot))
 
     def _state(self, dt: float) -> dict[str, Any]:
         b = self.backend
@@ -405,7 +453,7 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
             emergency_stopped=safety is SafetyState.EMERGENCY_STOP,
         )
 
-    # ------------------------------------------------------------------- sockets
+    # ------------------------------------------------------------------- sending
 
     def _send(self, conn: ClientConn, data: bytes) -> None:
         """Queue and flush without blocking; an RTDE client whose queue overflows is dropped.
@@ -421,7 +469,7 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
             conn.pending += data
             try:
                 while conn.pending:
-                    sent = conn.sock.send(conn.pending)
+                    sent = conn.channel.send(conn.pending)
                     del conn.pending[:sent]
             except (BlockingIOError, InterruptedError):
                 pass
@@ -444,7 +492,7 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
         with conn.lock:
             conn.closed = True
             try:
-                conn.sock.close()
+                conn.channel.close()
             except OSError:
                 pass
         with self._lock:
@@ -453,61 +501,42 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
             for name in [n for n, owner in self._input_owner.items() if owner is conn]:
                 del self._input_owner[name]
 
-    def _io_loop(self) -> None:
-        sel = selectors.DefaultSelector()
-        for sock, tag in self._listeners.items():
-            sel.register(sock, selectors.EVENT_READ, tag)
-        dashboards: dict[socket.socket, bytearray] = {}
-        try:
-            while not self._stop.is_set():
-                receiving = [c for c in self._script_conns() if c.script]
-                for key, _ in sel.select(timeout=SCRIPT_QUIET_S / 2 if receiving else 0.05):
-                    tag = key.data
-                    if isinstance(tag, str) and tag != "dash-conn":
-                        self._accept(key.fileobj, tag, sel, dashboards)  # type: ignore[arg-type]
-                    elif isinstance(tag, ClientConn) and tag.kind == "rtde":
-                        self._read_rtde(tag, sel)
-                    elif isinstance(tag, ClientConn):
-                        self._read_script(tag, sel)
-                    else:
-                        self._read_dashboard(key.fileobj, dashboards, sel)  # type: ignore[arg-type]
-                for conn in receiving:
-                    self._take_script(conn)
-                for key in list(sel.get_map().values()):  # retry queued output, forget dropped
-                    conn = key.data
-                    if isinstance(conn, ClientConn):
-                        if conn.closed:  # its send failed: the client is gone
-                            unregister(sel, key.fileobj)
-                            if conn.kind == "rtde":  # (a script sent there still runs)
-                                with self._lock:  # its input registers free for a reconnect
-                                    self._drop(conn, None)
-                        elif conn.pending:
-                            self._send(conn, b"")
-        finally:
-            for sock in dashboards:
-                sock.close()
-            sel.close()
+    # ---------------------------------------------------------------- from the I/O
 
-    def _accept(self, listener: socket.socket, tag: str, sel: Any, dashboards: dict) -> None:
-        try:
-            sock, addr = listener.accept()
-        except (BlockingIOError, InterruptedError):
-            return
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        peer = f"{addr[0]}:{addr[1]}"
+    def accepted(self, channel: Channel, peer: str, tag: str) -> ClientConn | DashboardConn | None:
+        """A client connected on port ``tag``: its connection (None: gone already)."""
         if tag == "dashboard":
-            self._greet_dashboard(sock, sel, dashboards)
-            return
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.max_pending)
-        conn = ClientConn(sock, peer, kind=tag)
+            return self._greet_dashboard(channel)
+        conn = ClientConn(channel, peer, kind=tag)
         log.debug("%s client %s connected", tag, peer)
         with self._lock:
             self._conns.append(conn)
-        sel.register(sock, selectors.EVENT_READ, conn)
         if tag in ("primary", "secondary"):
             date = BUILD_DATES[self.version[0]]
             self._send(conn, version_message(self.version, float(self.backend.now()), date))
+        return conn
+
+    def received(self, conn: ClientConn | DashboardConn, data: bytes) -> bool:
+        """Bytes from a client (b"": it closed); False once the connection is over."""
+        if isinstance(conn, DashboardConn):
+            return self._dashboard_received(conn, data)
+        if conn.kind == "rtde":
+            return self._rtde_received(conn, data)
+        return self._script_received(conn, data)
+
+    def flush(self, conn: ClientConn) -> bool:
+        """Retry what is queued for ``conn``; False once it is gone (its send failed: an RTDE
+        client's input registers are then free for a reconnect; a script sent on a client
+        interface still runs)."""
+        if conn.closed:
+            if conn.kind == "rtde":
+                with self._lock:
+                    self._drop(conn, None)
+            return False
+        if conn.pending:
+            self._send(conn, b"")
+        return True
+
 
 def mujoco_controller(
     host: str = "127.0.0.1",
@@ -515,15 +544,20 @@ def mujoco_controller(
     *,
     series: str = "e",
     space: TaskSpace | None = None,
+    physics: bool = True,
+    cells: Iterable[Cell] = (),
     **options: Any,
 ) -> SimURController:
-    """A (not yet started) controller on the MuJoCo UR5, stepped at the series' rate."""
+    """A (not yet started) controller on the MuJoCo UR5, stepped at the series' rate
+    (``physics=False``: the kinematic arm, which has ``cells`` as markers)."""
     if series not in SERIES_VERSIONS:
         raise ValueError(f"series {series!r}: expected one of {sorted(SERIES_VERSIONS)}")
     space = space or TaskSpace()
     backend = MujocoUR5Backend(
         space=space,
+        cells=cells,
         control_dt=1.0 / SERIES_VERSIONS[series][1],
         max_acceleration=max(space.max_acceleration, np.radians(800.0)),
+        physics=physics,
     )
     return SimURController(backend, host, port, series=series, **options)

@@ -11,15 +11,13 @@ An unknown command answers ``could not understand: '...'``, as the real server d
 from __future__ import annotations
 
 import logging
-import selectors
-import socket
 import threading
 from collections.abc import Callable
 from pathlib import PurePosixPath
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from errloop.devices.base import SafetyState
-from errloop.sims.emulators.ur_connections import receive, unregister
+from errloop.sims.emulators.ur_connections import Channel, DashboardConn
 from errloop.sims.emulators.ur_script_program import ProgramState
 
 if TYPE_CHECKING:
@@ -174,45 +172,39 @@ def dashboard_reply(ctrl: SimURController, line: str) -> tuple[str, bool]:
 
 
 class DashboardServer:
-    """The dashboard sockets of the simulated controller (a mixin of ``SimURController``):
-    greet, read lines, answer each with :func:`dashboard_reply`."""
+    """The dashboard connections of the simulated controller (a mixin of
+    ``SimURController``): greet, read lines, answer each with :func:`dashboard_reply`."""
 
     # provided by the controller
     _lock: threading.RLock
 
-    def _greet_dashboard(self, sock: socket.socket, sel: Any, dashboards: dict) -> None:
+    def _greet_dashboard(self, channel: Channel) -> DashboardConn | None:
         try:
-            sock.send(b"Connected: Universal Robots Dashboard Server\n")
+            channel.send(b"Connected: Universal Robots Dashboard Server\n")
         except OSError:
-            sock.close()
-            return
-        dashboards[sock] = bytearray()
-        sel.register(sock, selectors.EVENT_READ, "dash-conn")
+            channel.close()
+            return None
+        return DashboardConn(channel)
 
-    def _read_dashboard(self, sock: socket.socket, buffers: dict, sel: Any) -> None:
-        data = receive(sock)
-        if data is None:
-            return
-        buf = buffers[sock]
+    def _dashboard_received(self, conn: DashboardConn, data: bytes) -> bool:
+        """Answer each complete command line (b"": the client closed); False once closed."""
+        buf = conn.buffer
         buf += data
         if not data or len(buf) > 4096:
-            unregister(sel, sock)
-            del buffers[sock]
-            sock.close()
-            return
+            conn.channel.close()
+            return False
         while b"\n" in buf:
             line, _, rest = bytes(buf).partition(b"\n")
             buf[:] = rest
             reply, close = self._dashboard(line.decode("ascii", "replace").strip())
             try:
-                sock.send(reply.encode() + b"\n")
+                conn.channel.send(reply.encode() + b"\n")
             except OSError:
                 close = True
             if close:
-                unregister(sel, sock)
-                del buffers[sock]
-                sock.close()
-                return
+                conn.channel.close()
+                return False
+        return True
 
     def _dashboard(self, command: str) -> tuple[str, bool]:
         with self._lock:

@@ -14,7 +14,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from errloop.sims.emulators.ur_connections import ClientConn, receive, unregister
+from errloop.sims.emulators.ur_connections import ClientConn
 from errloop.sims.emulators.ur_primary import runtime_exception_message, script_complete
 from errloop.sims.emulators.ur_primary import text_message as primary_text_message
 from errloop.sims.emulators.ur_script_program import ProgramState, ScriptProgram
@@ -105,22 +105,28 @@ class ProgramHost:
         with self._lock:
             return [c for c in self._conns if c.kind != "rtde"]
 
-    def _read_script(self, conn: ClientConn, sel: Any) -> None:
-        """Program text on a client interface; it runs once complete and the sender paused."""
-        data = receive(conn.sock)
-        if data is None:
-            return
+    def _script_received(self, conn: ClientConn, data: bytes) -> bool:
+        """Program text on a client interface (b"": the client closed; False then); it runs
+        once complete and the sender paused (:meth:`poll_scripts`)."""
         if not data:
-            unregister(sel, conn.sock)
             self._take_script(conn, closing=True)
             with self._lock:
                 self._drop(conn, None)
-            return
+            return False
         conn.script += data
         conn.script_at = self.clock.now()
         if len(conn.script) > MAX_SCRIPT_BYTES:
             log.warning("script from %s longer than %d bytes: dropped", conn.peer, MAX_SCRIPT_BYTES)
             conn.script.clear()
+        return True
+
+    def poll_scripts(self) -> bool:
+        """Run each program text whose sender paused; True while one is still arriving (the
+        I/O then looks again within :data:`SCRIPT_QUIET_S`)."""
+        receiving = [c for c in self._script_conns() if c.script]
+        for conn in receiving:
+            self._take_script(conn)
+        return any(c.script for c in receiving)
 
     def _take_script(self, conn: ClientConn, closing: bool = False) -> None:
         if not conn.script:

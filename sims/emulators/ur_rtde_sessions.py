@@ -33,7 +33,7 @@ from errloop.devices.ur.rtde_protocol import (
     expect_size,
     types_for,
 )
-from errloop.sims.emulators.ur_connections import ClientConn, OutputStream, receive, unregister
+from errloop.sims.emulators.ur_connections import ClientConn, OutputStream
 
 __all__ = ["RTDESessions", "default_value"]
 
@@ -75,29 +75,27 @@ class RTDESessions:
                 full = {n: values.get(n, _DEFAULTS[n]) for n in stream.recipe.names}
                 self._send(conn, encode_packet(PacketType.DATA_PACKAGE, stream.recipe.pack(full)))
 
-    def _read_rtde(self, conn: ClientConn, sel: Any) -> None:
-        data = receive(conn.sock)
-        if data is None:
-            return
+    def _rtde_received(self, conn: ClientConn, data: bytes) -> bool:
+        """Handle what an RTDE client sent (b"": it closed); False once it is dropped."""
         if not data:
-            unregister(sel, conn.sock)
             with self._lock:
                 self._drop(conn, None)
-            return
+            return False
         try:
             for packet in conn.reader.feed(data):
                 with self._lock:
                     self._handle(conn, packet)
         except RTDEProtocolError as exc:
             log.info("dropping RTDE client %s: %s", conn.peer, exc)
-            unregister(sel, conn.sock)
             with self._lock:
                 self._drop(conn, f"protocol error: {exc}")
+            return False
         except Exception as exc:  # one client's request must not take the controller down
             log.exception("request from RTDE client %s failed", conn.peer)
-            unregister(sel, conn.sock)
             with self._lock:
                 self._drop(conn, f"internal error: {exc}")
+            return False
+        return True
 
     def _handle(self, conn: ClientConn, packet: Packet) -> None:
         t = packet.type

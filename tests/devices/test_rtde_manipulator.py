@@ -142,7 +142,7 @@ def test_reconnect_resends_recipes_and_moves_again(sim):
     client = arm.link.client
     try:
         for conn in list(sim._conns):  # the controller side drops the link
-            conn.sock.shutdown(socket.SHUT_RDWR)
+            conn.channel.shutdown(socket.SHUT_RDWR)
         client.wait_for(lambda v: client.reconnects >= 1, 5)
         assert client.reconnects == 1
         arm.move_to_cell((0, 1))
