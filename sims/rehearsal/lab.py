@@ -19,19 +19,17 @@ address put in and every other parameter (keys, timeouts, montage, sites) kept, 
 rehearsal drives the lab's own link settings through the real drivers on the wall clock.
 
 Two flavours. ``realtime=True`` is the above. ``realtime=False`` (virtual time) runs the
-lab's own ``lsl://``, ``ur5+udp://``, ``serial://`` and ``can://`` drivers, URLs as written,
-over the session's in-memory network (:attr:`network`,
+lab's own ``lsl://``, ``ur5+udp://``, ``ur5+rtde://``, ``serial://`` and ``can://`` drivers,
+URLs as written, over the session's in-memory network (:attr:`network`,
 :class:`~errloop.sims.rehearsal.memory_lab.MemoryLab`: the person's EEG outlet under the
-lab's stream name, the robot server and the cuff firmware at the lab's addresses);
-``ur5+rtde://`` and cameras get their ``sim://`` twin with the same frame size (in-process
-simulated devices, which bypass their drivers).
+lab's stream name, the robot server or the simulated UR controller and the cuff firmware at
+the lab's addresses); cameras get their ``sim://`` twin with the same frame size (the
+in-process simulated camera, which bypasses its driver).
 
 The faults act on whichever emulators run: on the wall clock on the processes, the pty, the
 CAN bus and LSL (SIGSTOP/SIGCONT, unplug, outlet restart, a lossy proxy); in virtual time on
-the in-memory lab (the robot server stalled, the EEG outlet taken away and published again,
-the board's line or CAN node gone, datagrams dropped). A fault on a device that runs as its
-``sim://`` twin in virtual time (a ``robot-stall`` on ``ur5+rtde://``) needs the wall clock:
-:meth:`check_faults` refuses it, saying so.
+the in-memory lab (the robot server or controller stalled, the EEG outlet taken away and
+published again, the board's line or CAN node gone, datagrams dropped).
 """
 
 from __future__ import annotations
@@ -149,8 +147,8 @@ class LabEmulators:
         return url.scheme if url is not None else ""
 
     def check_faults(self, faults: list[ScheduledFault]) -> None:
-        """Each fault needs the device it acts on, and an emulator of it to act on: in
-        virtual time only the in-memory lab's devices have one."""
+        """Each fault needs the device it acts on (every device a fault acts on has an
+        emulator in either flavour)."""
         needs = {"robot-stall": ("manipulator", ("ur5+udp", "ur5+rtde")),
                  "lsl-restart": ("amplifier", ("lsl",)),
                  "cuffs-unplug": ("vibrotactile", ("serial", "can")),
@@ -162,10 +160,6 @@ class LabEmulators:
                 have = self._parsed[kind].raw if kind in self._parsed else "none"
                 raise FaultSpecError(f"--faults item {fault.describe()!r}: needs a {wanted} "
                                      f"{kind} in [devices] (have {have!r})")
-            if not self.realtime and not self._memory.drives(kind):
-                raise FaultSpecError(f"--faults item {fault.describe()!r}: the "
-                                     f"{self.scheme(kind)}:// {kind} runs as its sim:// twin "
-                                     "in virtual time; add --realtime")
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -195,15 +189,10 @@ class LabEmulators:
 
     def _twin(self, kind: str, url: DeviceURL) -> str:
         """In virtual time: the lab's ``url`` itself when its driver runs over the in-memory
-        network, else the in-process simulated device standing in for it."""
+        network, else (a camera) the simulated camera with the lab's frame size and rate."""
         if url.scheme == "sim" or self._memory.drives(kind):
             return url.raw
-        keep = {"amplifier": ("channels", "rate"), "vibrotactile": (),
-                "camera": ("width", "height", "fps"), "manipulator": ()}[kind]
-        params = {k: v for k, v in url.params.items() if k in keep}
-        if kind == "amplifier":
-            session = self.config.session
-            params.update(subject=session.subject, seed=str(session.seed))
+        params = {k: v for k, v in url.params.items() if k in ("width", "height", "fps")}
         return _with(url, "", params).replace(f"{url.scheme}://", "sim://", 1)
 
     def _start_lsl(self, url: DeviceURL) -> str:
@@ -267,10 +256,12 @@ class LabEmulators:
             self._stack.callback(self._eeg.watch(session_bus))
 
     def check(self) -> None:
-        """Raise what failed on an emulator's own thread."""
+        """Raise what failed on an emulator's own thread (or in the in-memory controller)."""
         for emulator in (self._eeg, self.cuffs):
             if emulator is not None:
                 emulator.check()
+        if not self.realtime:
+            self._memory.check()
 
     def close(self) -> None:
         self._stack.close()
@@ -301,7 +292,8 @@ class LabEmulators:
 
     def stall_robot(self, length_s: float, hold: Callable[[float], object]) -> None:
         """Freeze the robot's controller while ``hold(length_s)`` waits: its process
-        (SIGSTOP, SIGCONT) on the wall clock, the in-memory server in virtual time."""
+        (SIGSTOP, SIGCONT) on the wall clock, the in-memory server or controller in virtual
+        time."""
         if not self.realtime:
             self._memory.stall_robot(length_s)
             hold(length_s)

@@ -1,6 +1,6 @@
-"""``errloop rehearse``: the shipped lab configs parse and rehearse (with a fault, in virtual
-time); bad faults, and faults that need the wall clock in virtual time, are one line, exit 2,
-before anything starts."""
+"""``errloop rehearse``: the shipped lab configs parse and rehearse (with faults, in virtual
+time, through their own drivers); bad faults, and faults the config has no device for, are
+one line, exit 2, before anything starts."""
 
 from __future__ import annotations
 
@@ -63,36 +63,29 @@ def test_a_fault_the_config_has_no_device_for_is_refused(tmp_path):
     assert "needs a ur5+udp:// manipulator" in r.stderr and len(r.stderr.splitlines()) == 1
 
 
-@pytest.mark.parametrize(("lab", "spec", "device"), [
-    ("rtde", "lsl-restart@40s,robot-stall@5s",
-     "'robot-stall@5s:0.8s': the ur5+rtde:// manipulator"),
-])
-def test_faults_on_a_sim_twin_of_virtual_time_need_the_wall_clock(tmp_path, lab, spec, device):
-    config = quick_lab_config(lab, tmp_path)
-    r = errloop("rehearse", str(config), "--faults", spec, cwd=tmp_path)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().splitlines() == [
-        f"errloop rehearse: --faults item {device} runs as its sim:// twin in virtual time; "
-        "add --realtime"]
-    assert not (tmp_path / "runs").exists()
-
-
-def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_restarts_lsl_and_unplugs_can(
+def test_virtual_time_drives_the_lab_rtde_lsl_and_can_drivers_in_memory_through_faults(
         tmp_path):
     config = quick_lab_config("rtde", tmp_path)
     out = tmp_path / "run"
     r = errloop("rehearse", str(config), "--trials", str(TRIALS), "-o", str(out), "-q",
-                "--faults", "cuffs-unplug@6s:2s,lsl-restart@12s:1s", cwd=tmp_path)
+                "--faults", "cuffs-unplug@6s:2s,lsl-restart@12s:1s,robot-stall@18s:0.8s",
+                cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rehearsal"]["clock"] == "virtual"
-    assert summary["rehearsal"]["lab_devices"]["manipulator"] == "ur5+rtde://192.168.1.20"
-    devices = summary["devices"]
-    assert devices["manipulator"].startswith("sim://")
-    # the lab's own lsl:// and can:// drivers, URLs as written, against the in-memory lab
-    for kind, scheme in (("amplifier", "lsl://"), ("vibrotactile", "can://")):
-        assert devices[kind] == summary["rehearsal"]["lab_devices"][kind]
-        assert devices[kind].startswith(scheme)
+    lab = summary["rehearsal"]["lab_devices"]
+    assert lab["manipulator"] == "ur5+rtde://192.168.1.20"
+    # the lab's own ur5+rtde://, lsl:// and can:// drivers, URLs as written, against the
+    # in-memory lab (the simulated UR controller at 192.168.1.20:30004 and :29999)
+    for kind, scheme in (("manipulator", "ur5+rtde://"), ("amplifier", "lsl://"),
+                         ("vibrotactile", "can://")):
+        assert summary["devices"][kind] == lab[kind]
+        assert summary["devices"][kind].startswith(scheme)
+    # the RTDE client's figures: one reconnect, after the stall; the other gap is the
+    # program's watchdog, tripped before the driver's first heartbeat (the controller
+    # plays from the session's first use of the network; the amplifier opens first)
+    arm = summary["links"]["ur5-rtde"]
+    assert arm["rtde_reconnects"] == 1 and arm["gaps"] == arm["reconnects"] == 2, arm
     eeg = summary["links"]["lsl:gUSBamp"]
     assert eeg["gaps"] == eeg["reconnects"] == 1 and eeg["clock_offsets"] >= 2
     folds = summary["rehearsal"]["calibration_folds"]
@@ -101,10 +94,11 @@ def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_restarts_lsl_and_unplug
     if folds["used"] < folds["configured"]:
         assert f"{folds['used']}-fold cross-validation instead of 10" in r.stdout
     # each fault at exactly its session time: the CAN node gone, the EEG outlet gone and
-    # published again; each time the session paused and went on
+    # published again, the UR controller frozen; each time the session paused and went on
     assert summary["rehearsal"]["faults"] == [
         {"fault": "cuffs-unplug@6s:2s", "started_s": 6.0, "ended_s": 8.0},
-        {"fault": "lsl-restart@12s:1s", "started_s": 12.0, "ended_s": 13.0}]
+        {"fault": "lsl-restart@12s:1s", "started_s": 12.0, "ended_s": 13.0},
+        {"fault": "robot-stall@18s:0.8s", "started_s": 18.0, "ended_s": 18.8}]
     assert "fault cuffs-unplug@6s:2s at 6.0 s" in r.stdout
     events = assert_complete(out, TRIALS)
     start = next(e["t"] for e in events if e["type"] == "PhaseChanged"
@@ -113,6 +107,9 @@ def test_virtual_time_rehearses_rtde_on_its_sim_twin_and_restarts_lsl_and_unplug
     paused_and_resumed_after(events, start + 6.0)
     assert lost_then_ok(events, "lsl:", start + 12.0)[0] == "stream_lost"
     paused_and_resumed_after(events, start + 12.0)
+    assert lost_then_ok(events, "ur5-rtde", start + 18.0) == (
+        "link_lost", "reconnected, recipes sent again (1)")
+    paused_and_resumed_after(events, start + 18.0)
 
 
 def test_virtual_time_drives_the_lab_udp_and_serial_drivers_in_memory_through_loss(
