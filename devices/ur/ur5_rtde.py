@@ -370,7 +370,7 @@ class UR5RTDE(Manipulator):
         #: the controller's clock on the session clock, from its state stream's stamps
         self.clock_map = DeviceClockMap(window=250)
         self._cell: Cell | None = None
-        self._pending: tuple[int, Cell, int] | None = None  # (seq, cell, trial)
+        self._pending: tuple[int, Cell | None, int] | None = None  # (seq, cell, trial)
         self._onset_seen = False
         self._safety = SafetyState.NORMAL
         self._watchdog_stopped = False  # the program reports its heartbeat watchdog tripped
@@ -470,7 +470,7 @@ class UR5RTDE(Manipulator):
                 self._arrived.clear()
                 self._onset_seen = False
                 self._cell = None
-                self._pending = (seq, cell if cell is not None else (-1, -1), trial)
+                self._pending = (seq, cell, trial)  # cell None: a move to a pose
 
         try:
             self.link.command(prog.Command.MOVE_JOINTS, q, duration, on_seq=watch)
@@ -565,7 +565,7 @@ class UR5RTDE(Manipulator):
                 or safety is not SafetyState.NORMAL
             )
             if arrived:
-                self._cell = cell if cell != (-1, -1) else None
+                self._cell = cell
                 events.append(ArrivalEvent(t=t_event, trial=trial, cell=cell))
             if arrived or halted:
                 self._pending = None

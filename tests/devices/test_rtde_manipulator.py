@@ -299,14 +299,14 @@ def test_cb_series_controller_at_125_hz_moves_and_stamps_events_on_the_session_c
         clock = arm.context.clock
         try:
             assert arm.link.client.frequency == 125.0
-            for cell in [(1, 0), (1, 1), (0, 1)]:
+            for cell in [(1, 0), (1, 1), (0, 1), (-1, -1)]:  # (-1, -1): a cell like any
                 sent = clock.now()
                 arm.move_to_cell(cell)
                 assert arm.wait_until_arrived(5)
                 done = clock.now()
                 onset, arrival = log.of_type(MovementOnset)[-1], log.of_type(ArrivalEvent)[-1]
                 assert sent < onset.t < arrival.t <= done + 0.008
-                assert arrival.cell == cell
+                assert arrival.cell == cell and arm.state().cell == cell
         finally:
             arm.close()
     finally:
