@@ -1,10 +1,9 @@
 """``--faults`` in virtual time: the in-memory lab fails as the wire emulators do on the wall
-clock (the robot server frozen as a SIGSTOPped process, the EEG outlet taken away and
-published again, the cuffs' serial line or CAN node unplugged, datagrams lost), at exactly
-the scheduled session times (the rtde lab's CAN cuffs unplugged: tests/cli/test_rehearse.py);
-the session's fault
-policy pauses and recovers, the session finishes with every trial recorded, and a seed
-gives the same rehearsal, faults included."""
+clock (the robot server or the UR controller frozen as a SIGSTOPped process, the EEG outlet
+taken away and published again, the cuffs' serial line or CAN node unplugged, datagrams
+lost), at exactly the scheduled session times (the rtde lab's CAN cuffs unplugged:
+tests/cli/test_rehearse.py); the session's fault policy pauses and recovers, the session
+finishes with every trial recorded, and a seed gives the same rehearsal, faults included."""
 
 from __future__ import annotations
 
@@ -77,15 +76,44 @@ def test_every_fault_of_a_udp_lab_in_virtual_time_is_survived_and_a_seed_repeats
     assert again["links"] == summary["links"]
 
 
+def test_a_stalled_ur_controller_in_virtual_time_is_survived_and_a_seed_repeats_it(tmp_path):
+    """The rtde lab's own ur5+rtde:// driver against the simulated UR controller in memory,
+    frozen mid-training: the RTDE client hears nothing for its stall timeout (0.5 s of the
+    0.8 s), the session pauses, the client reconnects once the controller runs again and
+    sends its recipes again, the session resumes and finishes with every trial."""
+    summary, events, start = rehearse_faults("rtde", "robot-stall@4s:0.8s", tmp_path,
+                                             realtime=False, trials=TRIALS)
+    assert summary["devices"]["manipulator"] == "ur5+rtde://192.168.1.20"
+    [fired] = summary["rehearsal"]["faults"]
+    assert (fired["started_s"], fired["ended_s"]) == (4.0, 4.8)
+    stall = start + 4.0
+    assert lost_then_ok(events, "ur5-rtde", stall) == ("link_lost",
+                                                       "reconnected, recipes sent again (1)")
+    lost = next(e["t"] for e in events if e["type"] == "DeviceCondition"
+                and e["device"] == "ur5-rtde" and e["condition"] == "link_lost")
+    # noticed by the client within the stall: 0.5 s after the last package before it,
+    # which came at most one 125 Hz cycle before the stall
+    assert stall + 0.5 - 1 / 125 <= lost < stall + 0.8
+    paused_and_resumed_after(events, stall)
+    assert summary["links"]["ur5-rtde"]["rtde_reconnects"] == 1
+
+    again, again_events, _ = rehearse_faults("rtde", "robot-stall@4s:0.8s", tmp_path,
+                                             realtime=False, trials=TRIALS, name="again")
+    assert decisions(again_events) == decisions(events) and decisions(events)
+    assert again["final_learner"] == summary["final_learner"]
+    assert again["links"] == summary["links"]
+
+
 @pytest.mark.parametrize(("lab", "fault", "device", "lost"), [
     ("udp", "robot-stall@{}s:0.8s", "ur5-udp", "link_lost"),
+    ("rtde", "robot-stall@{}s:0.8s", "ur5-rtde", "link_lost"),
     ("rtde", "lsl-restart@{}s:1s", "lsl:", "stream_lost"),
 ])
 def test_a_fault_at_any_session_moment_is_survived(tmp_path, lab, fault, device, lost):
     """Five seeds, each with the fault at a random moment of its fifth of the ~32 s session
-    (training, calibration, testing): a robot stall of the udp lab, an EEG outlet restart of
-    the rtde lab (its real lsl:// and can:// drivers in memory); each time link or stream
-    lost, pause, restored, resume, done."""
+    (training, calibration, testing): a robot stall of the udp lab and of the rtde lab, an
+    EEG outlet restart of the rtde lab (its real ur5+rtde://, lsl:// and can:// drivers in
+    memory); each time link or stream lost, pause, restored, resume, done."""
     rng = np.random.default_rng(13)
     edges = np.linspace(0.5, 29.0, 6)
     for seed in range(1, 6):
