@@ -21,9 +21,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "errloop robot-server or the simulated UR controller, the cuff controller on a pty or "
         "a virtual CAN bus, the simulated camera. The result is a normal run folder; "
         "summary.json says which URL each driver drove and what its link went through. "
-        "Without --realtime the session runs in virtual time: the ur5+udp://, serial:// and "
-        "can:// drivers over an in-memory network to the robot server and the cuff firmware, "
-        "lsl://, ur5+rtde:// and cameras as their sim:// twins.",
+        "Without --realtime the session runs in virtual time: the lsl://, ur5+udp://, "
+        "ur5+rtde://, serial:// and can:// drivers over an in-memory network to the "
+        "simulated person's EEG outlet, the robot server or the simulated UR controller and "
+        "the cuff firmware; cameras as the sim:// camera.",
     )
     p.add_argument("config", type=Path, help="lab config (TOML), e.g. configs/lab-udp.toml")
     p.add_argument("--trials", type=int, metavar="N",
@@ -35,8 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--faults", metavar="SPEC", default="",
                    help="faults at session times (from the start of training), e.g. "
                    "robot-stall@120s:0.8s,lsl-restart@300s,cuffs-unplug@400s:2s,udp-loss:20%%; "
-                   "on either clock, except lsl-restart and a robot-stall on ur5+rtde://, "
-                   "which need --realtime")
+                   "on either clock")
     p.set_defaults(func=_rehearse)
 
 
