@@ -71,7 +71,7 @@ class MemoryIO(ControllerIO):
         self._stopping = True
         for listener in self._listeners.values():
             listener.close()  # ends the accepting tasks' waits
-        for stream in self._streams:
+        for stream in list(self._streams):
             stream.close()  # and the reading ones'
         for task in self._tasks:
             self.clock.join(task, timeout)
@@ -84,6 +84,7 @@ class MemoryIO(ControllerIO):
             except BaseException as exc:  # surfaced by the controller's check() / close()
                 ctrl.fail(exc)
 
+        self._tasks = [task for task in self._tasks if not task.done]  # connections gone
         self._tasks.append(self.clock.spawn(run, name))
 
     def _accept(self, ctrl: SimURController, listener: StreamListener, tag: str) -> None:
@@ -103,10 +104,10 @@ class MemoryIO(ControllerIO):
 
     def _read(self, ctrl: SimURController, stream: ByteStream,
               conn: ClientConn | DashboardConn) -> None:
-        script = isinstance(conn, ClientConn) and conn.kind != "rtde"
+        script = conn if isinstance(conn, ClientConn) and conn.kind != "rtde" else None
         try:
             while not self._stopping:
-                waiting = script and bool(conn.script)  # type: ignore[union-attr]
+                waiting = script is not None and bool(script.script)
                 try:
                     data = stream.read(65536, SCRIPT_QUIET_S / 2 if waiting else _IDLE_S)
                 except TransportError:  # closed by the client, or by the controller
@@ -118,7 +119,7 @@ class MemoryIO(ControllerIO):
                     ctrl.wait_out_stall()
                     if not ctrl.received(conn, data):
                         return
-                if script:
+                if script is not None:
                     ctrl.poll_scripts()
         finally:
             self._streams.remove(stream)
