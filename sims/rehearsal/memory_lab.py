@@ -139,10 +139,10 @@ def memory_controller(arm: DeviceURL, config: SessionConfig, clock: Clock,
 
     A CB-series controller (125 Hz), unless the URL asks the driver for a faster stream
     (``frequency`` above 125 Hz, which only an e-Series serves): the driver asks for the
-    controller's top rate, and each cycle is a package that wakes its receive task, so
-    125 Hz runs a virtual session in a quarter of the e-Series' work; it is the robot
-    server's tick rate, and the driver's heartbeat (50 Hz) and the program's watchdog hold
-    at either rate.
+    controller's top rate, and each cycle is a package that wakes its receive task, so at
+    125 Hz a virtual session takes about a third of the wall time it takes at 500 Hz. It is
+    a real controller's rate (CB3), the robot server's tick rate, and the driver's heartbeat
+    (50 Hz) and the program's watchdog hold at either rate.
     """
     host, port = arm.require_host(30004)
     fast = arm.param("frequency", float, 0.0) > SERIES_VERSIONS["cb"][1]
