@@ -168,6 +168,7 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
         self._thread: threading.Thread | None = None  # the control loop on the wall clock
         self._error: BaseException | None = None
         self._stalled_until = -math.inf
+        self._closing = self.clock.new_event()  # ends a stall's wait: closing wins
         self._last_pose = np.zeros(6)
         #: Ground truth of the last 20 s: ``actual_q`` + ``actual_TCP_pose`` per cycle,
         #: stamped with the ``timestamp`` the clients receive.
@@ -216,6 +217,7 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
     def close(self, timeout: float = 5.0) -> None:
         """Stop the loops, close every connection; re-raises a server loop's failure."""
         self._stop.set()
+        self._closing.set()
         self.io.close(timeout)
         if self._thread is not None:
             self._thread.join(timeout)
@@ -239,9 +241,11 @@ class SimURController(RTDESessions, ProgramHost, DashboardServer):
         self._stalled_until = self.clock.now() + seconds
 
     def wait_out_stall(self) -> None:
-        """Block the calling I/O task until a stall is over (no wait without one)."""
-        if self._stalled_until > self.clock.now():
-            self.clock.sleep_until(self._stalled_until)
+        """Block the calling I/O task until a stall is over or the controller closes (no
+        wait without one)."""
+        remaining = self._stalled_until - self.clock.now()
+        if remaining > 0:
+            self.clock.wait(self._closing, remaining)
 
     def __enter__(self) -> Self:
         return self.start()

@@ -96,6 +96,8 @@ class MemoryIO(ControllerIO):
             if stream is None:
                 continue
             ctrl.wait_out_stall()
+            if self._stopping:
+                return
             conn = ctrl.accepted(_StreamChannel(stream), stream.description, tag)
             if conn is not None:
                 self._streams.append(stream)
@@ -108,17 +110,17 @@ class MemoryIO(ControllerIO):
         try:
             while not self._stopping:
                 waiting = script is not None and bool(script.script)
+                gone = False
                 try:
                     data = stream.read(65536, SCRIPT_QUIET_S / 2 if waiting else _IDLE_S)
                 except TransportError:  # closed by the client, or by the controller
-                    if not self._stopping:
-                        ctrl.wait_out_stall()
-                        ctrl.received(conn, b"")
+                    data, gone = b"", True
+                ctrl.wait_out_stall()
+                if self._stopping:
                     return
-                if data:  # (b"": nothing within the timeout)
-                    ctrl.wait_out_stall()
-                    if not ctrl.received(conn, data):
-                        return
+                # (b"" from a stream still open: nothing within the timeout)
+                if (data or gone) and not ctrl.received(conn, data):
+                    return
                 if script is not None:
                     ctrl.poll_scripts()
         finally:

@@ -128,13 +128,15 @@ def test_a_fault_at_any_session_moment_is_survived(tmp_path, lab, fault, device,
         assert recorded_events(tmp_path / f"{lab}-{seed}")[-1]["type"]  # the file reads back
 
 
+@pytest.mark.parametrize("lab", ["udp", "rtde"])
 @pytest.mark.parametrize("abort_at", [6.0, 4.4])
-def test_a_session_that_ends_during_a_fault_ends_the_schedule_with_it(tmp_path, abort_at):
+def test_a_session_that_ends_during_a_fault_ends_the_schedule_with_it(tmp_path, abort_at,
+                                                                       lab):
     """Aborted 2 s into a 10 s stall (or 0.4 s: the link's loss not yet noticed, the move
     still waited for), with an unplug still to come at 400 s: the session ends as aborted,
-    the stall ends with it and the unplug never fires (either would fail the rehearsal's
-    close in place of the abort)."""
-    config = with_trials(load_config(quick_lab_config("udp", tmp_path)), TRIALS)
+    the stall ends with it (the robot server's or the UR controller's) and the unplug never
+    fires (either would fail the rehearsal's close in place of the abort)."""
+    config = with_trials(load_config(quick_lab_config(lab, tmp_path)), TRIALS)
 
     def abort_mid_stall(control: SessionControl) -> None:
         control.clock.call_at(abort_at, lambda: control.abort("operator"))
