@@ -225,18 +225,11 @@ class _MemoryInlet:
                    as_numpy: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
         want = max_samples if min_samples is None else min_samples
         deadline = self._clock.now() + max(0.0, timeout)
-        while True:
-            with self._lock:
-                self._check_lost()
-                if self._state.count >= want or (self._state.count and
-                                                 self._clock.now() >= deadline):
-                    return self._take(max_samples)
-                self._ready.clear()
-            remaining = deadline - self._clock.now()
-            if remaining <= 0:
-                with self._lock:
-                    return self._take(max_samples)
-            self._clock.wait(self._ready, remaining)
+        while (pulled := self._try_pull(want, max_samples, deadline)) is None:
+            self._clock.wait(self._ready, deadline - self._clock.now())
+        if isinstance(pulled, LostError):
+            raise pulled
+        return pulled
 
     def pull_chunk_then(self, timeout: float, max_samples: int, min_samples: int,
                         done: Callable[[Pulled], None]) -> Pulled | None:
@@ -247,26 +240,32 @@ class _MemoryInlet:
         wait_then = self._clock.wait_then  # type: ignore[attr-defined]
 
         def attempt() -> Pulled | None:
-            with self._lock:
-                if self._state.lost:
-                    return LostError("the stream has been lost.")
-                if self._state.count >= min_samples or (self._state.count and
-                                                        self._clock.now() >= deadline):
-                    return self._take(max_samples)
-                self._ready.clear()
-            remaining = deadline - self._clock.now()
-            if remaining <= 0:
-                with self._lock:
-                    return self._take(max_samples)
-            wait_then(self._ready, remaining, resume)
-            return None
+            pulled = self._try_pull(min_samples, max_samples, deadline)
+            if pulled is None:
+                wait_then(self._ready, deadline - self._clock.now(), resume)
+            return pulled
 
         def resume(_by_event: bool) -> None:
-            result = attempt()
-            if result is not None:
-                done(result)
+            pulled = attempt()
+            if pulled is not None:
+                done(pulled)
 
         return attempt()
+
+    def _try_pull(self, want: int, max_samples: int, deadline: float) -> Pulled | None:
+        """What a pull waiting until ``deadline`` for ``want`` samples returns now, or None
+        while it waits (for :attr:`_ready`, cleared here)."""
+        with self._lock:
+            if self._state.lost:
+                return LostError("the stream has been lost.")
+            if self._state.count >= want or (self._state.count and
+                                             self._clock.now() >= deadline):
+                return self._take(max_samples)
+            self._ready.clear()
+        if deadline - self._clock.now() <= 0:
+            with self._lock:
+                return self._take(max_samples)
+        return None
 
     def _take(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         state = self._state
