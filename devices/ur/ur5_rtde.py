@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Self
 
 import numpy as np
@@ -32,6 +33,7 @@ from errloop.devices.base import (
     SafetyState,
 )
 from errloop.devices.clock_sync import DeviceClockMap
+from errloop.devices.reliable import ClockLock
 from errloop.devices.transport import ByteStream, Network, RealNetwork, TransportError
 from errloop.devices.ur import ur5_program as prog
 from errloop.devices.ur.robot_backend import RobotBackend
@@ -137,7 +139,9 @@ class URProgramLink:
         #: the program has heard this connection's heartbeat for a whole cycle and is not
         #: watchdog-stopped: a command sent now is not refused for a stale watchdog trip
         self.heard = False
-        self._cmd_lock = threading.Lock()
+        # one command at a time; waiting for it is a clock wait, so in virtual time the
+        # holder (waiting for its acknowledgement) runs meanwhile
+        self._cmd_lock = ClockLock(self.clock)
         self.client = RTDEClient(
             host,
             port,
@@ -223,7 +227,7 @@ class URProgramLink:
         program took the command raises :class:`CommandLinkLost` at once (the link's
         ``link_lost`` condition is published first).
         """
-        with self._cmd_lock:
+        with self._command_slot():
             self._seq = max(self._seq, int(self.state()[prog.OUT_ACK])) + 1
             seq = self._seq
             losses = self._losses
@@ -279,8 +283,18 @@ class URProgramLink:
         if state["runtime_state"] == RUNTIME_PAUSED:
             self._resume()
 
+    @contextmanager
+    def _command_slot(self) -> Iterator[None]:
+        wait = 2 * self.timeout + 1.0  # the holder's wait for its acknowledgement, and more
+        if not self._cmd_lock.acquire(wait):
+            raise DeviceError(f"{self.host}: another command held the link for {wait:g} s")
+        try:
+            yield
+        finally:
+            self._cmd_lock.release()
+
     def _resume(self) -> None:
-        with self._cmd_lock:
+        with self._command_slot():
             self._seq = max(self._seq, int(self.state()[prog.OUT_ACK])) + 1
             seq = self._seq
             values: dict[str, Any] = {prog.CMD_SEQ: seq, prog.CMD_KIND: prog.Command.STOP}

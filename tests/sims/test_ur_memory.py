@@ -4,6 +4,8 @@ there, its cycles are the clock's, and a stall freezes it as a stopped process."
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from errloop.core.runtime.clock import VirtualClock
@@ -88,3 +90,38 @@ def test_a_stall_freezes_cycles_and_replies_and_time_resumes_on_the_clock():
         return {round(t - stamp, 6) for t, stamp in arrivals if start <= t < end}
 
     assert offsets(0.0, stalled_at) == offsets(stalled_at + 0.41, answered + 1.0) == {0.0003}
+
+
+def test_a_stop_from_another_participant_while_a_command_waits_for_its_ack_waits_its_turn():
+    """The session's fault handler stops the arm while the session's own move is still
+    waiting for the program to take it: the STOP waits (a clock wait, so in virtual time
+    the move's wait runs on and ends) and then goes out; neither hangs nor fails."""
+    clock, net, ctrl = _lab()
+    took: list[tuple[str, int, float]] = []
+
+    def session() -> None:
+        with clock.participant():
+            ctrl.start()
+            link = URProgramLink("192.168.1.20", clock=clock, network=net)
+            link.open()
+            home = [float(v) for v in link.state()["actual_q"]]
+            handlers = []
+
+            def fault_handler() -> None:
+                took.append(("stop", link.command(2), clock.now()))
+
+            def on_seq(seq: int) -> None:  # the move is about to go out: the fault comes now
+                handlers.append(clock.spawn(fault_handler, "faults"))
+
+            took.append(("move", link.command(1, home, 1.0, on_seq=on_seq), clock.now()))
+            clock.join(handlers[0], 5.0)
+            link.close()
+            ctrl.close()
+
+    runner = threading.Thread(target=session, daemon=True)
+    runner.start()
+    runner.join(30.0)  # real seconds: a participant blocked outside the clock stops time
+    assert not runner.is_alive(), "the two commands hung (the STOP blocked the clock)"
+    (first, move_seq, move_t), (second, stop_seq, stop_t) = took
+    assert (first, second) == ("move", "stop") and stop_seq == move_seq + 1
+    assert move_t <= stop_t < move_t + 0.1
