@@ -39,8 +39,7 @@ from errloop.core.runtime.errors import MontageMismatchError
 from errloop.core.runtime.events import Condition, DeviceCondition
 from errloop.devices.amplifiers.sample_queue import SampleQueue, stream_params
 from errloop.devices.base import Amplifier, DeviceContext, DeviceError, SampleChunk, StreamState
-from errloop.devices.lsl.memory_streams import Pulled
-from errloop.devices.lsl.sample_streams import SampleInlet
+from errloop.devices.lsl.sample_streams import Pulled, SampleInlet
 from errloop.devices.url import DeviceURL
 
 __all__ = ["ClockOffset", "LSLAmplifier"]

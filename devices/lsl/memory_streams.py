@@ -44,12 +44,9 @@ from pylsl.util import LostError
 from pylsl.util import TimeoutError as LSLTimeoutError
 
 from errloop.core.runtime.clock import Clock, ClockEvent
-from errloop.devices.lsl.sample_streams import SampleStreams
+from errloop.devices.lsl.sample_streams import Pulled, SampleStreams
 
-__all__ = ["MemorySampleStreams", "Pulled", "parse_predicate"]
-
-#: What a pull ends with: the chunk (samples, timestamps), or the ``LostError`` it raised.
-Pulled = tuple[np.ndarray, np.ndarray] | LostError
+__all__ = ["MemorySampleStreams", "parse_predicate"]
 
 #: liblsl's clock-offset probing (api_config defaults): the first estimate needs them all.
 TIME_PROBE_COUNT, TIME_PROBE_INTERVAL_S = 8, 0.064

@@ -24,8 +24,12 @@ from typing import Protocol
 
 import numpy as np
 import pylsl
+from pylsl.util import LostError
 
-__all__ = ["PylslStreams", "SampleInlet", "SampleOutlet", "SampleStreams"]
+__all__ = ["PylslStreams", "Pulled", "SampleInlet", "SampleOutlet", "SampleStreams"]
+
+#: What a pull ends with: the chunk (samples, timestamps), or the ``LostError`` it raised.
+Pulled = tuple[np.ndarray, np.ndarray] | LostError
 
 
 class SampleInlet(Protocol):
@@ -42,6 +46,7 @@ class SampleInlet(Protocol):
     def time_correction(self, timeout: float) -> float: ...
 
     def close_stream(self) -> None: ...
+
 
 
 class SampleOutlet(Protocol):

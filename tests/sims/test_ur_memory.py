@@ -1,6 +1,7 @@
 """The simulated UR controller served on an in-memory network at a lab's address, in virtual
 time (as the virtual rehearsal serves it): the real RTDE client and dashboard calls reach it
-there, its cycles are the clock's, and a stall freezes it as a stopped process."""
+there, its cycles are the clock's, and a stall freezes it as a stopped process. The lab's
+address (192.168.1.20) exists only on the in-memory network: no socket is opened."""
 
 from __future__ import annotations
 
