@@ -172,9 +172,13 @@ def test_ur_rtde_control_interface_drives_the_simulated_arm():
     assert not protective["control"]  # the stop paused the control script
 
 
-def _send(host: str, port: int, text: str) -> None:
+def _send_until(host: str, port: int, text: str, taken) -> None:
+    """Send program text and keep the connection until ``taken()``: a client that closes
+    with the controller's state stream unread resets the connection (RST), and the kernel
+    then drops what the controller had not read yet."""
     with socket.create_connection((host, port), timeout=5) as sock:
         sock.sendall(text.encode())
+        taken()
 
 
 def test_a_program_sent_to_the_secondary_interface_replaces_the_running_one():
@@ -185,11 +189,12 @@ def test_a_program_sent_to_the_secondary_interface_replaces_the_running_one():
             while not condition() and sim.clock.now() < deadline:
                 sim.clock.sleep(0.01)
 
-        _send(sim.host, sim.script_ports["secondary"], prog.script_text())
-        wait_until(lambda: sim.program_running)
+        _send_until(sim.host, sim.script_ports["secondary"], prog.script_text(),
+                    lambda: wait_until(lambda: sim.program_running))
         assert sim.program is not None and sim.program.name == "errloop_rtde"
-        _send(sim.host, sim.script_ports["primary"], "def broken():\n  x = 1\n  y = foo(x)\nend\n")
-        wait_until(lambda: sim.program.name == "broken")
+        _send_until(sim.host, sim.script_ports["primary"],
+                    "def broken():\n  x = 1\n  y = foo(x)\nend\n",
+                    lambda: wait_until(lambda: sim.program.name == "broken"))
         assert sim.program.name == "broken"
         wait_until(lambda: not sim.program_running)
         error = sim.program.error
