@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import random
+import threading
 
 import numpy as np
 import pytest
 from errloop_boardamp.amplifier import BoardAmplifier
-from errloop_boardamp.emulator import DEFAULT_INFO
+from errloop_boardamp.emulator import BURST, DEFAULT_INFO, BoardEmulator
 from errloop_boardamp.framing import (
     DATA,
     INFO,
@@ -94,3 +95,21 @@ def test_bad_urls_and_the_virtual_clock_are_refused(tmp_path):
                             DeviceContext(VirtualClock(), EventBus()))
     with pytest.raises(DeviceError, match="real-time"):
         virtual.open(1.0)
+
+
+def test_the_board_survives_its_cable_pulled_at_any_moment(tmp_path):
+    """Unplugging closes the pty the board's thread is about to wait on or read, and a new
+    pty may get the old one's number."""
+    board, rng, pause = BoardEmulator(tmp_path).start(), random.Random(3), threading.Event()
+    try:
+        for _ in range(300):
+            pause.wait(rng.uniform(0, BURST / DEFAULT_INFO.rate))  # any moment of its loop
+            board.unplug()
+            board.plug_in()
+            assert board.error is None, board.error
+        amp = create_device("amplifier", f"boardamp://{board.port}",
+                            DeviceContext(WallClock(), EventBus()))
+        with amp:
+            assert amp.read(1.0) is not None
+    finally:
+        board.close()

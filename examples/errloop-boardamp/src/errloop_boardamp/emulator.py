@@ -46,6 +46,7 @@ class BoardEmulator:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._fds: tuple[int, int] | None = None
+        self._plugs = 0  # counts unplugs and plug-ins: a reused fd number is another pty
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
 
@@ -77,12 +78,14 @@ class BoardEmulator:
                 for fd in self._fds:
                     os.close(fd)
             self._fds, self._streaming = None, False
+            self._plugs += 1
 
     def plug_in(self) -> None:
         with self._lock:
             master, slave = os.openpty()
             tty.setraw(slave)
             self._fds = (master, slave)  # holding the slave keeps the master readable
+            self._plugs += 1
             tmp = f"{self.port}.tmp"
             if os.path.lexists(tmp):
                 os.unlink(tmp)
@@ -95,14 +98,20 @@ class BoardEmulator:
         try:
             while not self._stop.is_set():
                 with self._lock:
-                    master = self._fds[0] if self._fds else None
+                    master, plugs = (self._fds[0] if self._fds else None), self._plugs
                 if master is None:
                     self._stop.wait(0.01)
                     continue
                 wait = max(0.0, due - time.monotonic())
-                readable, _, _ = select.select([master], [], [], wait)
+                try:
+                    readable, _, _ = select.select([master], [], [], wait)
+                except OSError:
+                    with self._lock:
+                        if self._plugs == plugs:
+                            raise
+                    continue  # unplugged between the look at the pty and the select
                 with self._lock:
-                    if self._fds is None or self._fds[0] != master:
+                    if self._plugs != plugs:
                         continue  # unplugged meanwhile
                     if readable:
                         for kind, _ in decoder.feed(os.read(master, 4096)):
