@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from errloop.core.runtime.errors import ErrloopError
+from errloop.core.runtime.thread_state import cpu_time, where
 
 __all__ = [
     "Clock",
@@ -37,7 +38,13 @@ __all__ = [
 
 
 class DeadlockError(ErrloopError, RuntimeError):
-    """Every participant of a virtual clock waits for an event that nobody can set."""
+    """Every participant of a virtual clock waits for an event that nobody can set, or the
+    one holding the baton is blocked outside the clock."""
+
+
+#: Real seconds the baton's holder may stay blocked outside a virtual clock before the
+#: clock gives up (see :class:`VirtualClock`).
+STALL_S = 30.0
 
 
 class TaskFailed(ErrloopError, RuntimeError):
@@ -279,6 +286,7 @@ class _Participant:
     aborted: BaseException | None = field(default=None, repr=False)
     #: a participant without a thread (:meth:`VirtualClock.wait_then`): run when woken
     callback: Callable[[bool], None] | None = field(default=None, repr=False)
+    thread: int | None = None  # ident of its thread, once it runs
 
 
 class VirtualClock(Clock):
@@ -293,12 +301,24 @@ class VirtualClock(Clock):
     only the thread that receives it (each participant waits on a condition of its own):
     a participant whose own deadline comes first keeps running without a thread switch,
     and the others sleep through it.
+
+    A participant that blocks outside the clock while it holds the baton (an OS lock held
+    by a participant that waits on the clock, a queue, a socket) stops time for good. The
+    waiting participants watch for that: when the holder has spent no CPU time and handed
+    nothing over for ``stall_s`` real seconds, every waiting participant gets a
+    :class:`DeadlockError` that names the holder and where it is blocked, so a session ends
+    with that error instead of hanging (POSIX thread CPU clocks; ``stall_s=None`` turns the
+    watch off). A holder that computes, however long, is never taken for blocked.
     """
 
     realtime = False
 
-    def __init__(self, start: float = 0.0) -> None:
+    def __init__(self, start: float = 0.0, stall_s: float | None = STALL_S) -> None:
         self._now = float(start)
+        self._stall_s = stall_s
+        self._handovers = 0
+        #: (holder's order, hand-overs, its CPU time) when first seen so, and when
+        self._blocked: tuple[tuple[int, int, float], float] | None = None
         self._lock = threading.RLock()  # re-entrant: timer callbacks set events
         self._participants: dict[int, _Participant] = {}  # by thread ident
         self._pending: dict[str, _Participant] = {}  # spawned, thread not yet started
@@ -371,7 +391,8 @@ class VirtualClock(Clock):
         def run() -> None:
             with self._lock:
                 p = self._pending.pop(key)
-                self._participants[threading.get_ident()] = p
+                p.thread = threading.get_ident()
+                self._participants[p.thread] = p
             try:
                 with self._lock:
                     if self._active is None:
@@ -393,6 +414,7 @@ class VirtualClock(Clock):
             if ident in self._participants:
                 raise RuntimeError("this thread is already a participant of the clock")
             p = self._new_participant(name)
+            p.thread = ident
             self._participants[ident] = p
             self._enqueue_runnable(p)
             if self._active is None:
@@ -444,7 +466,10 @@ class VirtualClock(Clock):
     def _await_baton(self, me: _Participant) -> None:
         try:
             while self._active is not me and me.aborted is None:
-                me.wake.wait()
+                if self._stall_s is None:
+                    me.wake.wait()
+                elif not me.wake.wait(min(1.0, self._stall_s / 4)):
+                    self._watch_holder()
         except BaseException:  # Ctrl-C while waiting: take the baton back, then raise
             self._reclaim_baton(me)
             raise
@@ -541,7 +566,28 @@ class VirtualClock(Clock):
     def _hand_to(self, p: _Participant) -> None:
         p.waiting, p.deadline, p.event = False, None, None
         self._active = p
+        self._handovers += 1
         p.wake.notify()
+
+    def _watch_holder(self) -> None:
+        """One look of the stall watch (a waiting participant's, lock held): has the baton's
+        holder spent no CPU time, with no hand-over, since it was first seen so?"""
+        holder = self._active
+        spent = None if holder is None or holder.thread is None else cpu_time(holder.thread)
+        if holder is None or spent is None:
+            self._blocked = None
+            return
+        seen = (holder.order, self._handovers, spent)
+        now = time.monotonic()
+        if self._blocked is None or self._blocked[0] != seen:
+            self._blocked = (seen, now)
+            return
+        if now - self._blocked[1] >= self._stall_s:
+            self._abort_all(DeadlockError(
+                f"virtual clock stalled: {holder.name!r} holds the baton but has been blocked "
+                f"outside the clock for {now - self._blocked[1]:.0f} s, at "
+                f"{where(holder.thread)}; in virtual time, wait with the clock's events and "
+                f"locks, never an OS lock, queue or socket that a clock participant holds"))
 
     def _abort_all(self, error: BaseException) -> None:
         for p in self._all():

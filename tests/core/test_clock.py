@@ -13,6 +13,7 @@ from errloop.core.runtime.clock import (
     WallClock,
     spawn_periodic,
 )
+from errloop.core.runtime.thread_state import cpu_time
 
 
 def test_virtual_time_advances_only_when_waiting_and_fast():
@@ -87,6 +88,43 @@ def test_long_timeouts_jump_and_deadlock_is_reported_not_hung():
     t.join(5.0)
     assert not t.is_alive()
     assert errors and "lonely" in str(errors[0])
+
+
+@pytest.mark.skipif(cpu_time(threading.get_ident()) is None,
+                    reason="no thread CPU clocks on this platform")
+def test_a_participant_blocked_outside_the_clock_is_reported_not_hung():
+    """The main participant holds an OS lock while it sleeps on the clock; the task that
+    gets the baton blocks on that lock, so time can never move again. The waiting main
+    participant's watch reports the task, and where it is stuck, instead of hanging."""
+    clock, os_lock, took = VirtualClock(stall_s=0.3), threading.Lock(), threading.Event()
+
+    def takes_the_os_lock() -> None:
+        with os_lock:  # blocks in the kernel while holding the baton
+            took.set()
+
+    with clock.participant():
+        with os_lock:
+            task = clock.spawn(takes_the_os_lock, "grabber")
+            with pytest.raises(DeadlockError, match=r"'grabber' holds the baton") as caught:
+                clock.sleep(1.0)
+        assert "test_clock.py" in str(caught.value) and "takes_the_os_lock" in str(caught.value)
+        assert took.wait(5.0)  # the lock released, the task got on
+        task.join(5.0)
+
+
+def test_a_participant_that_computes_long_is_not_taken_for_blocked():
+    clock = VirtualClock(stall_s=0.2)
+
+    def computes() -> int:  # holds the baton, computing, for three times stall_s
+        end, n = time.perf_counter() + 0.6, 0
+        while time.perf_counter() < end:
+            n += 1
+        return n
+
+    with clock.participant():
+        task = clock.spawn(computes, "computes")
+        clock.sleep(1.0)
+        assert clock.join(task, timeout=1.0) > 0
 
 
 def test_task_failure_surfaces():
