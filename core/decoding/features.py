@@ -69,8 +69,9 @@ def time_features(windows: np.ndarray, time_step: int = 4) -> np.ndarray:
 @functools.lru_cache(maxsize=32)
 def _band_plan(
     n: int, sampling_rate: float, band_width_hz: float, fmin: float, fmax: float
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """Taper, FFT length and the (frequency bin -> band mean) matrix for one window shape."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """For one window length: the tapered DFT basis of the frequency bins inside the bands
+    (cosines, then negated sines; (n, 2 * bins)) and the (bin -> band mean) matrix."""
     n_fft = 1 << math.ceil(math.log2(max(n, 2.0 * sampling_rate / band_width_hz)))
     freqs = np.fft.rfftfreq(n_fft, 1.0 / sampling_rate)
     bands = band_edges(band_width_hz, fmin, fmax)
@@ -80,7 +81,10 @@ def _band_plan(
         if not sel.any():
             raise ValueError(f"band {lo}-{hi} Hz is above Nyquist ({sampling_rate / 2} Hz)")
         averaging[sel, i] = 1.0 / sel.sum()
-    return np.blackman(n), n_fft, averaging
+    used = np.flatnonzero(averaging.any(axis=1))
+    angle = 2.0 * np.pi * np.outer(np.arange(n), used) / n_fft
+    basis = np.concatenate([np.cos(angle), -np.sin(angle)], axis=1) * np.blackman(n)[:, None]
+    return basis, averaging[used]
 
 
 def band_power_features(
@@ -92,14 +96,18 @@ def band_power_features(
 ) -> np.ndarray:
     """Mean power of the Blackman-windowed spectrum in each band, per channel.
 
-    The FFT is zero-padded to a power of two giving at least two bins per band, so narrow
-    bands (1 Hz) are never empty.
+    The spectrum is that of the window zero-padded to a power of two giving at least two
+    bins per band, so narrow bands (1 Hz) are never empty. Only the bins inside the bands
+    are computed, as a DFT by one matrix product: the zero-padded FFT's values to rounding
+    (~1e-14), several times faster for these few bins (the online decoder computes them for
+    every window it tracks).
     """
-    taper, n_fft, averaging = _band_plan(
+    basis, averaging = _band_plan(
         windows.shape[-1], float(sampling_rate), float(band_width_hz), float(fmin), float(fmax)
     )
-    spectrum = np.fft.rfft(windows * taper, n=n_fft, axis=-1)
-    power = spectrum.real**2 + spectrum.imag**2
+    parts = windows @ basis
+    half = basis.shape[1] // 2
+    power = parts[..., :half] ** 2 + parts[..., half:] ** 2
     return (power @ averaging).reshape(len(windows), -1)
 
 

@@ -37,6 +37,19 @@ def test_band_power_finds_the_right_band():
     assert np.argmax(power[0]) == 2  # the 6-8 Hz band
 
 
+@pytest.mark.parametrize(("n", "band_width"), [(204, 2.0), (180, 1.0), (236, 2.0), (300, 0.5)])
+def test_band_power_is_the_zero_padded_fft_of_the_tapered_window(n, band_width):
+    """The bins inside the bands, computed by matrix product, are the FFT's (the definition:
+    Blackman taper, zero padding to a power of two with at least two bins per band)."""
+    windows = np.random.default_rng(n).normal(size=(3, 2, n))
+    n_fft = 1 << int(np.ceil(np.log2(max(n, 2 * FS / band_width))))
+    freqs = np.fft.rfftfreq(n_fft, 1 / FS)
+    power = np.abs(np.fft.rfft(windows * np.blackman(n), n=n_fft)) ** 2
+    expected = np.stack([power[..., (freqs >= lo) & (freqs < lo + band_width)].mean(-1)
+                         for lo in np.arange(2.0, 10.0, band_width)], axis=-1).reshape(3, -1)
+    assert np.allclose(band_power_features(windows, FS, band_width), expected, rtol=1e-11)
+
+
 def test_window_selector_cuts_half_open_windows_and_complains_when_short():
     epochs = np.arange(461.0)[None, None, :]
     out = WindowSelector(FS, delay=0.1).transform(epochs)
