@@ -41,18 +41,19 @@ def _session(n_trials: int, subject: str, seed: int):
     return data, np.arange(n) / FS, onsets / FS, labels
 
 
-def _online_latencies(model, data, stamps, onsets, labels=None,
-                      mode: str = "none") -> tuple[np.ndarray, np.ndarray]:
+def _online_latencies(model, data, stamps, onsets, labels=None, mode: str = "none",
+                      offsets: tuple[int, ...] = (0,)) -> tuple[np.ndarray, np.ndarray]:
     """Wall and CPU time of each feed() call that completed a window (one per move).
 
     Onsets are registered when the stream reaches them, as the protocol's events would be.
     With an adaptation ``mode`` each decision is followed by the decoder's update on that
-    move (its label, as in route learning; none for "unsupervised"), timed with it.
+    move (its label, as in route learning; none for "unsupervised"), timed with it;
+    ``offsets``: the window offsets it tracks (latency tracking).
     """
     adaptation = None
     if mode != "none":
         model = copy.deepcopy(model)
-        adaptation = FeatureAdaptation(model.decoder, mode)
+        adaptation = FeatureAdaptation(model.decoder, mode, offsets=offsets)
     decoder = OnlineDecoder(model, EventBus(), VirtualClock(), PAPER_MONTAGE, FS,
                             adaptation=adaptation)
     labelled = mode == "supervised"

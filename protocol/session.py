@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from errloop.core.decoding.adaptation import FeatureAdaptation
+from errloop.core.decoding.adaptation import FeatureAdaptation, tracked_offsets
 from errloop.core.decoding.calibration import CalibrationResult
 from errloop.core.decoding.model import ErrPModel
 from errloop.core.decoding.model_io import load_model
@@ -122,7 +122,8 @@ def _run_testing(s: RunState, model: ErrPModel, snap: dict[str, Any] | None) -> 
     amp = s.devices.amplifier
     d = s.config.decoding
     adaptation = (None if d.adaptation == "none" else
-                  FeatureAdaptation(model.decoder, d.adaptation, d.forgetting, d.aggressiveness))
+                  FeatureAdaptation(model.decoder, d.adaptation, d.forgetting, d.aggressiveness,
+                                    tracked_offsets(model, d.adaptation, d.latency_tracking_s)))
     decoder = OnlineDecoder(model, s.bus, s.clock, amp.channel_names, amp.sampling_rate,
                             adaptation=adaptation,
                             dtype=np.float32)  # the windows as the calibration epochs were

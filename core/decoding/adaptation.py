@@ -19,6 +19,15 @@ its decision was made, so a move is never decided by a decoder that has seen its
   features' drift, mean and variance as exponentially weighted averages with the forgetting
   factor λ (memory ≈ 1 / (1 − λ) windows), so the fixed weights see re-centred features.
 
+**Latency tracking** (``offsets``, with the supervised update): the ErrP comes later and keeps
+drifting once the task changes (a 2-D judgement takes longer), and weights fitted to the
+calibration's latency miss it. The adaptation keeps one copy of the weights per window offset
+(``offsets``: samples after the calibrated delay, e.g. 0, 8, ..., 32 at 256 Hz for 0-125 ms),
+trains every copy on its own window of each labelled move, and decides with the copy whose
+running class-balanced hinge loss (forgetting ``LOSS_FORGETTING``, measured on each window
+before its update, so prequential) is lowest: the paper's choice of the delay by cross-
+validation, made again online. The decision waits for the latest offset's window.
+
 For the xDAWN decoder (:class:`~errloop.core.decoding.decoders.XdawnTangentDecoder`) the same two
 updates act in its own geometry: the supervised step on the logistic weights over the tangent
 vectors, and Riemannian re-centring — the tangent space's reference moves along the
@@ -43,21 +52,34 @@ exactly the uninterrupted session's decoder.
 from __future__ import annotations
 
 import base64
-from collections.abc import Iterable
+import math
+import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from errloop.core.decoding.decoders import ErrPDecoder, FeatureDecoder, XdawnTangentDecoder
+from errloop.core.decoding.model import ErrPModel
 
-__all__ = ["ADAPTATIONS", "AdaptationStep", "FeatureAdaptation", "decode_input", "encode_input"]
+__all__ = ["ADAPTATIONS", "AdaptationStep", "FeatureAdaptation", "decode_input", "encode_input",
+           "tracked_offsets"]
 
 #: Values of ``[decoding] adaptation``; "none" is the paper (the decoder stays frozen).
 ADAPTATIONS = ("none", "supervised", "unsupervised", "both")
+_LABELLED = ("supervised", "both")  # the modes that learn from route-learning labels
+#: The largest update input a recording may hold (bytes once inflated): a few windows' worth.
+_MAX_INPUT_BYTES = 16 << 20
 
 _STATE_ARRAYS = ("mean_", "scale_", "coef_", "intercept_")
 _RIEMANN_ARRAYS = ("reference_", "coef_", "intercept_")
+#: Forgetting factor of the running losses that choose the window offset (memory ~ 100
+#: labelled moves: long enough not to follow every lapse, short enough to follow the drift).
+LOSS_FORGETTING = 0.99
+_OWN_ARRAYS = ("var_", "coefs_", "intercepts_", "losses_")
+#: Offset step (samples) for a decoder without a time step of its own (xDAWN): the paper's.
+DEFAULT_TIME_STEP = 4
 
 
 @dataclass(frozen=True)
@@ -74,7 +96,7 @@ class FeatureAdaptation:
     """Online supervised / unsupervised updates of a fitted paper decoder, in place."""
 
     def __init__(self, decoder: ErrPDecoder, mode: str, forgetting: float = 0.98,
-                 aggressiveness: float = 1.0) -> None:
+                 aggressiveness: float = 1.0, offsets: Sequence[int] = (0,)) -> None:
         if mode not in ADAPTATIONS or mode == "none":
             raise ValueError(f"adaptation {mode!r}: expected one of {', '.join(ADAPTATIONS[1:])}")
         if not isinstance(decoder, FeatureDecoder | XdawnTangentDecoder):
@@ -83,51 +105,84 @@ class FeatureAdaptation:
         self._riemann = isinstance(decoder, XdawnTangentDecoder)
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"forgetting factor {forgetting}: expected 0 < λ < 1")
+        offsets = tuple(int(o) for o in offsets)
+        if not offsets or offsets[0] != 0 or list(offsets) != sorted(set(offsets)):
+            raise ValueError(f"window offsets {offsets}: expected increasing samples from 0")
+        if len(offsets) > 1 and mode not in _LABELLED:
+            raise ValueError(f"latency tracking needs labels; adaptation {mode!r} has none")
         self.decoder = decoder
         self.mode = mode
+        self.offsets = offsets
+        #: one copy of the weights per offset; the decoder's own are the chosen copy's
+        self.coefs_ = np.repeat(np.asarray(decoder.coef_, dtype=float)[None], len(offsets), 0)
+        self.intercepts_ = np.full(len(offsets), float(decoder.intercept_[0]))
+        self.losses_ = np.zeros(len(offsets))
+        self.chosen = 0
         self.forgetting = float(forgetting)
         self.aggressiveness = float(aggressiveness)
         self.var_ = np.zeros(0) if self._riemann else decoder.scale_**2
         self.error_prior = 0.5
         self.updates = 0
         #: inputs of the updates made since the last compact state (see compact_state)
-        self._journal: list[dict[str, Any]] = []
+        self._journal: list[tuple[np.ndarray, bool | None]] = []
+
+    @property
+    def offset(self) -> int:
+        """The window offset (samples after the calibrated delay) decisions use now."""
+        return self.offsets[self.chosen]
 
     def applies(self, labelled: bool) -> bool:
         """Whether a window with (route learning) or without (target learning) a label is
         used by this mode."""
         if labelled:
-            return self.mode in ("supervised", "both")
+            return self.mode in _LABELLED
         return self.mode in ("unsupervised", "both")
 
     def update(self, features: np.ndarray, label: bool | None) -> AdaptationStep | None:
-        """Learn from one decided window's prepared features (label None: unlabelled);
-        None when this mode does not use such a window."""
+        """Learn from one decided move's prepared features, one row per offset (a single
+        offset's may come without that axis; label None: unlabelled); None when this mode
+        does not use such a window."""
         if not self.applies(label is not None):
             return None
         x = np.asarray(features, dtype=float)
-        x = x if self._riemann else x.ravel()
+        x = x if x.ndim == (3 if self._riemann else 2) else x[None]  # one row per offset
+        if len(x) != len(self.offsets):
+            raise ValueError(f"features of {len(x)} window(s), expected one per offset "
+                             f"({len(self.offsets)})")
         step = (self._supervised(x, bool(label)) if label is not None
-                else self._unsupervised(x))
+                else self._unsupervised(x[self.chosen]))
         self.updates += 1
-        self._journal.append(encode_input(x, None if label is None else bool(label)))
+        self._journal.append((x.copy(), None if label is None else bool(label)))  # encoded later
         return step
 
     def _supervised(self, x: np.ndarray, is_error: bool) -> AdaptationStep:
+        """One PA step of every offset's weights on its own window; then the offset with the
+        lowest running balanced loss decides."""
         d, lam = self.decoder, self.forgetting
         self.error_prior = lam * self.error_prior + (1.0 - lam) * float(is_error)
         prior = self.error_prior if is_error else 1.0 - self.error_prior
         y = 1.0 if is_error else -1.0
-        z = self._vector(x)
-        loss = max(0.0, 1.0 - y * (float(z @ d.coef_) + float(d.intercept_[0])))
-        if loss > 0.0:  # the margin on this window moves by tau (|z|^2 + 1): at most C / 2prior
-            tau = min(self.aggressiveness * 0.5 / max(prior, 1e-3), loss) / (z @ z + 1.0)
-            d.coef_ = d.coef_ + tau * y * z
-            d.intercept_ = d.intercept_ + tau * y
+        z = (np.stack([self._vector(row) for row in x]) if self._riemann
+             else self._vector(x))  # elementwise: all offsets at once
+        losses = np.maximum(0.0, 1.0 - y * (np.einsum("kd,kd->k", z, self.coefs_)
+                                            + self.intercepts_))
+        # the margin on each window moves by tau (|z|^2 + 1): at most C / 2prior
+        bound = self.aggressiveness * 0.5 / max(prior, 1e-3)
+        tau = np.minimum(bound, losses) / (np.einsum("kd,kd->k", z, z) + 1.0)
+        self.coefs_ = self.coefs_ + (tau * y)[:, None] * z
+        self.intercepts_ = self.intercepts_ + tau * y
+        loss = float(losses[self.chosen])
+        if len(self.offsets) > 1:
+            self.losses_ = (LOSS_FORGETTING * self.losses_
+                            + (1.0 - LOSS_FORGETTING) * losses * 0.5 / max(prior, 1e-3))
+            self.chosen = int(np.argmin(self.losses_))
+        d.coef_ = self.coefs_[self.chosen].copy()
+        d.intercept_ = np.array([self.intercepts_[self.chosen]])
         return AdaptationStep("supervised", is_error, loss)
 
     def _vector(self, x: np.ndarray) -> np.ndarray:
-        """What the linear weights act on: standardised features, or the tangent vector."""
+        """What the linear weights act on: standardised features (of one window or a row
+        per window), or one window's tangent vector."""
         d = self.decoder
         if self._riemann:
             return d.tangent_features(x[None])[0]
@@ -158,8 +213,10 @@ class FeatureAdaptation:
     def state_dict(self) -> dict[str, Any]:
         """The decoder's current arrays and the running statistics, JSON-able (exact floats)."""
         d = self.decoder
-        arrays = {k: getattr(d, k) for k in self._names()} | {"var_": self.var_}
+        arrays = {k: getattr(d, k) for k in self._names()} | {
+            k: getattr(self, k) for k in _OWN_ARRAYS}
         return {"mode": self.mode, "error_prior": self.error_prior, "updates": self.updates,
+                "offsets": list(self.offsets), "chosen": self.chosen,
                 "arrays": {k: np.asarray(v, dtype=float).tolist() for k, v in arrays.items()}}
 
     def compact_state(self) -> dict[str, Any]:
@@ -168,7 +225,7 @@ class FeatureAdaptation:
         every compact state's inputs replayed in order is this adaptation."""
         journal, self._journal = self._journal, []
         return {"mode": self.mode, "error_prior": self.error_prior, "updates": self.updates,
-                "inputs": journal}
+                "inputs": [encode_input(x, label) for x, label in journal]}
 
     def replay(self, states: Iterable[dict[str, Any]]) -> None:
         """Continue a fresh adaptation (of the calibrated decoder) through recorded compact
@@ -196,24 +253,56 @@ class FeatureAdaptation:
         if state.get("mode") != self.mode:
             raise ValueError(f"decoder state is for adaptation {state.get('mode')!r}, "
                              f"not {self.mode!r}")
+        if tuple(state.get("offsets", (0,))) != self.offsets:
+            raise ValueError(f"decoder state tracks window offsets {state.get('offsets')}, "
+                             f"not {list(self.offsets)}")
         arrays = {k: np.asarray(v, dtype=float) for k, v in state["arrays"].items()}
-        for k in self._names():
-            if arrays[k].shape != np.shape(getattr(self.decoder, k)):
-                raise ValueError(f"decoder state {k} has shape {arrays[k].shape}, expected "
-                                 f"{np.shape(getattr(self.decoder, k))}")
-            setattr(self.decoder, k, arrays[k])
-        self.var_ = arrays["var_"]
+        for owner, names in ((self.decoder, self._names()), (self, _OWN_ARRAYS)):
+            for k in names:
+                if k not in arrays or arrays[k].shape != np.shape(getattr(owner, k)):
+                    raise ValueError(f"decoder state {k} has shape "
+                                     f"{arrays[k].shape if k in arrays else None}, expected "
+                                     f"{np.shape(getattr(owner, k))}")
+                setattr(owner, k, arrays[k])
+        self.chosen = int(state["chosen"])
         self.error_prior = float(state["error_prior"])
         self.updates = int(state["updates"])
 
 
+def tracked_offsets(model: ErrPModel, mode: str, tracking_s: float) -> tuple[int, ...]:
+    """The window offsets (samples after the model's delay) an adaptation in ``mode`` tracks
+    up to ``tracking_s`` later, only for modes with labels: steps of two of the paper
+    features' time steps (31 ms at 256 Hz; each offset's time features are the previous
+    one's moved by two; steps of one tracked no better in offline replays of recorded
+    sessions, at twice the cost)."""
+    if tracking_s <= 0 or mode not in _LABELLED:
+        return (0,)
+    step = 2 * int(getattr(model.decoder, "time_step", DEFAULT_TIME_STEP))
+    return tuple(range(0, int(tracking_s * model.sampling_rate) + 1, step))
+
+
 def encode_input(features: np.ndarray, label: bool | None) -> dict[str, Any]:
-    """One update's input as JSON: the features' float64 bytes (exact) and the label."""
+    """One update's input as JSON: the features' float64 bytes (exact, deflated: the
+    offsets' windows overlap, so their time features repeat) and the label."""
     x = np.ascontiguousarray(features, dtype="<f8")
-    return {"label": label, "shape": list(x.shape),
-            "x": base64.b64encode(x.tobytes()).decode("ascii")}
+    return {"label": label, "shape": list(x.shape), "deflated": True,
+            "x": base64.b64encode(zlib.compress(x.tobytes(), 6)).decode("ascii")}
 
 
 def decode_input(item: dict[str, Any]) -> tuple[np.ndarray, bool | None]:
-    x = np.frombuffer(base64.b64decode(item["x"]), dtype="<f8").reshape(item["shape"])
+    """The input :func:`encode_input` wrote; a ValueError names what does not fit (a size
+    other than its shape's, more than a few windows' worth: nothing is inflated beyond it)."""
+    shape = [int(n) for n in item["shape"]]
+    size = 8 * math.prod(shape)
+    if not 0 < size <= _MAX_INPUT_BYTES or min(shape) < 1:
+        raise ValueError(f"decoder update input of shape {shape}: not a few windows' features")
+    raw = base64.b64decode(item["x"], validate=True)
+    if item.get("deflated"):
+        inflate = zlib.decompressobj()
+        raw = inflate.decompress(raw, size)
+        if inflate.unconsumed_tail or not inflate.eof:
+            raise ValueError(f"decoder update input: more or less than its shape {shape} holds")
+    if len(raw) != size:
+        raise ValueError(f"decoder update input: {len(raw)} bytes for shape {shape}")
+    x = np.frombuffer(raw, dtype="<f8").reshape(shape)
     return x.copy(), item["label"]

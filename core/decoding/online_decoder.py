@@ -19,10 +19,11 @@ had (gap in the stream, onset older than the buffer). It owns no thread: it runs
 thread that feeds it, so in a :class:`VirtualClock` session it is driven by the chunks.
 
 With an ``adaptation`` (:class:`~errloop.core.decoding.adaptation.FeatureAdaptation`) the features
-of
-each decided window are kept until the protocol calls :meth:`OnlineDecoder.learn` with the
-move's label (route learning) or None (target learning), after the decision; the update is
-published as :class:`~errloop.core.runtime.events.DecoderUpdated` (and so recorded).
+of each decided move's windows (one per window offset the adaptation tracks; the decision
+uses its chosen one, and says so in ``delay``) are kept until the protocol calls
+:meth:`OnlineDecoder.learn` with the move's label (route learning) or None (target
+learning), after the decision; the update is published as
+:class:`~errloop.core.runtime.events.DecoderUpdated` (and so recorded).
 """
 
 from __future__ import annotations
@@ -84,12 +85,16 @@ class OnlineDecoder:
         self.sampling_rate = float(sampling_rate)
         n_channels = len(model.channel_names)
         self._pre = StreamingPreprocessor(self.sampling_rate, n_channels, band)
-        needed = model.start_sample + model.window_samples
+        #: window offsets (samples after the delay) an adaptation tracks; decisions wait for
+        #: the latest one's window
+        self._offsets = adaptation.offsets if adaptation is not None else (0,)
+        self._span = model.window_samples + self._offsets[-1]
+        needed = model.start_sample + self._span
         capacity = max(int(buffer_s * self.sampling_rate), needed + int(self.sampling_rate))
         self._buffer = SampleRingBuffer(capacity, n_channels, dtype=dtype)
         self._piece = capacity - needed
         self._window_offset = model.delay
-        self._window_end = model.delay + model.window_samples / self.sampling_rate
+        self._window_end = model.delay + self._span / self.sampling_rate
         self._pending: list[_Pending] = []
         self._lock = threading.Lock()
         self._gap_at: list[float] = []  # timestamps of the first sample after each gap
@@ -176,7 +181,7 @@ class OnlineDecoder:
         n_back = int(np.ceil((last - earliest) * self.sampling_rate)) + 16
         data, stamps = self._buffer.latest(min(n_back, len(self._buffer)))
         made = []
-        n = self.model.window_samples
+        n, w = self._span, self.model.window_samples
         for p in sorted(ready, key=lambda p: p.onset):
             start_t = p.onset + self._window_offset
             reason = ""
@@ -196,20 +201,22 @@ class OnlineDecoder:
                 self.lost.append(lost)
                 self.bus.publish(lost)
                 continue
-            window = data[i0 : i0 + n].T[None]
+            span = data[i0 : i0 + n].T
             decoder = self.model.decoder
             with self._model_lock:
-                features = decoder.prepare(window)
-                score = float(decoder.decision_function(features)[0])
+                features = decoder.prepare(np.stack([span[:, o : o + w] for o in self._offsets]))
+                chosen = self.adaptation.chosen if self.adaptation is not None else 0
+                offset = self._offsets[chosen]
+                score = float(decoder.decision_function(features[chosen : chosen + 1])[0])
                 if self.adaptation is not None:
-                    self._features[p.trial] = features[0]
+                    self._features[p.trial] = features
             now = self.clock.now()
             decision = ErrPDecision(
                 t=now,
                 trial=p.trial,
                 is_error=score > 0,
                 score=score,
-                delay=self.model.delay,
+                delay=self.model.delay + offset / self.sampling_rate,
                 latency=now - float(stamps[i0 + n - 1]),
             )
             self.decisions.append(decision)
@@ -233,7 +240,8 @@ class OnlineDecoder:
             return None
         event = DecoderUpdated(t=self.clock.now(), trial=trial, kind=step.kind,
                                label=step.label, size=step.size,
-                               updates=self.adaptation.updates)
+                               updates=self.adaptation.updates,
+                               offset_s=self.adaptation.offset / self.sampling_rate)
         self.bus.publish(event)
         return event
 

@@ -129,6 +129,12 @@ class DecodingConfig:
                                   help="Supervised: the largest change of a window's margin "
                                        "one passive-aggressive step makes (PA-I C, class-"
                                        "balanced)")
+    latency_tracking_s: float = param(
+        0.125, min=0.0, max=0.5,
+        help="Supervised: also learn on windows up to this much later than the calibrated "
+             "delay, in steps of two feature time steps (31 ms at 256 Hz), and decide with "
+             "the offset whose running loss is lowest (the ErrP's latency drifts in "
+             "testing); 0 = off")
 
 
 @dataclass

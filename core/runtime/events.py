@@ -146,13 +146,16 @@ class ErrPWindowLost(Event):
 class DecoderUpdated(Event):
     """The adaptive decoder learned from ``trial``'s window (after its decision): ``kind``
     "supervised" (``label`` from the task logic) or "unsupervised" (``label`` None); ``size``
-    is the hinge loss or the re-centring shift; ``updates`` counts them so far."""
+    is the hinge loss or the re-centring shift; ``updates`` counts them so far; ``offset_s``
+    is how much later than the calibrated delay the decoder's window starts from now on
+    (latency tracking; 0 without)."""
 
     trial: int
     kind: str
     label: bool | None
     size: float
     updates: int
+    offset_s: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import base64
 import copy
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.metrics import roc_auc_score
 
-from errloop.core.decoding.adaptation import FeatureAdaptation
+from errloop.core.decoding.adaptation import FeatureAdaptation, decode_input, encode_input
 from errloop.core.decoding.calibration import calibrate
 from errloop.core.decoding.decoders import FeatureDecoder, XdawnTangentDecoder
 from errloop.core.decoding.epochs import extract_epochs
@@ -47,6 +49,42 @@ def test_supervised_updates_follow_a_latency_shift():
         assert adapt.update(x, bool(label)).kind == "supervised"
     before, after = _auc(static, X2[held], y2[held]), _auc(adaptive, X2[held], y2[held])
     assert after > before + 0.05, (before, after)
+
+
+def test_latency_tracking_finds_the_later_errp_and_decides_with_it():
+    """Calibrated on a 0.4 s ErrP, tested on one 80 ms (20 samples) later: of the tracked
+    window offsets the one that fits the new latency wins, and it decides better on held-out
+    moves than the same updates at the calibrated delay alone."""
+    offsets = tuple(range(0, 33, 4))
+    static, X, y = _features(0.4, 240, seed=1, amplitude=1.6)
+    static.fit(X, y)
+    epochs, y2 = make_epochs(700, latency=0.48, amplitude=1.6, seed=2)
+    stacked = np.stack([static.prepare(epochs[:, :, WINDOW.start + o:WINDOW.stop + o])
+                        for o in offsets], axis=1)  # (moves, offsets, features)
+    learn, held = slice(0, 500), slice(500, None)
+    plain, tracked = copy.deepcopy(static), copy.deepcopy(static)
+    adapt_plain = FeatureAdaptation(plain, "supervised")
+    adapt_tracked = FeatureAdaptation(tracked, "supervised", offsets=offsets)
+    for x, label in zip(stacked[learn], y2[learn], strict=True):
+        adapt_plain.update(x[0], bool(label))
+        adapt_tracked.update(x, bool(label))
+    assert 8 <= adapt_tracked.offset <= 28, adapt_tracked.offset
+    k = adapt_tracked.chosen
+    assert np.array_equal(tracked.coef_, adapt_tracked.coefs_[k])  # the chosen copy decides
+    on_time = _auc(tracked, stacked[held, k], y2[held])
+    assert on_time > _auc(plain, stacked[held, 0], y2[held]) + 0.02
+
+
+def test_window_offsets_are_checked():
+    decoder = FeatureDecoder(FS)
+    decoder.set_arrays({"mean_": np.zeros(4), "scale_": np.ones(4), "coef_": np.ones(4),
+                        "intercept_": np.zeros(1)})
+    with pytest.raises(ValueError, match="increasing samples from 0"):
+        FeatureAdaptation(decoder, "both", offsets=(4, 8))
+    with pytest.raises(ValueError, match="needs labels"):
+        FeatureAdaptation(decoder, "unsupervised", offsets=(0, 4))
+    with pytest.raises(ValueError, match="one per offset"):
+        FeatureAdaptation(decoder, "both", offsets=(0, 4)).update(np.ones((3, 4)), True)
 
 
 @settings(max_examples=40, deadline=None)
@@ -155,18 +193,21 @@ def test_known_modes_only():
         FeatureAdaptation(FeatureDecoder(FS), "sometimes")
 
 
-def test_online_updates_come_after_the_decision_and_skip_lost_windows():
-    """Each decision is made with the state before its own label; learn() on a trial
-    without a decided window changes nothing; every update is published."""
+@pytest.mark.parametrize("offsets", [(0,), (0, 4, 8, 12)])
+def test_online_updates_come_after_the_decision_and_skip_lost_windows(offsets):
+    """Each decision is made with the state before its own label, on the window of the
+    offset chosen then (and only once the latest offset's window is complete); learn() on
+    a trial without a decided window changes nothing; every update is published."""
     data, stamps, onsets, labels = make_stream(120, amplitude=1.5, seed=4)
     cut = extract_epochs(preprocess_offline(data, FS), stamps, onsets, FS, labels=labels)
     result = calibrate(cut.epochs[:60], cut.labels[:60], FS, delays=(0.4,), decoder="paper",
                        channel_names=MONTAGE)
     model = result.model
     bus, clock = EventBus(), VirtualClock()
-    adapt = FeatureAdaptation(model.decoder, "supervised", aggressiveness=0.5)
+    adapt = FeatureAdaptation(model.decoder, "supervised", aggressiveness=0.5, offsets=offsets)
     decoder = OnlineDecoder(model, bus, clock, MONTAGE, FS, adaptation=adapt)
     frozen = copy.deepcopy(model.decoder)  # the state before each label
+    chosen = adapt.chosen
     updates = EventLog(bus, DecoderUpdated)
     k = 60
     for i in range(0, len(data), 32):
@@ -174,10 +215,16 @@ def test_online_updates_come_after_the_decision_and_skip_lost_windows():
             decoder.add_onset(float(onsets[k]), k)
             k += 1
         for d in decoder.feed(data[i:i + 32], stamps[i:i + 32]):
-            window = np.asarray(decoder._features[d.trial])[None]
-            assert np.isclose(frozen.decision_function(window)[0], d.score, rtol=1e-12)
-            decoder.learn(d.trial, bool(labels[d.trial]))
-            frozen = copy.deepcopy(model.decoder)
+            windows = np.asarray(decoder._features[d.trial])
+            assert windows.shape[0] == len(offsets)
+            assert np.isclose(frozen.decision_function(windows[chosen][None])[0], d.score,
+                              rtol=1e-12)
+            assert d.delay == pytest.approx(0.4 + offsets[chosen] / FS)
+            last_needed = onsets[d.trial] + 0.4 + (204 + offsets[-1] - 1) / FS
+            assert stamps[min(i + 31, len(stamps) - 1)] >= last_needed - 1e-9
+            update = decoder.learn(d.trial, bool(labels[d.trial]))
+            assert update.offset_s == pytest.approx(offsets[adapt.chosen] / FS)
+            frozen, chosen = copy.deepcopy(model.decoder), adapt.chosen
     assert decoder.learn(10_000, True) is None
     assert [e.trial for e in updates.of_type(DecoderUpdated)] == [d.trial
                                                                  for d in decoder.decisions]
@@ -193,25 +240,28 @@ def _random_paper_decoder(rng, n):
 
 @settings(max_examples=25, deadline=None)
 @given(mode=st.sampled_from(["supervised", "unsupervised", "both"]),
-       seed=st.integers(0, 10_000), cuts=st.lists(st.integers(0, 30), max_size=8))
-def test_compact_states_replay_to_the_exact_decoder(mode, seed, cuts):
+       seed=st.integers(0, 10_000), cuts=st.lists(st.integers(0, 30), max_size=8),
+       tracked=st.booleans())
+def test_compact_states_replay_to_the_exact_decoder(mode, seed, cuts, tracked):
     """Compact states taken at any moments (several updates, one, none in between), through
-    JSON, replayed on the calibrated decoder give bit for bit the adapted decoder."""
+    JSON, replayed on the calibrated decoder give bit for bit the adapted decoder, with or
+    without tracked window offsets."""
     rng = np.random.default_rng(seed)
     n = 12
+    offsets = (0, 4, 8) if tracked and mode != "unsupervised" else (0,)
     calibrated = _random_paper_decoder(rng, n)
     live = copy.deepcopy(calibrated)
-    adapt = FeatureAdaptation(live, mode, aggressiveness=0.5)
+    adapt = FeatureAdaptation(live, mode, aggressiveness=0.5, offsets=offsets)
     states = []
     for k in range(30):
         label = None if rng.random() < 0.4 else bool(rng.random() < 0.3)
-        adapt.update(rng.normal(size=n) * 3, label)
+        adapt.update(rng.normal(size=(len(offsets), n)) * 3, label)
         if k in cuts:
             states.append(json.loads(json.dumps(adapt.compact_state())))
     states.append(json.loads(json.dumps(adapt.compact_state())))
     assert sum(len(s["inputs"]) for s in states) == adapt.updates  # each update exactly once
     replayed = copy.deepcopy(calibrated)
-    again = FeatureAdaptation(replayed, mode, aggressiveness=0.5)
+    again = FeatureAdaptation(replayed, mode, aggressiveness=0.5, offsets=offsets)
     again.replay(states)
     assert again.state_dict() == adapt.state_dict()
     probe = rng.normal(size=(4, n))
@@ -232,13 +282,33 @@ def test_replay_refuses_inputs_that_do_not_give_the_recorded_state():
         FeatureAdaptation(copy.deepcopy(calibrated), "supervised").replay([state])
 
 
-def test_xdawn_windows_replay_exactly():
+@pytest.mark.parametrize("offsets", [(0,), (0, 8, 16)])
+def test_xdawn_windows_replay_exactly(offsets):
     epochs, y = make_epochs(120, latency=0.4, seed=6)
     calibrated = XdawnTangentDecoder().fit(epochs[:, :, WINDOW], y)
-    adapt = FeatureAdaptation(copy.deepcopy(calibrated), "both")
-    for x, label in zip(epochs[:20, :, WINDOW], y[:20], strict=True):
-        adapt.update(x, bool(label) if label else None)
+    adapt = FeatureAdaptation(copy.deepcopy(calibrated), "both", offsets=offsets)
+    for trial, label in zip(epochs[:20], y[:20], strict=True):
+        windows = np.stack([trial[:, WINDOW.start + o:WINDOW.stop + o] for o in offsets])
+        adapt.update(windows, bool(label) if label else None)
     states = [json.loads(json.dumps(adapt.compact_state()))]
-    again = FeatureAdaptation(copy.deepcopy(calibrated), "both")
+    again = FeatureAdaptation(copy.deepcopy(calibrated), "both", offsets=offsets)
     again.replay(states)
     assert again.state_dict() == adapt.state_dict()
+
+
+def test_a_malformed_recorded_input_is_refused_before_it_is_inflated():
+    """A recording's update input is read back on resume: a deflate bomb (kilobytes that
+    inflate to 256 MB), a size that is not its shape's or an absurd shape is a clear
+    ValueError, and nothing is inflated beyond what the shape holds."""
+    good = encode_input(np.ones((5, 880)), True)
+    assert np.array_equal(decode_input(good)[0], np.ones((5, 880)))
+    bomb = dict(good, x=base64.b64encode(zlib.compress(bytes(1 << 28), 9)).decode())
+    with pytest.raises(ValueError, match="more or less than its shape"):
+        decode_input(bomb)
+    with pytest.raises(ValueError, match="bytes for shape"):
+        decode_input(dict(good, deflated=False))
+    for shape in ([10**9, 880], [0, 880], [-5, 880]):
+        with pytest.raises(ValueError, match="not a few windows"):
+            decode_input(dict(good, shape=shape))
+    old = {"label": None, "shape": [3], "x": base64.b64encode(np.ones(3).tobytes()).decode()}
+    assert np.array_equal(decode_input(old)[0], np.ones(3))  # recordings before deflating

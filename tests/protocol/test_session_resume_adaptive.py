@@ -35,7 +35,11 @@ def test_adaptive_resume_matches_uninterrupted(tmp_path):
     testing = [r["testing"]["decoder"] for r in ref.snapshots if r.get("testing")]
     assert all("arrays" not in d and len(d["inputs"]) <= 1 for d in testing)
     assert sum(len(d["inputs"]) for d in testing) == len(ref_updates)
-    assert max(len(json.dumps(d)) for d in testing) < 12_000
+    # five tracked window offsets, deflated (their time features overlap)
+    assert max(len(json.dumps(d)) for d in testing) < 16_000
+    # the tracked latency is in the recording: decisions say which window they used
+    assert {u["offset_s"] for u in ref_updates} != {0.0}
+    assert {round(d["delay"] - ref.decisions[0]["delay"], 6) for d in ref.decisions} != {0.0}
     run_dir = tmp_path / "killed"
     _kill_during(run_dir, "route", 25, ADAPTIVE)
     resumed = resume_session(run_dir).summary
