@@ -317,6 +317,10 @@ class VirtualClock(Clock):
         self._now = float(start)
         self._stall_s = stall_s
         self._handovers = 0
+        #: the participants that keep the stall watch: the two earliest with a thread still
+        #: on the clock (two, as the holder may be one; every participant waking to look,
+        #: not two a second, slowed sessions by ~10 %)
+        self._watchers: frozenset[int] = frozenset()  # their orders
         #: (holder's order, hand-overs, its CPU time) when first seen so, and when
         self._blocked: tuple[tuple[int, int, float], float] | None = None
         self._lock = threading.RLock()  # re-entrant: timer callbacks set events
@@ -393,6 +397,7 @@ class VirtualClock(Clock):
                 p = self._pending.pop(key)
                 p.thread = threading.get_ident()
                 self._participants[p.thread] = p
+                self._elect_watchers()
             try:
                 with self._lock:
                     if self._active is None:
@@ -416,6 +421,7 @@ class VirtualClock(Clock):
             p = self._new_participant(name)
             p.thread = ident
             self._participants[ident] = p
+            self._elect_watchers()
             self._enqueue_runnable(p)
             if self._active is None:
                 self._schedule()
@@ -466,7 +472,7 @@ class VirtualClock(Clock):
     def _await_baton(self, me: _Participant) -> None:
         try:
             while self._active is not me and me.aborted is None:
-                if self._stall_s is None:
+                if self._stall_s is None or me.order not in self._watchers:
                     me.wake.wait()
                 elif not me.wake.wait(min(1.0, self._stall_s / 4)):
                     self._watch_holder()
@@ -492,9 +498,14 @@ class VirtualClock(Clock):
         while self._active is not me and me.aborted is None:
             me.wake.wait()
 
+    def _elect_watchers(self) -> None:
+        self._watchers = frozenset(sorted(p.order for p in self._participants.values())[:2])
+
     def _leave(self) -> None:
         with self._lock:
             me = self._participants.pop(threading.get_ident(), None)
+            if me is not None and me.order in self._watchers:
+                self._elect_watchers()
             if me is not None and self._active is me:
                 self._active = None
                 self._schedule()

@@ -112,6 +112,29 @@ def test_a_participant_blocked_outside_the_clock_is_reported_not_hung():
         task.join(5.0)
 
 
+@pytest.mark.skipif(cpu_time(threading.get_ident()) is None,
+                    reason="no thread CPU clocks on this platform")
+def test_the_first_participant_blocked_is_reported_by_another():
+    """The watch is kept by the two earliest participants: when the first one is the
+    blocked holder, the second reports it."""
+    clock, os_lock, errors = VirtualClock(stall_s=0.3), threading.Lock(), []
+
+    def holds_the_os_lock_and_sleeps() -> None:
+        with os_lock:
+            try:
+                clock.sleep(1.0)
+            except DeadlockError as exc:
+                errors.append(exc)
+
+    with clock.participant("main"):
+        task = clock.spawn(holds_the_os_lock_and_sleeps, "holder")
+        clock.sleep(0.1)  # the holder has the OS lock and sleeps until t = 1
+        with os_lock:  # blocks in the kernel holding the baton, until the holder gives up
+            pass
+    task.join(5.0)
+    assert errors and "'main' holds the baton" in str(errors[0])
+
+
 def test_a_participant_that_computes_long_is_not_taken_for_blocked():
     clock = VirtualClock(stall_s=0.2)
 
