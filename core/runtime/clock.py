@@ -277,7 +277,7 @@ class _VirtualEvent:
 class _Participant:
     name: str
     order: int
-    wake: threading.Condition  # notified when it gets the baton or is aborted, never else
+    wake: threading.Condition  # notified when it gets the baton, is aborted or made a watcher
     deadline: float | None = None  # None: not waiting on time
     event: _VirtualEvent | None = None
     waiting: bool = False
@@ -499,7 +499,13 @@ class VirtualClock(Clock):
             me.wake.wait()
 
     def _elect_watchers(self) -> None:
-        self._watchers = frozenset(sorted(p.order for p in self._participants.values())[:2])
+        """Re-elect the two watchers (lock held); a newly elected one that already waits
+        without a timeout is woken, so it waits again with one."""
+        elected = sorted(self._participants.values(), key=lambda p: p.order)[:2]
+        before, self._watchers = self._watchers, frozenset(p.order for p in elected)
+        for p in elected:
+            if p.order not in before:
+                p.wake.notify()
 
     def _leave(self) -> None:
         with self._lock:

@@ -135,6 +135,31 @@ def test_the_first_participant_blocked_is_reported_by_another():
     assert errors and "'main' holds the baton" in str(errors[0])
 
 
+@pytest.mark.skipif(cpu_time(threading.get_ident()) is None,
+                    reason="no thread CPU clocks on this platform")
+def test_a_participant_made_a_watcher_while_it_waits_watches():
+    """The second watcher leaves while a later participant already waits: that one takes
+    over the watch and reports the first participant blocked."""
+    clock, os_lock, errors = VirtualClock(stall_s=0.3), threading.Lock(), []
+
+    def holds_the_os_lock_and_sleeps() -> None:
+        with os_lock:
+            try:
+                clock.sleep(1.0)
+            except DeadlockError as exc:
+                errors.append(exc)
+
+    with clock.participant("main"):
+        early = clock.spawn(lambda: clock.sleep(0.05), "early")  # a watcher, gone at 0.05
+        holder = clock.spawn(holds_the_os_lock_and_sleeps, "holder")
+        clock.sleep(0.1)
+        assert early.done
+        with os_lock:
+            pass
+    holder.join(5.0)
+    assert errors and "'main' holds the baton" in str(errors[0])
+
+
 def test_a_participant_that_computes_long_is_not_taken_for_blocked():
     clock = VirtualClock(stall_s=0.2)
 
