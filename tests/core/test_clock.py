@@ -114,9 +114,11 @@ def test_a_participant_blocked_outside_the_clock_is_reported_not_hung():
 
 @pytest.mark.skipif(cpu_time(threading.get_ident()) is None,
                     reason="no thread CPU clocks on this platform")
-def test_the_first_participant_blocked_is_reported_by_another():
+@pytest.mark.parametrize("watcher_leaves", [False, True])
+def test_the_first_participant_blocked_is_reported_by_another(watcher_leaves):
     """The watch is kept by the two earliest participants: when the first one is the
-    blocked holder, the second reports it."""
+    blocked holder, the second reports it; when the second watcher has left while a later
+    participant already waited, that one takes over the watch and reports it."""
     clock, os_lock, errors = VirtualClock(stall_s=0.3), threading.Lock(), []
 
     def holds_the_os_lock_and_sleeps() -> None:
@@ -127,36 +129,14 @@ def test_the_first_participant_blocked_is_reported_by_another():
                 errors.append(exc)
 
     with clock.participant("main"):
+        early = (clock.spawn(lambda: clock.sleep(0.05), "early")  # a watcher, gone at 0.05
+                 if watcher_leaves else None)
         task = clock.spawn(holds_the_os_lock_and_sleeps, "holder")
         clock.sleep(0.1)  # the holder has the OS lock and sleeps until t = 1
+        assert early is None or early.done
         with os_lock:  # blocks in the kernel holding the baton, until the holder gives up
             pass
     task.join(5.0)
-    assert errors and "'main' holds the baton" in str(errors[0])
-
-
-@pytest.mark.skipif(cpu_time(threading.get_ident()) is None,
-                    reason="no thread CPU clocks on this platform")
-def test_a_participant_made_a_watcher_while_it_waits_watches():
-    """The second watcher leaves while a later participant already waits: that one takes
-    over the watch and reports the first participant blocked."""
-    clock, os_lock, errors = VirtualClock(stall_s=0.3), threading.Lock(), []
-
-    def holds_the_os_lock_and_sleeps() -> None:
-        with os_lock:
-            try:
-                clock.sleep(1.0)
-            except DeadlockError as exc:
-                errors.append(exc)
-
-    with clock.participant("main"):
-        early = clock.spawn(lambda: clock.sleep(0.05), "early")  # a watcher, gone at 0.05
-        holder = clock.spawn(holds_the_os_lock_and_sleeps, "holder")
-        clock.sleep(0.1)
-        assert early.done
-        with os_lock:
-            pass
-    holder.join(5.0)
     assert errors and "'main' holds the baton" in str(errors[0])
 
 
