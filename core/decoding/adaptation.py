@@ -23,10 +23,15 @@ its decision was made, so a move is never decided by a decoder that has seen its
 drifting once the task changes (a 2-D judgement takes longer), and weights fitted to the
 calibration's latency miss it. The adaptation keeps one copy of the weights per window offset
 (``offsets``: samples after the calibrated delay, e.g. 0, 8, ..., 32 at 256 Hz for 0-125 ms),
-trains every copy on its own window of each labelled move, and decides with the copy whose
-running class-balanced hinge loss (forgetting ``LOSS_FORGETTING``, measured on each window
-before its update, so prequential) is lowest: the paper's choice of the delay by cross-
-validation, made again online. The decision waits for the latest offset's window.
+trains every copy on its own window of each labelled move, and decides with all copies: their
+scores on their own windows, averaged with exponential weights of their running class-balanced
+hinge losses (forgetting ``LOSS_FORGETTING``, measured on each window before its update, so
+prequential; temperature ``OFFSET_TEMPERATURE``) — the exponentially weighted average
+forecaster over the offsets as experts. In offline replays of recorded sessions this beat
+deciding with the single copy of lowest loss (the paper's choice of the delay by cross-
+validation, made again online) by about 0.02 AUC in both conditions: the averaged copies
+tolerate the move-to-move jitter of the ErrP's latency that one window misses. The decision
+waits for the latest offset's window.
 
 For the xDAWN decoder (:class:`~errloop.core.decoding.decoders.XdawnTangentDecoder`) the same two
 updates act in its own geometry: the supervised step on the logistic weights over the tangent
@@ -77,6 +82,11 @@ _RIEMANN_ARRAYS = ("reference_", "coef_", "intercept_")
 #: Forgetting factor of the running losses that choose the window offset (memory ~ 100
 #: labelled moves: long enough not to follow every lapse, short enough to follow the drift).
 LOSS_FORGETTING = 0.99
+#: Temperature of the weights exp(-loss / T) that combine the offsets' scores, in units of the
+#: running balanced hinge loss (~0.5-1): high enough that the copies are averaged unless one
+#: clearly fits worse (offline replays: 0.2-0.5 as good as the plain mean, 0.02 — close to
+#: the lowest-loss copy alone — 0.013 AUC worse).
+OFFSET_TEMPERATURE = 0.2
 _OWN_ARRAYS = ("var_", "coefs_", "intercepts_", "losses_")
 #: Offset step (samples) for a decoder without a time step of its own (xDAWN): the paper's.
 DEFAULT_TIME_STEP = 4
@@ -113,7 +123,7 @@ class FeatureAdaptation:
         self.decoder = decoder
         self.mode = mode
         self.offsets = offsets
-        #: one copy of the weights per offset; the decoder's own are the chosen copy's
+        #: one copy of the weights per offset; the decoder's own are the leading copy's
         self.coefs_ = np.repeat(np.asarray(decoder.coef_, dtype=float)[None], len(offsets), 0)
         self.intercepts_ = np.full(len(offsets), float(decoder.intercept_[0]))
         self.losses_ = np.zeros(len(offsets))
@@ -127,9 +137,32 @@ class FeatureAdaptation:
         self._journal: list[tuple[np.ndarray, bool | None]] = []
 
     @property
-    def offset(self) -> int:
-        """The window offset (samples after the calibrated delay) decisions use now."""
-        return self.offsets[self.chosen]
+    def weights(self) -> np.ndarray:
+        """How much each offset's copy counts in a decision (sums to 1): exponential weights
+        of the running losses; ``chosen`` is the copy of the lowest loss, the heaviest."""
+        w = np.exp(-(self.losses_ - self.losses_.min()) / OFFSET_TEMPERATURE)
+        return w / w.sum()
+
+    @property
+    def offset(self) -> float:
+        """The window offset (samples after the calibrated delay) decisions follow now: the
+        offsets' mean under the weights."""
+        return float(self.weights @ np.asarray(self.offsets, dtype=float))
+
+    def decision(self, features: np.ndarray) -> float:
+        """The adapted decoder's score of one move (> 0: error) from its prepared features,
+        one row per offset: each copy's score on its own window, combined with the weights."""
+        x = self._rows(features)
+        scores = np.einsum("kd,kd->k", self._vectors(x), self.coefs_) + self.intercepts_
+        return float(scores[0]) if len(scores) == 1 else float(self.weights @ scores)
+
+    def _rows(self, features: np.ndarray) -> np.ndarray:
+        x = np.asarray(features, dtype=float)
+        x = x if x.ndim == (3 if self._riemann else 2) else x[None]  # one row per offset
+        if len(x) != len(self.offsets):
+            raise ValueError(f"features of {len(x)} window(s), expected one per offset "
+                             f"({len(self.offsets)})")
+        return x
 
     def applies(self, labelled: bool) -> bool:
         """Whether a window with (route learning) or without (target learning) a label is
@@ -144,11 +177,7 @@ class FeatureAdaptation:
         does not use such a window."""
         if not self.applies(label is not None):
             return None
-        x = np.asarray(features, dtype=float)
-        x = x if x.ndim == (3 if self._riemann else 2) else x[None]  # one row per offset
-        if len(x) != len(self.offsets):
-            raise ValueError(f"features of {len(x)} window(s), expected one per offset "
-                             f"({len(self.offsets)})")
+        x = self._rows(features)
         step = (self._supervised(x, bool(label)) if label is not None
                 else self._unsupervised(x[self.chosen]))
         self.updates += 1
@@ -156,14 +185,13 @@ class FeatureAdaptation:
         return step
 
     def _supervised(self, x: np.ndarray, is_error: bool) -> AdaptationStep:
-        """One PA step of every offset's weights on its own window; then the offset with the
-        lowest running balanced loss decides."""
+        """One PA step of every offset's weights on its own window; then the running balanced
+        losses (which weigh the copies in decisions) take this window's."""
         d, lam = self.decoder, self.forgetting
         self.error_prior = lam * self.error_prior + (1.0 - lam) * float(is_error)
         prior = self.error_prior if is_error else 1.0 - self.error_prior
         y = 1.0 if is_error else -1.0
-        z = (np.stack([self._vector(row) for row in x]) if self._riemann
-             else self._vector(x))  # elementwise: all offsets at once
+        z = self._vectors(x)
         losses = np.maximum(0.0, 1.0 - y * (np.einsum("kd,kd->k", z, self.coefs_)
                                             + self.intercepts_))
         # the margin on each window moves by tau (|z|^2 + 1): at most C / 2prior
@@ -180,12 +208,12 @@ class FeatureAdaptation:
         d.intercept_ = np.array([self.intercepts_[self.chosen]])
         return AdaptationStep("supervised", is_error, loss)
 
-    def _vector(self, x: np.ndarray) -> np.ndarray:
-        """What the linear weights act on: standardised features (of one window or a row
-        per window), or one window's tangent vector."""
+    def _vectors(self, x: np.ndarray) -> np.ndarray:
+        """What the linear weights act on, a row per offset: standardised features, or
+        tangent vectors of the windows."""
         d = self.decoder
         if self._riemann:
-            return d.tangent_features(x[None])[0]
+            return d.tangent_features(x)
         return (x - d.mean_) / d.scale_
 
     def _recentre_riemann(self, x: np.ndarray) -> AdaptationStep:

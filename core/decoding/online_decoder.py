@@ -20,7 +20,8 @@ thread that feeds it, so in a :class:`VirtualClock` session it is driven by the 
 
 With an ``adaptation`` (:class:`~errloop.core.decoding.adaptation.FeatureAdaptation`) the features
 of each decided move's windows (one per window offset the adaptation tracks; the decision
-uses its chosen one, and says so in ``delay``) are kept until the protocol calls
+combines their copies' scores, :meth:`FeatureAdaptation.decision`, and ``delay`` is the
+calibrated delay plus the offsets' weighted mean) are kept until the protocol calls
 :meth:`OnlineDecoder.learn` with the move's label (route learning) or None (target
 learning), after the decision; the update is published as
 :class:`~errloop.core.runtime.events.DecoderUpdated` (and so recorded).
@@ -205,10 +206,10 @@ class OnlineDecoder:
             decoder = self.model.decoder
             with self._model_lock:
                 features = decoder.prepare(np.stack([span[:, o : o + w] for o in self._offsets]))
-                chosen = self.adaptation.chosen if self.adaptation is not None else 0
-                offset = self._offsets[chosen]
-                score = float(decoder.decision_function(features[chosen : chosen + 1])[0])
-                if self.adaptation is not None:
+                if self.adaptation is None:
+                    offset, score = 0.0, float(decoder.decision_function(features)[0])
+                else:
+                    offset, score = self.adaptation.offset, self.adaptation.decision(features)
                     self._features[p.trial] = features
             now = self.clock.now()
             decision = ErrPDecision(

@@ -133,8 +133,8 @@ class DecodingConfig:
         0.125, min=0.0, max=0.5,
         help="Supervised: also learn on windows up to this much later than the calibrated "
              "delay, in steps of two feature time steps (31 ms at 256 Hz), and decide with "
-             "the offset whose running loss is lowest (the ErrP's latency drifts in "
-             "testing); 0 = off")
+             "all offsets' weights, their scores weighted by their running losses (the "
+             "ErrP's latency drifts in testing); 0 = off")
 
 
 @dataclass

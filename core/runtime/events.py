@@ -147,8 +147,8 @@ class DecoderUpdated(Event):
     """The adaptive decoder learned from ``trial``'s window (after its decision): ``kind``
     "supervised" (``label`` from the task logic) or "unsupervised" (``label`` None); ``size``
     is the hinge loss or the re-centring shift; ``updates`` counts them so far; ``offset_s``
-    is how much later than the calibrated delay the decoder's window starts from now on
-    (latency tracking; 0 without)."""
+    is how much later than the calibrated delay the decoder's windows start from now on, on
+    average under the weights of the tracked offsets (latency tracking; 0 without)."""
 
     trial: int
     kind: str

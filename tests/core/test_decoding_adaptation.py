@@ -14,7 +14,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.metrics import roc_auc_score
 
-from errloop.core.decoding.adaptation import FeatureAdaptation, decode_input, encode_input
+from errloop.core.decoding.adaptation import (
+    OFFSET_TEMPERATURE,
+    FeatureAdaptation,
+    decode_input,
+    encode_input,
+)
 from errloop.core.decoding.calibration import calibrate
 from errloop.core.decoding.decoders import FeatureDecoder, XdawnTangentDecoder
 from errloop.core.decoding.epochs import extract_epochs
@@ -52,9 +57,10 @@ def test_supervised_updates_follow_a_latency_shift():
 
 
 def test_latency_tracking_finds_the_later_errp_and_decides_with_it():
-    """Calibrated on a 0.4 s ErrP, tested on one 80 ms (20 samples) later: of the tracked
-    window offsets the one that fits the new latency wins, and it decides better on held-out
-    moves than the same updates at the calibrated delay alone."""
+    """Calibrated on a 0.4 s ErrP, tested on one 80 ms (20 samples) later: the offsets'
+    weights move the decisions' window towards the new latency, the copy of the lowest loss
+    leads, and the combined copies decide better on held-out moves than the same updates at
+    the calibrated delay alone."""
     offsets = tuple(range(0, 33, 4))
     static, X, y = _features(0.4, 240, seed=1, amplitude=1.6)
     static.fit(X, y)
@@ -69,10 +75,36 @@ def test_latency_tracking_finds_the_later_errp_and_decides_with_it():
         adapt_plain.update(x[0], bool(label))
         adapt_tracked.update(x, bool(label))
     assert 8 <= adapt_tracked.offset <= 28, adapt_tracked.offset
+    weights = adapt_tracked.weights
     k = adapt_tracked.chosen
-    assert np.array_equal(tracked.coef_, adapt_tracked.coefs_[k])  # the chosen copy decides
-    on_time = _auc(tracked, stacked[held, k], y2[held])
+    assert weights.sum() == pytest.approx(1.0) and weights[k] == weights.max()
+    assert weights[k] > weights[0]  # the calibrated delay counts less than the new latency's
+    assert np.array_equal(tracked.coef_, adapt_tracked.coefs_[k])  # the leading copy
+    combined = [adapt_tracked.decision(x) for x in stacked[held]]
+    on_time = float(roc_auc_score(y2[held], combined))
     assert on_time > _auc(plain, stacked[held, 0], y2[held]) + 0.02
+
+
+def test_a_decision_is_the_offsets_scores_under_their_weights():
+    """The combined score is each copy's score on its own window, weighted by
+    exp(-loss / T) normalised; with one offset it is the decoder's own score."""
+    rng = np.random.default_rng(3)
+    decoder = _random_paper_decoder(rng, 10)
+    single = FeatureAdaptation(copy.deepcopy(decoder), "supervised")
+    adapt = FeatureAdaptation(decoder, "both", offsets=(0, 4, 8))
+    for _ in range(20):
+        label = bool(rng.random() < 0.3)
+        x = rng.normal(size=(3, 10)) * 3
+        adapt.update(x, label)
+        single.update(x[0], label)
+    x = rng.normal(size=(3, 10))
+    z = (x - decoder.mean_) / decoder.scale_
+    scores = np.sum(z * adapt.coefs_, axis=1) + adapt.intercepts_
+    w = np.exp(-adapt.losses_ / OFFSET_TEMPERATURE)
+    assert adapt.decision(x) == pytest.approx(float(w @ scores / w.sum()), rel=1e-12)
+    assert adapt.offset == pytest.approx(float(w @ [0, 4, 8] / w.sum()), rel=1e-12)
+    assert single.decision(x[0]) == pytest.approx(
+        float(single.decoder.decision_function(x[:1])[0]), rel=1e-12)
 
 
 def test_window_offsets_are_checked():
@@ -195,9 +227,10 @@ def test_known_modes_only():
 
 @pytest.mark.parametrize("offsets", [(0,), (0, 4, 8, 12)])
 def test_online_updates_come_after_the_decision_and_skip_lost_windows(offsets):
-    """Each decision is made with the state before its own label, on the window of the
-    offset chosen then (and only once the latest offset's window is complete); learn() on
-    a trial without a decided window changes nothing; every update is published."""
+    """Each decision is made with the state before its own label, on the windows of the
+    tracked offsets under their weights then (and only once the latest offset's window is
+    complete); learn() on a trial without a decided window changes nothing; every update is
+    published."""
     data, stamps, onsets, labels = make_stream(120, amplitude=1.5, seed=4)
     cut = extract_epochs(preprocess_offline(data, FS), stamps, onsets, FS, labels=labels)
     result = calibrate(cut.epochs[:60], cut.labels[:60], FS, delays=(0.4,), decoder="paper",
@@ -206,8 +239,7 @@ def test_online_updates_come_after_the_decision_and_skip_lost_windows(offsets):
     bus, clock = EventBus(), VirtualClock()
     adapt = FeatureAdaptation(model.decoder, "supervised", aggressiveness=0.5, offsets=offsets)
     decoder = OnlineDecoder(model, bus, clock, MONTAGE, FS, adaptation=adapt)
-    frozen = copy.deepcopy(model.decoder)  # the state before each label
-    chosen = adapt.chosen
+    frozen = copy.deepcopy(adapt)  # the state before each label
     updates = EventLog(bus, DecoderUpdated)
     k = 60
     for i in range(0, len(data), 32):
@@ -217,14 +249,13 @@ def test_online_updates_come_after_the_decision_and_skip_lost_windows(offsets):
         for d in decoder.feed(data[i:i + 32], stamps[i:i + 32]):
             windows = np.asarray(decoder._features[d.trial])
             assert windows.shape[0] == len(offsets)
-            assert np.isclose(frozen.decision_function(windows[chosen][None])[0], d.score,
-                              rtol=1e-12)
-            assert d.delay == pytest.approx(0.4 + offsets[chosen] / FS)
+            assert np.isclose(frozen.decision(windows), d.score, rtol=1e-12)
+            assert d.delay == pytest.approx(0.4 + frozen.offset / FS)
             last_needed = onsets[d.trial] + 0.4 + (204 + offsets[-1] - 1) / FS
             assert stamps[min(i + 31, len(stamps) - 1)] >= last_needed - 1e-9
             update = decoder.learn(d.trial, bool(labels[d.trial]))
-            assert update.offset_s == pytest.approx(offsets[adapt.chosen] / FS)
-            frozen, chosen = copy.deepcopy(model.decoder), adapt.chosen
+            assert update.offset_s == pytest.approx(adapt.offset / FS)
+            frozen = copy.deepcopy(adapt)
     assert decoder.learn(10_000, True) is None
     assert [e.trial for e in updates.of_type(DecoderUpdated)] == [d.trial
                                                                  for d in decoder.decisions]
