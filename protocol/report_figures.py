@@ -282,30 +282,38 @@ def _running_auc(sessions: Sequence[SessionFigures], out: Path) -> Figure:
     rows = []
     for ax, subject in zip(axes, subjects, strict=False):
         titles = []
+        delay_ax = ax.twinx()  # where the decisions' windows started (latency tracking)
         for s in (s for s in sessions if s.subject == subject and s.transfer is not None):
             t = s.transfer
             ax.plot(t.running_trials, t.running, lw=1.0, color=_colour(s.condition),
                     label=s.condition + ("" if s.complete else " (incomplete)"))
+            delay_ax.plot(t.running_trials, 1e3 * (t.delays - t.calibrated_delay), lw=0.7,
+                          ls=":", color=_colour(s.condition))
             titles.append(f"{s.condition}: static {t.static_auc:.2f}, within "
                           f"{t.within_auc:.2f}, online {t.online_auc:.2f}")
             rows += [{"session": s.name, "subject": subject, "condition": s.condition,
-                      "trial": int(k), "running_auc": float(v), "static_auc": t.static_auc,
-                      "within_auc": t.within_auc, "online_auc": t.online_auc}
-                     for k, v in zip(t.running_trials, t.running, strict=True)]
+                      "trial": int(k), "running_auc": float(v), "delay_s": float(d),
+                      "static_auc": t.static_auc, "within_auc": t.within_auc,
+                      "online_auc": t.online_auc}
+                     for k, v, d in zip(t.running_trials, t.running, t.delays, strict=True)]
         ax.axhline(0.5, color="k", lw=0.6, ls="--")
         ax.set_ylim(0.3, 1.0)
         ax.set_title(f"{subject}\n" + "\n".join(titles), fontsize=8)
         ax.set_xlabel("testing trial")
         ax.set_ylabel("online AUC, last 100 moves")
+        delay_ax.set_ylabel("window after the calibrated delay, ms (dotted)", fontsize=7)
+        delay_ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(f"Decoder over the session{_incomplete(sessions)}", fontsize=11)
     fig.tight_layout()
     csv = "decoder_running_auc.csv"
     write_csv(rows or [{"session": "", "trial": "", "running_auc": ""}], out / csv)
     return ("Decoder over the session and its 1-D -> 2-D transfer",
-            "The online decoder's AUC over the last 100 testing moves. Titles: the training "
-            "decoder (frozen) on the testing moves, a decoder cross-validated within route "
-            "learning at the same delay, and the online scores (adaptive or not).",
+            "The online decoder's AUC over the last 100 testing moves, and dotted how much "
+            "later than the calibrated delay each decision's window started (0 for a frozen "
+            "decoder; an adaptive one's latency tracking moves it). Titles: the training decoder (frozen) on the testing "
+            "moves, a decoder cross-validated within route learning at the same delay, and "
+            "the online scores (adaptive or not).",
             _save(fig, out / "decoder_running_auc.png"), csv)
 
 

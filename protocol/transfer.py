@@ -12,7 +12,8 @@ Three numbers per session, all on the testing phase's moves (labels from the tas
   calibration's AUC is what a decoder could still recover; the gap to ``static_auc`` is the
   attention lapses' share of the drop, which no decoder recovers. Never used by a decoder;
 * ``online_auc`` and the running AUC: the scores the session's online decoder really gave
-  (adaptive or not), over a sliding window of moves.
+  (adaptive or not), over a sliding window of moves; beside them the delay each decision's
+  window started at (the calibrated one, or where latency tracking had moved it).
 
 The testing epochs come from the recorded EEG through the same causal filter the online
 decoder uses (:class:`~errloop.protocol.errp.FilteredSignal`), so the frozen decoder sees
@@ -47,6 +48,9 @@ class Transfer:
     #: trial numbers (end of each sliding window) and the online AUC over that window
     running_trials: np.ndarray
     running: np.ndarray
+    #: the delay (s) each of those trials' decision used, and the calibrated one
+    delays: np.ndarray
+    calibrated_delay: float
 
 
 def running_auc(labels: np.ndarray, scores: np.ndarray, window: int) -> np.ndarray:
@@ -114,5 +118,7 @@ def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5,
     return Transfer(static_auc=static, within_auc=within, attended_auc=attended_auc,
                     online_auc=_auc(labels, scores),
                     running_trials=np.array([int(d["trial"]) for d in decided]),
-                    running=running_auc(labels, scores, window))
+                    running=running_auc(labels, scores, window),
+                    delays=np.array([float(d["delay"]) for d in decided]),
+                    calibrated_delay=float(model.delay))
 

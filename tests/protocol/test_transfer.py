@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -33,6 +34,9 @@ def test_static_decoder_on_testing_moves_is_what_the_online_decoder_gave(tmp_pat
     assert 0.0 <= t.attended_auc <= 1.0 and t.attended_auc != t.static_auc
     assert len(t.running_trials) == len(t.running) == 90
     assert np.isnan(t.running[:29]).all() and not math.isnan(t.running[-1])
+    calibrated = json.loads((run / "calibration.json").read_text())["best"]["delay"]
+    assert t.calibrated_delay == pytest.approx(calibrated)
+    assert len(t.delays) == 90 and np.allclose(t.delays, calibrated)  # frozen: one delay
     # the report shows it: per-session columns and the running-AUC figure with its data
     write_report([run], tmp_path / "report")
     table = (tmp_path / "report" / "tables_I_II.csv").read_text().splitlines()
@@ -42,6 +46,8 @@ def test_static_decoder_on_testing_moves_is_what_the_online_decoder_gave(tmp_pat
     assert (tmp_path / "report" / "decoder_running_auc.png").stat().st_size > 0
     curve = (tmp_path / "report" / "decoder_running_auc.csv").read_text().splitlines()
     assert len(curve) == 1 + 90
+    column = curve[0].split(",").index("delay_s")
+    assert {float(row.split(",")[column]) for row in curve[1:]} == {float(t.delays[0])}
 
 
 @pytest.mark.parametrize("seed", range(10))
