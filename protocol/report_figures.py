@@ -282,7 +282,7 @@ def _running_auc(sessions: Sequence[SessionFigures], out: Path) -> Figure:
     rows = []
     for ax, subject in zip(axes, subjects, strict=False):
         titles = []
-        delay_ax = ax.twinx()  # where the decisions' windows started (latency tracking)
+        delay_ax = ax.twinx()  # the delay the decisions followed (latency tracking)
         for s in (s for s in sessions if s.subject == subject and s.transfer is not None):
             t = s.transfer
             ax.plot(t.running_trials, t.running, lw=1.0, color=_colour(s.condition),
@@ -301,7 +301,7 @@ def _running_auc(sessions: Sequence[SessionFigures], out: Path) -> Figure:
         ax.set_title(f"{subject}\n" + "\n".join(titles), fontsize=8)
         ax.set_xlabel("testing trial")
         ax.set_ylabel("online AUC, last 100 moves")
-        delay_ax.set_ylabel("window after the calibrated delay, ms (dotted)", fontsize=7)
+        delay_ax.set_ylabel("delay after the calibrated one, ms (dotted)", fontsize=7)
         delay_ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(f"Decoder over the session{_incomplete(sessions)}", fontsize=11)
@@ -310,10 +310,11 @@ def _running_auc(sessions: Sequence[SessionFigures], out: Path) -> Figure:
     write_csv(rows or [{"session": "", "trial": "", "running_auc": ""}], out / csv)
     return ("Decoder over the session and its 1-D -> 2-D transfer",
             "The online decoder's AUC over the last 100 testing moves, and dotted how much "
-            "later than the calibrated delay each decision's window started (0 for a frozen "
-            "decoder; an adaptive one's latency tracking moves it). Titles: the training decoder (frozen) on the testing "
-            "moves, a decoder cross-validated within route learning at the same delay, and "
-            "the online scores (adaptive or not).",
+            "later than the calibrated delay each decision looked (0 for a frozen decoder; "
+            "with latency tracking the tracked offsets' mean under their weights). Titles: "
+            "the training decoder (frozen) on the testing moves, a decoder cross-validated "
+            "within route learning at the same delay, and the online scores (adaptive or "
+            "not).",
             _save(fig, out / "decoder_running_auc.png"), csv)
 
 

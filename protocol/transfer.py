@@ -12,8 +12,9 @@ Three numbers per session, all on the testing phase's moves (labels from the tas
   calibration's AUC is what a decoder could still recover; the gap to ``static_auc`` is the
   attention lapses' share of the drop, which no decoder recovers. Never used by a decoder;
 * ``online_auc`` and the running AUC: the scores the session's online decoder really gave
-  (adaptive or not), over a sliding window of moves; beside them the delay each decision's
-  window started at (the calibrated one, or where latency tracking had moved it).
+  (adaptive or not), over a sliding window of moves; beside them the delay each decision
+  followed (the calibrated one, or with latency tracking that plus the tracked offsets' mean
+  under their weights).
 
 The testing epochs come from the recorded EEG through the same causal filter the online
 decoder uses (:class:`~errloop.protocol.errp.FilteredSignal`), so the frozen decoder sees
@@ -48,7 +49,7 @@ class Transfer:
     #: trial numbers (end of each sliding window) and the online AUC over that window
     running_trials: np.ndarray
     running: np.ndarray
-    #: the delay (s) each of those trials' decision used, and the calibrated one
+    #: the delay (s) each of those trials' decision followed, and the calibrated one
     delays: np.ndarray
     calibrated_delay: float
 

@@ -79,7 +79,7 @@ _MAX_INPUT_BYTES = 16 << 20
 
 _STATE_ARRAYS = ("mean_", "scale_", "coef_", "intercept_")
 _RIEMANN_ARRAYS = ("reference_", "coef_", "intercept_")
-#: Forgetting factor of the running losses that choose the window offset (memory ~ 100
+#: Forgetting factor of the running losses that weigh the window offsets (memory ~ 100
 #: labelled moves: long enough not to follow every lapse, short enough to follow the drift).
 LOSS_FORGETTING = 0.99
 #: Temperature of the weights exp(-loss / T) that combine the offsets' scores, in units of the
@@ -95,7 +95,8 @@ DEFAULT_TIME_STEP = 4
 @dataclass(frozen=True)
 class AdaptationStep:
     """One update as recorded: which kind, the label used (None unsupervised), and the
-    hinge loss (supervised) or the standardisation's mean shift (unsupervised) it applied."""
+    hinge loss of the decision's score (supervised) or the standardisation's mean shift
+    (unsupervised)."""
 
     kind: str
     label: bool | None
@@ -151,10 +152,16 @@ class FeatureAdaptation:
 
     def decision(self, features: np.ndarray) -> float:
         """The adapted decoder's score of one move (> 0: error) from its prepared features,
-        one row per offset: each copy's score on its own window, combined with the weights."""
+        one row per offset: each copy's score on its own window, combined with the weights
+        (one offset: the decoder's own score, bit for bit)."""
         x = self._rows(features)
-        scores = np.einsum("kd,kd->k", self._vectors(x), self.coefs_) + self.intercepts_
-        return float(scores[0]) if len(scores) == 1 else float(self.weights @ scores)
+        if len(self.offsets) == 1:
+            return float(self.decoder.decision_function(x)[0])
+        return float(self.weights @ self._scores(self._vectors(x)))
+
+    def _scores(self, z: np.ndarray) -> np.ndarray:
+        """Each offset's copy's score on its own row of ``z``."""
+        return np.einsum("kd,kd->k", z, self.coefs_) + self.intercepts_
 
     def _rows(self, features: np.ndarray) -> np.ndarray:
         x = np.asarray(features, dtype=float)
@@ -179,32 +186,34 @@ class FeatureAdaptation:
             return None
         x = self._rows(features)
         step = (self._supervised(x, bool(label)) if label is not None
-                else self._unsupervised(x[self.chosen]))
+                else self._unsupervised(x[self.chosen]))  # shared: on the leading window
         self.updates += 1
         self._journal.append((x.copy(), None if label is None else bool(label)))  # encoded later
         return step
 
     def _supervised(self, x: np.ndarray, is_error: bool) -> AdaptationStep:
         """One PA step of every offset's weights on its own window; then the running balanced
-        losses (which weigh the copies in decisions) take this window's."""
+        losses (which weigh the copies in decisions) take this window's. The step's size is
+        the hinge loss of the score that decided (the copies' under their weights)."""
         d, lam = self.decoder, self.forgetting
         self.error_prior = lam * self.error_prior + (1.0 - lam) * float(is_error)
         prior = self.error_prior if is_error else 1.0 - self.error_prior
         y = 1.0 if is_error else -1.0
         z = self._vectors(x)
-        losses = np.maximum(0.0, 1.0 - y * (np.einsum("kd,kd->k", z, self.coefs_)
-                                            + self.intercepts_))
+        scores = self._scores(z)
+        losses = np.maximum(0.0, 1.0 - y * scores)
+        loss = (float(losses[0]) if len(self.offsets) == 1
+                else max(0.0, 1.0 - y * float(self.weights @ scores)))
         # the margin on each window moves by tau (|z|^2 + 1): at most C / 2prior
         bound = self.aggressiveness * 0.5 / max(prior, 1e-3)
         tau = np.minimum(bound, losses) / (np.einsum("kd,kd->k", z, z) + 1.0)
         self.coefs_ = self.coefs_ + (tau * y)[:, None] * z
         self.intercepts_ = self.intercepts_ + tau * y
-        loss = float(losses[self.chosen])
         if len(self.offsets) > 1:
             self.losses_ = (LOSS_FORGETTING * self.losses_
                             + (1.0 - LOSS_FORGETTING) * losses * 0.5 / max(prior, 1e-3))
             self.chosen = int(np.argmin(self.losses_))
-        d.coef_ = self.coefs_[self.chosen].copy()
+        d.coef_ = self.coefs_[self.chosen].copy()  # the leading copy (one offset: the copy)
         d.intercept_ = np.array([self.intercepts_[self.chosen]])
         return AdaptationStep("supervised", is_error, loss)
 

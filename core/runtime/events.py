@@ -146,9 +146,9 @@ class ErrPWindowLost(Event):
 class DecoderUpdated(Event):
     """The adaptive decoder learned from ``trial``'s window (after its decision): ``kind``
     "supervised" (``label`` from the task logic) or "unsupervised" (``label`` None); ``size``
-    is the hinge loss or the re-centring shift; ``updates`` counts them so far; ``offset_s``
-    is how much later than the calibrated delay the decoder's windows start from now on, on
-    average under the weights of the tracked offsets (latency tracking; 0 without)."""
+    is the hinge loss of the decision's score or the re-centring shift; ``updates`` counts
+    them so far; ``offset_s`` is how much later than the calibrated delay the decisions look
+    from now on: the tracked offsets' mean under their weights (latency tracking; 0 without)."""
 
     trial: int
     kind: str

@@ -103,8 +103,7 @@ def test_a_decision_is_the_offsets_scores_under_their_weights():
     w = np.exp(-adapt.losses_ / OFFSET_TEMPERATURE)
     assert adapt.decision(x) == pytest.approx(float(w @ scores / w.sum()), rel=1e-12)
     assert adapt.offset == pytest.approx(float(w @ [0, 4, 8] / w.sum()), rel=1e-12)
-    assert single.decision(x[0]) == pytest.approx(
-        float(single.decoder.decision_function(x[:1])[0]), rel=1e-12)
+    assert single.decision(x[0]) == float(single.decoder.decision_function(x[:1])[0])
 
 
 def test_window_offsets_are_checked():
@@ -295,8 +294,8 @@ def test_compact_states_replay_to_the_exact_decoder(mode, seed, cuts, tracked):
     again = FeatureAdaptation(replayed, mode, aggressiveness=0.5, offsets=offsets)
     again.replay(states)
     assert again.state_dict() == adapt.state_dict()
-    probe = rng.normal(size=(4, n))
-    assert np.array_equal(replayed.decision_function(probe), live.decision_function(probe))
+    probe = rng.normal(size=(4, len(offsets), n))
+    assert [again.decision(x) for x in probe] == [adapt.decision(x) for x in probe]
 
 
 def test_replay_refuses_inputs_that_do_not_give_the_recorded_state():

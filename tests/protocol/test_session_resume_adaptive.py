@@ -37,7 +37,7 @@ def test_adaptive_resume_matches_uninterrupted(tmp_path):
     assert sum(len(d["inputs"]) for d in testing) == len(ref_updates)
     # five tracked window offsets, deflated (their time features overlap)
     assert max(len(json.dumps(d)) for d in testing) < 16_000
-    # the tracked latency is in the recording: decisions say which window they used
+    # the tracked latency is in the recording: decisions say the delay they followed
     assert {u["offset_s"] for u in ref_updates} != {0.0}
     assert {round(d["delay"] - ref.decisions[0]["delay"], 6) for d in ref.decisions} != {0.0}
     run_dir = tmp_path / "killed"
