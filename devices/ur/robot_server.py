@@ -1,8 +1,11 @@
 """The robot-side program of the UDP link: executes authenticated commands on a backend.
 
 One thread owns the socket and the backend. It answers every datagram, runs the backend's
-control tick (125 Hz by default), streams a STATE report to the control side every tick,
-and enforces safety:
+control tick (125 Hz by default), streams a STATE report to the control side every tick
+while the arm moves (and on the tick it settles, and whenever its safety, link, cell or
+arrival changes) and every ``idle_state_period_s`` (25 Hz) while it rests — the driver's
+onset detection and arrival need the full rate only in motion, and at rest the stream is
+the link's keep-alive — and enforces safety:
 
 * only configured grid cells, or poses inside the safety box, are accepted;
 * moves are stretched to respect the joint speed and acceleration limits;
@@ -182,6 +185,7 @@ class RobotServer:
         port: int = DEFAULT_PORT,
         watchdog_s: float = 0.25,
         period_s: float = 0.008,
+        idle_state_period_s: float = 0.04,
         move_duration: float = 1.0,
         clock: Clock | None = None,
         network: Network | None = None,
@@ -193,6 +197,10 @@ class RobotServer:
         self._bind = (host, port)
         self.watchdog_s = watchdog_s
         self.period_s = period_s
+        if idle_state_period_s < period_s:
+            raise ValueError(f"idle_state_period_s {idle_state_period_s}: expected at least "
+                             f"the tick period ({period_s} s)")
+        self.idle_state_period_s = idle_state_period_s
         self.move_duration = move_duration
         self.clock = clock or WallClock()
         self.network = network or RealNetwork()
@@ -212,6 +220,9 @@ class RobotServer:
         self._cell: Cell | None = None
         self._move_cell: Cell | None = None
         self._was_moving = False
+        #: what the last STATE said of the arm's condition, and when it went (rest: idle rate)
+        self._reported: tuple[object, ...] | None = None
+        self._reported_t = -math.inf
         self._move_seq = 0
         self._arrived_seq = 0
         self._arrived_time = 0.0
@@ -483,6 +494,7 @@ class RobotServer:
         if self.backend.safety_state() is not SafetyState.NORMAL:
             self._cancel_move()  # a protective stop ends the move where it is
         moving = self.backend.is_moving()
+        in_motion = moving or self._was_moving  # the settling tick reports too
         if self._was_moving and not moving:
             # a simulator knows the tick it settled at; a real arm: this tick
             settled = self.backend.settled_at()
@@ -502,7 +514,13 @@ class RobotServer:
             log.warning(
                 "control side silent for %.0f ms: arm stopped", 1e3 * (now - peer.last_heard)
             )
-        if peer.addr is not None:
+        if peer.addr is None:
+            return
+        condition = (peer.addr, self.backend.safety_state(), self.backend.feedback_lost,
+                     self.link_lost, self._cell, self._arrived_seq)
+        if (in_motion or condition != self._reported
+                or now - self._reported_t >= self.idle_state_period_s - 1e-9):
+            self._reported, self._reported_t = condition, now
             self._send(self._state_datagram(peer), peer.addr, peer)
 
     # -- datagrams ----------------------------------------------------------------------

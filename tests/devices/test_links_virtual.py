@@ -19,7 +19,7 @@ from errloop.core.runtime.events import (
     MovementOnset,
     VibrationStarted,
 )
-from errloop.devices.base import DeviceContext, DeviceError
+from errloop.devices.base import DeviceContext, DeviceError, SafetyState
 from errloop.devices.cuffs.cuff_link import CuffsUnavailable
 from errloop.devices.cuffs.cuff_protocol import Command
 from errloop.devices.registry import create_device
@@ -115,6 +115,39 @@ def test_a_watchdog_stop_none_of_whose_states_arrived_is_still_reported():
         assert conditions == ["link_lost", "ok"]
         driver.move_to_cell((1, 0), 1)
         assert driver.wait_until_arrived(5.0) and driver.state().cell == (1, 0)
+
+
+def test_the_server_reports_every_tick_in_motion_at_25_hz_at_rest_and_at_once_on_a_change():
+    """STATE goes every control tick while the arm moves (the onset detector's samples),
+    every 40 ms while it rests, and on the very tick its condition changes (here a
+    protective stop at rest), so the driver hears a fault no later than before."""
+    with robot_link() as (clock, log, server, driver):
+        sent: list[tuple[float, bool]] = []
+        state = server._state_datagram
+        server._state_datagram = lambda peer: (
+            sent.append((clock.now(), server.backend.is_moving())), state(peer))[1]
+        clock.sleep(1.0)
+        rest = [t for t, _ in sent]
+        assert 24 <= len(rest) <= 26
+        assert {round(b - a, 9) for a, b in itertools.pairwise(rest)} == {0.04}
+        sent.clear()
+        driver.move_to_cell((1, 0), 1)
+        assert driver.wait_until_arrived(5.0)
+        moving = [t for t, m in sent if m]
+        assert len(moving) > 30
+        assert {round(b - a, 9) for a, b in itertools.pairwise(moving)} == {server.period_s}
+        clock.sleep(0.5)
+        reports = len(sent)
+        while len(sent) == reports:  # until a rest report; the next one is due 40 ms later
+            clock.sleep(server.period_s / 2)
+        last = sent[-1][0]
+        clock.sleep(last + 0.012 - clock.now())
+        stopped = clock.now()
+        server.backend.protective_stop()
+        clock.sleep(0.03)
+        reported = next(t for t, _ in sent if t > stopped)
+        assert reported <= stopped + server.period_s + 1e-9 < last + 0.04  # the next tick
+        assert driver.state().safety is SafetyState.PROTECTIVE_STOP
 
 
 @pytest.mark.parametrize("stall_s", [0.0, 0.05, 0.3])
