@@ -8,7 +8,7 @@ back: the displacement from rest is fitted with the minimum-jerk profile of the 
 duration, or, when the duration is unknown, its cube root (the profile starts as
 ``(t - t0)^3``) with a straight line whose zero is ``t0``.
 
-The filter runs on every STATE the robot streams (125 a second), so it is written out in
+The filter runs on every STATE the robot streams (125 a second in motion), so it is written out in
 closed form (:class:`ConstantVelocityFilter`) rather than as filterpy's generic 6x6 matrix
 products: its axes are independent and share one 2x2 covariance. It computes filterpy's
 ``KalmanFilter`` (predict, then the Joseph-form update) with the same model, to rounding.

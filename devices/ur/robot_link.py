@@ -57,6 +57,9 @@ MAGIC = b"ELRL"
 HEADER = struct.Struct("!4sBBQQdH")
 TAG_SIZE = 32
 MAX_DATAGRAM = 1024
+#: How often the robot server reports STATE while the arm rests (every control tick while it
+#: moves): the stream is then the link's keep-alive, so a driver's link timeout spans several.
+REST_STATE_PERIOD_S = 0.04
 REPLAY_WINDOW = 1024
 _MAX_REASON = 200
 

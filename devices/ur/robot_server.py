@@ -2,10 +2,12 @@
 
 One thread owns the socket and the backend. It answers every datagram, runs the backend's
 control tick (125 Hz by default), streams a STATE report to the control side every tick
-while the arm moves (and on the tick it settles, and whenever its safety, link, cell or
-arrival changes) and every ``idle_state_period_s`` (25 Hz) while it rests — the driver's
-onset detection and arrival need the full rate only in motion, and at rest the stream is
-the link's keep-alive — and enforces safety:
+while the arm moves, on the tick it settles and whenever what it reports of the arm's
+condition changes (safety, link, feedback, cell, arrival, the controller's address) — each
+such report repeated on the next ``EAGER_TICKS`` ticks, in case the one datagram is lost —
+and every ``idle_state_period_s`` (:data:`REST_STATE_PERIOD_S`, 25 Hz) while it rests: the
+driver's onset detection needs the full rate only in motion, and at rest the stream is the
+link's keep-alive. It enforces safety:
 
 * only configured grid cells, or poses inside the safety box, are accepted;
 * moves are stretched to respect the joint speed and acceleration limits;
@@ -75,6 +77,7 @@ from errloop.devices.ur.robot_link import (
     DEFAULT_PORT,
     MAX_DATAGRAM,
     RELIABLE,
+    REST_STATE_PERIOD_S,
     Datagram,
     LinkRejected,
     MsgType,
@@ -93,6 +96,11 @@ log = logging.getLogger("errloop.robot_server")
 
 MAX_PEERS = 16
 ACK_CACHE = 1024
+#: Ticks after a change (or the end of a motion) that report too, whatever the rest rate: a
+#: lost datagram of the change is repeated 8 ms later, as when every tick reported.
+EAGER_TICKS = 3
+#: The slowest rest rate allowed: drivers' link timeouts (0.5 s by default) must span several.
+_MAX_REST_PERIOD_S = 0.1
 MAX_MOVE_S = 30.0
 _LOG_FIRST = 20
 _BATCH = 256  # datagrams read from the shared socket per wake-up
@@ -185,7 +193,7 @@ class RobotServer:
         port: int = DEFAULT_PORT,
         watchdog_s: float = 0.25,
         period_s: float = 0.008,
-        idle_state_period_s: float = 0.04,
+        idle_state_period_s: float = REST_STATE_PERIOD_S,
         move_duration: float = 1.0,
         clock: Clock | None = None,
         network: Network | None = None,
@@ -197,9 +205,9 @@ class RobotServer:
         self._bind = (host, port)
         self.watchdog_s = watchdog_s
         self.period_s = period_s
-        if idle_state_period_s < period_s:
-            raise ValueError(f"idle_state_period_s {idle_state_period_s}: expected at least "
-                             f"the tick period ({period_s} s)")
+        if not period_s <= idle_state_period_s <= _MAX_REST_PERIOD_S:
+            raise ValueError(f"idle_state_period_s {idle_state_period_s}: expected from the "
+                             f"tick period ({period_s} s) to {_MAX_REST_PERIOD_S} s")
         self.idle_state_period_s = idle_state_period_s
         self.move_duration = move_duration
         self.clock = clock or WallClock()
@@ -223,6 +231,7 @@ class RobotServer:
         #: what the last STATE said of the arm's condition, and when it went (rest: idle rate)
         self._reported: tuple[object, ...] | None = None
         self._reported_t = -math.inf
+        self._eager = 0  # ticks left that report whatever the rest rate (after a change)
         self._move_seq = 0
         self._arrived_seq = 0
         self._arrived_time = 0.0
@@ -518,8 +527,11 @@ class RobotServer:
             return
         condition = (peer.addr, self.backend.safety_state(), self.backend.feedback_lost,
                      self.link_lost, self._cell, self._arrived_seq)
-        if (in_motion or condition != self._reported
-                or now - self._reported_t >= self.idle_state_period_s - 1e-9):
+        if in_motion or condition != self._reported:
+            self._eager = EAGER_TICKS + 1
+        # half a tick of slack: on the wall clock a tick wakes a little after its grid time
+        if self._eager or now - self._reported_t >= self.idle_state_period_s - self.period_s / 2:
+            self._eager = max(0, self._eager - 1)
             self._reported, self._reported_t = condition, now
             self._send(self._state_datagram(peer), peer.addr, peer)
 

@@ -60,6 +60,7 @@ from errloop.devices.ur.robot_link import (
     ACK_OK,
     DEFAULT_PORT,
     MAX_DATAGRAM,
+    REST_STATE_PERIOD_S,
     Datagram,
     LinkRejected,
     MsgType,
@@ -174,6 +175,11 @@ class UR5UDPManipulator(Manipulator):
         heartbeat = url.param("heartbeat_ms", float, 50.0) / 1e3
         if not 0.001 <= rto <= 1 or not 0.005 <= heartbeat <= 1:
             raise url.error("parameters 'rto_ms' (1-1000) and 'heartbeat_ms' (5-1000) out of range")
+        link_timeout = url.param("link_timeout_s", float, 0.5)
+        if not 3 * REST_STATE_PERIOD_S <= link_timeout <= 60:
+            raise url.error(f"parameter 'link_timeout_s'={link_timeout}: expected "
+                            f"{3 * REST_STATE_PERIOD_S:g}-60 s (several of the robot server's "
+                            "reports at rest)")
         return cls(
             context,
             host,
@@ -183,7 +189,7 @@ class UR5UDPManipulator(Manipulator):
             rto_s=rto,
             ack_timeout_s=url.param("ack_timeout_s", float, 1.0),
             heartbeat_s=heartbeat,
-            link_timeout_s=url.param("link_timeout_s", float, 0.5),
+            link_timeout_s=link_timeout,
             noise_m=url.param("noise_m", float, 1e-5),
         )
 

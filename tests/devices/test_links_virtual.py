@@ -120,12 +120,15 @@ def test_a_watchdog_stop_none_of_whose_states_arrived_is_still_reported():
 def test_the_server_reports_every_tick_in_motion_at_25_hz_at_rest_and_at_once_on_a_change():
     """STATE goes every control tick while the arm moves (the onset detector's samples),
     every 40 ms while it rests, and on the very tick its condition changes (here a
-    protective stop at rest), so the driver hears a fault no later than before."""
+    protective stop at rest) and the three after it (one lost datagram is repeated a tick
+    later, as when every tick reported)."""
     with robot_link() as (clock, log, server, driver):
         sent: list[tuple[float, bool]] = []
         state = server._state_datagram
         server._state_datagram = lambda peer: (
             sent.append((clock.now(), server.backend.is_moving())), state(peer))[1]
+        clock.sleep(0.1)  # past the reports repeated after the driver's first one
+        sent.clear()
         clock.sleep(1.0)
         rest = [t for t, _ in sent]
         assert 24 <= len(rest) <= 26
@@ -144,9 +147,11 @@ def test_the_server_reports_every_tick_in_motion_at_25_hz_at_rest_and_at_once_on
         clock.sleep(last + 0.012 - clock.now())
         stopped = clock.now()
         server.backend.protective_stop()
-        clock.sleep(0.03)
-        reported = next(t for t, _ in sent if t > stopped)
-        assert reported <= stopped + server.period_s + 1e-9 < last + 0.04  # the next tick
+        clock.sleep(0.1)
+        after = [t for t, _ in sent if t > stopped]
+        assert after[0] <= stopped + server.period_s + 1e-9 < last + 0.04  # the next tick
+        assert [round(b - a, 9) for a, b in itertools.pairwise(after[:5])] == (
+            [server.period_s] * 3 + [0.04])  # then three repeats, then the rest rate
         assert driver.state().safety is SafetyState.PROTECTIVE_STOP
 
 

@@ -63,6 +63,10 @@ def test_bad_parameters(context):
         create_device("amplifier", "sim://?rate=fast", context)
     with pytest.raises(ValueError, match="unknown device kind"):
         resolve("toaster", "sim://")
+    # the robot server reports every 40 ms at rest: a link timeout must span several reports
+    with pytest.raises(DeviceURLError, match=r"'link_timeout_s'=0.05: expected 0.12-60 s"):
+        create_device("manipulator",
+                      "ur5+udp://127.0.0.1:30010?key=lab-secret&link_timeout_s=0.05", context)
 
 
 def test_out_of_tree_plugin_is_discovered(tmp_path, monkeypatch, context):
