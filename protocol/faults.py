@@ -108,19 +108,22 @@ class FaultMonitor:
                 f"after {self.config.max_pause_s} s")
 
     def _safe_state(self) -> None:
-        """Robot stopped, motors off; a failure of the first does not skip the second."""
+        """Robot stopped, motors off; a failure of the first does not skip the second.
+
+        A device that refuses the stop because its link is down stops itself: the robot
+        server's watchdog stops the arm, the cuff controller its motors at its own link
+        timeout. So the refusal is logged, and the session stays paused until the faulted
+        device reports back (a second fault of the cuffs during a fault of the arm — the
+        cable pulled while the robot link drops — must not end the session)."""
         devices = self.ctx.devices
-        try:
-            devices.manipulator.stop()
-        except DeviceError as exc:
-            if self._task is None:
-                raise
-            # the link to the arm is down: its own side stops it (the robot server's
-            # watchdog); the session stays paused until the arm reports back
-            log.warning("safe state: %s", exc)
-        finally:
-            if devices.vibrotactile is not None and devices.vibrotactile.is_open:
-                devices.vibrotactile.stop_all()
+        stops = [devices.manipulator.stop]
+        if devices.vibrotactile is not None and devices.vibrotactile.is_open:
+            stops.append(devices.vibrotactile.stop_all)
+        for stop in stops:
+            try:
+                stop()
+            except DeviceError as exc:
+                log.warning("safe state: %s", exc)
 
     def close(self) -> None:
         """Stop listening and end the faults task (its failure is logged: the session's

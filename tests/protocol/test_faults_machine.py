@@ -122,3 +122,28 @@ def test_a_failing_safe_state_is_logged_and_the_session_stays_paused(caplog):
         assert monitor.faulted == {"arm": Condition.FEEDBACK_LOST}
         _report(rig, "arm", Condition.OK)
         assert rig.control.state is ControlState.RUNNING
+
+
+class _LostCuffs:
+    """Cuffs whose link is down (unplugged): every command refused, nothing sent."""
+
+    name, is_open = "cuffs", True
+
+    def stop_all(self) -> None:
+        raise DeviceError("cuffs: link to the controller lost, nothing sent")
+
+
+def test_a_fault_while_the_cuffs_are_unplugged_pauses_and_recovers(caplog):
+    """The arm faults while the cuffs' link is down: their controller stops its own motors
+    at its link timeout, so the safe state logs the refused stop and goes on; the faults
+    task lives on (it used to die with the cuffs' error, and the session with it)."""
+    with _watching() as (rig, monitor):
+        rig.ctx.devices.vibrotactile = _LostCuffs()  # type: ignore[assignment]
+        with caplog.at_level("WARNING", logger="errloop.faults"):
+            _report(rig, "arm", Condition.LINK_LOST, "the robot server's watchdog stopped")
+        assert "nothing sent" in caplog.text and rig.arm.stops == 1
+        assert rig.control.state is ControlState.PAUSED
+        _report(rig, "arm", Condition.OK)
+        assert rig.control.state is ControlState.RUNNING
+        _report(rig, "amp", Condition.STREAM_LOST)  # the task still handles what comes
+        assert rig.control.state is ControlState.PAUSED
