@@ -67,9 +67,9 @@ def _take_eeg(s: RunState, amplifier: Amplifier, chunk: SampleChunk) -> None:
             gap = gap or stamps[0] - s.fed_until > 1.5 / amplifier.sampling_rate
             s.check_seam = False
         with s.feed_lock:
-            s.signal.feed(data, stamps, gap)
-            if s.decoder is not None:
-                s.decoder.feed(data, stamps, gap)
+            filtered = s.signal.feed(data, stamps, gap)
+            if s.decoder is not None:  # warm-started from the session's filter
+                s.decoder.feed_filtered(filtered, stamps, s.signal.preprocessor, gap)
         s.fed_until = float(stamps[-1])
     if s.observer is not None:
         s.observer.eeg(chunk, amplifier, s.recorder.n_samples)

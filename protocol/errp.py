@@ -31,9 +31,12 @@ class FilteredSignal:
         self._gap = np.zeros(1 << 16, dtype=bool)
         self.n = 0
 
-    def feed(self, data: np.ndarray, timestamps: np.ndarray, gap_before: bool = False) -> None:
+    def feed(self, data: np.ndarray, timestamps: np.ndarray,
+             gap_before: bool = False) -> np.ndarray:
+        """Filter and keep ``data``; returns the filtered samples (float64, before they are
+        kept as float32), for an online decoder on the same filter."""
         if not len(data):
-            return
+            return np.empty((0, self._data.shape[1]))
         if gap_before:
             self._pre.reset()  # the carried state belongs to samples before the gap
         out = self._pre.process(data)
@@ -48,6 +51,7 @@ class FilteredSignal:
         self._gap[self.n : need] = False
         self._gap[self.n] = gap_before
         self.n = need
+        return out
 
 
     @property

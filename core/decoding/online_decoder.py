@@ -86,6 +86,7 @@ class OnlineDecoder:
         self.sampling_rate = float(sampling_rate)
         n_channels = len(model.channel_names)
         self._pre = StreamingPreprocessor(self.sampling_rate, n_channels, band)
+        self._source: StreamingPreprocessor | None = None  # checked by feed_filtered
         #: window offsets (samples after the delay) an adaptation tracks; decisions wait for
         #: the latest one's window
         self._offsets = adaptation.offsets if adaptation is not None else (0,)
@@ -123,9 +124,7 @@ class OnlineDecoder:
         A decoder started this way decides exactly as one fed the whole stream would, so a
         resumed session's decoder is the uninterrupted session's.
         """
-        if (preprocessor.sos.shape != self._pre.sos.shape
-                or not np.array_equal(preprocessor.sos, self._pre.sos)):
-            raise ValueError("warm_start needs a preprocessor with the decoder's band-pass")
+        _check_same_filter(preprocessor, self._pre)
         self._pre.load_state(preprocessor)
         keep = min(len(timestamps), self._buffer.capacity)
         if keep:
@@ -149,7 +148,26 @@ class OnlineDecoder:
             # the carried filter state belongs to samples before the gap
             self._pre.reset()
             self._gap_at.append(float(timestamps[0]))
-        filtered = self._pre.process(data)
+        return self._take_filtered(self._pre.process(data), timestamps)
+
+    def feed_filtered(self, filtered: np.ndarray, timestamps: np.ndarray,
+                      preprocessor: StreamingPreprocessor,
+                      gap_before: bool = False) -> list[ErrPDecision]:
+        """Add samples that ``preprocessor`` — the decoder's band-pass over the same stream,
+        which the decoder was warm-started from (:meth:`warm_start`) — just filtered; the
+        decisions are those :meth:`feed` of the raw samples makes, without filtering twice."""
+        timestamps = np.asarray(timestamps, dtype=float)
+        if len(timestamps) == 0:
+            return []
+        if preprocessor is not self._source:
+            _check_same_filter(preprocessor, self._pre)
+            self._source = preprocessor
+        if gap_before:
+            self._gap_at.append(float(timestamps[0]))
+        self._pre.load_state(preprocessor)  # where the stream is, should it be fed raw again
+        return self._take_filtered(np.asarray(filtered, dtype=float), timestamps)
+
+    def _take_filtered(self, filtered: np.ndarray, timestamps: np.ndarray) -> list[ErrPDecision]:
         made: list[ErrPDecision] = []
         # a chunk longer than the buffer's slack is taken in pieces, so no window in it is lost
         for i in range(0, len(filtered), self._piece):
@@ -255,3 +273,9 @@ class OnlineDecoder:
             lost = ErrPWindowLost(t=self.clock.now(), trial=p.trial, reason="decoder closed")
             self.lost.append(lost)
             self.bus.publish(lost)
+
+
+def _check_same_filter(given: StreamingPreprocessor, own: StreamingPreprocessor) -> None:
+    if given.sos.shape != own.sos.shape or not np.array_equal(given.sos, own.sos):
+        raise ValueError("the decoder continues only from a preprocessor with its own "
+                         "band-pass")

@@ -21,6 +21,12 @@ from sklearn.base import BaseEstimator, TransformerMixin
 
 from errloop.core.decoding.estimator_tags import EpochsInput, Stateless
 
+try:  # the kernel behind scipy's sosfilt: a stream filtered 10 times a second pays the
+    # public wrapper's checks and axis moves (~40 us) every chunk, for ~3 us of filtering
+    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
+except ImportError:  # pragma: no cover - a scipy that moved it: its public wrapper
+    _sosfilt_kernel = None
+
 __all__ = [
     "CommonAverageReference",
     "EpochBandPass",
@@ -69,28 +75,39 @@ class StreamingPreprocessor:
         self.n_channels = int(n_channels)
         self.band = (float(band[0]), float(band[1]))
         self.order = int(order)
-        self.sos = band_pass_sos(self.sampling_rate, self.band, self.order)
+        self.sos = np.ascontiguousarray(band_pass_sos(self.sampling_rate, self.band,
+                                                      self.order))
         self.reset()
 
     def reset(self) -> None:
         """Forget the filter state (after a gap in the stream the old state is meaningless)."""
-        self._zi = np.zeros((self.sos.shape[0], 2, self.n_channels))
+        # (channels, sections, 2): the layout sosfilt's kernel updates in place
+        self._zi = np.zeros((self.n_channels, self.sos.shape[0], 2))
 
     def load_state(self, other: StreamingPreprocessor) -> None:
         """Carry on from where ``other`` (the same filter) is in the stream."""
         self._zi = other._zi.copy()
 
     def process(self, chunk: np.ndarray) -> np.ndarray:
-        """Filtered copy of ``chunk`` (n, channels); the filter state carries to the next call."""
+        """Filtered copy of ``chunk`` (n, channels); the filter state carries to the next call.
+
+        The samples are those of ``scipy.signal.sosfilt(sos, car, axis=0, zi=...)``, bit for
+        bit: the same kernel, called without the wrapper.
+        """
         chunk = np.asarray(chunk, dtype=float)
         if chunk.ndim != 2 or chunk.shape[1] != self.n_channels:
             raise ValueError(f"expected (n, {self.n_channels}) samples, got {chunk.shape}")
         if len(chunk) == 0:
             return chunk.copy()
-        out, self._zi = signal.sosfilt(
-            self.sos, common_average_reference(chunk, axis=1), axis=0, zi=self._zi
-        )
-        return out
+        referenced = common_average_reference(chunk, axis=1)
+        if _sosfilt_kernel is None:  # see the import
+            out, zi = signal.sosfilt(self.sos, referenced, axis=0,
+                                     zi=self._zi.transpose(1, 2, 0))
+            self._zi = np.ascontiguousarray(zi.transpose(2, 0, 1))
+            return out
+        x = np.array(referenced.T, order="C")  # (channels, n), filtered in place
+        _sosfilt_kernel(self.sos, x, self._zi)
+        return x.T
 
 
 def preprocess_offline(

@@ -224,15 +224,15 @@ class OnsetDetector:
         if self._duration:
             # every sample since the command: those at rest pin t0 down from below
             t_all, s_all = ts[: first + len(tt)], s[: first + len(tt)]
-            best, best_cost = float(tt[0]), np.inf
-            for t0 in np.arange(earliest, tt[0], 2.5e-4):
-                u = np.clip((t_all - t0) / self._duration, 0.0, 1.0)
-                m = u**3 * (10 - 15 * u + 6 * u**2)
-                h = float(m @ s_all) / max(float(m @ m), 1e-30)
-                cost = float(np.sum((h * m - s_all) ** 2))
-                if cost < best_cost:
-                    best, best_cost = float(t0), cost
-            return best
+            t0 = np.arange(earliest, tt[0], 2.5e-4)
+            if not len(t0):
+                return float(tt[0])
+            # every candidate at once: a row of the profile per t0
+            u = np.clip((t_all - t0[:, None]) / self._duration, 0.0, 1.0)
+            m = u**3 * (10 - 15 * u + 6 * u**2)
+            h = (m @ s_all) / np.maximum(np.einsum("ij,ij->i", m, m), 1e-30)
+            cost = np.sum((h[:, None] * m - s_all) ** 2, axis=1)
+            return float(t0[np.argmin(cost)])  # the first of equal costs, as in time order
         slope, intercept = np.polyfit(tt, ss ** (1.0 / self.order), 1, w=ss ** (2.0 / 3.0))
         if slope <= 0:
             return float(tt[0])

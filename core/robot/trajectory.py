@@ -67,16 +67,26 @@ class Quintic:
     def t_end(self) -> float:
         return self.t0 + self.duration
 
+    def __post_init__(self) -> None:
+        # the rows of the position, velocity and acceleration polynomials, ready for
+        # Horner's scheme: a servo loop evaluates the plan every tick
+        c = self.coefficients
+        object.__setattr__(self, "_q_rows", tuple(c[k].copy() for k in range(6)))
+        object.__setattr__(self, "_v_rows", (5 * c[5], 4 * c[4], 3 * c[3], 2 * c[2], c[1].copy()))
+        object.__setattr__(self, "_a_rows", (20 * c[5], 12 * c[4], 6 * c[3], 2 * c[2]))
+
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position, velocity, acceleration) at ``t``, clamped to the trajectory's span."""
         if t >= self.t_end:
             zero = np.zeros_like(self.target)
             return self.target.copy(), zero, zero.copy()
         tau = max(t - self.t0, 0.0)
-        c = self.coefficients
-        q = ((((c[5] * tau + c[4]) * tau + c[3]) * tau + c[2]) * tau + c[1]) * tau + c[0]
-        v = (((5 * c[5] * tau + 4 * c[4]) * tau + 3 * c[3]) * tau + 2 * c[2]) * tau + c[1]
-        a = ((20 * c[5] * tau + 12 * c[4]) * tau + 6 * c[3]) * tau + 2 * c[2]
+        c0, c1, c2, c3, c4, c5 = self._q_rows
+        v5, v4, v3, v2, v1 = self._v_rows
+        a5, a4, a3, a2 = self._a_rows
+        q = ((((c5 * tau + c4) * tau + c3) * tau + c2) * tau + c1) * tau + c0
+        v = (((v5 * tau + v4) * tau + v3) * tau + v2) * tau + v1
+        a = ((a5 * tau + a4) * tau + a3) * tau + a2
         return q, v, a
 
     def peak_speed(self) -> float:

@@ -64,7 +64,7 @@ class EEGOutlet:
             raise ValueError(f"expected ({len(timestamps)}, {self.n_channels}) samples, "
                              f"got {data.shape}")
         self._outlet.push_chunk(np.ascontiguousarray(data, dtype=np.float32),
-                                [float(t) for t in timestamps])
+                                np.asarray(timestamps, dtype=float).tolist())
         self.pushed += len(timestamps)
 
     def have_consumers(self) -> bool:

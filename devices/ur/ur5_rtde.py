@@ -131,7 +131,8 @@ class URProgramLink:
         #: Heartbeats keep the program's watchdog quiet; turning them off lets it stop the arm.
         self.heartbeat = True
         self._seq = 0
-        self._losses = 0  # link losses so far: a command in flight across one is lost
+        self._losses = 0  # link losses reported so far: a command in flight across one is lost
+        self._down = False  # the client's last report: the link is down
         self._beat = 0
         self._next_beat = 0.0
         self._first_beat: int | None = None  # the first beat sent on this connection
@@ -202,10 +203,30 @@ class URProgramLink:
 
     def _link(self, up: bool, detail: str) -> None:
         self._next_beat = 0.0
-        self._losses += not up
         self._first_beat, self._beat_held, self.heard = None, False, False
         if self._on_link is not None:
             self._on_link(up, detail)
+        # counted once reported: a command that fails on the loss fails after its report
+        self._losses += not up
+        self._down = not up
+
+    def _send(self, values: dict[str, Any], seq: int) -> None:
+        """Send a command; one the client finds its link down for raises once the loss is
+        reported. The client notices a loss before it reports it (on its own thread): the
+        session pauses on the report, and a move that failed before it would end the
+        session instead of waiting for the link to come back."""
+        try:
+            self.client.send(0, values)
+        except RTDEError as exc:
+            if self._down:
+                raise
+            try:
+                self.client.wait_for(lambda _: self._down, self.timeout)
+            except TimeoutError:
+                raise exc from None
+            raise CommandLinkLost(
+                f"{self.host}: the RTDE link went down before command {seq} was sent"
+            ) from exc
 
     def state(self) -> dict[str, Any]:
         values, _ = self.client.latest()
@@ -236,7 +257,7 @@ class URProgramLink:
             values: dict[str, Any] = {prog.CMD_SEQ: seq, prog.CMD_KIND: kind}
             values.update({n: float(v) for n, v in zip(prog.TARGET, target, strict=True)})
             values[prog.DURATION] = float(duration)
-            self.client.send(0, values)
+            self._send(values, seq)
             try:
                 state = self.client.wait_for(
                     lambda v: v[prog.OUT_ACK] == seq or self._losses != losses, self.timeout

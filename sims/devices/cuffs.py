@@ -8,6 +8,8 @@ test can compare what the protocol asked for with what was felt, whichever path 
 
 from __future__ import annotations
 
+import bisect
+import math
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
@@ -37,37 +39,57 @@ class FeltVibration:
 
 
 class FeltLog:
-    """Thread-safe log of vibrations; a new vibration on a running site replaces it."""
+    """Thread-safe log of vibrations; a new vibration on a running site replaces it.
+
+    A session logs thousands; a stop or a new start only ever changes the ones still
+    running or scheduled, so those are found by their end (kept sorted) instead of by a
+    scan of the whole log.
+    """
 
     def __init__(self) -> None:
-        self._entries: list[FeltVibration] = []
+        self._entries: list[FeltVibration | None] = []  # in order of start; None: never felt
+        self._by_end: list[tuple[float, int]] = []  # (end, index in _entries), sorted
+        self._count = 0
         self._lock = threading.Lock()
 
     def start(self, site: str, t: float, duration: float, intensity: float) -> None:
         with self._lock:
             self._truncate(t, {site})
-            self._entries.append(FeltVibration(site, t, duration, intensity))
+            felt = FeltVibration(site, t, duration, intensity)
+            bisect.insort(self._by_end, (felt.end, len(self._entries)))
+            self._entries.append(felt)
+            self._count += 1
 
     def stop_all(self, t: float, keep: frozenset[str] | set[str] = frozenset()) -> None:
         """Motors stop at ``t`` (but ``keep``): running ones end there, later ones never start."""
         with self._lock:
-            sites = None if not keep else {f.site for f in self._entries} - set(keep)
+            sites = None if not keep else {f.site for f in self._live(t)} - set(keep)
             self._truncate(t, sites)
 
+    def _live(self, t: float) -> list[FeltVibration]:
+        """The entries that end after ``t``."""
+        first = bisect.bisect_right(self._by_end, (t, math.inf))
+        return [f for _, i in self._by_end[first:] if (f := self._entries[i]) is not None]
+
     def _truncate(self, t: float, sites: set[str] | None) -> None:
-        kept = []
-        for f in self._entries:
-            if (sites is None or f.site in sites) and f.end > t:
-                if f.t >= t:
-                    continue  # scheduled but not started: never felt
-                f = replace(f, duration=t - f.t)
-            kept.append(f)
-        self._entries = kept
+        first = bisect.bisect_right(self._by_end, (t, math.inf))
+        later = self._by_end[first:]
+        del self._by_end[first:]
+        for _, i in later:
+            f = self._entries[i]
+            assert f is not None
+            if sites is None or f.site in sites:
+                if f.t >= t:  # scheduled but not started: never felt
+                    self._entries[i] = None
+                    self._count -= 1
+                    continue
+                f = self._entries[i] = replace(f, duration=t - f.t)
+            bisect.insort(self._by_end, (f.end, i))
 
     def active(self, t: float) -> tuple[str, ...]:
         """Sites vibrating at session time ``t``."""
         with self._lock:
-            return tuple(sorted({f.site for f in self._entries if f.t <= t < f.end}))
+            return tuple(sorted({f.site for f in self._live(t) if f.t <= t}))
 
     def for_site(self, site: str) -> list[FeltVibration]:
         return [f for f in self if f.site == site]
@@ -75,14 +97,14 @@ class FeltLog:
     @property
     def entries(self) -> list[FeltVibration]:
         with self._lock:
-            return list(self._entries)
+            return [f for f in self._entries if f is not None]
 
     def __iter__(self) -> Iterator[FeltVibration]:
         return iter(self.entries)
 
     def __len__(self) -> int:
         with self._lock:
-            return len(self._entries)
+            return self._count
 
 
 class SimCuffs(Vibrotactile):

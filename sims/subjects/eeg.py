@@ -299,6 +299,9 @@ class SyntheticEEG:
         self._responses: list[ResponseInfo] = []
         self._theta_rms: np.ndarray | None = None
         self._theta_bursts: dict[int, np.ndarray] = {}
+        #: each response rendered once over its whole support, by index: an amplifier reads
+        #: a response in many small chunks, and every sample is elementwise the same
+        self._rendered: dict[int, tuple[int, np.ndarray]] = {}
         self._line_cache: np.ndarray | None = None
 
     # ----------------------------------------------------------------- configuration
@@ -531,11 +534,25 @@ class SyntheticEEG:
         lo = bisect.bisect_left(self._onsets, start - RESPONSE_END_S * fs)
         hi = bisect.bisect_right(self._onsets, start + n)
         for info in self._responses[lo:hi]:
-            first = max(start, int(np.floor(info.onset + RESPONSE_START_S * fs)))
-            last = min(start + n, int(np.ceil(info.onset + RESPONSE_END_S * fs)))
+            k0, response = self._whole_response(info)
+            first = max(start, k0)
+            last = min(start + n, k0 + len(response))
             if last > first:
-                out[first - start : last - start] += self._render(info, first, last - first)
+                out[first - start : last - start] += response[first - k0 : last - k0]
+        for index in [i for i, (k0, r) in self._rendered.items() if k0 + len(r) <= start]:
+            del self._rendered[index]  # over: a re-read of the past renders it again
         return out
+
+    def _whole_response(self, info: ResponseInfo) -> tuple[int, np.ndarray]:
+        """The response's first sample index and all its samples, rendered once."""
+        rendered = self._rendered.get(info.index)
+        if rendered is None:
+            fs = self.sampling_rate
+            first = int(np.floor(info.onset + RESPONSE_START_S * fs))
+            last = int(np.ceil(info.onset + RESPONSE_END_S * fs))
+            rendered = (first, self._render(info, first, max(0, last - first)))
+            self._rendered[info.index] = rendered
+        return rendered
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from errloop.core.decoding.epochs import extract_epochs
 from errloop.core.decoding.model import MontageMismatchError
 from errloop.core.decoding.model_io import ModelFileError, load_model, save_model
 from errloop.core.decoding.online_decoder import OnlineDecoder
-from errloop.core.decoding.preprocessing import preprocess_offline
+from errloop.core.decoding.preprocessing import StreamingPreprocessor, preprocess_offline
 from errloop.core.runtime.clock import VirtualClock
 from errloop.core.runtime.events import (
     CursorShown,
@@ -23,6 +23,7 @@ from errloop.core.runtime.events import (
     EventLog,
     MoveCommanded,
 )
+from errloop.protocol.errp import FilteredSignal
 
 
 @pytest.fixture(scope="module")
@@ -135,6 +136,42 @@ def test_online_decisions_equal_offline_scores_for_any_chunking(session, seed):
     np.testing.assert_allclose([d.score for d in decisions], offline, rtol=0, atol=1e-8)
     assert all(d.delay == result.model.delay for d in decisions)
     assert decoder.pending == 0 and not decoder.lost
+
+
+def test_samples_the_session_filtered_give_the_decisions_of_the_raw_samples(session):
+    """A session filters its stream once (``FilteredSignal``) and hands the decoder the
+    filtered samples: the same decisions as a decoder that filters on its own, gaps too."""
+    data, stamps, onsets, *_, result = session
+    raw = OnlineDecoder(result.model, EventBus(), VirtualClock(start=float(stamps[0])),
+                        MONTAGE, FS)
+    fed = OnlineDecoder(result.model, EventBus(), VirtualClock(start=float(stamps[0])),
+                        MONTAGE, FS)
+    signal = FilteredSignal(len(MONTAGE), FS)
+    fed.warm_start(signal.preprocessor, *signal.latest(0))
+    for k, onset in enumerate(onsets):
+        raw.add_onset(float(onset), k + 1)
+        fed.add_onset(float(onset), k + 1)
+    rng = np.random.default_rng(2)
+    i, gaps = 0, {int(len(data) * 0.3), int(len(data) * 0.7)}
+    while i < len(data):
+        n = int(rng.integers(1, 60))
+        gap = any(i <= g < i + n for g in gaps)
+        part, when = data[i : i + n], stamps[i : i + n]
+        raw.feed(part, when, gap)
+        fed.feed_filtered(signal.feed(part, when, gap), when, signal.preprocessor, gap)
+        i += n
+    assert len(fed.decisions) == len(raw.decisions) > 100
+    assert [(d.trial, d.score) for d in fed.decisions] == [
+        (d.trial, d.score) for d in raw.decisions]
+    assert [w.trial for w in fed.lost] == [w.trial for w in raw.lost]
+
+
+def test_a_decoder_refuses_samples_of_another_filter(session):
+    data, stamps, *_, result = session
+    decoder = OnlineDecoder(result.model, EventBus(), VirtualClock(), MONTAGE, FS)
+    other = StreamingPreprocessor(FS, len(MONTAGE), band=(0.5, 20.0))
+    with pytest.raises(ValueError, match="band-pass"):
+        decoder.feed_filtered(other.process(data[:10]), stamps[:10], other)
 
 
 def test_online_decision_as_soon_as_the_window_is_complete(session):

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.signal import sosfilt
 
+from errloop.core.decoding import preprocessing
 from errloop.core.decoding.preprocessing import (
     CommonAverageReference,
     EpochBandPass,
@@ -30,6 +32,25 @@ def test_any_chunking_gives_the_same_output(sizes):
     whole = StreamingPreprocessor(FS, 16).process(SIGNAL)
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-10)
     np.testing.assert_allclose(whole, preprocess_offline(SIGNAL, FS), rtol=0, atol=1e-10)
+
+
+def test_the_stream_filter_gives_scipys_sosfilt_bit_for_bit(monkeypatch):
+    """The filter calls sosfilt's kernel without the wrapper; without the kernel (a scipy
+    that moved it) it calls the wrapper: both are scipy.signal.sosfilt to the bit."""
+    pieces = np.split(SIGNAL.astype(np.float32), [7, 8, 300, 301, 1290])
+    sos = StreamingPreprocessor(FS, 16).sos
+    zi, expected = np.zeros((sos.shape[0], 2, 16)), []
+    for p in pieces:
+        car = p.astype(float) - p.astype(float).mean(axis=1, keepdims=True)
+        out, zi = sosfilt(sos, car, axis=0, zi=zi)
+        expected.append(out)
+    kernel = StreamingPreprocessor(FS, 16)
+    assert np.array_equal(np.concatenate([kernel.process(p) for p in pieces]),
+                          np.concatenate(expected))
+    monkeypatch.setattr(preprocessing, "_sosfilt_kernel", None)
+    wrapper = StreamingPreprocessor(FS, 16)
+    assert np.array_equal(np.concatenate([wrapper.process(p) for p in pieces]),
+                          np.concatenate(expected))
 
 
 def _mne_car_bandpass(data: np.ndarray, phase: str) -> np.ndarray:

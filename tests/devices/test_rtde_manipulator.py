@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import random
 import socket
+import threading
 
 import numpy as np
 import pytest
@@ -152,6 +153,41 @@ def test_reconnect_resends_recipes_and_moves_again(sim):
         arm.close()
     conditions = [e.condition for e in log.of_type(DeviceCondition)]
     assert conditions == ["link_lost", "ok"]
+
+
+def test_a_move_the_client_finds_the_link_down_for_fails_after_the_loss_is_reported(sim):
+    """The client notices a dropped connection before it reports it (on its own thread). A
+    move commanded in between must fail only once the loss is published: the session pauses
+    on that report, and a move that failed before it would end the session."""
+    arm, log = _arm(sim)
+    client = arm.link.client
+    report, entered, attempted = client.on_link, threading.Event(), threading.Event()
+
+    def held_report(up: bool, detail: str) -> None:
+        if not up:  # the client has marked the link down and is about to report it
+            entered.set()
+            attempted.wait(5)
+        report(up, detail)
+
+    def send(index, values, _send=client.send):
+        try:
+            _send(index, values)
+        except DeviceError:
+            attempted.set()
+            raise
+
+    client.on_link, client.send = held_report, send
+    try:
+        for conn in list(sim._conns):  # the controller side drops the link
+            conn.channel.shutdown(socket.SHUT_RDWR)
+        assert entered.wait(5)
+        with pytest.raises(DeviceError) as failed:
+            arm.move_to_cell((0, 1))
+        published = [e.condition for e in log.of_type(DeviceCondition)]
+        assert attempted.is_set() and published == ["link_lost"], failed.value
+        client.wait_for(lambda v: client.reconnects >= 1, 5)
+    finally:
+        arm.close()
 
 
 def test_state_goes_link_lost_while_the_controller_is_gone():

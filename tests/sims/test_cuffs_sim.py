@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from errloop.core.runtime.clock import VirtualClock
@@ -91,6 +92,45 @@ def test_felt_log_overlap_and_scheduled_entries():
     assert {f.site for f in felt} == {"a", "b"}
     assert felt.active(1.0) == ()
     assert [round(f.duration, 3) for f in felt.for_site("a")] == [0.8, 0.2]
+
+
+def test_felt_log_keeps_what_a_scan_of_every_entry_would():
+    """Starts, stops (some sites kept) and queries at random moments, against the rule
+    applied to the whole log each time."""
+    rng = np.random.default_rng(8)
+    felt, log = FeltLog(), []  # log: [site, t, duration, intensity]
+
+    def truncate(t, sites):
+        kept = []
+        for site, start, duration, intensity in log:
+            if (sites is None or site in sites) and start + duration > t:
+                if start >= t:
+                    continue
+                duration = t - start
+            kept.append([site, start, duration, intensity])
+        log[:] = kept
+
+    t = 0.0
+    for _ in range(2000):
+        t += float(rng.exponential(0.1)) if rng.random() < 0.7 else 0.0
+        site = str(rng.choice(["a", "b", "c"]))
+        roll = rng.random()
+        if roll < 0.6:
+            start, duration = t + float(rng.uniform(0, 0.2)), float(rng.uniform(0.01, 0.6))
+            truncate(start, {site})
+            log.append([site, start, duration, 0.5])
+            felt.start(site, start, duration, 0.5)
+        elif roll < 0.8:
+            keep = {site} if rng.random() < 0.5 else set()
+            sites = None if not keep else {e[0] for e in log} - keep
+            truncate(t, sites)
+            felt.stop_all(t, keep)
+        else:
+            at = t + float(rng.uniform(-0.3, 0.3))
+            assert felt.active(at) == tuple(sorted(
+                {e[0] for e in log if e[1] <= at < e[1] + e[2]}))
+        assert [(f.site, f.t, f.duration) for f in felt] == [tuple(e[:3]) for e in log]
+    assert len(felt) == len(log)
 
 
 @pytest.mark.parametrize(("url", "message"), [

@@ -46,6 +46,16 @@ def test_responses_are_deterministic_and_read_pattern_independent():
         return np.concatenate(out)[:5000]
 
     assert np.array_equal(run(64), run(320))
+    assert np.array_equal(run(1), run(64))  # a sample at a time
+
+
+def test_a_response_read_again_after_it_ended_is_the_same():
+    eeg = SyntheticEEG(seed=5)
+    eeg.add_response(200.25, is_error=True)
+    first = np.concatenate([eeg.samples(k, 5) for k in range(0, 1000, 5)])
+    eeg.samples(5000, 10)  # the response is long over (its rendering is let go)
+    assert np.array_equal(eeg.samples(0, 1000), first)
+    assert np.abs(first - SyntheticEEG(seed=5).samples(0, 1000)).max() > 1.0  # it is there
 
 
 def test_background_amplitudes_are_physiological():
