@@ -1,18 +1,19 @@
 """The session's acquisition: EEG into the recording, the filter and the decoder; the robot
 sampled into the recording; stream losses published as device conditions.
 
-It runs in its own task for the whole run, on ticks of :data:`ACQUISITION_PERIOD_S` of
-session time that lie at the same instants in an interrupted and in a resumed run.
+It runs as a task for the whole run, on ticks of :data:`ACQUISITION_PERIOD_S` of session
+time that lie at the same instants in an interrupted and in a resumed run.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
-from errloop.core.runtime.clock import Clock, ClockEvent
+from errloop.core.runtime.clock import ClockEvent, Task, spawn_loop
 from errloop.core.runtime.events import DeviceCondition, MovementOnset
 from errloop.devices.base import Amplifier, SampleChunk, StreamState
 from errloop.protocol.run_state import RunState
@@ -22,26 +23,85 @@ __all__ = ["ACQUISITION_PERIOD_S", "acquire"]
 ACQUISITION_PERIOD_S = 0.1
 
 
-def acquire(s: RunState, stop: ClockEvent) -> None:
-    """Move EEG into the recording and the filter; sample the robot; watch the stream.
+def acquire(s: RunState, stop: ClockEvent) -> Task:
+    """Start moving EEG into the recording and the filter, sampling the robot and watching
+    the stream, until ``stop``; the task of it (its error: what ended the acquisition).
 
     The robot is sampled every period while it moves (from its onset event until a sample
     shows it still) and once a second otherwise: its state is costly to read on a simulated
-    arm and does not change at rest.
+    arm and does not change at rest. In virtual time the ticks are clock callbacks
+    (:func:`~errloop.core.runtime.clock.spawn_loop`): ten a second of session time, none
+    wakes a thread.
     """
-    amplifier, clock = s.devices.amplifier, s.clock
-    state = StreamState.OK
-    moving = [True]
-    unsubscribe = s.bus.subscribe(MovementOnset, lambda e: moving.__setitem__(0, True))
-    last_robot_t = -np.inf
-    try:
-        _acquire_loop(s, stop, amplifier, clock, state, moving, last_robot_t)
-    except BaseException as exc:
-        # without EEG no trial can be completed: stop the protocol before its next step
-        s.ctx.control.abort(f"acquisition failed: {exc!r}")
-        raise
-    finally:
-        unsubscribe()
+    acquisition = _Acquisition(s)
+    return spawn_loop(s.clock, stop, acquisition.first, acquisition.step, "acquisition")
+
+
+class _Acquisition:
+    def __init__(self, s: RunState) -> None:
+        self.s, self.amplifier, self.clock = s, s.devices.amplifier, s.clock
+        self.state = StreamState.OK
+        self.moving = True
+        self.last_robot_t = -np.inf
+        self.tick = 0
+        self._unsubscribe: Callable[[], None] | None = None
+
+    def _on_onset(self, _event: MovementOnset) -> None:
+        self.moving = True
+
+    def first(self) -> float:
+        """Everything the amplifier holds (after a resume: the EEG since the interruption);
+        the wait until the first tick."""
+        self._unsubscribe = self.s.bus.subscribe(MovementOnset, self._on_onset)
+        with self._failing():
+            while len(chunk := self.amplifier.read(timeout=0.0)):
+                _take_eeg(self.s, self.amplifier, chunk)
+            self.tick = _tick_index(self.clock.now())
+        return self._until_tick()
+
+    def step(self, stopped: bool) -> float | None:
+        """One tick (the last once ``stopped``); the wait until the next, or None."""
+        with self._failing():
+            self._tick()
+        if stopped:
+            self._end()
+            return None
+        return self._until_tick()
+
+    def _until_tick(self) -> float:
+        return max(0.0, (self.tick + 0.5) * ACQUISITION_PERIOD_S - self.clock.now())
+
+    def _tick(self) -> None:
+        s, amplifier, clock = self.s, self.amplifier, self.clock
+        self.tick = max(self.tick + 1, _tick_index(clock.now()))  # wall clock: skip missed
+        chunk = amplifier.read(timeout=0.0)
+        if len(chunk):
+            _take_eeg(s, amplifier, chunk)
+        if self.moving or clock.now() - self.last_robot_t >= 1.0:
+            robot = s.devices.manipulator.state()
+            s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
+                             robot.safety.value)
+            self.moving, self.last_robot_t = robot.moving, robot.t
+        s.recorder.flush_due(clock.now())
+        if amplifier.stream_state is not self.state:
+            self.state = amplifier.stream_state
+            s.bus.publish(DeviceCondition(t=clock.now(), device=amplifier.name,
+                                          condition=self.state.value))
+
+    @contextmanager
+    def _failing(self) -> Iterator[None]:
+        try:
+            yield
+        except BaseException as exc:
+            # without EEG no trial can be completed: stop the protocol before its next step
+            self.s.ctx.control.abort(f"acquisition failed: {exc!r}")
+            self._end()
+            raise
+
+    def _end(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
 
 
 def _tick_index(t: float) -> int:
@@ -73,29 +133,3 @@ def _take_eeg(s: RunState, amplifier: Amplifier, chunk: SampleChunk) -> None:
         s.fed_until = float(stamps[-1])
     if s.observer is not None:
         s.observer.eeg(chunk, amplifier, s.recorder.n_samples)
-
-
-def _acquire_loop(s: RunState, stop: ClockEvent, amplifier: Any, clock: Clock,
-                  state: StreamState, moving: list[bool], last_robot_t: float) -> None:
-    # first everything the amplifier holds (after a resume: the EEG since the interruption)
-    while len(chunk := amplifier.read(timeout=0.0)):
-        _take_eeg(s, amplifier, chunk)
-    tick = _tick_index(clock.now())
-    while True:
-        stopped = clock.wait(stop, max(0.0, (tick + 0.5) * ACQUISITION_PERIOD_S - clock.now()))
-        tick = max(tick + 1, _tick_index(clock.now()))  # on the wall clock, skip missed ticks
-        chunk = amplifier.read(timeout=0.0)
-        if len(chunk):
-            _take_eeg(s, amplifier, chunk)
-        if moving[0] or clock.now() - last_robot_t >= 1.0:
-            robot = s.devices.manipulator.state()
-            s.recorder.robot(robot.t, robot.tool_position, robot.moving, robot.cell,
-                             robot.safety.value)
-            moving[0], last_robot_t = robot.moving, robot.t
-        s.recorder.flush_due(clock.now())
-        if amplifier.stream_state is not state:
-            state = amplifier.stream_state
-            s.bus.publish(DeviceCondition(t=clock.now(), device=amplifier.name,
-                                          condition=state.value))
-        if stopped:
-            return

@@ -288,7 +288,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 phase, training_state, testing_snap, resumed = prepare_resume(s, resume, snap)
                 s.recorder = open_recorder()
                 bus.publish(resumed)
-            acquisition = clock.spawn(lambda: acquire(s, stop), "acquisition")
+            acquisition = acquire(s, stop)
             testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)
             bus.publish(PhaseChanged(t=clock.now(), phase=SessionPhase.DONE))

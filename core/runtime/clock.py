@@ -33,6 +33,7 @@ __all__ = [
     "VirtualClock",
     "WallClock",
     "lsl_local_clock",
+    "spawn_loop",
     "spawn_periodic",
 ]
 
@@ -630,23 +631,41 @@ def spawn_periodic(clock: Clock, stop: ClockEvent, period: float, body: Callable
     must then not block (it runs where the clock schedules). The task ends when ``stop``
     is set; what ``body`` raises ends it too and is the task's error.
     """
+    def step(stopped: bool) -> float | None:
+        if stopped:
+            return None
+        body()
+        return period
+
+    return spawn_loop(clock, stop, lambda: period, step, name)
+
+
+def spawn_loop(clock: Clock, stop: ClockEvent, first: Callable[[], float],
+               step: Callable[[bool], float | None], name: str) -> Task:
+    """``delay = first()``, then ``delay = step(clock.wait(stop, delay))`` until ``step``
+    returns None, as a task of ``clock``: a loop whose every wait is for ``stop`` or a time.
+
+    On a :class:`VirtualClock` it runs as clock callbacks, as :func:`spawn_periodic` does
+    (``first`` and ``step`` must then not block); what they raise is the task's error.
+    """
     if not isinstance(clock, VirtualClock):
         def loop() -> None:
-            while not clock.wait(stop, period):
-                body()
+            delay: float | None = first()
+            while delay is not None:
+                delay = step(clock.wait(stop, delay))
         return clock.spawn(loop, name)
     task = Task(name, clock.new_event())
 
-    def tick(stopped: bool) -> None:
-        if stopped:
-            task._finish()
-            return
+    def run(call: Callable[[], float | None]) -> None:
         try:
-            body()
+            delay = call()
         except BaseException as exc:  # noqa: BLE001 - the task's error, as a thread's
             task._finish(error=exc)
             return
-        clock.wait_then(stop, period, tick)
+        if delay is None:
+            task._finish()
+        else:
+            clock.wait_then(stop, delay, lambda stopped: run(lambda: step(stopped)))
 
-    clock.wait_then(None, 0.0, lambda _: clock.wait_then(stop, period, tick))
+    clock.wait_then(None, 0.0, lambda _: run(first))
     return task

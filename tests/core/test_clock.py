@@ -11,6 +11,7 @@ from errloop.core.runtime.clock import (
     TaskFailed,
     VirtualClock,
     WallClock,
+    spawn_loop,
     spawn_periodic,
 )
 from errloop.core.runtime.thread_state import cpu_time
@@ -304,6 +305,62 @@ def test_a_periodic_tasks_failure_is_its_error_and_ends_it():
     assert calls == [0.5, 1.0] and task.done
     assert isinstance(task.error, ValueError)
     with pytest.raises(TaskFailed, match="second push failed"):
+        task.join(0.0)
+
+
+def _loop_timeline(as_callbacks: bool) -> list[tuple[str, float, bool]]:
+    """A loop that waits a different time each round (and once, no time) beside a
+    participant that wakes at odd moments and stops it; the loop runs once more, stopped."""
+    clock, seen = VirtualClock(), []
+    stop = clock.new_event()
+    delays = iter([0.03, 0.0, 0.017, 0.05, 0.021, 0.1, 0.1])
+
+    def first() -> float:
+        seen.append(("first", clock.now(), False))
+        return next(delays)
+
+    def step(stopped: bool) -> float | None:
+        seen.append(("step", clock.now(), stopped))
+        return None if stopped else next(delays)
+
+    def loop() -> None:
+        delay = first()
+        while delay is not None:
+            delay = step(clock.wait(stop, delay))
+
+    with clock.participant():
+        task = (spawn_loop(clock, stop, first, step, "loop") if as_callbacks
+                else clock.spawn(loop, "loop"))
+        for wake in (0.013, 0.03, 0.0575, 0.13):  # 0.03 coincides with a round
+            clock.sleep_until(wake)
+            seen.append(("main", clock.now(), False))
+        stop.set()
+        assert clock.wait(task.done_event, 1.0)
+        seen.append(("stopped", clock.now(), False))
+    assert task.done and task.error is None
+    return seen
+
+
+def test_a_loop_as_clock_callbacks_keeps_the_threads_timeline():
+    threaded = _loop_timeline(as_callbacks=False)
+    assert [k for k, _, stopped in threaded if stopped] == ["step"]
+    assert _loop_timeline(as_callbacks=True) == threaded
+
+
+def test_a_loops_failure_is_its_error_and_ends_it():
+    clock, calls = VirtualClock(), []
+
+    def step(stopped: bool) -> float:
+        calls.append(clock.now())
+        if len(calls) == 3:
+            raise ValueError("third round failed")
+        return 0.25
+
+    with clock.participant():
+        task = spawn_loop(clock, clock.new_event(), lambda: 0.25, step, "failing")
+        clock.sleep(3.0)
+    assert calls == [0.25, 0.5, 0.75] and task.done
+    with pytest.raises(TaskFailed, match="third round failed"):
         task.join(0.0)
 
 

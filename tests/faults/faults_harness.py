@@ -159,6 +159,10 @@ def stop_at(kind: str, at: float, run_dir: Path) -> Callable[[SessionControl], N
                 control.abort("operator")
             elif kind == "kill":
                 shutil.copytree(run_dir, run_dir.with_name(run_dir.name + ".disk"))
+                # the timer runs on whichever task hands the clock on (in virtual time the
+                # acquisition and the emulators' loops are callbacks, not threads): the kill
+                # lands on one of them, and the abort ends the run from any
+                control.abort("kill -9")
                 raise InjectedKill
 
         control.clock.call_at(at, act)
