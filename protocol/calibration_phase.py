@@ -48,9 +48,11 @@ def run_calibration(s: RunState) -> CalibrationResult | None:
     labels = np.array([e for _, e in s.training_moves])
     if labels.all() or not labels.any():
         raise RuntimeError("calibration needs both error and correct training moves")
+    worker = s.calibration_worker
     result = calibrate_session(s.signal, onsets, labels, c.delays_s, c.window_s, c.folds,
                                c.decoder, s.devices.amplifier.channel_names,
-                               s.config.session.seed)
+                               s.config.session.seed,
+                               executor=worker.executor if worker is not None else None)
     best = {"delay": result.best_delay, "auc": result.auc, "c": result.c, "e": result.e}
     accepted = s.review(result) if s.review is not None else best["auc"] >= c.min_auc
     s.bus.publish(CalibrationFinished(t=s.clock.now(), delay=best["delay"], auc=best["auc"],

@@ -9,6 +9,7 @@ every delay is needed at once).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import Executor
 
 import numpy as np
 
@@ -68,8 +69,10 @@ class FilteredSignal:
 
 def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequence[bool],
                       delays: Sequence[float], window_s: float, folds: int, decoder: str,
-                      channel_names: Sequence[str], seed: int) -> CalibrationResult:
-    """Epochs of the training moves (reported, never padded, when incomplete) -> calibration."""
+                      channel_names: Sequence[str], seed: int,
+                      executor: Executor | None = None) -> CalibrationResult:
+    """Epochs of the training moves (reported, never padded, when incomplete) -> calibration
+    (``executor``: a process that scores half the delays, as exact)."""
     labels = np.asarray(labels, dtype=int)
     minority = int(min(labels.sum(), len(labels) - labels.sum()))
     if minority < 2:
@@ -83,4 +86,5 @@ def calibrate_session(sig: FilteredSignal, onsets: Sequence[float], labels: Sequ
     minority = int(min(kept.sum(), len(kept) - kept.sum()))
     return calibrate(cut.epochs, cut.labels, sig.rate, delays, window_s,
                      max(2, min(folds, minority)), decoder, seed, channel_names=channel_names,
-                     n_jobs=1)  # exact: a resumed session calibrates again to the same digits
+                     n_jobs=1,  # exact: a resumed session calibrates again to the same digits
+                     executor=executor)

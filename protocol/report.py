@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 from scipy import signal
-from sklearn.metrics import roc_auc_score
 
+from errloop.core.decoding.auc import roc_auc
 from errloop.core.recording.session_recording import RECORDING_NAME, Recording, load_recording
 from errloop.core.runtime.phases import Machine, SessionPhase
 
@@ -139,7 +139,7 @@ def _testing_performance(rec: Recording) -> dict[str, float]:
     sc = np.array([d[2] for d in dec])
     return {"c": float(np.mean(~p[~y])) if (~y).any() else float("nan"),
             "e": float(np.mean(p[y])) if y.any() else float("nan"),
-            "auc": float(roc_auc_score(y, sc)) if 0 < y.sum() < len(y) else float("nan"),
+            "auc": roc_auc(y, sc),
             "n": float(len(y)), "lost": float(lost)}
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from errloop.core.decoding.calibration import CalibrationResult
+from errloop.core.decoding.calibration_worker import CalibrationWorker
 from errloop.core.decoding.online_decoder import OnlineDecoder
 from errloop.core.recording.session_recording import SessionRecorder
 from errloop.core.runtime.clock import Clock
@@ -62,3 +63,5 @@ class RunState:
     decoder: OnlineDecoder | None = None  # fed by the acquisition once testing starts
     started: float = 0.0  # session-clock time this run started (LSL time on the wall clock)
     given_model: GivenModel | None = None  # [calibration] model: test with it, no training
+    #: a second process for the calibration's cross-validation, warming up during training
+    calibration_worker: CalibrationWorker | None = None

@@ -25,6 +25,7 @@ import numpy as np
 
 from errloop.core.decoding.adaptation import FeatureAdaptation, tracked_offsets
 from errloop.core.decoding.calibration import CalibrationResult
+from errloop.core.decoding.calibration_worker import CalibrationWorker, worth_a_worker
 from errloop.core.decoding.model import ErrPModel
 from errloop.core.decoding.model_io import load_model
 from errloop.core.decoding.online_decoder import OnlineDecoder
@@ -182,6 +183,9 @@ def _phases(s: RunState, phase: Machine, training_state: TrainingState | None,
                 training_state = None
                 continue
             model = result.model
+        if s.calibration_worker is not None:  # its work is done
+            s.calibration_worker.close()
+            s.calibration_worker = None
     else:
         amp = s.devices.amplifier
         model = load_model(s.run_dir / MODEL_NAME, amp.channel_names, amp.sampling_rate)
@@ -288,6 +292,9 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 phase, training_state, testing_snap, resumed = prepare_resume(s, resume, snap)
                 s.recorder = open_recorder()
                 bus.publish(resumed)
+            if (phase == Machine.TRAINING and given is None and config.testing.trials
+                    and worth_a_worker(config.training.trials)):
+                s.calibration_worker = CalibrationWorker()
             acquisition = acquire(s, stop)
             testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)
@@ -304,6 +311,8 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 if watching:
                     observer.stopped()
                 faults.close()
+                if s.calibration_worker is not None:
+                    s.calibration_worker.close()
                 if ctx.tactile is not None:
                     ctx.tactile.close()
                 listeners.close()

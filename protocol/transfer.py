@@ -27,9 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import rankdata
-from sklearn.metrics import roc_auc_score
 
+from errloop.core.decoding.auc import roc_auc
 from errloop.core.decoding.calibration import calibrate
 from errloop.core.decoding.epochs import extract_epochs
 from errloop.core.decoding.model_io import load_model
@@ -56,23 +55,12 @@ class Transfer:
 
 def running_auc(labels: np.ndarray, scores: np.ndarray, window: int) -> np.ndarray:
     """AUC over the last ``window`` moves at every move (NaN before ``window`` moves or when
-    the window holds a single class). Each window's AUC is its Mann-Whitney U over the
-    mid-ranks, ROC AUC with ties counted half, as ``roc_auc_score`` gives, but without its
-    per-call validation (the bulk of a report's analysis time for 500 windows)."""
+    the window holds a single class)."""
     labels, scores = np.asarray(labels, dtype=bool), np.asarray(scores, dtype=float)
     out = np.full(len(labels), np.nan)
     for k in range(window - 1, len(labels)):
-        y = labels[k - window + 1 : k + 1]
-        n_pos = int(y.sum())
-        if 0 < n_pos < len(y):
-            ranks = rankdata(scores[k - window + 1 : k + 1])
-            u = ranks[y].sum() - n_pos * (n_pos + 1) / 2
-            out[k] = u / (n_pos * (len(y) - n_pos))
+        out[k] = roc_auc(labels[k - window + 1 : k + 1], scores[k - window + 1 : k + 1])
     return out
-
-
-def _auc(y: np.ndarray, s: np.ndarray) -> float:
-    return float(roc_auc_score(y, s)) if 0 < y.sum() < len(y) else float("nan")
 
 
 def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5,
@@ -93,12 +81,12 @@ def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5,
                          labels=[int(m["is_error"]) for m in moves])
     y = np.asarray(cut.labels, dtype=bool)
     frozen = model.score_epochs(cut.epochs)
-    static = _auc(y, frozen)
+    static = roc_auc(y, frozen)
     attended = {e["trial"]: bool(e["attended"]) for e in rec.events  # testing trials only
                 if e["type"] == "StimulusPerceived" and "attended" in e and e["t"] >= moves[0]["t"]}
     trials = [moves[i]["trial"] for i in cut.kept]
     keep = np.array([attended.get(t, False) or not err for t, err in zip(trials, y, strict=True)])
-    attended_auc = (_auc(y[keep], frozen[keep]) if all(t in attended for t in trials)
+    attended_auc = (roc_auc(y[keep], frozen[keep]) if all(t in attended for t in trials)
                     else float("nan"))
     switch = next((e["t"] for e in rec.events if e["type"] == "PhaseChanged"
                    and e["phase"] == "target_learning"), np.inf)
@@ -117,7 +105,7 @@ def measure_transfer(run_dir: Path, window: int = 100, folds: int = 5,
     labels = np.array([truth[int(d["trial"])] for d in decided])
     scores = np.array([d["score"] for d in decided])
     return Transfer(static_auc=static, within_auc=within, attended_auc=attended_auc,
-                    online_auc=_auc(labels, scores),
+                    online_auc=roc_auc(labels, scores),
                     running_trials=np.array([int(d["trial"]) for d in decided]),
                     running=running_auc(labels, scores, window),
                     delays=np.array([float(d["delay"]) for d in decided]),

@@ -23,7 +23,9 @@ same way, at that delay.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,13 +33,15 @@ import numpy as np
 from joblib import Parallel, delayed
 from sklearn import config_context
 from sklearn.base import clone
-from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedKFold
 
+from errloop.core.decoding.auc import roc_auc
 from errloop.core.decoding.decoders import DECODERS, ErrPDecoder, decoder_settings, make_decoder
 from errloop.core.decoding.epochs import check_labelled_epochs
 from errloop.core.decoding.features import window_length, window_start
 from errloop.core.decoding.model import ErrPModel
+
+log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_DELAYS", "CalibrationResult", "DelayScores", "balanced_indices", "calibrate"]
 
@@ -217,10 +221,64 @@ def _cross_validate(
             est = clone(proto).fit(X[train], y[train])
             s = est.decision_function(X[test])
             scores[test] = s
-            aucs.append(roc_auc_score(y[test], s))
+            aucs.append(roc_auc(y[test], s))
     c = float(np.mean(scores[y == 0] <= 0))
     e = float(np.mean(scores[y == 1] > 0))
     return float(np.mean(aucs)), float(np.std(aucs)), c, e
+
+
+Scores = dict[str, tuple[float, float, float, float]]
+
+
+def _score_delay(epochs: np.ndarray, labels: np.ndarray, start: int, n_win: int,
+                 protos: dict[str, ErrPDecoder],
+                 splits: list[tuple[np.ndarray, np.ndarray]]) -> Scores:
+    """Every decoder cross-validated on the windows starting at sample ``start``."""
+    windows = epochs[:, :, start : start + n_win]
+    prepared: dict[tuple[Any, ...], np.ndarray] = {}
+    out = {}
+    for name, proto in protos.items():
+        key = proto.prepare_key()
+        if key not in prepared:
+            prepared[key] = proto.prepare(windows)
+        out[name] = _cross_validate(proto, prepared[key], labels, splits)
+    return out
+
+
+def _score_delays(epochs: np.ndarray, labels: np.ndarray, starts: list[int], n_win: int,
+                  protos: dict[str, ErrPDecoder],
+                  splits: list[tuple[np.ndarray, np.ndarray]]) -> list[Scores]:
+    """:func:`_score_delay` for several window starts (one task for another process)."""
+    return [_score_delay(epochs, labels, s, n_win, protos, splits) for s in starts]
+
+
+#: How long the calibration waits for the other process once its own share is done, before
+#: it scores that share itself (under the virtual clock's stall watch, 30 s).
+REMOTE_WAIT_S = 20.0
+
+
+def _offload(executor: Executor | None, epochs: np.ndarray, labels: np.ndarray,
+             starts: list[int], n_win: int, protos: dict[str, ErrPDecoder],
+             splits: list[tuple[np.ndarray, np.ndarray]]) -> Future[list[Scores]] | None:
+    if executor is None or not starts:
+        return None
+    try:
+        return executor.submit(_score_delays, epochs, labels, starts, n_win, protos, splits)
+    except Exception as exc:  # a pool shut down or broken: score everything here
+        log.warning("calibration: no second process (%r); scoring every delay here", exc)
+        return None
+
+
+def _collect(remote: Future[list[Scores]], epochs: np.ndarray, labels: np.ndarray,
+             starts: list[int], n_win: int, protos: dict[str, ErrPDecoder],
+             splits: list[tuple[np.ndarray, np.ndarray]]) -> list[Scores]:
+    """The other process's scores; if it failed or is late, the same computed here."""
+    try:
+        return remote.result(timeout=REMOTE_WAIT_S)
+    except Exception as exc:
+        remote.cancel()
+        log.warning("calibration: the second process failed (%r); its delays scored here", exc)
+        return _score_delays(epochs, labels, starts, n_win, protos, splits)
 
 
 def calibrate(
@@ -238,6 +296,7 @@ def calibrate(
     band_width_hz: float = 2.0,
     progress: Callable[[int, int], None] | None = None,
     n_jobs: int = 1,
+    executor: Executor | None = None,
 ) -> CalibrationResult:
     """Cross-validate every decoder at every delay; fit the best one at its best delay.
 
@@ -248,7 +307,11 @@ def calibrate(
     ``n_jobs`` delays are cross-validated in parallel threads; liblinear (the paper's SVM)
     draws its coordinate order from one process-wide random generator, so with more than one
     thread its scores can differ in the last digits from run to run (``n_jobs=1`` is exact).
-    ``progress(done, total)`` hears of each delay done.
+    ``executor`` (a process pool, e.g. a
+    :class:`~errloop.core.decoding.calibration_worker.CalibrationWorker`'s) scores every
+    other delay in another process meanwhile: each process seeds its own solver, so that is
+    exact; should it fail, those delays are scored here. ``progress(done, total)`` hears of
+    each delay done.
     """
     delays = [float(d) for d in delays]
     epochs, labels, names = _check_inputs(
@@ -277,27 +340,26 @@ def calibrate(
     n_win = window_length(window_s, sampling_rate)
     results = {name: np.empty((len(delays), 4)) for name in wanted}
 
-    def one_delay(d: float) -> dict[str, tuple[float, float, float, float]]:
-        start = window_start(d, sampling_rate)
-        windows = epochs[:, :, start : start + n_win]
-        prepared: dict[tuple[Any, ...], np.ndarray] = {}
-        out = {}
-        for name, proto in protos.items():
-            key = proto.prepare_key()
-            if key not in prepared:
-                prepared[key] = proto.prepare(windows)
-            out[name] = _cross_validate(proto, prepared[key], labels, splits)
-        return out
-
+    starts = [window_start(d, sampling_rate) for d in delays]
+    away = list(range(1, len(delays), 2))  # for the other process, if there is one
+    remote = _offload(executor, epochs, labels, [starts[i] for i in away], n_win, protos, splits)
+    here = [i for i in range(len(delays)) if remote is None or i not in away]
     # threads: the solvers and FFTs release the GIL, and nothing is copied to workers
-    runs = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(
-        delayed(one_delay)(d) for d in delays
+    local = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")(
+        delayed(_score_delay)(epochs, labels, starts[i], n_win, protos, splits) for i in here
     )
-    for i, per_decoder in enumerate(runs):
+
+    def scored() -> Iterator[tuple[int, Scores]]:
+        yield from zip(here, local, strict=True)
+        if remote is not None:  # collected once this process's share is done
+            yield from zip(away, _collect(remote, epochs, labels, [starts[i] for i in away],
+                                          n_win, protos, splits), strict=True)
+
+    for done, (i, per_decoder) in enumerate(scored(), 1):
         for name, row in per_decoder.items():
             results[name][i] = row
         if progress is not None:
-            progress(i + 1, len(delays))
+            progress(done, len(delays))
 
     scores = {
         name: DelayScores(name, np.array(delays), r[:, 0], r[:, 1], r[:, 2], r[:, 3])

@@ -87,7 +87,7 @@ def extract_epochs(
 
     461 samples at 256 Hz cover delays up to 1.0 s plus the 0.8 s window.
     """
-    data = np.asarray(data, dtype=float)
+    data = np.asarray(data)  # converted once the windows are cut (a session's is float32)
     timestamps = np.asarray(timestamps, dtype=float)
     if data.ndim != 2 or len(data) != len(timestamps):
         raise ValueError(f"data {data.shape} and timestamps {timestamps.shape} do not match")
@@ -109,7 +109,8 @@ def extract_epochs(
             kept.append(i)
             starts.append(start)
     index = np.asarray(starts, dtype=int)[:, None] + np.arange(n_samples)
-    epochs = data[index].transpose(0, 2, 1) if kept else np.empty((0, data.shape[1], n_samples))
+    epochs = (data[index].astype(float).transpose(0, 2, 1) if kept
+              else np.empty((0, data.shape[1], n_samples)))
     kept_arr = np.asarray(kept, dtype=int)
     return EpochSet(
         epochs=np.ascontiguousarray(epochs),

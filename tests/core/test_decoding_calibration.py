@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
 import numpy as np
 import pytest
 from errp_synth import FS, MONTAGE, make_epochs
@@ -119,3 +122,97 @@ def test_skipping_scikit_learns_fold_checks_changes_no_number(monkeypatch, decod
             assert np.array_equal(getattr(fast.scores[name], field),
                                   getattr(checked.scores[name], field))
     assert np.array_equal(fast.model.score_epochs(epochs), checked.model.score_epochs(epochs))
+
+
+def test_a_second_process_scores_half_the_delays_to_the_same_digits():
+    from errloop.core.decoding.calibration_worker import CalibrationWorker
+
+    X, y = make_epochs(160, latency=0.4, amplitude=1.0, seed=6)
+    alone = calibrate(X, y, FS, delays=(0.0, 0.2, 0.4, 0.6, 0.8), folds=5, seed=2)
+    done = []
+    with CalibrationWorker() as worker:
+        shared = calibrate(X, y, FS, delays=(0.0, 0.2, 0.4, 0.6, 0.8), folds=5, seed=2,
+                           executor=worker.executor, progress=lambda d, n: done.append((d, n)))
+    assert shared.to_dict() == alone.to_dict()
+    np.testing.assert_array_equal(shared.model.decoder.coef_, alone.model.decoder.coef_)
+    assert done == [(k, 5) for k in range(1, 6)]
+
+
+class _FailingPool(ThreadPoolExecutor):
+    """A pool whose process died: every task it was given fails."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future: Future = Future()
+        future.set_exception(BrokenProcessPool("the worker process was killed"))
+        return future
+
+
+@pytest.mark.parametrize(("pool", "said"), [("broken", "its delays scored here"),
+                                            ("shut down", "scoring every delay here")])
+def test_a_second_process_that_fails_leaves_its_delays_to_this_one(pool, said, caplog):
+    X, y = make_epochs(100, latency=0.4, amplitude=1.0, seed=7)
+    executor = _FailingPool(1)
+    if pool == "shut down":
+        executor = ThreadPoolExecutor(1)
+        executor.shutdown()
+    alone = calibrate(X, y, FS, delays=(0.2, 0.4, 0.6), folds=4, seed=1)
+    shared = calibrate(X, y, FS, delays=(0.2, 0.4, 0.6), folds=4, seed=1, executor=executor)
+    assert shared.to_dict() == alone.to_dict()
+    assert said in caplog.text
+
+
+def test_a_worker_is_started_for_long_trainings_on_more_than_one_core():
+    from errloop.core.decoding.calibration_worker import MIN_TRIALS, worth_a_worker
+
+    assert worth_a_worker(MIN_TRIALS, cpus=2) and worth_a_worker(600, cpus=8)
+    assert not worth_a_worker(MIN_TRIALS - 1, cpus=2)
+    assert not worth_a_worker(600, cpus=1)
+
+
+def test_a_script_without_a_main_guard_runs_once_with_a_worker(tmp_path):
+    """Researchers' scripts call the session at module level: the worker process must not
+    run them again (multiprocessing's spawn would)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "study.py"
+    script.write_text(
+        "print('script body')\n"
+        "from errloop.core.decoding.calibration_worker import CalibrationWorker, _warm_up\n"
+        "with CalibrationWorker() as worker:\n"
+        "    print('worker', worker.executor.submit(_warm_up).result(timeout=120))\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=180, check=True)
+    assert done.stdout.count("script body") == 1 and "worker " in done.stdout
+
+
+@pytest.mark.timeout(180)
+def test_the_worker_of_a_killed_session_does_not_outlive_it(tmp_path):
+    import os
+    import select
+    import subprocess
+    import sys
+
+    script = tmp_path / "killed.py"
+    script.write_text(
+        "import os, signal\n"
+        "import errloop.core.decoding.calibration_worker as worker\n"
+        "worker.IDLE_EXIT_S = 1.0\n"
+        "w = worker.CalibrationWorker()\n"
+        "print(w.executor.submit(worker._warm_up).result(timeout=120), flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n")
+    with subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                          text=True) as session:
+        pid = int(session.stdout.readline())
+        assert session.wait(timeout=60) == -9
+
+    try:
+        exited = os.pidfd_open(pid)  # readable once the process has ended
+    except ProcessLookupError:
+        return  # gone already
+    try:
+        # its idle exit, then loky's wait for its parent (30 s), and slack
+        ready, _, _ = select.select([exited], [], [], 1.0 + 30.0 + 30.0)
+    finally:
+        os.close(exited)
+    assert ready, f"worker {pid} outlived its killed session"

@@ -46,3 +46,28 @@ def test_same_seed_same_session(tmp_path):
     rb = load_recording(tmp_path / "b" / "session.xdf")
     assert np.array_equal(ra.eeg, rb.eeg)
     assert ra.events == rb.events
+
+
+@pytest.mark.timeout(300)
+def test_a_long_training_calibrates_with_a_second_process_that_is_gone_after(tmp_path,
+                                                                             monkeypatch):
+    import multiprocessing
+
+    import errloop.protocol.session as session_module
+    from errloop.core.decoding.calibration_worker import MIN_TRIALS, CalibrationWorker
+
+    used = []
+
+    class Watched(CalibrationWorker):
+        @property
+        def executor(self):
+            used.append(self)
+            return super().executor
+
+    monkeypatch.setattr(session_module, "CalibrationWorker", Watched)
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    result = run_session(short_config(4, MIN_TRIALS, 2, 1), run_dir=tmp_path / "run")
+    assert len(used) == 1 and result.summary["calibration"]["auc"] > 0.5
+    for child in multiprocessing.active_children():
+        child.join(timeout=30.0)
+        assert not child.is_alive(), f"{child.name} outlived the session"
