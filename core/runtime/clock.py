@@ -261,10 +261,16 @@ class _VirtualEvent:
     def __init__(self, clock: VirtualClock) -> None:
         self._clock = clock
         self._flag = False
+        #: the participants waiting on it, by order: a ``set`` makes them runnable
+        self._waiting: dict[int, _Participant] = {}
 
     def set(self) -> None:
         with self._clock._lock:
+            if self._flag:
+                return  # its waiters were made runnable when it was set
             self._flag = True
+            for p in self._waiting.values():
+                self._clock._woke(p)
 
     def clear(self) -> None:
         with self._clock._lock:
@@ -330,6 +336,11 @@ class VirtualClock(Clock):
         self._waiters: dict[int, _Participant] = {}  # waits of wait_then, by order
         self._active: _Participant | None = None
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
+        #: the waits, filed by deadline and (once their event is set) by ticket; an entry
+        #: whose wait has ended since is dropped when it comes to the top
+        self._due: list[tuple[float, int, int, int, _Participant]] = []
+        self._woken: list[tuple[int, int, int, _Participant]] = []
+        self._entry = itertools.count()  # ties of equal keys (a reclaimed wait's ticket -1)
         self._seq = itertools.count()
         self._order = itertools.count()
         self._timer_error: BaseException | None = None
@@ -378,6 +389,7 @@ class VirtualClock(Clock):
             p.waiting, p.event, p.ticket = True, event, next(self._seq)
             p.deadline = self._now + timeout if math.isfinite(timeout) else None
             self._waiters[p.order] = p
+            self._started_waiting(p)
 
     def check(self) -> None:
         if self._timer_error is not None:
@@ -453,6 +465,47 @@ class VirtualClock(Clock):
 
     def _enqueue_runnable(self, p: _Participant) -> None:
         p.waiting, p.deadline, p.event, p.ticket = True, self._now, None, next(self._seq)
+        self._started_waiting(p)
+
+    def _started_waiting(self, p: _Participant) -> None:
+        """File a participant that has begun a wait (its fields set): under its deadline,
+        and with its event, woken at once if that is set already."""
+        if p.deadline is not None:
+            heapq.heappush(self._due, (p.deadline, p.ticket, p.order, next(self._entry), p))
+        if p.event is not None:
+            p.event._waiting[p.order] = p
+            if p.event._flag:
+                self._woke(p)
+
+    def _woke(self, p: _Participant) -> None:
+        """``p``'s event was set while it waits (lock held)."""
+        heapq.heappush(self._woken, (p.ticket, p.order, next(self._entry), p))
+
+    def _stopped_waiting(self, p: _Participant) -> None:
+        p.waiting = False
+        if p.event is not None:
+            p.event._waiting.pop(p.order, None)
+
+    def _first_woken(self) -> _Participant | None:
+        """The participant woken by its event that waits longest (lowest ticket), if any;
+        entries of waits that ended or were cleared are dropped here."""
+        woken = self._woken
+        while woken:
+            ticket, _, _, p = woken[0]
+            if p.waiting and p.ticket == ticket and p.event is not None and p.event._flag:
+                return p
+            heapq.heappop(woken)
+        return None
+
+    def _first_due(self) -> _Participant | None:
+        """The waiting participant with the earliest deadline (then lowest ticket), if any."""
+        due = self._due
+        while due:
+            deadline, ticket, _, _, p = due[0]
+            if p.waiting and p.ticket == ticket and p.deadline == deadline:
+                return p
+            heapq.heappop(due)
+        return None
 
     def _block(self, deadline: float | None, event: _VirtualEvent | None) -> bool:
         with self._lock:
@@ -461,6 +514,7 @@ class VirtualClock(Clock):
                 raise RuntimeError(f"participant {me.name!r} runs without holding the baton")
             me.waiting, me.deadline, me.event = True, deadline, event
             me.ticket, me.woken_by_event = next(self._seq), False
+            self._started_waiting(me)
             self._active = None
             try:
                 self._schedule()
@@ -492,7 +546,9 @@ class VirtualClock(Clock):
         if self._active is me or me.aborted is not None:
             return
         if me.waiting:
-            me.deadline, me.event, me.ticket = self._now, None, -1
+            self._stopped_waiting(me)
+            me.waiting, me.deadline, me.event, me.ticket = True, self._now, None, -1
+            self._started_waiting(me)
         if self._active is None:
             self._schedule()
         self._wake_all()  # in case the interrupt cut a hand-over short
@@ -520,23 +576,10 @@ class VirtualClock(Clock):
     def _schedule(self) -> None:
         """Hand the baton on (caller holds the lock and nobody holds the baton)."""
         while True:
-            # one pass: the first woken by its event (lowest ticket), else the first due
-            # (lowest deadline, then ticket); ties keep the order of _all()
-            nxt = first = None
-            waiting = False
-            for p in self._all():
-                if not p.waiting:
-                    continue
-                waiting = True
-                if p.event is not None and p.event._flag:
-                    if nxt is None or p.ticket < nxt.ticket:
-                        nxt = p
-                elif nxt is None and p.deadline is not None and (
-                        first is None or p.deadline < first.deadline
-                        or (p.deadline == first.deadline and p.ticket < first.ticket)):
-                    first = p
-            if not waiting:
-                return
+            # the first woken by its event (lowest ticket), else the first due (lowest
+            # deadline, then ticket), else the timers; kept in heaps, so a hand-over costs
+            # the same however many participants wait
+            nxt = self._first_woken()
             if nxt is not None:
                 nxt.woken_by_event = True
                 if nxt.callback is not None:
@@ -544,6 +587,9 @@ class VirtualClock(Clock):
                         return
                     continue
                 self._hand_to(nxt)
+                return
+            first = self._first_due()
+            if first is None and not any(p.waiting for p in self._all()):
                 return
             if self._timers and (first is None or self._timers[0][0] <= first.deadline):
                 t, _, callback = heapq.heappop(self._timers)
@@ -559,7 +605,7 @@ class VirtualClock(Clock):
                 names = ", ".join(p.name for p in self._all() if p.waiting)
                 self._abort_all(DeadlockError(f"virtual clock deadlock: {names} wait forever"))
                 return
-            self._now = max(self._now, first.deadline)
+            self._now = max(self._now, first.deadline)  # type: ignore[arg-type]
             if first.callback is not None:
                 if not self._run_waiter(first):
                     return
@@ -570,7 +616,7 @@ class VirtualClock(Clock):
     def _run_waiter(self, p: _Participant) -> bool:
         """Run the callback of a wait_then() that woke; False if it failed (all aborted)."""
         del self._waiters[p.order]
-        p.waiting = False
+        self._stopped_waiting(p)
         callback = p.callback
         assert callback is not None
         try:
@@ -582,7 +628,8 @@ class VirtualClock(Clock):
         return True
 
     def _hand_to(self, p: _Participant) -> None:
-        p.waiting, p.deadline, p.event = False, None, None
+        self._stopped_waiting(p)
+        p.deadline, p.event = None, None
         self._active = p
         self._handovers += 1
         p.wake.notify()
@@ -611,7 +658,7 @@ class VirtualClock(Clock):
         for p in self._all():
             if p.waiting:
                 p.aborted = error
-                p.waiting = False
+                self._stopped_waiting(p)
         self._waiters.clear()  # no thread to raise in: their waits end
         self._wake_all()
 

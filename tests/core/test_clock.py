@@ -66,6 +66,38 @@ def test_virtual_wait_on_event_and_timeout():
         assert clock.now() == 7.0
 
 
+def test_an_event_set_and_cleared_before_the_hand_over_wakes_nobody():
+    """Who runs next is decided when the baton is handed on: an event set and cleared again
+    meanwhile wakes none of its waiters, an event set first wakes the one that waited first,
+    and waits that ended leave nothing behind in the clock."""
+    clock = VirtualClock()
+    woke: list[tuple[float, str, bool]] = []
+    event = clock.new_event()
+
+    def waiter(name: str) -> None:
+        got = clock.wait(event, timeout=1.0)
+        woke.append((clock.now(), name, got))
+
+    with clock.participant():
+        tasks = [clock.spawn(lambda n=n: waiter(n), n) for n in ("a", "b")]
+        clock.sleep(0.5)  # both wait now
+        event.set()
+        event.clear()
+        clock.sleep(0.1)
+        assert woke == []
+        event.set()
+        clock.sleep(0.0)
+        for task in tasks:
+            clock.join(task, timeout=5.0)
+        assert woke == [(0.6, "a", True), (0.6, "b", True)]
+        event.clear()
+        for _ in range(1000):  # waits woken long before their timeouts
+            clock.call_later(0.001, event.set)
+            assert clock.wait(event, timeout=3600.0)
+            event.clear()
+        assert len(clock._due) < 10 and not event._waiting
+
+
 def test_long_timeouts_jump_and_deadlock_is_reported_not_hung():
     clock = VirtualClock()
     with clock.participant():
