@@ -89,6 +89,20 @@ class Quintic:
         a = ((a5 * tau + a4) * tau + a3) * tau + a2
         return q, v, a
 
+    def evaluate_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions, velocities), one row per time of ``ts``: the numbers :meth:`evaluate`
+        gives at each (the same element-wise operations), for a plan followed tick by tick."""
+        ts = np.asarray(ts, dtype=float)
+        tau = np.maximum(ts - self.t0, 0.0)[:, None]
+        c0, c1, c2, c3, c4, c5 = self._q_rows
+        v5, v4, v3, v2, v1 = self._v_rows
+        q = ((((c5 * tau + c4) * tau + c3) * tau + c2) * tau + c1) * tau + c0
+        v = (((v5 * tau + v4) * tau + v3) * tau + v2) * tau + v1
+        done = ts >= self.t_end
+        q[done] = self.target
+        v[done] = 0.0
+        return q, v
+
     def peak_speed(self) -> float:
         """Largest joint speed along the trajectory (sampled finely)."""
         ts = self.t0 + np.linspace(0.0, self.duration, 201)

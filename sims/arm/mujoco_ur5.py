@@ -34,6 +34,7 @@ Public API (what servers and simulated controllers use):
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Iterable
 from pathlib import Path
@@ -56,6 +57,10 @@ from errloop.sims.arm.ur5_model import (
 )
 
 __all__ = ["BackendError", "BackendSafetyError", "MujocoUR5Backend", "Trajectory"]
+
+#: The longest stretch of a plan evaluated ahead (ticks; 80 s at 125 Hz); later ticks one
+#: at a time.
+_MAX_PLAN_TICKS = 10_000
 
 #: Settled: every joint within this of its target (rad) and slower than SETTLE_SPEED (rad/s).
 SETTLE_POSITION = 2e-4
@@ -134,7 +139,10 @@ class MujocoUR5Backend(RobotBackend):
         self.safety_reason = ""
         self.feedback_lost = False
         self._frozen: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._read_tick = -1
+        self._moved = 0  # counts the ticks that changed the arm: the readings' cache key
+        self._read_moved = -1
+        #: kinematic mode: the plan at every tick to its end, (plan, first tick, q, qd)
+        self._plan_ticks: tuple[Trajectory, int, np.ndarray, np.ndarray] | None = None
         self.motion_starts: list[float] = []
         self.arrivals: list[float] = []
 
@@ -150,15 +158,15 @@ class MujocoUR5Backend(RobotBackend):
     def _readings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.feedback_lost and self._frozen is not None:
             return self._frozen
-        if self._frozen is not None and self._read_tick == self._ticks:
-            return self._frozen  # the arm only changes when time advances
+        if self._frozen is not None and self._read_moved == self._moved:
+            return self._frozen  # the arm has not changed since (it rests, or the same tick)
         q = self.data.qpos[self._qadr].copy()
         v = self.data.qvel[self._vadr].copy()
         pose = np.concatenate(
             [self.data.site_xpos[self._site], _rotvec(self.data.site_xmat[self._site])]
         )
         self._frozen = (q, v, pose)
-        self._read_tick = self._ticks
+        self._read_moved = self._moved
         return q, v, pose
 
     def joint_positions(self) -> np.ndarray:
@@ -347,24 +355,43 @@ class MujocoUR5Backend(RobotBackend):
         """Kinematic mode: the arm is exactly where the plan says (MuJoCo for the pose)."""
         t = self._t
         if self._trajectory is not None:
-            q, v, _ = self._trajectory.evaluate(t)
+            q, v = self._planned(self._trajectory)
             t_end = self._trajectory.t_end
         else:
             q, v, t_end = self.target, np.zeros(6), t
         self.data.qpos[self._qadr] = q
         self.data.qvel[self._vadr] = v
         mujoco.mj_kinematics(self.model, self.data)
+        self._moved += 1
         if t >= t_end - 1e-12:
             self._trajectory = None
             self._settled = True
             # the first tick at or after the plan's end
             self.arrivals.append(np.ceil(t_end / self.control_dt - 1e-9) * self.control_dt)
 
+    def _planned(self, plan: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) of ``plan`` at this tick. A quintic plan is evaluated for all its ticks
+        at once when it is first followed (the same numbers as tick by tick)."""
+        table = self._plan_ticks
+        if (table is None or table[0] is not plan) and isinstance(plan, Quintic):
+            first = self._ticks
+            ahead = math.ceil((plan.t_end - self._t) / self.control_dt) + 1
+            n = min(_MAX_PLAN_TICKS, max(1, ahead))
+            q, v = plan.evaluate_many(np.arange(first, first + n) * self.control_dt)
+            table = self._plan_ticks = (plan, first, q, v)
+        if table is not None and table[0] is plan:
+            row = self._ticks - table[1]
+            if 0 <= row < len(table[2]):
+                return table[2][row], table[3][row]
+        q, v, _ = plan.evaluate(self._t)
+        return q, v
+
     def _tick(self) -> None:
         self._ticks += 1
         t_next = self._t
         if self._settled:
             return
+        self._moved += 1
         if self._trajectory is not None:
             # the plan at mid-tick: the servo neither leads nor lags the plan on average
             q_des, v_des, _ = self._trajectory.evaluate(t_next - self.control_dt / 2)
@@ -388,13 +415,15 @@ class MujocoUR5Backend(RobotBackend):
 
 
 def _rotvec(xmat: np.ndarray) -> np.ndarray:
-    """Rotation vector of a flat 3x3 rotation matrix (MuJoCo's quaternion, no scipy overhead)."""
+    """Rotation vector of a flat 3x3 rotation matrix (MuJoCo's quaternion, no scipy overhead;
+    scalar arithmetic: a 3-vector costs more in array operations than it computes)."""
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(xmat, dtype=float))
-    w, xyz = quat[0], quat[1:]
+    w, x, y, z = quat.tolist()
     if w < 0:
-        w, xyz = -w, -xyz
-    s = float(np.linalg.norm(xyz))
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
-        return 2.0 * xyz  # small angle: the rotation vector is twice the vector part
-    return (2.0 * np.arctan2(s, w) / s) * xyz
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])  # small angle: twice the vector part
+    k = 2.0 * float(np.arctan2(s, w)) / s
+    return np.array([k * x, k * y, k * z])

@@ -298,7 +298,6 @@ class SyntheticEEG:
         self._onsets: list[float] = []
         self._responses: list[ResponseInfo] = []
         self._theta_rms: np.ndarray | None = None
-        self._theta_bursts: dict[int, np.ndarray] = {}
         #: each response rendered once over its whole support, by index: an amplifier reads
         #: a response in many small chunks, and every sample is elementwise the same
         self._rendered: dict[int, tuple[int, np.ndarray]] = {}
@@ -509,17 +508,15 @@ class SyntheticEEG:
         gain = m.theta_gain * (1.0 - m.difficulty) * (
             m.theta_vt_factor if m.condition == "VT" else 1.0)
         if gain > 0 and self._theta_sos is not None:
-            burst = self._theta_bursts.get(info.index)
             length = int(RESPONSE_END_S * fs) + 1
             k0 = int(np.floor(info.onset))
-            if burst is None:
-                rng = np.random.default_rng([self.seed, 2, info.index])
-                burst = sosfiltfilt(self._theta_sos, rng.standard_normal(length))
-                burst /= np.sqrt((burst**2).mean())
-                tb = (k0 + np.arange(length) - info.onset) / fs
-                window = np.clip(1 - ((tb - 1.25) / 0.45) ** 2, 0, None)  # peaks 1-1.5 s
-                burst *= np.sqrt(gain) * window
-                self._theta_bursts[info.index] = burst
+            # its own random stream: a response rendered again is the same
+            rng = np.random.default_rng([self.seed, 2, info.index])
+            burst = sosfiltfilt(self._theta_sos, rng.standard_normal(length))
+            burst /= np.sqrt((burst**2).mean())
+            tb = (k0 + np.arange(length) - info.onset) / fs
+            window = np.clip(1 - ((tb - 1.25) / 0.45) ** 2, 0, None)  # peaks 1-1.5 s
+            burst *= np.sqrt(gain) * window
             k = first + np.arange(n) - k0
             ok = (k >= 0) & (k < length)
             theta = np.zeros(n)

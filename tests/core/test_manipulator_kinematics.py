@@ -241,3 +241,16 @@ def test_menagerie_model_that_does_not_fit_is_refused(tmp_path):
     xml = _fake_menagerie(tmp_path)  # a UR5e model, checked against the UR5's table
     with pytest.raises(MenagerieError, match="does not match the ur5 DH parameters"):
         load_menagerie_model(xml, UR5, TaskSpace())
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_plan_evaluated_at_many_times_is_evaluated_at_each(seed):
+    rng = np.random.default_rng(seed)
+    traj = Quintic.between(rng.uniform(0, 5), rng.uniform(0.2, 2), rng.normal(size=6),
+                           rng.normal(size=6), v0=rng.normal(size=6), a0=rng.normal(size=6))
+    ts = np.concatenate([[traj.t0 - 0.1, traj.t0, traj.t_end, traj.t_end + 1],
+                         rng.uniform(traj.t0, traj.t_end, 50)])
+    q, v = traj.evaluate_many(ts)
+    for t, qi, vi in zip(ts, q, v, strict=True):
+        q1, v1, _ = traj.evaluate(t)
+        assert np.array_equal(qi, q1) and np.array_equal(vi, v1)  # to the bit

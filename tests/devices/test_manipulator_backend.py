@@ -123,3 +123,40 @@ def test_kinematic_mode_follows_the_plan_exactly():
     assert np.allclose(backend.tool_pose()[:3], space.cell_position((2, 0)), atol=1e-9)
     backend.lag_joint(0, 0.5)  # a servo fault needs the dynamics
     assert backend.physics
+
+
+def test_kinematic_mode_reads_the_plan_of_every_tick_through_replans_and_rest():
+    """The plan is evaluated ahead for all its ticks; the readings are those of each tick
+    (to the bit), a move replanned midway or stopped follows its new plan, and at rest the
+    arm reads the same until it moves again."""
+    from scipy.spatial.transform import Rotation
+
+    backend = MujocoUR5Backend(physics=False)
+    space = backend.space
+    commands = {10: ("move", (2, 0), 1.0), 60: ("move", (0, 1), 0.8), 120: ("stop",),
+                200: ("move", (1, 1), 0.5)}
+    at_rest = None
+    for tick in range(320):
+        command = commands.get(tick)
+        if command and command[0] == "move":
+            backend.move_joints(space.joints_for_cell(command[1]), command[2])
+        elif command:
+            backend.stop()
+        plan = backend._trajectory
+        backend.advance(backend.control_dt)
+        q, v = backend.joint_positions(), backend.joint_velocities()
+        if plan is not None:
+            q_plan, v_plan, _ = plan.evaluate(backend.now())
+            assert np.array_equal(q, q_plan) and np.array_equal(v, v_plan), tick
+        pose = backend.tool_pose()
+        fk = space.kinematics.fk(q)
+        assert np.allclose(pose[:3], fk[:3, 3], atol=1e-12)
+        assert np.allclose(Rotation.from_rotvec(pose[3:]).as_matrix(), fk[:3, :3], atol=1e-9)
+        if backend.is_moving():
+            at_rest = None
+        elif at_rest is None:
+            at_rest = (q, pose)
+        else:
+            assert np.array_equal(at_rest[0], q) and np.array_equal(at_rest[1], pose)
+    assert len(backend.arrivals) == 2 and not backend.is_moving()  # the stop, the last move
+    assert np.allclose(backend.tool_pose()[:3], space.cell_position((1, 1)), atol=1e-9)
