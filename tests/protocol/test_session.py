@@ -51,23 +51,31 @@ def test_same_seed_same_session(tmp_path):
 @pytest.mark.timeout(300)
 def test_a_long_training_calibrates_with_a_second_process_that_is_gone_after(tmp_path,
                                                                              monkeypatch):
-    import multiprocessing
+    import os
+    import select
 
     import errloop.protocol.session as session_module
     from errloop.core.decoding.calibration_worker import MIN_TRIALS, CalibrationWorker
 
-    used = []
+    workers = []  # the pid of the process each calibration handed work to
 
     class Watched(CalibrationWorker):
         @property
         def executor(self):
-            used.append(self)
-            return super().executor
+            pool = super().executor
+            workers.append(pool.submit(os.getpid).result(timeout=120))
+            return pool
 
     monkeypatch.setattr(session_module, "CalibrationWorker", Watched)
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     result = run_session(short_config(4, MIN_TRIALS, 2, 1), run_dir=tmp_path / "run")
-    assert len(used) == 1 and result.summary["calibration"]["auc"] > 0.5
-    for child in multiprocessing.active_children():
-        child.join(timeout=30.0)
-        assert not child.is_alive(), f"{child.name} outlived the session"
+    assert len(workers) == 1 and workers[0] != os.getpid()
+    assert result.summary["calibration"]["auc"] > 0.5
+    try:
+        exited = os.pidfd_open(workers[0])  # readable once the process has ended
+    except ProcessLookupError:
+        return  # ended and reaped already
+    try:
+        assert select.select([exited], [], [], 30.0)[0], "the worker outlived the session"
+    finally:
+        os.close(exited)
