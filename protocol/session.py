@@ -294,7 +294,7 @@ def _execute(config: SessionConfig, run_dir: Path, *, realtime: bool,
                 bus.publish(resumed)
             if (phase == Machine.TRAINING and given is None and config.testing.trials
                     and worth_a_worker(config.training.trials)):
-                s.calibration_worker = CalibrationWorker()
+                s.calibration_worker = CalibrationWorker.start()
             acquisition = acquire(s, stop)
             testing = _phases(s, phase, training_state, testing_snap)
             clock.sleep(2 * ACQUISITION_PERIOD_S)

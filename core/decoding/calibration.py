@@ -41,9 +41,9 @@ from errloop.core.decoding.epochs import check_labelled_epochs
 from errloop.core.decoding.features import window_length, window_start
 from errloop.core.decoding.model import ErrPModel
 
-log = logging.getLogger(__name__)
-
 __all__ = ["DEFAULT_DELAYS", "CalibrationResult", "DelayScores", "balanced_indices", "calibrate"]
+
+log = logging.getLogger(__name__)
 
 #: The paper's 11 candidate delays, 0.0 to 1.0 s.
 DEFAULT_DELAYS: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(11))

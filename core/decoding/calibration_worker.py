@@ -10,6 +10,7 @@ in about half the time.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 from concurrent.futures import Executor
@@ -18,6 +19,8 @@ from types import TracebackType
 from joblib.externals.loky import ProcessPoolExecutor
 
 __all__ = ["IDLE_EXIT_S", "MIN_TRIALS", "CalibrationWorker", "worth_a_worker"]
+
+log = logging.getLogger(__name__)
 
 #: Training trials from which a session starts a calibration worker: below, the whole
 #: cross-validation takes less than the worker's start.
@@ -57,6 +60,16 @@ class CalibrationWorker:
         self._pool = ProcessPoolExecutor(max_workers=1, timeout=IDLE_EXIT_S,
                                          initializer=_quiet_worker)
         self._pool.submit(_warm_up)
+
+    @classmethod
+    def start(cls) -> CalibrationWorker | None:
+        """A worker, or None (logged) if no process can be started: the calibration then
+        runs in the session's process alone, as it would without one."""
+        try:
+            return cls()
+        except Exception as exc:  # e.g. no process left to the user (EAGAIN)
+            log.warning("no calibration worker (%r): the calibration runs in one process", exc)
+            return None
 
     @property
     def executor(self) -> Executor:

@@ -216,3 +216,14 @@ def test_the_worker_of_a_killed_session_does_not_outlive_it(tmp_path):
     finally:
         os.close(exited)
     assert ready, f"worker {pid} outlived its killed session"
+
+
+def test_a_worker_that_cannot_start_leaves_the_calibration_to_the_session(monkeypatch, caplog):
+    from errloop.core.decoding import calibration_worker
+
+    def no_process(*args, **kwargs):
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(calibration_worker, "ProcessPoolExecutor", no_process)
+    assert calibration_worker.CalibrationWorker.start() is None
+    assert "no calibration worker" in caplog.text and "one process" in caplog.text
